@@ -1,0 +1,142 @@
+"""Acceleration structures and ray queries: one `wp.Mesh` (a BVH over every triangle) and a
+`wp.Bvh` over the world bounds of the analytic shapes.
+
+Two queries, two names (pbrt's Intersect / IntersectP): `closest_hit` for camera rays and
+`occluded` (any hit, stops at the first occluder) for shadow rays. Both are generated per scene
+feature set, so a scene without triangles or without shapes never tests them.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import warp as wp
+
+from .runtime import DEVICE
+from .scene import Scene
+from .shapes import intersect_shape
+
+BVH_CONSTRUCTOR = "sah"
+
+
+@wp.struct
+class GeometryData:
+    mesh: wp.uint64
+    corner_normals: wp.array(dtype=wp.vec3)   # 3 per triangle
+    tri_material: wp.array(dtype=wp.int32)
+    tri_double_sided: wp.array(dtype=wp.int32)
+    shape_bvh: wp.uint64
+    shape_kind: wp.array(dtype=wp.int32)
+    shape_object_from_world: wp.array(dtype=wp.mat44)
+    shape_size: wp.array(dtype=wp.float32)
+    shape_material: wp.array(dtype=wp.int32)
+    shape_double_sided: wp.array(dtype=wp.int32)
+
+
+@wp.struct
+class Hit:
+    found: int
+    t: float
+    ng: wp.vec3        # unit geometric normal, front side
+    n: wp.vec3         # unit shading normal
+    material: int
+    double_sided: int
+
+
+@dataclasses.dataclass(frozen=True)
+class TraceFeatures:
+    """What the tracer must test; each flag is a compile-time constant of the kernels."""
+
+    triangles: bool
+    shapes: bool
+    smooth: bool  # some triangles carry interpolated normals
+
+
+class Geometry:
+    """Owns the Warp arrays and BVHs for a scene's geometry (keep it alive while tracing)."""
+
+    def __init__(self, scene: Scene, bvh_constructor: str = BVH_CONSTRUCTOR):
+        tris, shapes = scene.triangles, scene.shapes
+        self.features = TraceFeatures(triangles=tris.count > 0, shapes=shapes.count > 0,
+                                      smooth=tris.count > 0 and not tris.flat)
+        data = GeometryData()
+        arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
+        if tris.count:
+            self._points = arr(tris.points, wp.vec3)
+            self._indices = arr(tris.indices.ravel(), wp.int32)
+            self.mesh = wp.Mesh(points=self._points, indices=self._indices,
+                                bvh_constructor=bvh_constructor)
+            data.mesh = self.mesh.id
+        data.corner_normals = arr(tris.corner_normals.reshape(-1, 3), wp.vec3)
+        data.tri_material = arr(tris.material, wp.int32)
+        data.tri_double_sided = arr(tris.double_sided, wp.int32)
+        if shapes.count:
+            self._lower = arr(shapes.lower, wp.vec3)
+            self._upper = arr(shapes.upper, wp.vec3)
+            self.shape_bvh = wp.Bvh(self._lower, self._upper)
+            data.shape_bvh = self.shape_bvh.id
+        data.shape_kind = arr(shapes.kind, wp.int32)
+        data.shape_object_from_world = arr(shapes.object_from_world, wp.mat44)
+        data.shape_size = arr(shapes.size, wp.float32)
+        data.shape_material = arr(shapes.material, wp.int32)
+        data.shape_double_sided = arr(shapes.double_sided, wp.int32)
+        self.data = data
+
+
+def make_queries(features: TraceFeatures):
+    """Build (closest_hit, occluded) Warp functions specialised for `features`."""
+    TRIANGLES, SHAPES, SMOOTH = features.triangles, features.shapes, features.smooth
+
+    @wp.func
+    def closest_hit(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> Hit:
+        """Closest surface along the ray in (0, t_max); hit.found = 0 if none."""
+        hit = Hit()
+        hit.found = 0
+        hit.t = t_max
+        if wp.static(TRIANGLES):
+            q = wp.mesh_query_ray(g.mesh, origin, direction, t_max)
+            if q.result:
+                hit.found = 1
+                hit.t = q.t
+                hit.ng = q.normal
+                hit.n = q.normal
+                if wp.static(SMOOTH):
+                    # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
+                    base = q.face * 3
+                    n = (q.u * g.corner_normals[base] + q.v * g.corner_normals[base + 1]
+                         + (1.0 - q.u - q.v) * g.corner_normals[base + 2])
+                    hit.n = wp.normalize(n)
+                hit.material = g.tri_material[q.face]
+                hit.double_sided = g.tri_double_sided[q.face]
+        if wp.static(SHAPES):
+            query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
+            index = int(0)
+            while wp.bvh_query_next(query, index, hit.t):
+                s = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
+                                    g.shape_size[index], origin, direction, 0.0, hit.t)
+                if s.t < hit.t:
+                    hit.found = 1
+                    hit.t = s.t
+                    hit.ng = s.normal
+                    hit.n = s.normal
+                    hit.material = g.shape_material[index]
+                    hit.double_sided = g.shape_double_sided[index]
+        return hit
+
+    @wp.func
+    def occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
+        """Whether any surface lies along the ray in (0, t_max)."""
+        if wp.static(TRIANGLES):
+            if wp.mesh_query_ray_anyhit(g.mesh, origin, direction, t_max):
+                return True
+        if wp.static(SHAPES):
+            query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
+            index = int(0)
+            while wp.bvh_query_next(query, index, t_max):
+                s = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
+                                    g.shape_size[index], origin, direction, 0.0, t_max)
+                if s.t < t_max:
+                    return True
+        return False
+
+    return closest_hit, occluded

@@ -1,0 +1,82 @@
+"""The Python API for pipelines: render an open `Usd.Stage` (or a file) to NumPy and/or EXR."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from . import __version__, film, usd
+from .errors import WarpshadeError
+from .render import Renderer
+from .scene import Scene
+from .settings import RenderSettings, check_resolution
+
+
+@dataclasses.dataclass
+class RenderResult:
+    image: np.ndarray          # float32 (H, W, 4) RGBA, row 0 at the top
+    scene: Scene
+    seconds: dict[str, float]  # "read", "build", "trace"
+
+    @property
+    def warnings(self) -> list[str]:
+        return self.scene.notes
+
+
+def check_output_path(path: str | None, extension: str, flag: str) -> None:
+    """Fail before rendering when an output cannot be written."""
+    if path is None:
+        return
+    if not path.lower().endswith(extension):
+        raise WarpshadeError(f"{flag}: {path!r} must end in {extension}")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise WarpshadeError(f"{flag}: folder {folder} does not exist")
+    if os.path.isdir(path):
+        raise WarpshadeError(f"{flag}: {path} is a folder")
+
+
+def render_stage(stage, settings: RenderSettings | None = None, *, exr_path: str | None = None,
+                 preview_path: str | None = None, progress=None) -> RenderResult:
+    """Render `stage` (a `pxr.Usd.Stage`, already open) with `settings`.
+
+    Returns the image as float32 (H, W, 4) RGBA (row 0 at the top, A = 1 where a camera ray hit
+    geometry) and writes it to `exr_path` (float32 R, G, B, A) and a tone-mapped PNG to
+    `preview_path` when given. Raises SceneError / SettingsError / WarpshadeError with a
+    message naming the file, prim or setting at fault."""
+    settings = settings or RenderSettings()
+    check_output_path(exr_path, ".exr", "output")
+    check_output_path(preview_path, ".png", "--preview")
+    t0 = time.perf_counter()
+    scene = usd.load_scene(stage, settings)
+    check_resolution(scene.resolution, settings.spp)
+    t1 = time.perf_counter()
+    renderer = Renderer(scene)
+    t2 = time.perf_counter()
+    image = renderer.render(settings, progress=progress)
+    t3 = time.perf_counter()
+    if exr_path:
+        film.write_exr(exr_path, image, exr_attributes(stage, scene, settings, t3 - t2))
+    if preview_path:
+        film.write_png(preview_path, image)
+    return RenderResult(image=image, scene=scene,
+                        seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2})
+
+
+def render_file(path: str, settings: RenderSettings | None = None, **outputs) -> RenderResult:
+    """Open the USD file at `path` and render it (see `render_stage`)."""
+    return render_stage(usd.open_stage(path), settings, **outputs)
+
+
+def exr_attributes(stage, scene: Scene, settings: RenderSettings, seconds: float) -> dict:
+    return {
+        "software": f"warpshade {__version__}",
+        "warpshade:stage": stage.GetRootLayer().identifier,
+        "warpshade:camera": scene.camera.path,
+        "warpshade:time": "earliest" if scene.time is None else f"{scene.time:g}",
+        "warpshade:spp": str(settings.spp),
+        "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
+        "warpshade:renderSeconds": f"{seconds:.3f}",
+    }

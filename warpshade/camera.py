@@ -1,0 +1,57 @@
+"""Camera rays (docs/contract.md, "Pixels and camera rays").
+
+Pixel (i, j), row 0 at the top, sub-pixel position (sx, sy) in [0, 1)²:
+ndc x = 2(i + sx)/W − 1, y = 1 − 2(j + sy)/H. Perspective: direction
+(x·hAperture/2/f, y·vAperture/2/f, −1) from the camera origin; orthographic: direction (0, 0, −1)
+from (x·hAperture/20, y·vAperture/20, 0). Then the camera's world transform; unit direction.
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .scene import Camera
+
+# USD gives orthographic apertures in tenths of a scene unit.
+ORTHO_APERTURE_UNIT = 0.1
+
+
+@wp.struct
+class CameraData:
+    world_from_camera: wp.mat44
+    half_width: float   # camera-space x extent at ndc x = 1 (per unit depth, or in units)
+    half_height: float
+    orthographic: int
+
+
+@wp.struct
+class Ray:
+    origin: wp.vec3
+    direction: wp.vec3  # unit length
+
+
+@wp.func
+def camera_ray(cam: CameraData, x_ndc: float, y_ndc: float) -> Ray:
+    ray = Ray()
+    if cam.orthographic != 0:
+        origin = wp.vec3(x_ndc * cam.half_width, y_ndc * cam.half_height, 0.0)
+        direction = wp.vec3(0.0, 0.0, -1.0)
+    else:
+        origin = wp.vec3(0.0, 0.0, 0.0)
+        direction = wp.vec3(x_ndc * cam.half_width, y_ndc * cam.half_height, -1.0)
+    ray.origin = wp.transform_point(cam.world_from_camera, origin)
+    ray.direction = wp.normalize(wp.transform_vector(cam.world_from_camera, direction))
+    return ray
+
+
+def camera_data(camera: Camera) -> CameraData:
+    data = CameraData()
+    data.world_from_camera = wp.mat44(*np.asarray(camera.world_from_camera, np.float32).ravel())
+    if camera.orthographic:
+        data.half_width = camera.horizontal_aperture * ORTHO_APERTURE_UNIT / 2.0
+        data.half_height = camera.vertical_aperture * ORTHO_APERTURE_UNIT / 2.0
+    else:
+        data.half_width = camera.horizontal_aperture / 2.0 / camera.focal_length
+        data.half_height = camera.vertical_aperture / 2.0 / camera.focal_length
+    data.orthographic = int(camera.orthographic)
+    return data

@@ -1,0 +1,106 @@
+"""The `warpshade` command line: thin over the library; errors are one line and a non-zero exit."""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import traceback
+
+from . import __version__
+from .errors import WarpshadeError
+from .settings import RenderSettings, parse_resolution
+
+EXIT_USER_ERROR = 1
+EXIT_USAGE = 2
+EXIT_INTERNAL = 70
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, like usdrecord
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="warpshade", description="Render USD stages to OpenEXR with Warp.")
+    parser.add_argument("--version", action="version", version=f"warpshade {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    render = commands.add_parser("render", help="render one frame of a stage to EXR")
+    render.add_argument("stage", help="USD file (.usd, .usda, .usdc, .usdz)")
+    render.add_argument("-o", "--output", required=True, help="output .exr path")
+    render.add_argument("--camera", help="camera prim path (default: the render settings' "
+                                         "camera, else the stage's camera, else framing)")
+    render.add_argument("--res", type=_resolution, metavar="WxH",
+                        help="resolution (default: the stage's render settings, else 640x480)")
+    render.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1)")
+    render.add_argument("--frame", type=float, metavar="TIME", help="USD time code to render")
+    render.add_argument("--shadows", action="store_true", help="every light casts shadows")
+    render.add_argument("--threads", type=int, help="worker threads (default: all cores)")
+    render.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
+    render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
+    render.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress bar and no summary")
+    return parser
+
+
+def _resolution(text: str):
+    try:
+        return parse_resolution(text)
+    except WarpshadeError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix("--res: ")) from None
+
+
+def _render(args) -> int:
+    from .api import render_file
+    from .progress import ProgressBar
+
+    settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
+                              spp=args.spp, shadows=args.shadows, threads=args.threads,
+                              seed=args.seed)
+    bar = ProgressBar("rendering") if (sys.stderr.isatty() and not args.quiet) else None
+    try:
+        result = render_file(args.stage, settings, exr_path=args.output,
+                             preview_path=args.preview, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.quiet:
+        width, height = result.scene.resolution
+        s = result.seconds
+        print(f"warpshade: wrote {args.output} ({width}x{height}, {args.spp} spp, camera "
+              f"{result.scene.camera.path}; read {s['read']:.2f}s, build {s['build']:.2f}s, "
+              f"trace {s['trace']:.2f}s)", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("warpshade: warning: %(message)s"))
+    log = logging.getLogger("warpshade")
+    log.addHandler(handler)
+    log.setLevel(logging.WARNING)
+    log.propagate = False
+    try:
+        if args.command == "render":
+            return _render(args)
+        raise AssertionError(args.command)
+    except WarpshadeError as error:
+        print(f"warpshade: error: {error}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("warpshade: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # a bug: one line, the traceback only on request
+        if os.environ.get("WARPSHADE_DEBUG"):
+            traceback.print_exc()
+        print(f"warpshade: internal error: {type(error).__name__}: {error} "
+              "(set WARPSHADE_DEBUG=1 for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+    finally:
+        log.removeHandler(handler)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Writing images: float32 OpenEXR (R, G, B, A) and a tone-mapped PNG preview.
+
+Both are written atomically: to a temporary file beside the destination, flushed and
+fsynced, then renamed into place, so an interrupted render never leaves a partial file.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import struct
+import tempfile
+import zlib
+
+import numpy as np
+import OpenEXR
+
+from .errors import WarpshadeError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str):
+    """Yield a temporary path beside `path`; on success fsync it and rename it to `path`."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise WarpshadeError(f"{path}: folder {folder} does not exist")
+    suffix = os.path.splitext(path)[1]
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=f".tmp{suffix}",
+                               dir=folder)
+    os.close(fd)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):
+        dir_fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def write_exr(path: str, rgba: np.ndarray, attributes: dict | None = None) -> None:
+    """Write (H, W, 4) RGBA as a float32 scanline EXR (ZIP), row 0 at the top."""
+    rgba = np.ascontiguousarray(rgba, dtype=np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header.update(attributes or {})
+    channels = {name: np.ascontiguousarray(rgba[..., c]) for c, name in enumerate("RGBA")}
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, channels) as exr:
+            exr.write(tmp)
+
+
+def read_exr(path: str) -> np.ndarray:
+    """Read an RGBA EXR back as float32 (H, W, 4)."""
+    with OpenEXR.File(path, separate_channels=True) as exr:
+        channels = exr.channels()
+        return np.stack([channels[c].pixels.astype(np.float32) for c in "RGBA"], axis=-1)
+
+
+def tone_map(rgba: np.ndarray) -> np.ndarray:
+    """Linear RGB → 8-bit sRGB (clamped to [0, 1]); alpha kept. Returns uint8 (H, W, 4)."""
+    linear = np.clip(np.nan_to_num(rgba[..., :3], nan=0.0), 0.0, 1.0)
+    srgb = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
+    alpha = np.clip(rgba[..., 3:4], 0.0, 1.0)
+    return np.round(np.concatenate([srgb, alpha], axis=-1) * 255.0).astype(np.uint8)
+
+
+def png_bytes(rgba8: np.ndarray) -> bytes:
+    """Encode uint8 (H, W, 4) as a PNG (RGBA, 8 bit)."""
+    height, width, _ = rgba8.shape
+    raw = b"".join(b"\x00" + rgba8[row].tobytes() for row in range(height))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    return (b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 6, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def write_png(path: str, rgba: np.ndarray) -> None:
+    """Write a tone-mapped preview of a linear float RGBA image."""
+    data = png_bytes(tone_map(rgba))
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)

@@ -1,0 +1,187 @@
+"""The frame: camera rays, closest hits, shadow rays and the lighting sum, in tiles of rows
+launched from a thread pool (one Warp CPU launch runs on one core; launches from several
+Python threads run in parallel).
+
+Kernels are generated per feature set (triangles, shapes, smooth normals, shadows, specular,
+jittered samples) so that a scene pays only for what it uses.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import math
+import threading
+
+import numpy as np
+import warp as wp
+
+from . import runtime
+from .accel import Geometry, GeometryData, TraceFeatures, make_queries
+from .camera import CameraData, camera_data, camera_ray
+from .lights import UNBOUNDED, LightData, light_data, sample_light
+from .runtime import DEVICE
+from .scene import Scene
+from .settings import RenderSettings
+from .shading import MaterialData, ShadeFeatures, make_light_term, material_data
+
+# Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
+# scales with the scene, so the offset holds at any unit scale, and a part that scales with the
+# hit point's magnitude, to stay above float32 rounding of positions far from the origin.
+OFFSET_SCENE_FRACTION = 1.0e-4
+OFFSET_POSITION_FRACTION = 1.0e-5
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelFeatures:
+    trace: TraceFeatures
+    shade: ShadeFeatures
+    shadows: bool   # some light casts shadows
+    jitter: bool    # more than one sample per pixel
+
+
+def stratification(spp: int) -> tuple[int, int]:
+    """Grid (nx, ny), nx·ny = spp, nx the largest divisor of spp not above √spp."""
+    nx = max(d for d in range(1, math.isqrt(spp) + 1) if spp % d == 0)
+    return nx, spp // nx
+
+
+_kernels: dict[KernelFeatures, object] = {}
+_kernels_lock = threading.Lock()
+
+
+def render_kernel(features: KernelFeatures):
+    """The tile kernel for `features`, built once per process."""
+    with _kernels_lock:
+        if features not in _kernels:
+            _kernels[features] = _make_render_kernel(features)
+        return _kernels[features]
+
+
+def _make_render_kernel(features: KernelFeatures):
+    closest_hit, occluded = make_queries(features.trace)
+    light_term = make_light_term(features.shade)
+    SHADOWS, JITTER = features.shadows, features.jitter
+
+    @wp.func
+    def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
+              hit_t: float, ng_in: wp.vec3, n_in: wp.vec3, m: int, double_sided: int,
+              origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
+        p = origin + hit_t * direction
+        v = -direction
+        ng = ng_in
+        n = n_in
+        # Sides: a double-sided surface hit from behind is shaded as its front.
+        if double_sided != 0 and wp.dot(direction, ng) > 0.0:
+            ng = -ng
+            n = -n
+        color = wp.cw_mul(materials.ambient[m], lights.ambient)
+        if wp.dot(v, n) < 0.0:
+            return color  # seen from behind: diffuse and specular are 0
+        for k in range(lights.count):
+            ls = sample_light(lights, k, p)
+            if wp.static(SHADOWS):
+                if lights.shadowed[k] != 0:
+                    # Shadow ray from p, lifted off the surface towards the light's side.
+                    scale = wp.max(wp.abs(p[0]), wp.max(wp.abs(p[1]), wp.abs(p[2])))
+                    lift = offset_scene + OFFSET_POSITION_FRACTION * scale
+                    side = 1.0
+                    if wp.dot(ng, ls.direction) < 0.0:
+                        side = -1.0
+                    start = p + (side * lift) * ng
+                    to_light = ls.direction
+                    t_max = float(UNBOUNDED)
+                    if ls.distance < UNBOUNDED:
+                        delta = lights.vector[k] - start
+                        t_max = wp.length(delta)
+                        to_light = delta / t_max
+                    if occluded(g, start, to_light, t_max):
+                        continue
+            color = color + light_term(materials, m, n, v, ls.direction, lights.intensity[k])
+        return color
+
+    @wp.kernel(module="unique")
+    def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
+                    cam: CameraData, offset_scene: float, width: int, height: int, row0: int,
+                    spp: int, nx: int, ny: int, seed: int, image: wp.array(dtype=wp.vec4)):
+        tid = wp.tid()
+        j = row0 + tid / width
+        i = tid - (tid / width) * width
+        if j >= height:
+            return
+        pixel = j * width + i
+        total = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        state = wp.rand_init(seed, pixel)
+        for s in range(spp):
+            sx = 0.5
+            sy = 0.5
+            if wp.static(JITTER):
+                # Stratified jitter: one uniform point in cell (s mod nx, s div nx).
+                sx = (float(s % nx) + wp.randf(state)) / float(nx)
+                sy = (float(s / nx) + wp.randf(state)) / float(ny)
+            x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
+            y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
+            ray = camera_ray(cam, x_ndc, y_ndc)
+            hit = closest_hit(g, ray.origin, ray.direction, float(UNBOUNDED))
+            if hit.found != 0:
+                c = shade(g, materials, lights, offset_scene, hit.t, hit.ng, hit.n,
+                          hit.material, hit.double_sided, ray.origin, ray.direction)
+                total = total + wp.vec4(c[0], c[1], c[2], 1.0)
+        image[pixel] = total / float(spp)
+
+    return render_tile
+
+
+class Renderer:
+    """Renders one `Scene` (keep the object to re-render it: the BVHs and arrays stay)."""
+
+    def __init__(self, scene: Scene):
+        runtime.init()
+        self.scene = scene
+        self.geometry = Geometry(scene)
+        self.materials = material_data(scene.materials)
+        self.lights = light_data(scene.lights)
+        self.camera = camera_data(scene.camera)
+        self.offset_scene = OFFSET_SCENE_FRACTION * scene.extent
+
+    def features(self, spp: int) -> KernelFeatures:
+        lights = self.scene.lights
+        return KernelFeatures(
+            trace=self.geometry.features,
+            shade=ShadeFeatures(specular=self.scene.materials.has_specular and lights.count > 0),
+            shadows=bool(lights.count and lights.shadowed.any()),
+            jitter=spp > 1,
+        )
+
+    def render(self, settings: RenderSettings, progress=None) -> np.ndarray:
+        """Render at the scene's resolution. Returns float32 (H, W, 4) RGBA, row 0 at the top.
+        `progress(done_rows, total_rows)` is called from worker threads as tiles finish."""
+        width, height = self.scene.resolution
+        kernel = render_kernel(self.features(settings.spp))
+        wp.load_module(kernel.module, device=DEVICE)
+        image = wp.zeros(width * height, dtype=wp.vec4, device=DEVICE)
+        nx, ny = stratification(settings.spp)
+        rows = settings.tile_rows
+        starts = list(range(0, height, rows))
+        done = [0]
+        done_lock = threading.Lock()
+
+        def tile(row0: int) -> None:
+            count = min(rows, height - row0)
+            wp.launch(kernel, dim=count * width, device=DEVICE,
+                      inputs=[self.geometry.data, self.materials, self.lights, self.camera,
+                              self.offset_scene, width, height, row0, settings.spp, nx, ny,
+                              settings.seed, image])
+            if progress is not None:
+                with done_lock:
+                    done[0] += count
+                    progress(done[0], height)
+
+        threads = min(settings.thread_count, len(starts))
+        if threads <= 1:
+            for row0 in starts:
+                tile(row0)
+        else:
+            with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+                for future in [pool.submit(tile, r) for r in starts]:
+                    future.result()
+        return image.numpy().reshape(height, width, 4)

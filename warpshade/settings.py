@@ -1,0 +1,89 @@
+"""The one typed settings object for a render, with defaults, descriptions and limits.
+
+The CLI builds it from its flags, the service from a job request, pipelines by hand; every
+value is checked here, so a bad value fails before any USD is read.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+
+from .errors import SettingsError
+
+# Largest image side, and largest total work, accepted before anything is allocated.
+MAX_SIDE = 16384
+MAX_PIXEL_SAMPLES = 1 << 32  # width · height · spp
+MAX_SPP = 65536
+# Rows per tile: bands of 16+ rows pulled by threads balance the two cores (see README).
+DEFAULT_TILE_ROWS = 16
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+    """What to render and how. ``None`` means "take it from the stage".
+
+    resolution: (width, height) in pixels; else the stage's UsdRender.Settings, else 640×480.
+    camera: a camera prim path; else the render settings' camera, else the only camera, else
+        a camera framing the scene's bounds.
+    time: a USD time code; else the stage's start time code, else its earliest time sample.
+    spp: samples per pixel (1 = one ray through each pixel centre).
+    shadows: every light casts shadows (otherwise only lights with ShadowAPI enabled).
+    threads: worker threads for tiles (default: the machine's cores).
+    seed: the sampling seed for spp > 1.
+    tile_rows: image rows per tile.
+    """
+
+    resolution: tuple[int, int] | None = None
+    camera: str | None = None
+    time: float | None = None
+    spp: int = 1
+    shadows: bool = False
+    threads: int | None = None
+    seed: int = 0
+    tile_rows: int = DEFAULT_TILE_ROWS
+
+    def __post_init__(self):
+        if self.resolution is not None:
+            check_resolution(self.resolution)
+        if not isinstance(self.spp, int) or not 1 <= self.spp <= MAX_SPP:
+            raise SettingsError(f"spp: {self.spp!r} is not a whole number from 1 to {MAX_SPP}")
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise SettingsError(f"threads: {self.threads!r} is not a whole number >= 1")
+        if not isinstance(self.tile_rows, int) or self.tile_rows < 1:
+            raise SettingsError(f"tile_rows: {self.tile_rows!r} is not a whole number >= 1")
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
+            raise SettingsError(f"seed: {self.seed!r} is not a whole number from 0 to 2^31-1")
+        if self.camera is not None and not self.camera.startswith("/"):
+            raise SettingsError(f"camera: {self.camera!r} is not an absolute prim path")
+
+    @property
+    def thread_count(self) -> int:
+        return self.threads or os.cpu_count() or 1
+
+    def replace(self, **changes) -> "RenderSettings":
+        return dataclasses.replace(self, **changes)
+
+
+def check_resolution(resolution, spp: int = 1, source: str = "resolution") -> tuple[int, int]:
+    """Return ``(width, height)`` as ints, or raise SettingsError naming ``source``."""
+    try:
+        width, height = (int(v) for v in resolution)
+        if (width, height) != tuple(resolution):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise SettingsError(f"{source}: {resolution!r} is not a pair of whole numbers") from None
+    if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+        raise SettingsError(f"{source}: {width}x{height} is outside 1..{MAX_SIDE} pixels a side")
+    if width * height * spp > MAX_PIXEL_SAMPLES:
+        raise SettingsError(f"{source}: {width}x{height} at {spp} spp exceeds "
+                            f"{MAX_PIXEL_SAMPLES} samples")
+    return width, height
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    """Parse ``"WxH"`` (e.g. ``1280x720``)."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
+    if not match:
+        raise SettingsError(f"--res: {text!r} is not WIDTHxHEIGHT, e.g. 1280x720")
+    return check_resolution((int(match[1]), int(match[2])), source="--res")

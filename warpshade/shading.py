@@ -1,0 +1,56 @@
+"""The lighting sum (docs/contract.md, "The sum"), per RGB channel:
+
+    I = ma·Ia + Σ_lights [ md·Is·max(0, N·L) + ms·Is·max(0, R·V)^mh ],  R = 2(N·L)N − L
+
+diffuse and specular are 0 where V·N < 0; specular is also 0 where L·N < 0.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import warp as wp
+
+from .runtime import DEVICE
+from .scene import Materials
+
+
+@wp.struct
+class MaterialData:
+    ambient: wp.array(dtype=wp.vec3)    # ma
+    diffuse: wp.array(dtype=wp.vec3)    # md
+    specular: wp.array(dtype=wp.vec3)   # ms
+    shininess: wp.array(dtype=wp.float32)  # mh
+
+
+@dataclasses.dataclass(frozen=True)
+class ShadeFeatures:
+    specular: bool  # some material has ms ≠ 0
+
+
+def make_light_term(features: ShadeFeatures):
+    SPECULAR = features.specular
+
+    @wp.func
+    def light_term(materials: MaterialData, m: int, n: wp.vec3, v: wp.vec3, l: wp.vec3,
+                   intensity: wp.vec3) -> wp.vec3:
+        """One light's diffuse + specular at a point where V·N ≥ 0 (the caller checks)."""
+        n_dot_l = wp.dot(n, l)
+        color = wp.cw_mul(materials.diffuse[m], intensity) * wp.max(0.0, n_dot_l)
+        if wp.static(SPECULAR):
+            if n_dot_l >= 0.0:
+                r = 2.0 * n_dot_l * n - l
+                # max(0, R·V)^mh, with 0^0 = 1 as in C.
+                lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), materials.shininess[m])
+                color = color + wp.cw_mul(materials.specular[m], intensity) * lobe
+        return color
+
+    return light_term
+
+
+def material_data(materials: Materials) -> MaterialData:
+    data = MaterialData()
+    data.ambient = wp.array(materials.ambient, dtype=wp.vec3, device=DEVICE)
+    data.diffuse = wp.array(materials.diffuse, dtype=wp.vec3, device=DEVICE)
+    data.specular = wp.array(materials.specular, dtype=wp.vec3, device=DEVICE)
+    data.shininess = wp.array(materials.shininess, dtype=wp.float32, device=DEVICE)
+    return data

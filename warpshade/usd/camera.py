@@ -1,0 +1,106 @@
+"""Cameras and render settings: which camera, which resolution, and framing when there is none.
+
+Precedence: flags (RenderSettings) over the stage's UsdRender.Settings (the layer's
+``renderSettingsPrimPath`` metadata, else the only RenderSettings prim) over defaults.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pxr import Sdf, UsdGeom, UsdRender
+
+from ..errors import SceneError
+from ..scene import Camera
+from ..settings import check_resolution
+
+DEFAULT_RESOLUTION = (640, 480)
+# The framing camera: a 35 mm lens on USD's default 20.955 mm aperture, with a margin so the
+# bounding sphere sits just inside the narrower side of the frame.
+FRAMING_FOCAL_LENGTH = 35.0
+FRAMING_APERTURE = 20.955
+FRAMING_MARGIN = 1.05
+
+
+def find_render_settings(stage, prims=None):
+    """The stage's UsdRender.Settings prim, or None. `prims` is an optional pre-traversal."""
+    path = stage.GetMetadata("renderSettingsPrimPath")
+    if path:
+        prim = stage.GetPrimAtPath(path)
+        if not prim or not prim.IsA(UsdRender.Settings):
+            raise SceneError(f"renderSettingsPrimPath {path!r} is not a RenderSettings prim",
+                             layer=stage.GetRootLayer().identifier)
+        return UsdRender.Settings(prim)
+    found = [p for p in (prims if prims is not None else stage.Traverse())
+             if p.IsA(UsdRender.Settings)]
+    return UsdRender.Settings(found[0]) if len(found) == 1 else None
+
+
+def settings_resolution(render_settings, time):
+    if render_settings is None:
+        return None
+    attr = render_settings.GetResolutionAttr()
+    if not attr.HasAuthoredValue():
+        return None
+    value = attr.Get(time)
+    return check_resolution(tuple(value), source=f"{render_settings.GetPath()}.resolution")
+
+
+def settings_camera_path(render_settings) -> str | None:
+    if render_settings is None:
+        return None
+    targets = render_settings.GetCameraRel().GetForwardedTargets()
+    return str(targets[0]) if targets else None
+
+
+def read_camera(stage, path: str, time, world_from_camera: np.ndarray, source: str) -> Camera:
+    """Read the UsdGeom.Camera at `path`; `source` says where the path came from (for errors)."""
+    layer = stage.GetRootLayer().identifier
+    if not Sdf.Path.IsValidPathString(path):
+        raise SceneError(f"{source}: {path!r} is not a valid prim path", layer=layer)
+    prim = stage.GetPrimAtPath(path)
+    if not prim:
+        raise SceneError(f"{source}: no prim at {path}", layer=layer)
+    if not prim.IsA(UsdGeom.Camera):
+        raise SceneError(f"{source}: {path} is a {prim.GetTypeName() or 'typeless prim'}, "
+                         "not a Camera", layer=layer)
+    cam = UsdGeom.Camera(prim)
+    values = {}
+    for name, attr in (("horizontalAperture", cam.GetHorizontalApertureAttr()),
+                       ("verticalAperture", cam.GetVerticalApertureAttr()),
+                       ("focalLength", cam.GetFocalLengthAttr())):
+        value = attr.Get(time)
+        if value is None or not math.isfinite(value) or value <= 0:
+            raise SceneError(f"{value!r} is not a positive finite number", layer=layer,
+                             prim=path, attribute=name)
+        values[name] = float(value)
+    return Camera(path=path, world_from_camera=world_from_camera,
+                  horizontal_aperture=values["horizontalAperture"],
+                  vertical_aperture=values["verticalAperture"],
+                  focal_length=values["focalLength"],
+                  orthographic=cam.GetProjectionAttr().Get(time) == UsdGeom.Tokens.orthographic)
+
+
+def framing_camera(lower, upper, resolution, up_axis: str) -> Camera:
+    """A perspective camera that frames the world box [lower, upper] from the +Z side (Y-up
+    stages) or the −Y side (Z-up stages), with the apertures matching the image aspect."""
+    width, height = resolution
+    h_ap = FRAMING_APERTURE
+    v_ap = FRAMING_APERTURE * height / width
+    center = 0.5 * (np.asarray(lower, np.float64) + upper)
+    radius = 0.5 * float(np.linalg.norm(np.asarray(upper, np.float64) - lower)) or 1.0
+    half_angle = math.atan(min(h_ap, v_ap) / 2.0 / FRAMING_FOCAL_LENGTH)
+    distance = FRAMING_MARGIN * radius / math.sin(half_angle)
+    if up_axis == UsdGeom.Tokens.z:
+        # Camera axes in world: x = +X, y (up) = +Z, z (backwards) = −Y.
+        axes = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float64).T
+        eye = center + np.array([0.0, -distance, 0.0])
+    else:
+        axes = np.eye(3)
+        eye = center + np.array([0.0, 0.0, distance])
+    world_from_camera = np.eye(4)
+    world_from_camera[:3, :3] = axes
+    world_from_camera[:3, 3] = eye
+    return Camera(path="(framing camera)", world_from_camera=world_from_camera,
+                  horizontal_aperture=h_ap, vertical_aperture=v_ap,
+                  focal_length=FRAMING_FOCAL_LENGTH)

@@ -1,0 +1,193 @@
+"""Gprims: UsdGeom.Mesh fan-triangulated into world space; Sphere and Cube kept analytic.
+
+Conventions (docs/contract.md, "Normals and sides"): triangles leave here counter-clockwise
+front-facing (leftHanded meshes are re-wound), with per-corner unit shading normals in world
+space; normals transform by the inverse transpose of the local-to-world matrix.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from pxr import UsdGeom
+
+from ..errors import SceneError
+from ..scene import SHAPE_CUBE, SHAPE_SPHERE
+
+SMOOTH_SCHEMES = {"catmullClark", "loop"}
+NORMAL_INTERPOLATIONS = {"vertex", "varying", "faceVarying", "uniform", "constant"}
+
+
+@dataclasses.dataclass
+class MeshPart:
+    """One mesh prim's triangles (world space), before all parts are concatenated."""
+
+    points: np.ndarray          # (P, 3) float64
+    indices: np.ndarray         # (T, 3) int64 into points
+    corner_normals: np.ndarray  # (T, 3, 3) float64, unit
+    face_material: np.ndarray   # (T,) int32
+    double_sided: bool
+    flat: bool
+
+
+@dataclasses.dataclass
+class ShapePart:
+    kind: int
+    world_from_object: np.ndarray  # (4, 4) float64, column convention
+    size: float                    # sphere radius or cube half edge
+    material: int
+    double_sided: bool
+
+
+def _fail(prim, attribute: str, message: str):
+    raise SceneError(message, layer=_layer_of(prim), prim=str(prim.GetPath()), attribute=attribute)
+
+
+def _layer_of(prim) -> str | None:
+    stack = prim.GetPrimStack()
+    return stack[0].layer.identifier if stack else None
+
+
+def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rows and a mask of the rows that had a usable (finite, non-zero) length."""
+    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    ok = np.isfinite(length) & (length > 0)
+    return np.where(ok, v / np.where(ok, length, 1.0), 0.0), ok[..., 0]
+
+
+def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
+              subset_rows: list[tuple[np.ndarray, int]], diag) -> MeshPart | None:
+    """Triangulate a UsdGeom.Mesh. `subset_rows` are (face indices, material row) pairs from
+    its materialBind GeomSubsets. Raises SceneError naming the attribute for invalid topology."""
+    mesh = UsdGeom.Mesh(prim)
+    points = mesh.GetPointsAttr().Get(time)
+    counts = mesh.GetFaceVertexCountsAttr().Get(time)
+    fvi = mesh.GetFaceVertexIndicesAttr().Get(time)
+    if points is None or len(points) == 0 or counts is None or len(counts) == 0 or fvi is None:
+        diag.warn("meshes without points or faces are skipped", str(prim.GetPath()))
+        return None
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    counts = np.asarray(counts, np.int64)
+    fvi = np.asarray(fvi, np.int64)
+    if not np.all(np.isfinite(points)):
+        _fail(prim, "points", "has NaN or infinite coordinates")
+    if np.any(counts < 0) or counts.sum() != len(fvi):
+        _fail(prim, "faceVertexCounts",
+              f"counts sum to {counts.sum()} but faceVertexIndices has {len(fvi)} entries")
+    if len(fvi) and (fvi.min() < 0 or fvi.max() >= len(points)):
+        bad = fvi[(fvi < 0) | (fvi >= len(points))][0]
+        _fail(prim, "faceVertexIndices", f"index {bad} out of range ({len(points)} points)")
+
+    # Fan triangulation in face-vertex ("corner") index space: (s, s+k, s+k+1), k = 1..n-2.
+    face_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    keep = counts >= 3
+    if np.any(~keep):
+        diag.warn("faces with fewer than 3 vertices are skipped", str(prim.GetPath()))
+    holes = mesh.GetHoleIndicesAttr().Get(time)
+    if holes is not None and len(holes):
+        holes = np.asarray(holes, np.int64)
+        keep[holes[(holes >= 0) & (holes < len(counts))]] = False
+    tris_per_face = np.where(keep, counts - 2, 0)
+    face = np.repeat(np.arange(len(counts)), tris_per_face)
+    first_tri = np.concatenate([[0], np.cumsum(tris_per_face)[:-1]])
+    k = np.arange(len(face)) - first_tri[face] + 1
+    c0 = face_start[face]
+    c1 = c0 + k
+    c2 = c1 + 1
+    if mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded:
+        c1, c2 = c2, c1
+    corners = np.stack([c0, c1, c2], axis=1)  # (T, 3) face-vertex indices
+    indices = fvi[corners]                      # (T, 3) point indices
+
+    m = world_from_object
+    world_points = points @ m[:3, :3].T + m[:3, 3]
+    p0, p1, p2 = (world_points[indices[:, i]] for i in range(3))
+    face_cross = np.cross(p1 - p0, p2 - p0)
+    ng, nondegenerate = _normalize_rows(face_cross)
+    if not np.all(nondegenerate):
+        diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
+
+    normals = _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, len(points))
+    scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
+    if normals is not None:
+        normal_from_object = np.linalg.inv(m[:3, :3]).T
+        world_n, ok = _normalize_rows(normals @ normal_from_object.T)
+        if not np.all(ok):
+            diag.warn("zero-length normals are replaced by the face normal", str(prim.GetPath()))
+        corner_normals = np.where(ok[..., None], world_n, ng[:, None, :])
+        flat = False
+    elif scheme in SMOOTH_SCHEMES:
+        vertex_sum = np.zeros_like(world_points)
+        for i in range(3):
+            np.add.at(vertex_sum, indices[:, i], face_cross)
+        vertex_n, ok = _normalize_rows(vertex_sum)
+        corner_normals = np.where(ok[indices][..., None], vertex_n[indices], ng[:, None, :])
+        flat = False
+    else:
+        corner_normals = np.repeat(ng[:, None, :], 3, axis=1)
+        flat = True
+
+    face_material = np.full(len(counts), material_row, np.int32)
+    for faces, row in subset_rows:
+        faces = faces[(faces >= 0) & (faces < len(counts))]
+        face_material[faces] = row
+    return MeshPart(points=world_points, indices=indices[nondegenerate],
+                    corner_normals=corner_normals[nondegenerate],
+                    face_material=face_material[face][nondegenerate],
+                    double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat)
+
+
+def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_points):
+    """Authored normals per triangle corner (T, 3, 3) in object space, or None.
+    primvars:normals wins over the normals attribute."""
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
+    if primvar and primvar.HasAuthoredValue():
+        values, interpolation, attribute = (primvar.ComputeFlattened(time),
+                                            primvar.GetInterpolation(), "primvars:normals")
+    elif mesh.GetNormalsAttr().HasAuthoredValue():
+        values, interpolation, attribute = (mesh.GetNormalsAttr().Get(time),
+                                            mesh.GetNormalsInterpolation(), "normals")
+    else:
+        return None
+    if values is None:
+        return None
+    values = np.asarray(values, np.float64).reshape(-1, 3)
+    expected = {"vertex": n_points, "varying": n_points, "faceVarying": len(fvi),
+                "uniform": len(counts), "constant": 1}.get(interpolation)
+    if expected is None:
+        _fail(prim, attribute, f"unknown interpolation {interpolation!r}")
+    if len(values) < expected:
+        _fail(prim, attribute, f"has {len(values)} values, {interpolation} interpolation "
+                               f"needs {expected}")
+    if not np.all(np.isfinite(values)):
+        _fail(prim, attribute, "has NaN or infinite values")
+    if interpolation in ("vertex", "varying"):
+        return values[fvi[corners]]
+    if interpolation == "faceVarying":
+        return values[corners]
+    if interpolation == "uniform":
+        return np.repeat(values[face][:, None, :], 3, axis=1)
+    return np.broadcast_to(values[0], corners.shape + (3,)).copy()
+
+
+def read_shape(prim, time, world_from_object: np.ndarray, material_row: int) -> ShapePart:
+    """A UsdGeom.Sphere (radius) or Cube (size, centred) kept analytic."""
+    if prim.IsA(UsdGeom.Sphere):
+        kind, attribute = SHAPE_SPHERE, "radius"
+        size = UsdGeom.Sphere(prim).GetRadiusAttr().Get(time)
+    else:
+        kind, attribute = SHAPE_CUBE, "size"
+        size = UsdGeom.Cube(prim).GetSizeAttr().Get(time)
+        size = None if size is None else 0.5 * size
+    if size is None or not np.isfinite(size) or size <= 0:
+        _fail(prim, attribute, f"{size!r} is not a positive finite number")
+    return ShapePart(kind=kind, world_from_object=world_from_object, size=float(size),
+                     material=material_row,
+                     double_sided=bool(UsdGeom.Gprim(prim).GetDoubleSidedAttr().Get(time)))
+
+
+def shape_world_bounds(part: ShapePart) -> tuple[np.ndarray, np.ndarray]:
+    """World AABB of the shape's object-space box [-size, size]³."""
+    corners = np.array(np.meshgrid(*[[-part.size, part.size]] * 3)).reshape(3, -1).T
+    world = corners @ part.world_from_object[:3, :3].T + part.world_from_object[:3, 3]
+    return world.min(axis=0), world.max(axis=0)

@@ -1,0 +1,84 @@
+"""Lights: UsdLux prims mapped onto the model's point, distant and ambient lights.
+
+- SphereLight → a point light at its world position (radius ignored).
+- DistantLight → L is the light's world +Z axis (it shines along its local −Z).
+- DomeLight → adds to the ambient intensity Ia.
+- Is = color · intensity · 2^exposure, no distance falloff. Other light types: warned, ignored.
+Shadows: ShadowAPI applied with inputs:shadow:enable true, or every light when asked.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pxr import UsdLux
+
+from ..scene import LIGHT_DISTANT, LIGHT_POINT, Lights
+from .diagnostics import Diagnostics
+
+DOME_TYPES = {"DomeLight", "DomeLight_1"}
+
+
+def is_light(prim) -> bool:
+    return prim.HasAPI(UsdLux.LightAPI)
+
+
+def light_intensity(light: UsdLux.LightAPI, time) -> np.ndarray:
+    """Is = color · intensity · 2^exposure (RGB, float64)."""
+    color = np.asarray(light.GetColorAttr().Get(time), np.float64)
+    intensity = float(light.GetIntensityAttr().Get(time))
+    exposure = float(light.GetExposureAttr().Get(time))
+    return color * intensity * 2.0 ** exposure
+
+
+class LightCollector:
+    def __init__(self, time, shadows_all: bool, diagnostics: Diagnostics):
+        self._time = time
+        self._shadows_all = shadows_all
+        self._diag = diagnostics
+        self.kind, self.vector, self.intensity, self.shadowed, self.paths = [], [], [], [], []
+        self.ambient = np.zeros(3, np.float64)
+
+    def add(self, prim, world_from_light: np.ndarray) -> None:
+        """Add one light prim; `world_from_light` is its 4×4 column-convention transform."""
+        light = UsdLux.LightAPI(prim)
+        type_name = prim.GetTypeName()
+        is_ = light_intensity(light, self._time)
+        if type_name in DOME_TYPES:
+            if UsdLux.DomeLight(prim) and UsdLux.DomeLight(prim).GetTextureFileAttr().Get(self._time):
+                self._diag.warn("dome light textures are ignored (uniform ambient)", str(prim.GetPath()))
+            self.ambient += is_
+            return
+        if type_name == "SphereLight":
+            kind, vector = LIGHT_POINT, world_from_light[:3, 3]
+        elif type_name == "DistantLight":
+            axis = world_from_light[:3, 2]
+            norm = np.linalg.norm(axis)
+            if not norm > 0:
+                self._diag.warn("distant light with a degenerate transform is ignored",
+                                str(prim.GetPath()))
+                return
+            kind, vector = LIGHT_DISTANT, axis / norm
+        else:
+            self._diag.warn(f"light type {type_name or 'unknown'} is not in the model, ignored",
+                            str(prim.GetPath()))
+            return
+        self.kind.append(kind)
+        self.vector.append(vector)
+        self.intensity.append(is_)
+        self.shadowed.append(int(self._shadows_all or self._casts_shadows(prim)))
+        self.paths.append(str(prim.GetPath()))
+
+    def _casts_shadows(self, prim) -> bool:
+        if not prim.HasAPI(UsdLux.ShadowAPI):
+            return False
+        return bool(UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Get(self._time))
+
+    def build(self) -> Lights:
+        return Lights(
+            kind=np.asarray(self.kind, np.int32),
+            vector=np.asarray(self.vector, np.float32).reshape(-1, 3),
+            intensity=np.asarray(self.intensity, np.float32).reshape(-1, 3),
+            shadowed=np.asarray(self.shadowed, np.int32),
+            ambient=self.ambient.astype(np.float32),
+            prim_paths=self.paths,
+        )
+

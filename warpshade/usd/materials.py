@@ -1,0 +1,129 @@
+"""Materials: UsdShade bindings resolved to the Phong coefficients (ma, md, ms, mh).
+
+The mapping (docs/contract.md, "Materials"):
+- ``WarpshadePhong``: inputs ambient, diffuse, specular (color3f) and shininess (float).
+- ``UsdPreviewSurface``: r = clamp(roughness, 0.05, 1), mh = 2/r⁴ − 2, ma = diffuseColor;
+  specular workflow md = diffuseColor, ms = specularColor; metallic workflow
+  md = diffuseColor·(1 − metallic), ms = 0.04·(1 − metallic) + diffuseColor·metallic.
+- no material (or a surface of another kind): ma = md = displayColor[0], ms = 0.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pxr import UsdGeom, UsdShade
+
+from .diagnostics import Diagnostics
+
+PHONG_ID = "WarpshadePhong"
+PREVIEW_ID = "UsdPreviewSurface"
+RENDER_CONTEXT = "warpshade"  # outputs:warpshade:surface wins over outputs:surface
+
+# Roughness is clamped away from 0 so that mh = 2/r⁴ − 2 stays finite (≤ 319998).
+MIN_ROUGHNESS = 0.05
+# Reflectance at normal incidence of a dielectric in the metallic workflow.
+DIELECTRIC_F0 = 0.04
+GREY = (0.18, 0.18, 0.18)
+
+PHONG_DEFAULTS = {"ambient": (0.0, 0.0, 0.0), "diffuse": GREY, "specular": (0.0, 0.0, 0.0),
+                  "shininess": 1.0}
+PREVIEW_DEFAULTS = {"diffuseColor": GREY, "specularColor": (0.0, 0.0, 0.0), "roughness": 0.5,
+                    "metallic": 0.0, "useSpecularWorkflow": 0}
+
+
+def phong_from_preview_surface(diffuse_color, specular_color, roughness, metallic,
+                               use_specular_workflow):
+    """UsdPreviewSurface inputs → (ma, md, ms, mh), as float64 arrays / float."""
+    dc = np.asarray(diffuse_color, np.float64)
+    r = min(max(float(roughness), MIN_ROUGHNESS), 1.0)
+    mh = 2.0 / r**4 - 2.0
+    if int(use_specular_workflow) == 1:
+        md, ms = dc, np.asarray(specular_color, np.float64)
+    else:
+        m = float(metallic)
+        md = dc * (1.0 - m)
+        ms = DIELECTRIC_F0 * (1.0 - m) + dc * m
+    return dc, md, ms, mh
+
+
+class MaterialTable:
+    """Rows of Phong coefficients, one per distinct material (or display colour) in the stage."""
+
+    def __init__(self, time, diagnostics: Diagnostics):
+        self._time = time
+        self._diag = diagnostics
+        self._rows: list[tuple] = []
+        self._index: dict = {}
+
+    def _add(self, key, ma, md, ms, mh) -> int:
+        if key not in self._index:
+            self._index[key] = len(self._rows)
+            self._rows.append((np.asarray(ma, np.float32), np.asarray(md, np.float32),
+                               np.asarray(ms, np.float32), np.float32(mh)))
+        return self._index[key]
+
+    def for_prim(self, prim) -> int:
+        """Row for a gprim or GeomSubset prim: its bound material, else its display colour."""
+        material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+        if material:
+            row = self._material_row(material)
+            if row is not None:
+                return row
+        return self.display_color_row(prim)
+
+    def display_color_row(self, prim) -> int:
+        color = GREY
+        gprim = UsdGeom.Gprim(prim)
+        if gprim:
+            values = gprim.GetDisplayColorPrimvar().ComputeFlattened(self._time)
+            if values is not None and len(values) > 0:
+                color = tuple(float(c) for c in values[0])
+        return self._add(("displayColor", color), color, color, (0.0, 0.0, 0.0), 0.0)
+
+    def _material_row(self, material) -> int | None:
+        key = ("material", str(material.GetPath()))
+        if key in self._index:
+            return self._index[key]
+        shader, _, _ = material.ComputeSurfaceSource(RENDER_CONTEXT)
+        shader_id = shader.GetShaderId() if shader else None
+        if shader_id == PHONG_ID:
+            v = self._inputs(material, shader, PHONG_DEFAULTS)
+            return self._add(key, v["ambient"], v["diffuse"], v["specular"], v["shininess"])
+        if shader_id == PREVIEW_ID:
+            v = self._inputs(material, shader, PREVIEW_DEFAULTS)
+            ma, md, ms, mh = phong_from_preview_surface(
+                v["diffuseColor"], v["specularColor"], v["roughness"], v["metallic"],
+                v["useSpecularWorkflow"])
+            return self._add(key, ma, md, ms, mh)
+        what = f"surface shader {shader_id!r}" if shader else "no surface shader"
+        self._diag.warn(f"material with {what} uses displayColor instead",
+                        str(material.GetPath()))
+        self._index[key] = None
+        return None
+
+    def _inputs(self, material, shader, defaults: dict) -> dict:
+        """Resolve each input's value: interface connections are followed; an input driven by
+        another shader (a texture) keeps its own authored value or the default, with a warning."""
+        values = {}
+        for name, default in defaults.items():
+            value = None
+            shader_input = shader.GetInput(name)
+            if shader_input:
+                sources = shader_input.GetValueProducingAttributes()
+                attr = sources[0] if sources else None
+                if attr is not None and UsdShade.Utils.GetBaseNameAndType(attr.GetName())[1] \
+                        == UsdShade.AttributeType.Output:
+                    self._diag.warn(f"inputs driven by shaders (textures) use their authored "
+                                    f"value or default", f"{material.GetPath()} ({name})")
+                    value = shader_input.GetAttr().Get(self._time)
+                elif attr is not None:
+                    value = attr.Get(self._time)
+            values[name] = default if value is None else value
+        return values
+
+    def arrays(self):
+        """(ambient, diffuse, specular, shininess) as float32 arrays, at least one row."""
+        rows = self._rows or [(np.full(3, GREY[0], np.float32),) * 2
+                              + (np.zeros(3, np.float32), np.float32(0.0))]
+        ma, md, ms, mh = zip(*rows)
+        return (np.stack(ma).reshape(-1, 3), np.stack(md).reshape(-1, 3),
+                np.stack(ms).reshape(-1, 3), np.asarray(mh, np.float32))
