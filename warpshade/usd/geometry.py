@@ -107,7 +107,8 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     if not np.all(nondegenerate):
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
 
-    normals = _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, len(points))
+    normals = _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, len(points),
+                                       diag)
     scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
     if normals is not None:
         normal_from_object = np.linalg.inv(m[:3, :3]).T
@@ -137,7 +138,7 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
                     double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat)
 
 
-def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_points):
+def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
     """Authored normals per triangle corner (T, 3, 3) in object space, or None.
     primvars:normals wins over the normals attribute."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
@@ -151,14 +152,18 @@ def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_poi
         return None
     if values is None:
         return None
-    values = np.asarray(values, np.float64).reshape(-1, 3)
+    values = np.asarray(values)
+    if values.ndim != 2 or values.shape[1] != 3 or values.dtype.kind != "f":
+        diag.warn(f"{attribute} that are not an array of 3-vectors are ignored",
+                  str(prim.GetPath()))
+        return None
+    values = values.astype(np.float64)
     expected = {"vertex": n_points, "varying": n_points, "faceVarying": len(fvi),
                 "uniform": len(counts), "constant": 1}.get(interpolation)
-    if expected is None:
-        _fail(prim, attribute, f"unknown interpolation {interpolation!r}")
-    if len(values) < expected:
-        _fail(prim, attribute, f"has {len(values)} values, {interpolation} interpolation "
-                               f"needs {expected}")
+    if expected is None or len(values) < expected:
+        diag.warn(f"{attribute} with {len(values)} values for {interpolation} interpolation "
+                  f"(needs {expected}) are ignored", str(prim.GetPath()))
+        return None
     if not np.all(np.isfinite(values)):
         _fail(prim, attribute, "has NaN or infinite values")
     if interpolation in ("vertex", "varying"):
