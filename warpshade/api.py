@@ -58,7 +58,7 @@ def render_stage(stage, settings: RenderSettings | None = None, *, exr_path: str
     image = renderer.render(settings, progress=progress)
     t3 = time.perf_counter()
     if exr_path:
-        film.write_exr(exr_path, image, exr_attributes(stage, scene, settings, t3 - t2))
+        film.write_exr(exr_path, image, exr_attributes(stage, scene, settings))
     if preview_path:
         film.write_png(preview_path, image)
     return RenderResult(image=image, scene=scene,
@@ -70,7 +70,9 @@ def render_file(path: str, settings: RenderSettings | None = None, **outputs) ->
     return render_stage(usd.open_stage(path), settings, **outputs)
 
 
-def exr_attributes(stage, scene: Scene, settings: RenderSettings, seconds: float) -> dict:
+def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
+    """Header attributes. Nothing that varies between runs (no timings), so the same command
+    writes the same bytes."""
     return {
         "software": f"warpshade {__version__}",
         "warpshade:stage": stage.GetRootLayer().identifier,
@@ -78,5 +80,4 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings, seconds: float
         "warpshade:time": "earliest" if scene.time is None else f"{scene.time:g}",
         "warpshade:spp": str(settings.spp),
         "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
-        "warpshade:renderSeconds": f"{seconds:.3f}",
     }

@@ -37,11 +37,10 @@ def open_stage(path: str) -> Usd.Stage:
 
 
 def _first_line(error: Exception) -> str:
-    text = " ".join(str(error).split())
-    # Tf errors read "Error in 'func' at line N in file F : 'message'"; keep the message.
-    if " : " in text:
-        text = text.split(" : ", 1)[1]
-    return text.strip("'\" ")[:300]
+    """The first message of a Tf error ("Error in 'func' at line N in file F : 'message'")."""
+    first = [part for part in str(error).split("Error in ") if part.strip()][0]
+    message = first.split(" : ", 1)[1] if " : " in first else first
+    return " ".join(message.split()).strip("'\" ")[:300]
 
 
 def render_time(stage, settings: RenderSettings) -> Usd.TimeCode:
