@@ -41,7 +41,26 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
     render.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bar and no summary")
+    warm = commands.add_parser("warmup", help="compile every render kernel into Warp's cache")
+    warm.add_argument("-q", "--quiet", action="store_true")
     return parser
+
+
+def _warmup(args) -> int:
+    import time
+
+    from .progress import ProgressBar
+    from .render import warmup
+
+    bar = ProgressBar("compiling") if (sys.stderr.isatty() and not args.quiet) else None
+    start = time.perf_counter()
+    count = warmup(progress=bar)
+    if bar is not None:
+        bar.close()
+    if not args.quiet:
+        print(f"warpshade: {count} kernels ready in {time.perf_counter() - start:.1f}s",
+              file=sys.stderr)
+    return 0
 
 
 def _resolution(text: str):
@@ -83,9 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     log.setLevel(logging.WARNING)
     log.propagate = False
     try:
-        if args.command == "render":
-            return _render(args)
-        raise AssertionError(args.command)
+        return {"render": _render, "warmup": _warmup}[args.command](args)
     except WarpshadeError as error:
         print(f"warpshade: error: {error}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -63,24 +63,24 @@ def read_exr(path: str) -> np.ndarray:
 
 
 def tone_map(rgba: np.ndarray) -> np.ndarray:
-    """Linear RGB → 8-bit sRGB (clamped to [0, 1]); alpha kept. Returns uint8 (H, W, 4)."""
+    """Linear RGB → 8-bit sRGB, clamped to [0, 1], opaque (misses stay black, as in the EXR).
+    Returns uint8 (H, W, 3)."""
     linear = np.clip(np.nan_to_num(rgba[..., :3], nan=0.0), 0.0, 1.0)
     srgb = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * linear ** (1 / 2.4) - 0.055)
-    alpha = np.clip(rgba[..., 3:4], 0.0, 1.0)
-    return np.round(np.concatenate([srgb, alpha], axis=-1) * 255.0).astype(np.uint8)
+    return np.round(srgb * 255.0).astype(np.uint8)
 
 
-def png_bytes(rgba8: np.ndarray) -> bytes:
-    """Encode uint8 (H, W, 4) as a PNG (RGBA, 8 bit)."""
-    height, width, _ = rgba8.shape
-    raw = b"".join(b"\x00" + rgba8[row].tobytes() for row in range(height))
+def png_bytes(rgb8: np.ndarray) -> bytes:
+    """Encode uint8 (H, W, 3) as an 8-bit RGB PNG."""
+    height, width, _ = rgb8.shape
+    raw = b"".join(b"\x00" + rgb8[row].tobytes() for row in range(height))
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return (struct.pack(">I", len(data)) + kind + data
                 + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
 
     return (b"\x89PNG\r\n\x1a\n"
-            + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 6, 0, 0, 0))
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
 
 

@@ -131,6 +131,27 @@ def _make_render_kernel(features: KernelFeatures):
     return render_tile
 
 
+def all_features() -> list[KernelFeatures]:
+    """Every feature set a scene can need (for `warpshade warmup`)."""
+    traces = [TraceFeatures(triangles=t, shapes=s, smooth=sm)
+              for t in (True, False) for s in (True, False) for sm in (False, True)
+              if (t or s) and (t or not sm)]
+    return [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec), shadows=sh, jitter=j)
+            for trace in traces for spec in (False, True) for sh in (False, True)
+            for j in (False, True)]
+
+
+def warmup(progress=None) -> int:
+    """Compile (or load from Warp's kernel cache) every tile kernel; returns how many."""
+    runtime.init()
+    features = all_features()
+    for done, f in enumerate(features, 1):
+        wp.load_module(render_kernel(f).module, device=DEVICE)
+        if progress is not None:
+            progress(done, len(features))
+    return len(features)
+
+
 class Renderer:
     """Renders one `Scene` (keep the object to re-render it: the BVHs and arrays stay)."""
 

@@ -94,35 +94,45 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     c0 = face_start[face]
     c1 = c0 + k
     c2 = c1 + 1
-    if mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded:
+    left_handed = mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded
+    if left_handed:
         c1, c2 = c2, c1
     corners = np.stack([c0, c1, c2], axis=1)  # (T, 3) face-vertex indices
     indices = fvi[corners]                      # (T, 3) point indices
 
     m = world_from_object
+    if np.linalg.det(m[:3, :3]) < 0:
+        # A mirroring transform reverses the world-space winding; re-wind so that the side that
+        # is front in object space stays front (the front normal maps by the inverse transpose).
+        corners = corners[:, [0, 2, 1]]
+        indices = indices[:, [0, 2, 1]]
     world_points = points @ m[:3, :3].T + m[:3, 3]
     p0, p1, p2 = (world_points[indices[:, i]] for i in range(3))
-    face_cross = np.cross(p1 - p0, p2 - p0)
-    ng, nondegenerate = _normalize_rows(face_cross)
+    ng, nondegenerate = _normalize_rows(np.cross(p1 - p0, p2 - p0))
     if not np.all(nondegenerate):
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
 
     normals = _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, len(points),
                                        diag)
     scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
+    if normals is None and scheme in SMOOTH_SCHEMES:
+        # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
+        # triangles' cross products, front-wound) to each of its vertices.
+        o0, o1, o2 = (points[fvi[c]] for c in (c0, c1, c2))
+        face_area = np.zeros((len(counts), 3))
+        np.add.at(face_area, face, np.cross(o1 - o0, o2 - o0))
+        rendered = keep & (tris_per_face > 0)
+        face_of_corner = np.repeat(np.arange(len(counts)), counts)
+        used = rendered[face_of_corner]
+        vertex_sum = np.zeros_like(points)
+        np.add.at(vertex_sum, fvi[used], face_area[face_of_corner[used]])
+        normals = _normalize_rows(vertex_sum)[0][fvi[corners]]
     if normals is not None:
         normal_from_object = np.linalg.inv(m[:3, :3]).T
         world_n, ok = _normalize_rows(normals @ normal_from_object.T)
         if not np.all(ok):
             diag.warn("zero-length normals are replaced by the face normal", str(prim.GetPath()))
         corner_normals = np.where(ok[..., None], world_n, ng[:, None, :])
-        flat = False
-    elif scheme in SMOOTH_SCHEMES:
-        vertex_sum = np.zeros_like(world_points)
-        for i in range(3):
-            np.add.at(vertex_sum, indices[:, i], face_cross)
-        vertex_n, ok = _normalize_rows(vertex_sum)
-        corner_normals = np.where(ok[indices][..., None], vertex_n[indices], ng[:, None, :])
         flat = False
     else:
         corner_normals = np.repeat(ng[:, None, :], 3, axis=1)

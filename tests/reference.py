@@ -1,0 +1,937 @@
+"""Reference renderer: an independent NumPy float64 brute-force reading of ``docs/contract.md``.
+
+It is written from the contract alone, never from ``warpshade``, so that the test suite can hold
+the renderer to it: the same USD stage in, the same image out, to float32 precision.
+
+Conventions (stated once, used throughout)
+------------------------------------------
+- USD matrices are **row-vector**: with ``world_from_object = np.array(ComputeLocalToWorldTransform)``
+  a point goes to world space as ``p @ M[:3, :3] + M[3, :3]``, a direction as ``d @ M[:3, :3]``
+  and a normal as ``n @ inv(M[:3, :3]).T`` (the inverse transpose, written in row form).
+- Images are ``(height, width, 4)`` float64 RGBA, row 0 at the **top**, column 0 at the left.
+- Geometric normals ``Ng`` face the front side: counter-clockwise winding (in object space) for
+  ``orientation = "rightHanded"``, clockwise for ``"leftHanded"``, outward for spheres and cubes;
+  they are object-space normals taken to world space by the inverse transpose, so a mirroring
+  transform does not turn a surface inside out.
+- Everything is brute force: every ray is tested against every triangle, sphere and cube
+  (triangles in chunks, all rays at once), nothing is accelerated or approximated. Spheres and
+  cubes are intersected exactly in object space, never tessellated.
+
+Resolutions of points the contract leaves open are marked ``Contract reading:`` where they are made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+from collections import defaultdict
+
+import numpy as np
+from pxr import Usd, UsdGeom, UsdLux, UsdShade
+
+# --- Named constants of the model (docs/contract.md) -------------------------------------------
+
+#: Colour of a gprim without ``primvars:displayColor`` (and of the shader defaults).
+DEFAULT_GREY = 0.18
+#: Shadow-ray offset, first part: a fraction of the scene bounding-box diagonal, so that the
+#: shadow ray clears the surface it starts on whatever the scene's scale.
+SHADOW_OFFSET_PER_SCENE_DIAGONAL = 1e-4
+#: Shadow-ray offset, second part: a fraction of the hit point's largest coordinate, to stay
+#: above float32 rounding of positions far from the origin.
+SHADOW_OFFSET_PER_POSITION = 1e-5
+#: USD gives orthographic apertures in tenths of a scene unit: aperture units per scene unit.
+ORTHOGRAPHIC_APERTURE_PER_UNIT = 10.0
+#: UsdPreviewSurface roughness is clamped to this range before ``mh = 2/r^4 - 2``.
+ROUGHNESS_RANGE = (0.05, 1.0)
+#: Specular reflectance of a dielectric in UsdPreviewSurface's metallic workflow.
+DIELECTRIC_SPECULAR = 0.04
+
+#: ``WarpshadePhong`` input name -> default value (ambient, diffuse, specular, shininess).
+PHONG_DEFAULTS = {
+    "ambient": (0.0, 0.0, 0.0),
+    "diffuse": (DEFAULT_GREY,) * 3,
+    "specular": (0.0, 0.0, 0.0),
+    "shininess": 1.0,
+}
+#: ``UsdPreviewSurface`` input name -> default value, for the inputs the model reads.
+PREVIEW_SURFACE_DEFAULTS = {
+    "diffuseColor": (DEFAULT_GREY,) * 3,
+    "specularColor": (0.0, 0.0, 0.0),
+    "roughness": 0.5,
+    "metallic": 0.0,
+    "useSpecularWorkflow": 0,
+}
+
+#: How many (triangle, ray) pairs one vectorised intersection step holds in memory.
+_PAIRS_PER_CHUNK = 1 << 16
+
+_SMOOTH_SCHEMES = ("catmullClark", "loop")
+_FLAT_SCHEMES = ("none", "bilinear")
+
+
+class ReferenceSceneError(ValueError):
+    """The stage asks for something the reference cannot honour; the message names prim and attribute."""
+
+
+# --- Scene description, as the reference holds it ----------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceConstants:
+    """Material constants of the lighting sum: RGB ``ma``, ``md``, ``ms`` and scalar ``mh``."""
+
+    ambient: np.ndarray
+    diffuse: np.ndarray
+    specular: np.ndarray
+    shininess: float
+
+
+@dataclasses.dataclass
+class _Triangles:
+    """All rendered mesh triangles in world space, one row per triangle.
+
+    ``p0, p1, p2``: vertices; ``ng``: front-facing unit geometric normal; ``n0, n1, n2``: the
+    (unnormalised) world-space shading normals at the corners, to be interpolated
+    barycentrically and then normalised; ``double_sided`` and ``surface`` (index into the
+    scene's surfaces) per triangle.
+    """
+
+    p0: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    ng: np.ndarray
+    n0: np.ndarray
+    n1: np.ndarray
+    n2: np.ndarray
+    double_sided: np.ndarray
+    surface: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.p0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Quadric:
+    """A ``Sphere`` (``half_extent`` = radius) or ``Cube`` (``half_extent`` = size / 2), centred
+    on its object-space origin."""
+
+    path: str
+    kind: str  # "sphere" or "cube"
+    half_extent: float
+    world_from_object: np.ndarray
+    object_from_world: np.ndarray
+    double_sided: bool
+    surface: int
+
+
+@dataclasses.dataclass(frozen=True)
+class _Light:
+    """A point light (``position``) or a distant light (``direction`` = unit L), with
+    ``radiance`` Is = color * intensity * 2^exposure per channel."""
+
+    path: str
+    radiance: np.ndarray
+    shadowed: bool
+    position: np.ndarray | None = None
+    direction: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class _Scene:
+    triangles: _Triangles
+    quadrics: list[_Quadric]
+    surfaces: list[SurfaceConstants]
+    lights: list[_Light]
+    ambient: np.ndarray  # Ia, the sum over dome lights
+    scene_diagonal: float  # world bounding-box diagonal of all rendered geometry
+
+
+class _WarningLog:
+    """Collects what the reference ignores and warns once per kind, naming the prims."""
+
+    def __init__(self) -> None:
+        self._paths: dict[str, list[str]] = defaultdict(list)
+
+    def add(self, kind: str, path: str) -> None:
+        if path not in self._paths[kind]:
+            self._paths[kind].append(path)
+
+    def emit(self) -> None:
+        for kind, paths in self._paths.items():
+            warnings.warn(f"reference renderer: {kind}: {', '.join(paths)}", stacklevel=3)
+
+
+# --- Small vector helpers ------------------------------------------------------------------------
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...k,...k->...", a, b)
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    """Unit vectors along the last axis; zero vectors stay zero (they are never hit or lit)."""
+    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(length > 0, v / length, 0.0)
+
+
+def _vec3(value) -> np.ndarray:
+    return np.array(value, dtype=np.float64).reshape(3)
+
+
+def _transform_points(points: np.ndarray, world_from_object: np.ndarray) -> np.ndarray:
+    """Row-vector convention: ``[p, 1] @ M`` (affine part only)."""
+    return points @ world_from_object[:3, :3] + world_from_object[3, :3]
+
+
+def _normal_matrix(world_from_object: np.ndarray, path: str) -> np.ndarray:
+    """Row form of the inverse transpose: a normal goes to world space as ``n @ this``."""
+    try:
+        return np.linalg.inv(world_from_object[:3, :3]).T
+    except np.linalg.LinAlgError as error:
+        raise ReferenceSceneError(f"{path}: singular local-to-world transform, normals undefined") from error
+
+
+# --- Reading USD ---------------------------------------------------------------------------------
+
+
+def _time_code(time) -> Usd.TimeCode:
+    if time is None:
+        return Usd.TimeCode.EarliestTime()
+    if isinstance(time, Usd.TimeCode):
+        return time
+    return Usd.TimeCode(float(time))
+
+
+def _display_color(gprim: UsdGeom.Gprim, time: Usd.TimeCode) -> np.ndarray:
+    """``primvars:displayColor[0]`` (of the flattened value), 0.18 grey if absent or empty."""
+    primvar = gprim.GetDisplayColorPrimvar()
+    value = primvar.ComputeFlattened(time) if primvar else None
+    if value is None or len(value) == 0:
+        return np.full(3, DEFAULT_GREY)
+    return _vec3(value[0])
+
+
+def _follow_input(shader_input: UsdShade.Input):
+    """Where an input's value comes from.
+
+    Returns ``("own", None)`` for an unconnected input, ``("interface", input)`` for the
+    material / node-graph interface input that finally provides it, and ``("driven", None)``
+    when a shader output (a texture or another node) drives it.
+
+    Contract reading: with several connection sources the first is used; a chain of interface
+    inputs (nested node graphs) is followed to its end.
+    """
+    current = shader_input
+    visited = set()
+    while True:
+        sources, _invalid = current.GetConnectedSources()
+        if not sources:
+            return ("own", None) if current is shader_input else ("interface", current)
+        source = sources[0]
+        source_prim = source.source.GetPrim()
+        if source.sourceType != UsdShade.AttributeType.Input or source_prim.IsA(UsdShade.Shader):
+            return ("driven", None)
+        key = (str(source_prim.GetPath()), str(source.sourceName))
+        if key in visited:
+            raise ReferenceSceneError(f"{shader_input.GetAttr().GetPath()}: connection cycle")
+        visited.add(key)
+        current = source.source.GetInput(source.sourceName)
+
+
+def _input_value(shader: UsdShade.Shader, name: str, default, time, material_path: str, log: _WarningLog):
+    """The value an input contributes to the model (see the contract's Materials section).
+
+    Unconnected: its own value, else ``default``. Connected to the material's interface: the
+    interface's value, else ``default`` (a connected input's own value is not used, as in USD).
+    Driven by a shader output: its own authored value, else ``default``, with one warning per
+    material.
+    """
+    shader_input = shader.GetInput(name)
+    if not shader_input:
+        return default
+    source, interface_input = _follow_input(shader_input)
+    if source == "interface":
+        value = interface_input.Get(time)
+    else:
+        if source == "driven":
+            log.add("inputs driven by a texture or another shader (own value used) in materials", material_path)
+        value = shader_input.Get(time)
+    return default if value is None else value
+
+
+def _surface_of_material(material: UsdShade.Material, time, log: _WarningLog) -> SurfaceConstants | None:
+    """Map a bound material to the model's ma, md, ms, mh; ``None`` where the gprim's
+    displayColor is to be used instead (no surface shader, or one of another kind)."""
+    path = str(material.GetPath())
+    shader, _source_name, _source_type = material.ComputeSurfaceSource()
+    if not shader:
+        log.add("materials without a universal surface shader (displayColor used)", path)
+        return None
+    shader_id = shader.GetShaderId()
+
+    def value(name, defaults):
+        return _input_value(shader, name, defaults[name], time, path, log)
+
+    if shader_id == "WarpshadePhong":
+        return SurfaceConstants(
+            ambient=_vec3(value("ambient", PHONG_DEFAULTS)),
+            diffuse=_vec3(value("diffuse", PHONG_DEFAULTS)),
+            specular=_vec3(value("specular", PHONG_DEFAULTS)),
+            shininess=float(value("shininess", PHONG_DEFAULTS)),
+        )
+    if shader_id == "UsdPreviewSurface":
+        diffuse_color = _vec3(value("diffuseColor", PREVIEW_SURFACE_DEFAULTS))
+        roughness = float(np.clip(float(value("roughness", PREVIEW_SURFACE_DEFAULTS)), *ROUGHNESS_RANGE))
+        shininess = 2.0 / roughness**4 - 2.0
+        if int(value("useSpecularWorkflow", PREVIEW_SURFACE_DEFAULTS)) == 1:
+            specular = _vec3(value("specularColor", PREVIEW_SURFACE_DEFAULTS))
+            return SurfaceConstants(diffuse_color, diffuse_color, specular, shininess)
+        # Contract reading: metallic is used as authored, not clamped to [0, 1].
+        metallic = float(value("metallic", PREVIEW_SURFACE_DEFAULTS))
+        return SurfaceConstants(
+            ambient=diffuse_color,
+            diffuse=diffuse_color * (1.0 - metallic),
+            specular=DIELECTRIC_SPECULAR * (1.0 - metallic) + diffuse_color * metallic,
+            shininess=shininess,
+        )
+    log.add(f"surface shaders of another kind (info:id {shader_id!r}; displayColor used) in materials", path)
+    return None
+
+
+class _SurfaceTable:
+    """Surfaces in scene order; each material is resolved (and warns) once and shared."""
+
+    def __init__(self, time, log: _WarningLog) -> None:
+        self.surfaces: list[SurfaceConstants] = []
+        self._by_material: dict[str, int | None] = {}
+        self._time = time
+        self._log = log
+
+    def index(self, bound_prim: Usd.Prim, display_color: np.ndarray) -> int:
+        """Surface index for a gprim or GeomSubset prim, by ``ComputeBoundMaterial``."""
+        material, _relationship = UsdShade.MaterialBindingAPI(bound_prim).ComputeBoundMaterial()
+        if material:
+            key = str(material.GetPath())
+            if key not in self._by_material:
+                surface = _surface_of_material(material, self._time, self._log)
+                self._by_material[key] = None if surface is None else self._append(surface)
+            if self._by_material[key] is not None:
+                return self._by_material[key]
+        # No material, or no usable shader: ma = md = displayColor[0], ms = 0, mh = 0.
+        return self._append(SurfaceConstants(display_color, display_color, np.zeros(3), 0.0))
+
+    def _append(self, surface: SurfaceConstants) -> int:
+        self.surfaces.append(surface)
+        return len(self.surfaces) - 1
+
+
+def _authored_normals(mesh: UsdGeom.Mesh, time):
+    """``(values, interpolation, attribute name)`` of ``primvars:normals`` if authored (indexed
+    primvars flattened), else of ``normals``, else ``(None, None, None)``."""
+    primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("normals")
+    if primvar and primvar.HasAuthoredValue():
+        values = primvar.ComputeFlattened(time)
+        return np.array(values, dtype=np.float64).reshape(-1, 3), primvar.GetInterpolation(), "primvars:normals"
+    attribute = mesh.GetNormalsAttr()
+    if attribute.HasAuthoredValue():
+        values = attribute.Get(time)
+        return np.array(values, dtype=np.float64).reshape(-1, 3), mesh.GetNormalsInterpolation(), "normals"
+    return None, None, None
+
+
+def _mesh_triangles(mesh: UsdGeom.Mesh, time, surfaces: _SurfaceTable, log: _WarningLog):
+    """Fan-triangulate one mesh into world space; returns a dict of per-triangle arrays or None."""
+    prim = mesh.GetPrim()
+    path = str(prim.GetPath())
+    points = mesh.GetPointsAttr().Get(time)
+    counts = mesh.GetFaceVertexCountsAttr().Get(time)
+    indices = mesh.GetFaceVertexIndicesAttr().Get(time)
+    if points is None or counts is None or indices is None or len(points) == 0 or len(counts) == 0:
+        return None
+    points = np.array(points, dtype=np.float64).reshape(-1, 3)
+    counts = np.array(counts, dtype=np.int64)
+    indices = np.array(indices, dtype=np.int64)
+    if np.any(counts < 0) or counts.sum() != len(indices):
+        raise ReferenceSceneError(
+            f"{path}.faceVertexCounts: sums to {counts.sum()}, faceVertexIndices has {len(indices)}"
+        )
+    if len(indices) and (indices.min() < 0 or indices.max() >= len(points)):
+        raise ReferenceSceneError(f"{path}.faceVertexIndices: index out of range of {len(points)} points")
+    holes = set(int(h) for h in (mesh.GetHoleIndicesAttr().Get(time) or []))
+    orientation_sign = -1.0 if mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded else 1.0
+    double_sided = bool(mesh.GetDoubleSidedAttr().Get(time))
+    scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
+    if scheme not in _SMOOTH_SCHEMES + _FLAT_SCHEMES:
+        raise ReferenceSceneError(f"{path}.subdivisionScheme: unknown scheme {scheme!r}")
+
+    # Fan triangulation (v0, v_k, v_{k+1}); face_vertex holds positions into faceVertexIndices.
+    starts = np.cumsum(counts) - counts
+    tri_face, tri_face_vertex = [], []
+    for face, (start, count) in enumerate(zip(starts.tolist(), counts.tolist())):
+        if face in holes:
+            continue
+        if count < 3:
+            log.add("faces with fewer than 3 vertices skipped in meshes", path)
+            continue
+        for k in range(1, count - 1):
+            tri_face.append(face)
+            tri_face_vertex.append((start, start + k, start + k + 1))
+    if not tri_face:
+        return None
+    tri_face = np.array(tri_face, dtype=np.int64)
+    tri_face_vertex = np.array(tri_face_vertex, dtype=np.int64)
+    tri_point = indices[tri_face_vertex]  # (T, 3) point indices
+
+    world_from_object = np.array(mesh.ComputeLocalToWorldTransform(time), dtype=np.float64)
+    normal_from_object = _normal_matrix(world_from_object, path)
+    corners_object = points[tri_point]  # (T, 3 corners, 3)
+    corners_world = _transform_points(corners_object, world_from_object)
+
+    # Geometric normal: the object-space front-facing face normal by the inverse transpose.
+    # Contract reading: this keeps Ng outward under a mirroring (negative-determinant)
+    # transform, as for spheres and cubes, rather than re-deriving the winding in world space.
+    area_normals = orientation_sign * np.cross(
+        corners_object[:, 1] - corners_object[:, 0], corners_object[:, 2] - corners_object[:, 0]
+    )
+    ng = _normalize(area_normals @ normal_from_object)
+
+    # Shading normals at the three corners, in object space.
+    values, interpolation, attribute = _authored_normals(mesh, time)
+    if values is not None:
+        if interpolation == UsdGeom.Tokens.constant:
+            lookup = np.zeros_like(tri_point)
+        elif interpolation == UsdGeom.Tokens.uniform:
+            lookup = np.repeat(tri_face[:, None], 3, axis=1)
+        elif interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+            lookup = tri_point
+        elif interpolation == UsdGeom.Tokens.faceVarying:
+            lookup = tri_face_vertex
+        else:
+            raise ReferenceSceneError(f"{path}.{attribute}: unsupported interpolation {interpolation!r}")
+        if lookup.max() >= len(values):
+            raise ReferenceSceneError(
+                f"{path}.{attribute}: {len(values)} values are too few for {interpolation} interpolation"
+            )
+        # Contract: each corner normal is taken to world space and normalised before the
+        # barycentric interpolation; a zero-length one is replaced by Ng.
+        corner_normals = _normalize(values[lookup] @ normal_from_object)
+        zero = np.linalg.norm(corner_normals, axis=-1) == 0
+        corner_normals = np.where(zero[..., None], ng[:, None, :], corner_normals)
+    elif scheme in _SMOOTH_SCHEMES:
+        # Smooth cage normals: every rendered face adds its area-weighted normal (its vector
+        # area, the sum of its fan triangles' cross products) to each of its points; the sums
+        # are normalised per point.
+        # Contract reading: the weight is the area of the cage *face* (not of the fan triangles
+        # touching the point, which would depend on the triangulation); hole faces add nothing;
+        # the per-point sum is normalised in object space before interpolation.
+        face_area_normals = np.zeros((len(counts), 3))
+        np.add.at(face_area_normals, tri_face, area_normals)
+        rendered_faces = np.unique(tri_face)
+        face_of_face_vertex = np.repeat(np.arange(len(counts)), counts)
+        rendered_face_vertex = np.isin(face_of_face_vertex, rendered_faces)
+        vertex_normals = np.zeros_like(points)
+        np.add.at(
+            vertex_normals,
+            indices[rendered_face_vertex],
+            face_area_normals[face_of_face_vertex[rendered_face_vertex]],
+        )
+        corner_normals = _normalize(_normalize(vertex_normals)[tri_point] @ normal_from_object)
+    else:
+        corner_normals = np.repeat(ng[:, None, :], 3, axis=1)
+
+    # Materials: the gprim's binding, overridden per face by materialBind GeomSubsets.
+    display_color = _display_color(mesh, time)
+    face_surface = np.full(len(counts), surfaces.index(prim, display_color), dtype=np.int64)
+    claimed = np.zeros(len(counts), dtype=bool)
+    for subset in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets():
+        subset_path = str(subset.GetPath())
+        if subset.GetElementTypeAttr().Get(time) != UsdGeom.Tokens.face:
+            raise ReferenceSceneError(f"{subset_path}.elementType: materialBind subsets must be of faces")
+        faces = np.array(subset.GetIndicesAttr().Get(time) or [], dtype=np.int64)
+        if len(faces) and (faces.min() < 0 or faces.max() >= len(counts)):
+            raise ReferenceSceneError(f"{subset_path}.indices: face index out of range of {len(counts)} faces")
+        # Contract reading: the contract does not say which of two overlapping subsets wins,
+        # so overlap is rejected rather than guessed.
+        if np.any(claimed[faces]):
+            raise ReferenceSceneError(f"{subset_path}.indices: overlaps another materialBind subset")
+        claimed[faces] = True
+        face_surface[faces] = surfaces.index(subset.GetPrim(), display_color)
+
+    return {
+        "p0": corners_world[:, 0],
+        "p1": corners_world[:, 1],
+        "p2": corners_world[:, 2],
+        "ng": ng,
+        "n0": corner_normals[:, 0],
+        "n1": corner_normals[:, 1],
+        "n2": corner_normals[:, 2],
+        "double_sided": np.full(len(tri_face), double_sided),
+        "surface": face_surface[tri_face],
+    }
+
+
+def _quadric(gprim, kind: str, time, surfaces: _SurfaceTable) -> _Quadric:
+    prim = gprim.GetPrim()
+    path = str(prim.GetPath())
+    if kind == "sphere":
+        half_extent = float(gprim.GetRadiusAttr().Get(time))
+        attribute = "radius"
+    else:
+        half_extent = 0.5 * float(gprim.GetSizeAttr().Get(time))
+        attribute = "size"
+    if not half_extent > 0:
+        authored = prim.GetAttribute(attribute).Get(time)
+        raise ReferenceSceneError(f"{path}.{attribute}: must be positive, got {authored}")
+    world_from_object = np.array(gprim.ComputeLocalToWorldTransform(time), dtype=np.float64)
+    _normal_matrix(world_from_object, path)  # rejects singular transforms
+    return _Quadric(
+        path=path,
+        kind=kind,
+        half_extent=half_extent,
+        world_from_object=world_from_object,
+        object_from_world=np.linalg.inv(world_from_object),
+        double_sided=bool(gprim.GetDoubleSidedAttr().Get(time)),
+        surface=surfaces.index(prim, _display_color(gprim, time)),
+    )
+
+
+def _quadric_corners(quadric: _Quadric) -> np.ndarray:
+    """World positions of the 8 corners of the object-space bounding box."""
+    h = quadric.half_extent
+    corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+    return _transform_points(corners, quadric.world_from_object)
+
+
+def _light_radiance(light_api: UsdLux.LightAPI, time) -> np.ndarray:
+    """Is = color * intensity * 2^exposure, per channel."""
+    color = _vec3(light_api.GetColorAttr().Get(time))
+    intensity = float(light_api.GetIntensityAttr().Get(time))
+    exposure = float(light_api.GetExposureAttr().Get(time))
+    return color * intensity * 2.0**exposure
+
+
+def _casts_shadows(prim: Usd.Prim, time, shadows_all: bool) -> bool:
+    if shadows_all:
+        return True
+    return prim.HasAPI(UsdLux.ShadowAPI) and bool(UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Get(time))
+
+
+def _is_dome(prim: Usd.Prim) -> bool:
+    # Contract reading: DomeLight_1 (the newer dome schema) is treated as a DomeLight too.
+    dome_1 = getattr(UsdLux, "DomeLight_1", None)
+    return prim.IsA(UsdLux.DomeLight) or (dome_1 is not None and prim.IsA(dome_1))
+
+
+def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog) -> _Scene:
+    surfaces = _SurfaceTable(time, log)
+    triangle_parts: list[dict] = []
+    quadrics: list[_Quadric] = []
+    lights: list[_Light] = []
+    ambient = np.zeros(3)
+
+    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
+        if prim.IsPseudoRoot():
+            continue
+        is_light = prim.HasAPI(UsdLux.LightAPI)
+        is_gprim = prim.IsA(UsdGeom.Gprim)
+        if not (is_light or is_gprim):
+            continue
+        imageable = UsdGeom.Imageable(prim)
+        if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
+            continue
+        path = str(prim.GetPath())
+
+        if is_light:
+            light_api = UsdLux.LightAPI(prim)
+            if prim.IsA(UsdLux.SphereLight):
+                world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
+                lights.append(_Light(path, _light_radiance(light_api, time), _casts_shadows(prim, time, shadows_all),
+                                     position=world_from_light[3, :3].astype(np.float64)))
+            elif prim.IsA(UsdLux.DistantLight):
+                world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
+                # The light shines along its local -Z, so L is its world +Z axis (row 2, row-vector).
+                direction = _normalize(world_from_light[2, :3].astype(np.float64))
+                lights.append(_Light(path, _light_radiance(light_api, time), _casts_shadows(prim, time, shadows_all),
+                                     direction=direction))
+            elif _is_dome(prim):
+                ambient = ambient + _light_radiance(light_api, time)
+                texture = prim.GetAttribute("inputs:texture:file").Get(time)
+                if texture is not None and texture.path:
+                    log.add("dome light textures ignored", path)
+            else:
+                log.add(f"lights of unsupported type {prim.GetTypeName() or 'with LightAPI'} ignored", path)
+
+        if is_gprim:
+            if imageable.ComputePurpose() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+                continue
+            if prim.IsA(UsdGeom.Mesh):
+                part = _mesh_triangles(UsdGeom.Mesh(prim), time, surfaces, log)
+                if part is not None:
+                    triangle_parts.append(part)
+            elif prim.IsA(UsdGeom.Sphere):
+                quadrics.append(_quadric(UsdGeom.Sphere(prim), "sphere", time, surfaces))
+            elif prim.IsA(UsdGeom.Cube):
+                quadrics.append(_quadric(UsdGeom.Cube(prim), "cube", time, surfaces))
+            else:
+                log.add(f"gprims of unsupported type {prim.GetTypeName()} not rendered", path)
+
+    fields = [f.name for f in dataclasses.fields(_Triangles)]
+    if triangle_parts:
+        triangles = _Triangles(**{name: np.concatenate([part[name] for part in triangle_parts]) for name in fields})
+    else:
+        empty = np.zeros((0, 3))
+        triangles = _Triangles(empty, empty, empty, empty, empty, empty, empty,
+                               np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64))
+
+    # Scene bound: rendered triangle vertices and the transformed object boxes of quadrics.
+    bound_points = [triangles.p0, triangles.p1, triangles.p2] + [_quadric_corners(q) for q in quadrics]
+    bound_points = np.concatenate(bound_points)
+    diagonal = float(np.linalg.norm(bound_points.max(axis=0) - bound_points.min(axis=0))) if len(bound_points) else 0.0
+
+    return _Scene(triangles, quadrics, surfaces.surfaces, lights, ambient, diagonal)
+
+
+# --- Camera rays -------------------------------------------------------------------------------
+
+
+def _camera_rays(stage: Usd.Stage, camera_path: str, width: int, height: int, offsets: np.ndarray, time):
+    """World-space ray origins and unit directions, shape ``(height, width, S, 3)``.
+
+    ``offsets[j, i, s] = (ox, oy)`` places sample s inside pixel (column i, row j): ``ox`` to the
+    right, ``oy`` downwards from the pixel's top-left corner; (0.5, 0.5) is the pixel centre.
+    """
+    prim = stage.GetPrimAtPath(camera_path)
+    if not prim or not prim.IsA(UsdGeom.Camera):
+        raise ReferenceSceneError(f"{camera_path}: no UsdGeom.Camera at this path")
+    camera = UsdGeom.Camera(prim)
+    h_aperture = float(camera.GetHorizontalApertureAttr().Get(time))
+    v_aperture = float(camera.GetVerticalApertureAttr().Get(time))
+    focal_length = float(camera.GetFocalLengthAttr().Get(time))
+    projection = camera.GetProjectionAttr().Get(time)
+    world_from_camera = np.array(camera.ComputeLocalToWorldTransform(time), dtype=np.float64)
+
+    columns = np.arange(width, dtype=np.float64)[None, :, None]
+    rows = np.arange(height, dtype=np.float64)[:, None, None]
+    x = 2.0 * (columns + offsets[..., 0]) / width - 1.0
+    y = 1.0 - 2.0 * (rows + offsets[..., 1]) / height
+    zeros = np.zeros_like(x)
+
+    if projection == UsdGeom.Tokens.perspective:
+        if not focal_length > 0:
+            raise ReferenceSceneError(f"{camera_path}.focalLength: must be positive, got {focal_length}")
+        origins_camera = np.zeros(x.shape + (3,))
+        directions_camera = np.stack(
+            [x * h_aperture / 2.0 / focal_length, y * v_aperture / 2.0 / focal_length, zeros - 1.0], axis=-1
+        )
+    elif projection == UsdGeom.Tokens.orthographic:
+        half_width = h_aperture / 2.0 / ORTHOGRAPHIC_APERTURE_PER_UNIT
+        half_height = v_aperture / 2.0 / ORTHOGRAPHIC_APERTURE_PER_UNIT
+        origins_camera = np.stack([x * half_width, y * half_height, zeros], axis=-1)
+        directions_camera = np.stack([zeros, zeros, zeros - 1.0], axis=-1)
+    else:
+        raise ReferenceSceneError(f"{camera_path}.projection: unsupported projection {projection!r}")
+
+    origins = _transform_points(origins_camera, world_from_camera)
+    directions = _normalize(directions_camera @ world_from_camera[:3, :3])
+    return origins, directions
+
+
+# --- Intersection ------------------------------------------------------------------------------
+
+
+def _triangle_chunk_hits(origins, directions, t_range, p0, e1, e2):
+    """Möller–Trumbore for C triangles against R rays.
+
+    ``p0`` (C, 3) is each triangle's first vertex and ``e1 = p1 - p0``, ``e2 = p2 - p0`` its
+    edges. Returns ``(t, u, v)`` of shape (C, R) with ``t = inf`` where the ray misses the
+    triangle or the hit lies outside the open range ``t_range = (t_min, t_max)``; the hit point
+    is ``(1-u-v) p0 + u p1 + v p2``. Edges and vertices count as inside. Written per component
+    (arrays of shape (C, R)) to keep the brute force affordable.
+    """
+    t_min, t_max = t_range
+    dx, dy, dz = (directions[None, :, k] for k in range(3))
+    e1x, e1y, e1z = (e1[:, k, None] for k in range(3))
+    e2x, e2y, e2z = (e2[:, k, None] for k in range(3))
+    # pvec = d x e2, det = e1 . pvec
+    px = dy * e2z - dz * e2y
+    py = dz * e2x - dx * e2z
+    pz = dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    # tvec = o - p0, qvec = tvec x e1
+    tx = origins[None, :, 0] - p0[:, 0, None]
+    ty = origins[None, :, 1] - p0[:, 1, None]
+    tz = origins[None, :, 2] - p0[:, 2, None]
+    qx = ty * e1z - tz * e1y
+    qy = tz * e1x - tx * e1z
+    qz = tx * e1y - ty * e1x
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / det
+        u = (tx * px + ty * py + tz * pz) * inv_det
+        v = (dx * qx + dy * qy + dz * qz) * inv_det
+        t = (e2x * qx + e2y * qy + e2z * qz) * inv_det
+        hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > t_min) & (t < t_max)
+    return np.where(hit, t, np.inf), u, v
+
+
+def _triangle_chunks(triangles: _Triangles, ray_count: int):
+    """Slices of the triangle list small enough that a chunk of (triangle, ray) pairs fits."""
+    step = max(1, _PAIRS_PER_CHUNK // max(ray_count, 1))
+    for start in range(0, triangles.count, step):
+        yield slice(start, min(start + step, triangles.count))
+
+
+def _quadric_hit(quadric: _Quadric, origins, directions, t_range):
+    """Nearest object-space intersection with a sphere or cube in the open range ``t_range``.
+
+    The ray is taken to object space unnormalised, so its parameter t is the world one.
+    Returns t of shape (R,), ``inf`` on a miss.
+    """
+    t_min, t_max = t_range
+    o = _transform_points(origins, quadric.object_from_world)
+    d = directions @ quadric.object_from_world[:3, :3]
+    h = quadric.half_extent
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if quadric.kind == "sphere":
+            # |o + t d|^2 = r^2, roots by the numerically stable form.
+            a = _dot(d, d)
+            b = 2.0 * _dot(o, d)
+            c = _dot(o, o) - h * h
+            discriminant = b * b - 4.0 * a * c
+            q = -0.5 * (b + np.copysign(np.sqrt(np.maximum(discriminant, 0.0)), b))
+            roots = np.stack([q / a, c / q])
+            near, far = roots.min(axis=0), roots.max(axis=0)
+            present = discriminant >= 0
+        else:
+            # Slab test on [-h, h]^3; an axis-parallel ray is inside or outside its slab for all t.
+            t1 = (-h - o) / d
+            t2 = (h - o) / d
+            parallel = d == 0
+            inside_slab = np.abs(o) <= h
+            slab_near = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
+            slab_far = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
+            near, far = slab_near.max(axis=1), slab_far.min(axis=1)
+            present = near <= far
+    near_ok = present & (near > t_min) & (near < t_max)
+    far_ok = present & (far > t_min) & (far < t_max)
+    return np.where(near_ok, near, np.where(far_ok, far, np.inf))
+
+
+@dataclasses.dataclass
+class _Hit:
+    """Closest hit per ray: ``t`` (inf on miss), ``shape`` (-1 miss, 0 a triangle, k + 1 quadric
+    k), ``index`` (the triangle) and barycentrics ``u, v``."""
+
+    t: np.ndarray
+    shape: np.ndarray
+    index: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+
+def _closest_hit(scene: _Scene, origins, directions) -> _Hit:
+    """Closest intersection with t > 0 over all triangles, spheres and cubes (ties: first in
+    scene order)."""
+    count = len(origins)
+    hit = _Hit(
+        t=np.full(count, np.inf),
+        shape=np.full(count, -1),
+        index=np.zeros(count, dtype=np.int64),
+        u=np.zeros(count),
+        v=np.zeros(count),
+    )
+    rays = np.arange(count)
+    tris = scene.triangles
+    for chunk in _triangle_chunks(tris, count):
+        p0 = tris.p0[chunk]
+        t, u, v = _triangle_chunk_hits(origins, directions, (0.0, np.inf), p0, tris.p1[chunk] - p0, tris.p2[chunk] - p0)
+        best = np.argmin(t, axis=0)
+        best_t = t[best, rays]
+        closer = best_t < hit.t
+        hit.t[closer] = best_t[closer]
+        hit.shape[closer] = 0
+        hit.index[closer] = chunk.start + best[closer]
+        hit.u[closer] = u[best, rays][closer]
+        hit.v[closer] = v[best, rays][closer]
+    for k, quadric in enumerate(scene.quadrics):
+        t = _quadric_hit(quadric, origins, directions, (0.0, np.inf))
+        closer = t < hit.t
+        hit.t[closer] = t[closer]
+        hit.shape[closer] = k + 1
+    return hit
+
+
+def _any_hit(scene: _Scene, origins, directions, t_range) -> np.ndarray:
+    """Whether anything (single- or double-sided) lies on each ray within the open ``t_range``."""
+    occluded = np.zeros(len(origins), dtype=bool)
+    tris = scene.triangles
+    for chunk in _triangle_chunks(tris, len(origins)):
+        p0 = tris.p0[chunk]
+        t, _u, _v = _triangle_chunk_hits(origins, directions, t_range, p0, tris.p1[chunk] - p0, tris.p2[chunk] - p0)
+        occluded |= np.isfinite(t).any(axis=0)
+    for quadric in scene.quadrics:
+        occluded |= np.isfinite(_quadric_hit(quadric, origins, directions, t_range))
+    return occluded
+
+
+# --- Shading -----------------------------------------------------------------------------------
+
+
+def _hit_normals(scene: _Scene, hit: _Hit, origins, directions):
+    """Hit point P, geometric normal Ng, shading normal N (unit, world space, after the
+    doubleSided flip) and surface index, for rays that hit."""
+    count = len(origins)
+    points = origins + hit.t[:, None] * directions
+    ng = np.zeros((count, 3))
+    n = np.zeros((count, 3))
+    double_sided = np.zeros(count, dtype=bool)
+    surface = np.zeros(count, dtype=np.int64)
+
+    on_triangle = hit.shape == 0
+    if on_triangle.any():
+        tris = scene.triangles
+        index = hit.index[on_triangle]
+        u = hit.u[on_triangle][:, None]
+        v = hit.v[on_triangle][:, None]
+        ng[on_triangle] = tris.ng[index]
+        n[on_triangle] = _normalize((1.0 - u - v) * tris.n0[index] + u * tris.n1[index] + v * tris.n2[index])
+        double_sided[on_triangle] = tris.double_sided[index]
+        surface[on_triangle] = tris.surface[index]
+
+    for k, quadric in enumerate(scene.quadrics):
+        on_quadric = hit.shape == k + 1
+        if not on_quadric.any():
+            continue
+        p_object = _transform_points(points[on_quadric], quadric.object_from_world)
+        if quadric.kind == "sphere":
+            normal_object = p_object / quadric.half_extent
+        else:
+            # The cube face hit is the axis where the point reaches the box's half extent.
+            axis = np.argmax(np.abs(p_object), axis=1)
+            normal_object = np.zeros_like(p_object)
+            rows = np.arange(len(p_object))
+            normal_object[rows, axis] = np.sign(p_object[rows, axis])
+        normal = _normalize(normal_object @ quadric.object_from_world[:3, :3].T)
+        ng[on_quadric] = normal
+        n[on_quadric] = normal
+        double_sided[on_quadric] = quadric.double_sided
+        surface[on_quadric] = quadric.surface
+
+    # doubleSided: a back-facing hit is shaded as the front of the flipped surface.
+    flip = double_sided & (_dot(directions, ng) > 0)
+    ng[flip] = -ng[flip]
+    n[flip] = -n[flip]
+    return points, ng, n, surface
+
+
+def _shade(scene: _Scene, origins, directions, hit: _Hit) -> np.ndarray:
+    """RGB of the lighting sum for rays that hit (all rows of the inputs hit)."""
+    points, ng, n, surface_index = _hit_normals(scene, hit, origins, directions)
+    surfaces = scene.surfaces
+    ma = np.array([s.ambient for s in surfaces])[surface_index]
+    md = np.array([s.diffuse for s in surfaces])[surface_index]
+    ms = np.array([s.specular for s in surfaces])[surface_index]
+    mh = np.array([s.shininess for s in surfaces])[surface_index]
+
+    view = -directions
+    facing_viewer = _dot(view, n) >= 0  # diffuse and specular are 0 where V.N < 0
+
+    # Ambient: ma * Ia.
+    color = ma * scene.ambient
+
+    # Shadow-ray origin offset, per hit point (see the contract's Shadows section).
+    offset = (
+        SHADOW_OFFSET_PER_SCENE_DIAGONAL * scene.scene_diagonal
+        + SHADOW_OFFSET_PER_POSITION * np.abs(points).max(axis=1)
+    )
+
+    for light in scene.lights:
+        if light.position is not None:
+            light_vector = _normalize(light.position - points)
+        else:
+            light_vector = np.broadcast_to(light.direction, points.shape)
+        n_dot_l = _dot(n, light_vector)
+
+        # Diffuse: md * Is * max(0, N.L).
+        diffuse = md * light.radiance * np.maximum(0.0, n_dot_l)[:, None]
+        # Specular: ms * Is * max(0, R.V)^mh with R = 2(N.L)N - L, 0 where L.N < 0; 0^0 = 1.
+        reflected = 2.0 * n_dot_l[:, None] * n - light_vector
+        r_dot_v = np.maximum(0.0, _dot(reflected, view))
+        specular = ms * light.radiance * np.power(r_dot_v, mh)[:, None]
+        specular[n_dot_l < 0] = 0.0
+
+        lit = facing_viewer.copy()
+        if light.shadowed:
+            # Shadow ray from P pushed along Ng to the light's side, to the light (or unbounded).
+            side = np.where(_dot(ng, light_vector) >= 0, 1.0, -1.0)
+            shadow_origins = points + (side * offset)[:, None] * ng
+            if light.position is not None:
+                to_light = light.position - shadow_origins
+                distance = np.linalg.norm(to_light, axis=1)
+                occluded = _any_hit(scene, shadow_origins, _normalize(to_light), (0.0, distance))
+            else:
+                occluded = _any_hit(scene, shadow_origins, np.ascontiguousarray(light_vector), (0.0, np.inf))
+            lit &= ~occluded
+        color += np.where(lit[:, None], diffuse + specular, 0.0)
+    return color
+
+
+# --- Entry point -------------------------------------------------------------------------------
+
+
+def render_reference(stage, width, height, camera_path, time=None, shadows_all=False, samples=None) -> np.ndarray:
+    """Render a USD stage by the warpshade contract, brute force in NumPy float64.
+
+    Args:
+        stage: a ``pxr.Usd.Stage``, or a path to a USD file to open.
+        width, height: image size in pixels.
+        camera_path: path of the ``UsdGeom.Camera`` prim to look through.
+        time: a time code (float or ``Usd.TimeCode``); ``None`` means ``Usd.TimeCode.EarliestTime()``.
+        shadows_all: every light casts shadows (``--shadows``), not only those with an enabled
+            ``UsdLux.ShadowAPI``.
+        samples: ``None`` for one ray through each pixel centre, or an array of shape
+            ``(height, width, S, 2)`` of sub-pixel offsets in [0, 1)^2 (``[..., 0]`` to the right,
+            ``[..., 1]`` downwards from the pixel's top-left corner) whose S results are averaged.
+
+    Returns:
+        float64 array ``(height, width, 4)``: RGBA, row 0 at the top; A = 1 where the camera ray
+        hits, and R = G = B = A = 0 where it misses (averaged over the samples).
+
+    Raises:
+        ReferenceSceneError: the camera is missing or malformed, or the scene holds something the
+            reference cannot honour (the message names the prim and attribute).
+        ValueError: ``samples`` has the wrong shape or values outside [0, 1).
+    """
+    if not isinstance(stage, Usd.Stage):
+        path = os.fspath(stage)
+        opened = Usd.Stage.Open(path)
+        if opened is None:
+            raise ReferenceSceneError(f"{path}: cannot open as a USD stage")
+        stage = opened
+    if samples is None:
+        offsets = np.full((height, width, 1, 2), 0.5)
+    else:
+        offsets = np.asarray(samples, dtype=np.float64)
+        if offsets.ndim != 4 or offsets.shape[:2] != (height, width) or offsets.shape[3] != 2 or offsets.shape[2] < 1:
+            raise ValueError(f"samples must have shape ({height}, {width}, S, 2), got {offsets.shape}")
+        if offsets.min() < 0 or offsets.max() >= 1:
+            raise ValueError("samples must lie in [0, 1)")
+
+    time_code = _time_code(time)
+    log = _WarningLog()
+    scene = _load_scene(stage, time_code, shadows_all, log)
+    origins, directions = _camera_rays(stage, camera_path, width, height, offsets, time_code)
+    log.emit()
+
+    origins = origins.reshape(-1, 3)
+    directions = directions.reshape(-1, 3)
+    rgba = np.zeros((len(origins), 4))
+    hit = _closest_hit(scene, origins, directions)
+    hits = np.isfinite(hit.t)
+    if hits.any():
+        hit_rows = _Hit(hit.t[hits], hit.shape[hits], hit.index[hits], hit.u[hits], hit.v[hits])
+        rgba[hits, :3] = _shade(scene, origins[hits], directions[hits], hit_rows)
+        rgba[hits, 3] = 1.0
+    return rgba.reshape(height, width, offsets.shape[2], 4).mean(axis=2)
