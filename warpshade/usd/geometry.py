@@ -206,3 +206,17 @@ def shape_world_bounds(part: ShapePart) -> tuple[np.ndarray, np.ndarray]:
     corners = np.array(np.meshgrid(*[[-part.size, part.size]] * 3)).reshape(3, -1).T
     world = corners @ part.world_from_object[:3, :3].T + part.world_from_object[:3, 3]
     return world.min(axis=0), world.max(axis=0)
+
+
+def transform_part(part, world_from_part: np.ndarray):
+    """A mesh or shape part moved by a further 4×4 (instancing): points by the matrix, normals by
+    its inverse transpose, winding re-wound under a mirroring matrix."""
+    linear = world_from_part[:3, :3]
+    if isinstance(part, ShapePart):
+        return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
+    normals, _ = _normalize_rows(part.corner_normals @ np.linalg.inv(linear))
+    indices = part.indices
+    if np.linalg.det(linear) < 0:
+        indices, normals = indices[:, [0, 2, 1]], normals[:, [0, 2, 1]]
+    return dataclasses.replace(part, points=part.points @ linear.T + world_from_part[:3, 3],
+                               indices=indices, corner_normals=normals)

@@ -11,7 +11,7 @@ from ..scene import Camera, Materials, Scene, Shapes, Triangles
 from ..settings import RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics
-from .geometry import read_mesh, read_shape, shape_world_bounds
+from .geometry import MeshPart, read_mesh, read_shape, shape_world_bounds, transform_part
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
 
@@ -60,81 +60,150 @@ def load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
     time = render_time(stage, settings)
     layer = stage.GetRootLayer().identifier
     diag = Diagnostics()
-    xforms = UsdGeom.XformCache(time)
-    materials = MaterialTable(time, diag)
-    lights = LightCollector(time, settings.shadows, diag)
-    mesh_parts, shape_parts, prim_paths, part_prims = [], [], [], []
-    camera_prims, settings_prims = [], []
-
-    def world_from(prim):
-        return np.array(xforms.GetLocalToWorldTransform(prim), np.float64).T
-
-    iterator = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
-    for prim in iterator:
-        if prim.IsA(UsdGeom.Imageable):
-            imageable = UsdGeom.Imageable(prim)
-            if imageable.GetVisibilityAttr().Get(time) == UsdGeom.Tokens.invisible:
-                iterator.PruneChildren()  # invisibility is inherited
-                continue
-            if imageable.ComputePurpose() not in RENDERED_PURPOSES:
-                iterator.PruneChildren()  # so is a guide or proxy purpose
-                continue
-        if prim.IsA(UsdGeom.Camera):
-            camera_prims.append(prim)
-        elif is_light(prim):
-            lights.add(prim, world_from(prim))
-        elif prim.IsA(UsdGeom.PointInstancer):
-            diag.warn("PointInstancer is not supported yet; skipped with its prototypes",
-                      str(prim.GetPath()))
-            iterator.PruneChildren()
-        elif prim.IsA(UsdGeom.Mesh):
-            subsets = [(np.asarray(s.GetIndicesAttr().Get(time) or [], np.int64),
-                        materials.for_prim(s.GetPrim()))
-                       for s in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()]
-            part = read_mesh(prim, time, world_from(prim), materials.for_prim(prim), subsets, diag)
-            if part is not None and len(part.indices):
-                mesh_parts.append(part)
-                part_prims.append(len(prim_paths))
-                prim_paths.append(str(prim.GetPath()))
-        elif any(prim.IsA(t) for t in SHAPE_TYPES):
-            world = world_from(prim)
-            if abs(np.linalg.det(world[:3, :3])) < np.finfo(np.float64).tiny:
-                diag.warn("gprims with a non-invertible (zero-scale) transform are skipped",
-                          str(prim.GetPath()))
-                continue
-            shape_parts.append((read_shape(prim, time, world, materials.for_prim(prim)),
-                                len(prim_paths)))
-            prim_paths.append(str(prim.GetPath()))
-        elif prim.IsA(UsdGeom.Gprim):
-            diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
-                      str(prim.GetPath()))
-        elif prim.IsA(UsdRender.Settings):
-            settings_prims.append(prim)
-
-    if not mesh_parts and not shape_parts:
+    walk = _Traversal(stage, time, settings, diag)
+    walk.visit(stage.GetPseudoRoot())
+    if not walk.mesh_parts and not walk.shape_parts:
         raise SceneError("no renderable geometry (Mesh, Sphere or Cube) at time "
                          f"{_time_text(time)}", layer=layer)
 
-    triangles = _concatenate_meshes(mesh_parts, part_prims)
-    shapes = _shape_arrays(shape_parts)
+    lights = walk.lights.build()
+    if lights.count == 0 and not lights.ambient.any():
+        diag.warn("no lights (and no DomeLight ambient): every pixel is black, A marks the hits")
+    triangles = _concatenate_meshes(walk.mesh_parts, walk.part_prims)
+    shapes = _shape_arrays(walk.shape_parts)
     lower = np.minimum(triangles.points.min(axis=0) if triangles.count else np.inf,
                        shapes.lower.min(axis=0) if shapes.count else np.inf)
     upper = np.maximum(triangles.points.max(axis=0) if triangles.count else -np.inf,
                        shapes.upper.max(axis=0) if shapes.count else -np.inf)
 
-    render_settings = cameras.find_render_settings(stage, settings_prims)
+    render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
-    camera = _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
+    camera = _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
                             (lower, upper), resolution, diag)
-    ma, md, ms, mh = materials.arrays()
+    ma, md, ms, mh = walk.materials.arrays()
     return Scene(triangles=triangles, shapes=shapes,
                  materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh),
-                 lights=lights.build(), camera=camera, resolution=resolution,
-                 prim_paths=prim_paths, bounds=(lower, upper),
+                 lights=lights, camera=camera, resolution=resolution,
+                 prim_paths=walk.prim_paths, bounds=(lower, upper),
                  time=None if time.IsEarliestTime() else time.GetValue(),
                  notes=diag.emit())
 
+
+
+class _Traversal:
+    """Walks the stage (instance proxies included) collecting gprims, lights and cameras.
+
+    Inside a PointInstancer's prototypes, `to_world` is the 4×4 that takes the stage's own
+    world placement of a prototype prim to one instance's world placement; each prototype gprim
+    is read once and transformed per instance."""
+
+    def __init__(self, stage, time, settings: RenderSettings, diag: Diagnostics):
+        self.stage, self.time, self.diag = stage, time, diag
+        self.xforms = UsdGeom.XformCache(time)
+        self.materials = MaterialTable(time, diag)
+        self.lights = LightCollector(time, settings.shadows, diag)
+        self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
+        self.cameras, self.settings_prims = [], []
+        self._read_parts: dict = {}
+
+    def world(self, prim) -> np.ndarray:
+        return np.array(self.xforms.GetLocalToWorldTransform(prim), np.float64).T
+
+    def visit(self, root, to_world: np.ndarray | None = None) -> None:
+        time = self.time
+        iterator = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
+        for prim in iterator:
+            if prim.IsA(UsdGeom.Imageable):
+                imageable = UsdGeom.Imageable(prim)
+                if imageable.GetVisibilityAttr().Get(time) == UsdGeom.Tokens.invisible:
+                    iterator.PruneChildren()  # invisibility is inherited
+                    continue
+                if imageable.ComputePurpose() not in RENDERED_PURPOSES:
+                    iterator.PruneChildren()  # so is a guide or proxy purpose
+                    continue
+            if prim.IsA(UsdGeom.PointInstancer):
+                self._instancer(prim, to_world)
+                iterator.PruneChildren()  # prototypes render only through the instancer
+            elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
+                self._gprim(prim, to_world)
+            elif prim.IsA(UsdGeom.Gprim):
+                self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
+                               str(prim.GetPath()))
+            elif to_world is not None:
+                continue  # cameras, lights and settings inside prototypes are not instanced
+            elif prim.IsA(UsdGeom.Camera):
+                self.cameras.append(prim)
+            elif is_light(prim):
+                self.lights.add(prim, self.world(prim))
+            elif prim.IsA(UsdRender.Settings):
+                self.settings_prims.append(prim)
+
+    def _read(self, prim):
+        """The gprim read at its own world placement (cached for instancing)."""
+        key = str(prim.GetPath())
+        if key not in self._read_parts:
+            world = self.world(prim)
+            if abs(np.linalg.det(world[:3, :3])) < np.finfo(np.float64).tiny:
+                self.diag.warn("gprims with a non-invertible (zero-scale) transform are skipped",
+                               key)
+                part = None
+            elif prim.IsA(UsdGeom.Mesh):
+                subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64),
+                            self.materials.for_prim(s.GetPrim()))
+                           for s in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()]
+                part = read_mesh(prim, self.time, world, self.materials.for_prim(prim), subsets,
+                                 self.diag)
+                part = part if part is not None and len(part.indices) else None
+            else:
+                part = read_shape(prim, self.time, world, self.materials.for_prim(prim))
+            self._read_parts[key] = part
+        return self._read_parts[key]
+
+    def _gprim(self, prim, to_world) -> None:
+        part = self._read(prim)
+        if part is None:
+            return
+        if to_world is not None:
+            part = transform_part(part, to_world)
+        index = len(self.prim_paths)
+        self.prim_paths.append(str(prim.GetPath()))
+        if isinstance(part, MeshPart):
+            self.mesh_parts.append(part)
+            self.part_prims.append(index)
+        else:
+            self.shape_parts.append((part, index))
+
+    def _instancer(self, prim, to_world) -> None:
+        """Flatten a UsdGeom.PointInstancer: every visible instance of every prototype."""
+        instancer = UsdGeom.PointInstancer(prim)
+        path = str(prim.GetPath())
+        prototypes = [self.stage.GetPrimAtPath(p)
+                      for p in instancer.GetPrototypesRel().GetForwardedTargets()]
+        indices = instancer.GetProtoIndicesAttr().Get(self.time)
+        if not prototypes or indices is None or len(indices) == 0:
+            return
+        indices = np.asarray(indices, np.int64)
+        if indices.min() < 0 or indices.max() >= len(prototypes):
+            raise SceneError(f"index {int(indices.max())} out of range ({len(prototypes)} "
+                             "prototypes)", prim=path, attribute="protoIndices")
+        transforms = instancer.ComputeInstanceTransformsAtTime(
+            self.time, self.time, UsdGeom.PointInstancer.IncludeProtoXform,
+            UsdGeom.PointInstancer.IgnoreMask)
+        if len(transforms) != len(indices):
+            raise SceneError(f"{len(transforms)} instance transforms for {len(indices)} "
+                             "protoIndices", prim=path, attribute="positions")
+        mask = instancer.ComputeMaskAtTime(self.time)
+        instancer_world = self.world(prim) if to_world is None else to_world @ self.world(prim)
+        proto_from_world = [np.linalg.inv(self.world(p)) if p else None for p in prototypes]
+        for k, (proto_index, instance) in enumerate(zip(indices, transforms)):
+            if len(mask) and not mask[k]:
+                continue  # invisibleIds / inactiveIds
+            proto = prototypes[proto_index]
+            if not proto:
+                continue
+            instance_from_proto = np.array(instance, np.float64).T
+            self.visit(proto, instancer_world @ instance_from_proto @ proto_from_world[proto_index])
 
 def _time_text(time) -> str:
     return "earliest" if time.IsEarliestTime() else f"{time.GetValue():g}"
