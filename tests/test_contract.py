@@ -321,10 +321,12 @@ def test_right_handed_counter_clockwise_faces_are_front():
 
 
 def polygon_alpha(points2d, width=W, height=H):
-    from matplotlib.path import Path
+    """Pixel centres strictly inside a convex counter-clockwise polygon."""
     x, y = ortho_pixel_points(width, height)
-    return Path(points2d).contains_points(np.stack([x.ravel(), y.ravel()], axis=1)) \
-        .reshape(height, width)
+    inside = np.ones_like(x, dtype=bool)
+    for (ax, ay), (bx, by) in zip(points2d, points2d[1:] + points2d[:1]):
+        inside &= (bx - ax) * (y - ay) - (by - ay) * (x - ax) > 0
+    return inside
 
 
 def test_ngons_are_fan_triangulated_and_cover_their_polygon():
