@@ -22,7 +22,8 @@ BVH_CONSTRUCTOR = "sah"
 @wp.struct
 class GeometryData:
     mesh: wp.uint64
-    corner_normals: wp.array(dtype=wp.vec3)   # 3 per triangle
+    normals: wp.array(dtype=wp.vec3)          # shading normals
+    normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
     tri_material: wp.array(dtype=wp.int32)
     tri_double_sided: wp.array(dtype=wp.int32)
     shape_bvh: wp.uint64
@@ -67,7 +68,8 @@ class Geometry:
             self.mesh = wp.Mesh(points=self._points, indices=self._indices,
                                 bvh_constructor=bvh_constructor)
             data.mesh = self.mesh.id
-        data.corner_normals = arr(tris.corner_normals.reshape(-1, 3), wp.vec3)
+        data.normals = arr(tris.normals, wp.vec3)
+        data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
         data.tri_material = arr(tris.material, wp.int32)
         data.tri_double_sided = arr(tris.double_sided, wp.int32)
         if shapes.count:
@@ -103,8 +105,9 @@ def make_queries(features: TraceFeatures):
                 if wp.static(SMOOTH):
                     # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
                     base = q.face * 3
-                    n = (q.u * g.corner_normals[base] + q.v * g.corner_normals[base + 1]
-                         + (1.0 - q.u - q.v) * g.corner_normals[base + 2])
+                    n = (q.u * g.normals[g.normal_index[base]]
+                         + q.v * g.normals[g.normal_index[base + 1]]
+                         + (1.0 - q.u - q.v) * g.normals[g.normal_index[base + 2]])
                     hit.n = wp.normalize(n)
                 hit.material = g.tri_material[q.face]
                 hit.double_sided = g.tri_double_sided[q.face]

@@ -22,15 +22,17 @@ LIGHT_DISTANT = 1
 class Triangles:
     """Every rendered mesh face, fan-triangulated, world space, counter-clockwise front.
 
-    points (P, 3) float32; indices (T, 3) int32 into points; corner_normals (T, 3, 3) float32
-    unit shading normals at each corner (equal to the face normal for flat faces);
+    points (P, 3) float32; indices (T, 3) int32 into points; normals (Q, 3) float32 unit
+    shading normals, corner c of triangle t using normals[normal_index[t, c]] (flat faces point
+    all three corners at their face normal);
     material (T,) int32 into `Materials`; double_sided (T,) int32 0/1; prim (T,) int32 into
     `Scene.prim_paths`.
     """
 
     points: np.ndarray
     indices: np.ndarray
-    corner_normals: np.ndarray
+    normals: np.ndarray
+    normal_index: np.ndarray
     material: np.ndarray
     double_sided: np.ndarray
     prim: np.ndarray

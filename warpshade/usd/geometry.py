@@ -1,8 +1,9 @@
 """Gprims: UsdGeom.Mesh fan-triangulated into world space; Sphere and Cube kept analytic.
 
 Conventions (docs/contract.md, "Normals and sides"): triangles leave here counter-clockwise
-front-facing (leftHanded meshes are re-wound), with per-corner unit shading normals in world
-space; normals transform by the inverse transpose of the local-to-world matrix.
+front-facing (leftHanded meshes and mirroring transforms are re-wound), with indexed unit
+shading normals in world space; normals transform by the inverse transpose of the
+local-to-world matrix.
 """
 from __future__ import annotations
 
@@ -15,19 +16,22 @@ from ..errors import SceneError
 from ..scene import SHAPE_CUBE, SHAPE_SPHERE
 
 SMOOTH_SCHEMES = {"catmullClark", "loop"}
-NORMAL_INTERPOLATIONS = {"vertex", "varying", "faceVarying", "uniform", "constant"}
 
 
 @dataclasses.dataclass
 class MeshPart:
-    """One mesh prim's triangles (world space), before all parts are concatenated."""
+    """One mesh prim's triangles (world space), before all parts are concatenated.
 
-    points: np.ndarray          # (P, 3) float64
-    indices: np.ndarray         # (T, 3) int64 into points
-    corner_normals: np.ndarray  # (T, 3, 3) float64, unit
-    face_material: np.ndarray   # (T,) int32
+    Shading normals are indexed: corner c of triangle t uses normals[normal_index[t, c]], so
+    vertex-interpolated normals are stored once per point, not three times per triangle."""
+
+    points: np.ndarray        # (P, 3) float32
+    indices: np.ndarray       # (T, 3) int32 into points
+    normals: np.ndarray       # (Q, 3) float32, unit
+    normal_index: np.ndarray  # (T, 3) int32 into normals
+    face_material: np.ndarray  # (T,) int32
     double_sided: bool
-    flat: bool
+    flat: bool                # normals are the face normals
 
 
 @dataclasses.dataclass
@@ -49,10 +53,13 @@ def _layer_of(prim) -> str | None:
 
 
 def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit rows and a mask of the rows that had a usable (finite, non-zero) length."""
-    length = np.linalg.norm(v, axis=-1, keepdims=True)
+    """Unit rows (zero where unusable) and a mask of the rows that had a finite, non-zero
+    length."""
+    length = np.sqrt(np.einsum("...i,...i->...", v, v))
     ok = np.isfinite(length) & (length > 0)
-    return np.where(ok, v / np.where(ok, length, 1.0), 0.0), ok[..., 0]
+    unit = v / np.where(ok, length, 1.0)[..., None]
+    unit[~ok] = 0.0
+    return unit, ok
 
 
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
@@ -106,16 +113,14 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         # is front in object space stays front (the front normal maps by the inverse transpose).
         corners = corners[:, [0, 2, 1]]
         indices = indices[:, [0, 2, 1]]
-    world_points = points @ m[:3, :3].T + m[:3, 3]
+    world_points = (points @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
     p0, p1, p2 = (world_points[indices[:, i]] for i in range(3))
     ng, nondegenerate = _normalize_rows(np.cross(p1 - p0, p2 - p0))
     if not np.all(nondegenerate):
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
 
-    normals = _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, len(points),
-                                       diag)
-    scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
-    if normals is None and scheme in SMOOTH_SCHEMES:
+    authored = _authored_normals(prim, mesh, time, counts, fvi, face, corners, len(points), diag)
+    if authored is None and mesh.GetSubdivisionSchemeAttr().Get(time) in SMOOTH_SCHEMES:
         # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
         # triangles' cross products, front-wound) to each of its vertices.
         o0, o1, o2 = (points[fvi[c]] for c in (c0, c1, c2))
@@ -126,31 +131,45 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         used = rendered[face_of_corner]
         vertex_sum = np.zeros_like(points)
         np.add.at(vertex_sum, fvi[used], face_area[face_of_corner[used]])
-        normals = _normalize_rows(vertex_sum)[0][fvi[corners]]
-    if normals is not None:
+        authored = (_normalize_rows(vertex_sum)[0], fvi[corners])
+    if authored is not None:
+        values, normal_index = authored
         normal_from_object = np.linalg.inv(m[:3, :3]).T
-        world_n, ok = _normalize_rows(normals @ normal_from_object.T)
-        if not np.all(ok):
+        normals, ok = _normalize_rows((values @ normal_from_object.T).astype(np.float32))
+        bad = ~ok[normal_index]
+        if bad.any():
+            # A zero-length normal is replaced by the face normal of each triangle using it.
             diag.warn("zero-length normals are replaced by the face normal", str(prim.GetPath()))
-        corner_normals = np.where(ok[..., None], world_n, ng[:, None, :])
+            tris = np.nonzero(bad.any(axis=1))[0]
+            normal_index = normal_index.copy()
+            rows, cols = np.nonzero(bad[tris])
+            normal_index[tris[rows], cols] = len(normals) + rows
+            normals = np.concatenate([normals, ng[tris[rows]]])
         flat = False
     else:
-        corner_normals = np.repeat(ng[:, None, :], 3, axis=1)
+        normals = ng
+        normal_index = np.repeat(np.arange(len(ng))[:, None], 3, axis=1)
         flat = True
 
     face_material = np.full(len(counts), material_row, np.int32)
     for faces, row in subset_rows:
         faces = faces[(faces >= 0) & (faces < len(counts))]
         face_material[faces] = row
-    return MeshPart(points=world_points, indices=indices[nondegenerate],
-                    corner_normals=corner_normals[nondegenerate],
-                    face_material=face_material[face][nondegenerate],
+    keep_tris = nondegenerate
+    if flat:  # face normals of dropped triangles are not needed either
+        normals = normals[keep_tris]
+        normal_index = np.repeat(np.arange(len(normals))[:, None], 3, axis=1)
+    else:
+        normal_index = normal_index[keep_tris]
+    return MeshPart(points=world_points, indices=indices[keep_tris].astype(np.int32),
+                    normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32),
+                    face_material=face_material[face][keep_tris],
                     double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat)
 
 
-def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
-    """Authored normals per triangle corner (T, 3, 3) in object space, or None.
-    primvars:normals wins over the normals attribute."""
+def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
+    """Authored normals as (object-space values (Q, 3), index (T, 3) per triangle corner), or
+    None. primvars:normals wins over the normals attribute."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
     if primvar and primvar.HasAuthoredValue():
         values, interpolation, attribute = (primvar.ComputeFlattened(time),
@@ -167,7 +186,6 @@ def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_poi
         diag.warn(f"{attribute} that are not an array of 3-vectors are ignored",
                   str(prim.GetPath()))
         return None
-    values = values.astype(np.float64)
     expected = {"vertex": n_points, "varying": n_points, "faceVarying": len(fvi),
                 "uniform": len(counts), "constant": 1}.get(interpolation)
     if expected is None or len(values) < expected:
@@ -176,13 +194,14 @@ def _authored_corner_normals(prim, mesh, time, counts, fvi, face, corners, n_poi
         return None
     if not np.all(np.isfinite(values)):
         _fail(prim, attribute, "has NaN or infinite values")
+    values = values[:expected].astype(np.float64)
     if interpolation in ("vertex", "varying"):
-        return values[fvi[corners]]
+        return values, fvi[corners]
     if interpolation == "faceVarying":
-        return values[corners]
+        return values, corners
     if interpolation == "uniform":
-        return np.repeat(values[face][:, None, :], 3, axis=1)
-    return np.broadcast_to(values[0], corners.shape + (3,)).copy()
+        return values, np.repeat(face[:, None], 3, axis=1)
+    return values, np.zeros_like(corners)
 
 
 def read_shape(prim, time, world_from_object: np.ndarray, material_row: int) -> ShapePart:
@@ -214,9 +233,10 @@ def transform_part(part, world_from_part: np.ndarray):
     linear = world_from_part[:3, :3]
     if isinstance(part, ShapePart):
         return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
-    normals, _ = _normalize_rows(part.corner_normals @ np.linalg.inv(linear))
-    indices = part.indices
+    normals, _ = _normalize_rows((part.normals @ np.linalg.inv(linear)).astype(np.float32))
+    indices, normal_index = part.indices, part.normal_index
     if np.linalg.det(linear) < 0:
-        indices, normals = indices[:, [0, 2, 1]], normals[:, [0, 2, 1]]
-    return dataclasses.replace(part, points=part.points @ linear.T + world_from_part[:3, 3],
-                               indices=indices, corner_normals=normals)
+        indices, normal_index = indices[:, [0, 2, 1]], normal_index[:, [0, 2, 1]]
+    points = (part.points @ linear.T + world_from_part[:3, 3]).astype(np.float32)
+    return dataclasses.replace(part, points=points, indices=indices, normals=normals,
+                               normal_index=normal_index)

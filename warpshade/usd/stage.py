@@ -237,14 +237,18 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
 def _concatenate_meshes(parts, part_prims) -> Triangles:
     if not parts:
         return Triangles(points=np.zeros((0, 3), np.float32), indices=np.zeros((0, 3), np.int32),
-                         corner_normals=np.zeros((0, 3, 3), np.float32),
+                         normals=np.zeros((0, 3), np.float32),
+                         normal_index=np.zeros((0, 3), np.int32),
                          material=np.zeros(0, np.int32), double_sided=np.zeros(0, np.int32),
                          prim=np.zeros(0, np.int32), flat=True)
     offsets = np.cumsum([0] + [len(p.points) for p in parts])
+    normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
     return Triangles(
         points=np.concatenate([p.points for p in parts]).astype(np.float32),
         indices=np.concatenate([p.indices + o for p, o in zip(parts, offsets)]).astype(np.int32),
-        corner_normals=np.concatenate([p.corner_normals for p in parts]).astype(np.float32),
+        normals=np.concatenate([p.normals for p in parts]).astype(np.float32),
+        normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)])
+        .astype(np.int32),
         material=np.concatenate([p.face_material for p in parts]).astype(np.int32),
         double_sided=np.concatenate([np.full(len(p.indices), int(p.double_sided), np.int32)
                                      for p in parts]),

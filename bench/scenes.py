@@ -1,0 +1,116 @@
+"""Benchmark stages, generated (never committed): a dense displaced blob with authored vertex
+normals over a ground plane, six shadowed lights (three sphere, three distant) and a dome.
+
+    python bench/scenes.py OUT.usdc [--triangles 1300000]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
+
+RESOLUTION = (1280, 720)
+
+
+def blob(triangles: int, seed: int = 0):
+    """A UV sphere displaced by a few seeded sine waves: (points, counts, indices, normals)."""
+    rng = np.random.default_rng(seed)
+    nu = int(round(math.sqrt(triangles / 2 * 1.6)))
+    nv = max(2, int(round(triangles / 2 / nu)))
+    theta = np.linspace(0.0, math.pi, nv + 1)[1:-1]              # poles added separately
+    phi = np.linspace(0.0, 2 * math.pi, nu, endpoint=False)
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    waves = rng.uniform(3, 14, size=(4, 2)).round()
+    r = 1.0 + sum(0.04 * np.sin(a * th) * np.cos(b * ph + k) for k, (a, b) in enumerate(waves))
+    ring = np.stack([r * np.sin(th) * np.cos(ph), r * np.cos(th), r * np.sin(th) * np.sin(ph)],
+                    axis=-1).reshape(-1, 3)
+    points = np.concatenate([[[0, 1, 0]], ring, [[0, -1, 0]]]).astype(np.float32)
+    grid = 1 + np.arange(len(ring)).reshape(nv - 1, nu)
+    right = np.roll(grid, -1, axis=1)
+    # Counter-clockwise seen from outside.
+    quads = np.stack([grid[:-1], right[:-1], right[1:], grid[1:]], axis=-1).reshape(-1, 4)
+    top = np.stack([np.zeros(nu, int), right[0], grid[0]], axis=-1)
+    bottom = np.stack([np.full(nu, len(points) - 1), grid[-1], right[-1]], axis=-1)
+    counts = np.concatenate([np.full(len(top), 3), np.full(len(quads), 4), np.full(nu, 3)])
+    indices = np.concatenate([top.ravel(), quads.ravel(), bottom.ravel()])
+    # Vertex normals: area-weighted sums of the faces' vector areas (counter-clockwise outside).
+    tri = np.concatenate([top, quads[:, [0, 1, 2]], quads[:, [0, 2, 3]], bottom])
+    p0, p1, p2 = (points[tri[:, k]].astype(np.float64) for k in range(3))
+    face = np.cross(p1 - p0, p2 - p0)
+    normals = np.zeros((len(points), 3))
+    for k in range(3):
+        np.add.at(normals, tri[:, k], face)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return points, counts.astype(np.int32), indices.astype(np.int32), normals.astype(np.float32)
+
+
+def write_stage(path: str, triangles: int = 1_300_000) -> str:
+    stage = Usd.Stage.CreateNew(path)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    points, counts, indices, normals = blob(triangles)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Blob")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(indices))
+    mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals))
+    mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    material = UsdShade.Material.Define(stage, "/World/Looks/Clay")
+    shader = UsdShade.Shader.Define(stage, "/World/Looks/Clay/Surface")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.7, 0.45, 0.3))
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.35)
+    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+
+    ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
+    ground.CreatePointsAttr([(-12, -1.15, -12), (12, -1.15, -12), (12, -1.15, 12), (-12, -1.15, 12)])
+    ground.CreateFaceVertexCountsAttr([4])
+    ground.CreateFaceVertexIndicesAttr([0, 3, 2, 1])  # counter-clockwise seen from above
+    ground.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    ground.CreateDisplayColorAttr([Gf.Vec3f(0.6, 0.6, 0.62)])
+
+    def shadowed(light, color, intensity):
+        light.CreateColorAttr(Gf.Vec3f(*color))
+        light.CreateIntensityAttr(intensity)
+        UsdLux.ShadowAPI.Apply(light.GetPrim()).CreateShadowEnableAttr(True)
+
+    for k, (pos, color) in enumerate((((2.5, 3.0, 2.0), (1.0, 0.9, 0.8)),
+                                      ((-3.0, 2.0, 1.5), (0.6, 0.7, 1.0)),
+                                      ((0.5, 4.0, -3.0), (1.0, 0.8, 0.9)))):
+        light = UsdLux.SphereLight.Define(stage, f"/World/Lights/Lamp{k}")
+        light.AddTranslateOp().Set(Gf.Vec3d(*pos))
+        shadowed(light, color, 0.25)
+    for k, (rot, color) in enumerate((((-50, 30, 0), (1.0, 1.0, 0.95)),
+                                      ((-35, -60, 0), (0.8, 0.85, 1.0)),
+                                      ((-70, 160, 0), (1.0, 0.9, 0.7)))):
+        light = UsdLux.DistantLight.Define(stage, f"/World/Lights/Sun{k}")
+        light.AddRotateXYZOp().Set(Gf.Vec3f(*rot))
+        shadowed(light, color, 0.2)
+    dome = UsdLux.DomeLight.Define(stage, "/World/Lights/Sky")
+    dome.CreateIntensityAttr(0.15)
+
+    camera = UsdGeom.Camera.Define(stage, "/World/Camera")
+    camera.CreateFocalLengthAttr(35.0)
+    camera.CreateHorizontalApertureAttr(36.0)
+    camera.CreateVerticalApertureAttr(36.0 * RESOLUTION[1] / RESOLUTION[0])
+    camera.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.6, 4.2))
+    camera.AddRotateXOp().Set(-10.0)
+    settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+    settings.CreateResolutionAttr(Gf.Vec2i(*RESOLUTION))
+    settings.CreateCameraRel().SetTargets([camera.GetPath()])
+    stage.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    stage.GetRootLayer().Save()
+    return path
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out")
+    parser.add_argument("--triangles", type=int, default=1_300_000)
+    args = parser.parse_args()
+    print(write_stage(args.out, args.triangles))
