@@ -43,7 +43,20 @@ def _parser() -> argparse.ArgumentParser:
                         help="no progress bar and no summary")
     warm = commands.add_parser("warmup", help="compile every render kernel into Warp's cache")
     warm.add_argument("-q", "--quiet", action="store_true")
+    warm.set_defaults(run=_warmup)
+    render.set_defaults(run=_render)
+    _add_service_commands(commands)
     return parser
+
+
+def _add_service_commands(commands) -> None:
+    """The render-job service's commands (serve, worker, submit, jobs, ...) live in the
+    `service` package; each registers its parser and sets `run`."""
+    try:
+        from service.cli import add_commands
+    except ImportError:  # the service package is not installed
+        return
+    add_commands(commands)
 
 
 def _warmup(args) -> int:
@@ -102,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     log.setLevel(logging.WARNING)
     log.propagate = False
     try:
-        return {"render": _render, "warmup": _warmup}[args.command](args)
+        return args.run(args)
     except WarpshadeError as error:
         print(f"warpshade: error: {error}", file=sys.stderr)
         return EXIT_USER_ERROR

@@ -79,8 +79,12 @@ def _make_render_kernel(features: KernelFeatures):
             return color  # seen from behind: diffuse and specular are 0
         for k in range(lights.count):
             ls = sample_light(lights, k, p)
+            term = light_term(materials, m, n, v, ls.direction, lights.intensity[k])
             if wp.static(SHADOWS):
-                if lights.shadowed[k] != 0:
+                # Only a light that would add something needs a shadow ray (about half of them
+                # face away, N·L < 0, and add exactly 0 either way).
+                if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
+                                                or term[2] != 0.0):
                     # Shadow ray from p, lifted off the surface towards the light's side.
                     scale = wp.max(wp.abs(p[0]), wp.max(wp.abs(p[1]), wp.abs(p[2])))
                     lift = offset_scene + OFFSET_POSITION_FRACTION * scale
@@ -96,7 +100,7 @@ def _make_render_kernel(features: KernelFeatures):
                         to_light = delta / t_max
                     if occluded(g, start, to_light, t_max):
                         continue
-            color = color + light_term(materials, m, n, v, ls.direction, lights.intensity[k])
+            color = color + term
         return color
 
     @wp.kernel(module="unique")

@@ -1,0 +1,492 @@
+"""Speed against accuracy: what each quality knob costs in render time and buys in error.
+
+    python bench/accuracy.py --out bench/results [--seed 0] [--threads N] [--repeats 3]
+
+Writes OUT/accuracy.csv (one row per measured configuration) and OUT/accuracy.png (four panels,
+time on a log axis), and prints a summary table. About a minute on a 2-core machine.
+
+Series
+------
+1. **Samples per pixel** on ``scenes/usd/showcase.usda`` at 320x180: warpshade's stratified
+   jitter, ``RenderSettings(spp=N)`` for N = 1, 4, 16, 64, against a 1024-spp stratified
+   reference of the same scene (reference seed = seed + 1000, independent of the measured
+   renders). For comparison, a *regular grid* of N = n x n samples per pixel, emulated exactly
+   through the public API: render at (n*W, n*H) with spp=1 (every ray through a sub-pixel
+   centre) and box-average each n x n block. The reference's own error is estimated by a second
+   1024-spp render with another seed: the "reference noise" line is the error between the two,
+   i.e. about sqrt(2) times the reference's own error, a floor below which measured errors say
+   nothing.
+2. **Analytic against tessellated spheres**: three ``UsdGeom.Sphere`` prims under a
+   ``DistantLight`` (plus a dome ambient), 400x300, 1 spp, against the same spheres as
+   ``UsdGeom.Mesh`` UV spheres of S x R segments (S around, R pole to pole; vertices on the
+   sphere, so the mesh is inscribed), with authored vertex normals equal to the analytic normals
+   ("smooth"), and without normals and ``subdivisionScheme = "none"`` ("flat", N = face normal).
+3. **BVH builders** for the triangle ``wp.Mesh`` (``bvh_constructor`` = "sah", "median",
+   "cubql") on the 300k-triangle blob of ``bench/scenes.py`` (six shadowed lights), 640x360,
+   1 spp. The scene is read once; each builder's ``warpshade.accel.Geometry`` is timed (build)
+   and swapped into one ``warpshade.render.Renderer`` whose ``render`` is timed (trace).
+   All builders must give the same image: the script asserts max |difference| <= 1e-5 and
+   records it.
+
+Times
+-----
+``time_s = build_s + trace_s`` from ``RenderResult.seconds`` (series 1 and 2) or measured around
+``Geometry(...)`` / ``Renderer.render`` (series 3): everything after the USD stage is read,
+with ``--threads`` worker threads (default: all cores). Every configuration is run once to
+warm Warp's kernel cache (not counted), then ``--repeats`` times; the CSV holds the medians.
+
+Errors
+------
+- ``rmse``: root mean square over all pixels and the R, G, B channels of (image - reference).
+  For the stratified series it is the mean over the ``--repeats`` runs, which use seeds
+  seed, seed+1, ... (spp=1 samples pixel centres, so it has no noise).
+- ``edge_frac``: the fraction of *edge pixels* whose value is off by more than 1e-2, i.e.
+  max over R, G, B, A of |image - reference| > 1e-2. A pixel is an edge pixel when the
+  reference alpha is strictly between 0 and 1 (a silhouette crosses it), or when the reference
+  has a high local gradient there: max over R, G, B and over the 4 neighbours of
+  |ref(p) - ref(q)| > 0.05 (shading and shadow boundaries). Mean over repeats, as rmse.
+- ``silhouette_frac`` (series 2): fraction of all image pixels whose alpha differs from the
+  analytic render's (1 spp, so alpha is 0 or 1).
+- ``rmse`` (series 2): over R, G, B of the pixels both renders cover (alpha = 1 in both).
+- ``max_abs_diff`` (series 3): max |image - sah image| over all pixels and channels.
+
+Reproducibility: every sample position comes from warpshade's counter-based RNG seeded by
+``--seed`` (default 0), and the blob is generated from bench/scenes.py's fixed seed, so the
+same command gives the same errors on any machine and thread count; only times vary.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib.util
+import math
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt  # noqa: E402
+
+import warpshade  # noqa: E402
+from warpshade import accel, usd  # noqa: E402
+from warpshade.render import Renderer  # noqa: E402
+
+SHOWCASE = os.path.join(ROOT, "scenes", "usd", "showcase.usda")
+SAMPLING_RES = (320, 180)
+SAMPLING_SPP = (1, 4, 16, 64)
+REFERENCE_SPP = 1024
+EDGE_TOLERANCE = 1e-2
+GRADIENT_THRESHOLD = 0.05
+SPHERE_RES = (400, 300)
+SEGMENTS = ((8, 4), (16, 8), (32, 16), (64, 32), (128, 64), (256, 128))
+BLOB_TRIANGLES = 300_000
+BLOB_RES = (640, 360)
+BUILDERS = ("sah", "median", "cubql")
+BUILDER_TOLERANCE = 1e-5
+
+COLUMNS = ("series", "variant", "label", "spp", "segments", "triangles", "resolution",
+           "repeats", "read_s", "build_s", "trace_s", "time_s", "rmse", "edge_frac",
+           "edge_pixels", "silhouette_frac", "max_abs_diff")
+
+
+# ----------------------------------------------------------------------------- errors
+
+def rmse_rgb(image: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None) -> float:
+    d = image[..., :3].astype(np.float64) - ref[..., :3]
+    if mask is not None:
+        d = d[mask]
+    return float(np.sqrt(np.mean(d * d))) if d.size else float("nan")
+
+
+def edge_mask(ref: np.ndarray) -> np.ndarray:
+    """Reference alpha strictly in (0, 1), or max RGB step to a 4-neighbour > threshold."""
+    alpha = ref[..., 3]
+    rgb = ref[..., :3].astype(np.float64)
+    step = np.zeros(alpha.shape)
+    dy = np.abs(rgb[1:] - rgb[:-1]).max(axis=-1)
+    dx = np.abs(rgb[:, 1:] - rgb[:, :-1]).max(axis=-1)
+    step[1:] = np.maximum(step[1:], dy)
+    step[:-1] = np.maximum(step[:-1], dy)
+    step[:, 1:] = np.maximum(step[:, 1:], dx)
+    step[:, :-1] = np.maximum(step[:, :-1], dx)
+    return ((alpha > 0.0) & (alpha < 1.0)) | (step > GRADIENT_THRESHOLD)
+
+
+def edge_fraction(image: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float:
+    off = np.abs(image.astype(np.float64) - ref).max(axis=-1) > EDGE_TOLERANCE
+    return float(off[mask].mean())
+
+
+# ----------------------------------------------------------------------------- timing
+
+def timed_renders(stage, settings_for_run, repeats: int):
+    """Warm-up render (not counted), then `repeats` renders; settings_for_run(k) for run k.
+    Returns (images, median seconds dict)."""
+    warpshade.render_stage(stage, settings_for_run(0))
+    images, seconds = [], []
+    for k in range(repeats):
+        result = warpshade.render_stage(stage, settings_for_run(k))
+        images.append(result.image)
+        seconds.append(result.seconds)
+    med = {key: statistics.median(s[key] for s in seconds) for key in seconds[0]}
+    med["time"] = statistics.median(s["build"] + s["trace"] for s in seconds)
+    return images, med
+
+
+def row(**values) -> dict:
+    out = dict.fromkeys(COLUMNS, "")
+    out.update(values)
+    return out
+
+
+# ----------------------------------------------------------------------------- series 1
+
+def sampling_series(args) -> tuple[list[dict], dict]:
+    stage = Usd.Stage.Open(SHOWCASE)
+    W, H = SAMPLING_RES
+    base = warpshade.RenderSettings(resolution=SAMPLING_RES, threads=args.threads)
+    print(f"[1/3] sampling: showcase.usda {W}x{H}, {REFERENCE_SPP}-spp reference ...",
+          flush=True)
+    t0 = time.perf_counter()
+    ref_result = warpshade.render_stage(stage, base.replace(spp=REFERENCE_SPP,
+                                                            seed=args.seed + 1000))
+    ref_seconds = time.perf_counter() - t0
+    ref = ref_result.image.astype(np.float64)
+    ref2 = warpshade.render_stage(stage, base.replace(spp=REFERENCE_SPP,
+                                                      seed=args.seed + 2000)).image
+    mask = edge_mask(ref)
+    floor = {"rmse": rmse_rgb(ref2, ref), "edge_frac": edge_fraction(ref2, ref, mask),
+             "ref_seconds": ref_seconds, "edge_pixels": int(mask.sum()),
+             "ref_time": ref_result.seconds["build"] + ref_result.seconds["trace"]}
+    rows = [row(series="sampling", variant="reference", label=f"{REFERENCE_SPP} spp",
+                spp=REFERENCE_SPP, resolution=f"{W}x{H}", repeats=1,
+                read_s=ref_result.seconds["read"], build_s=ref_result.seconds["build"],
+                trace_s=ref_result.seconds["trace"], time_s=floor["ref_time"],
+                rmse=floor["rmse"], edge_frac=floor["edge_frac"], edge_pixels=floor["edge_pixels"])]
+
+    for spp in SAMPLING_SPP:
+        images, sec = timed_renders(
+            stage, lambda k, spp=spp: base.replace(spp=spp, seed=args.seed + k), args.repeats)
+        rows.append(row(series="sampling", variant="stratified", label=f"{spp} spp", spp=spp,
+                        resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
+                        build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
+                        rmse=np.mean([rmse_rgb(im, ref) for im in images]),
+                        edge_frac=np.mean([edge_fraction(im, ref, mask) for im in images]),
+                        edge_pixels=int(mask.sum())))
+    for spp in SAMPLING_SPP:
+        n = math.isqrt(spp)
+        images, sec = timed_renders(
+            stage, lambda k, n=n: base.replace(resolution=(n * W, n * H), spp=1), args.repeats)
+        image = images[0].astype(np.float64).reshape(H, n, W, n, 4).mean(axis=(1, 3))
+        rows.append(row(series="sampling", variant="grid", label=f"{n}x{n} grid", spp=spp,
+                        resolution=f"{n * W}x{n * H}->{W}x{H}", repeats=args.repeats,
+                        read_s=sec["read"], build_s=sec["build"], trace_s=sec["trace"],
+                        time_s=sec["time"], rmse=rmse_rgb(image, ref),
+                        edge_frac=edge_fraction(image, ref, mask), edge_pixels=int(mask.sum())))
+    return rows, floor
+
+
+# ----------------------------------------------------------------------------- series 2
+
+SPHERES = (  # centre, radius, diffuse, specular, shininess
+    ((-2.35, 0.0, 0.0), 1.0, (0.75, 0.2, 0.15), (0.5, 0.5, 0.5), 32.0),
+    ((0.0, 0.0, 0.0), 1.0, (0.2, 0.55, 0.75), (0.4, 0.4, 0.4), 8.0),
+    ((2.35, 0.0, 0.0), 1.0, (0.65, 0.6, 0.2), (0.6, 0.6, 0.6), 128.0),
+)
+
+
+def uv_sphere(segments: int, rings: int):
+    """Unit UV sphere, Y-up: points, face counts, indices (counter-clockwise seen from
+    outside), and the analytic normals (= points)."""
+    theta = np.linspace(0.0, math.pi, rings + 1)[1:-1]
+    phi = np.linspace(0.0, 2.0 * math.pi, segments, endpoint=False)
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    ring = np.stack([np.sin(th) * np.cos(ph), np.cos(th), np.sin(th) * np.sin(ph)],
+                    axis=-1).reshape(-1, 3)
+    points = np.concatenate([[[0.0, 1.0, 0.0]], ring, [[0.0, -1.0, 0.0]]])
+    grid = 1 + np.arange(len(ring)).reshape(rings - 1, segments)
+    right = np.roll(grid, -1, axis=1)
+    quads = np.stack([grid[:-1], right[:-1], right[1:], grid[1:]], axis=-1).reshape(-1, 4)
+    top = np.stack([np.zeros(segments, int), right[0], grid[0]], axis=-1)
+    bottom = np.stack([np.full(segments, len(points) - 1), grid[-1], right[-1]], axis=-1)
+    counts = np.concatenate([np.full(segments, 3), np.full(len(quads), 4), np.full(segments, 3)])
+    indices = np.concatenate([top.ravel(), quads.ravel(), bottom.ravel()])
+    return points, counts, indices
+
+
+def sphere_stage(kind: str, segments: int = 0, rings: int = 0) -> Usd.Stage:
+    """kind: "analytic" (UsdGeom.Sphere), "smooth" (mesh + analytic vertex normals), "flat"."""
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    cam = UsdGeom.Camera.Define(stage, "/Cam")
+    cam.CreateFocalLengthAttr(35.0)
+    cam.CreateHorizontalApertureAttr(24.0)
+    cam.CreateVerticalApertureAttr(18.0)
+    cam.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.0, 10.5))
+    sun = UsdLux.DistantLight.Define(stage, "/Sun")
+    sun.AddRotateXYZOp().Set(Gf.Vec3f(-35.0, -30.0, 0.0))
+    sun.CreateIntensityAttr(1.0)
+    UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.12)
+    if kind != "analytic":
+        points, counts, indices = uv_sphere(segments, rings)
+    for k, (centre, radius, diffuse, specular, shininess) in enumerate(SPHERES):
+        path = f"/World/Ball{k}"
+        if kind == "analytic":
+            gprim = UsdGeom.Sphere.Define(stage, path)
+            gprim.CreateRadiusAttr(radius)
+        else:
+            gprim = UsdGeom.Mesh.Define(stage, path)
+            gprim.CreatePointsAttr(Vt.Vec3fArray.FromNumpy((points * radius).astype(np.float32)))
+            gprim.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts.astype(np.int32)))
+            gprim.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(indices.astype(np.int32)))
+            gprim.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            if kind == "smooth":
+                gprim.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+                gprim.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+        gprim.AddTranslateOp().Set(Gf.Vec3d(*centre))
+        material = UsdShade.Material.Define(stage, f"/Looks/M{k}")
+        shader = UsdShade.Shader.Define(stage, f"/Looks/M{k}/Phong")
+        shader.CreateIdAttr("WarpshadePhong")
+        for name, value in (("ambient", diffuse), ("diffuse", diffuse), ("specular", specular)):
+            shader.CreateInput(name, Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*value))
+        shader.CreateInput("shininess", Sdf.ValueTypeNames.Float).Set(shininess)
+        material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        UsdShade.MaterialBindingAPI.Apply(gprim.GetPrim()).Bind(material)
+    return stage
+
+
+def tessellation_series(args) -> list[dict]:
+    W, H = SPHERE_RES
+    print(f"[2/3] spheres: analytic vs UV-sphere meshes, {W}x{H} ...", flush=True)
+    settings = warpshade.RenderSettings(resolution=SPHERE_RES, camera="/Cam", spp=1,
+                                        seed=args.seed, threads=args.threads)
+    images, sec = timed_renders(sphere_stage("analytic"), lambda k: settings, args.repeats)
+    ref = images[0].astype(np.float64)
+    rows = [row(series="spheres", variant="analytic", label="Sphere", triangles=0,
+                resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
+                build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"], rmse=0.0,
+                silhouette_frac=0.0)]
+    for kind in ("smooth", "flat"):
+        for segments, rings in SEGMENTS:
+            stage = sphere_stage(kind, segments, rings)
+            images, sec = timed_renders(stage, lambda k: settings, args.repeats)
+            image = images[0].astype(np.float64)
+            both = (image[..., 3] == 1.0) & (ref[..., 3] == 1.0)
+            rows.append(row(series="spheres", variant=kind, label=f"{segments}x{rings}",
+                            segments=f"{segments}x{rings}",
+                            triangles=len(SPHERES) * 2 * segments * (rings - 1),
+                            resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
+                            build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
+                            rmse=rmse_rgb(image, ref, both),
+                            silhouette_frac=float((image[..., 3] != ref[..., 3]).mean())))
+    return rows
+
+
+# ----------------------------------------------------------------------------- series 3
+
+def builder_series(args) -> list[dict]:
+    spec = importlib.util.spec_from_file_location("bench_scenes", os.path.join(HERE, "scenes.py"))
+    bench_scenes = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_scenes)
+
+    W, H = BLOB_RES
+    path = args.blob
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    bench_scenes.write_stage(path, BLOB_TRIANGLES)  # seeded: same file every time
+    print(f"[3/3] BVH builders: {os.path.relpath(path, ROOT)}, {W}x{H} ...", flush=True)
+    settings = warpshade.RenderSettings(resolution=BLOB_RES, spp=1, seed=args.seed,
+                                        threads=args.threads)
+    t0 = time.perf_counter()
+    scene = usd.load_scene(usd.open_stage(path), settings)
+    read_s = time.perf_counter() - t0
+    renderer = Renderer(scene)  # builds the default ("sah") geometry; swapped below
+    build, trace, image = {b: [] for b in BUILDERS}, {b: [] for b in BUILDERS}, {}
+    for attempt in range(args.repeats + 1):  # attempt 0 warms the kernel cache
+        for b in BUILDERS:  # interleaved, so slow drifts hit every builder alike
+            t0 = time.perf_counter()
+            geometry = accel.Geometry(scene, bvh_constructor=b)
+            t1 = time.perf_counter()
+            renderer.geometry = geometry
+            img = renderer.render(settings)
+            t2 = time.perf_counter()
+            renderer.geometry = None
+            del geometry
+            if attempt:
+                build[b].append(t1 - t0)
+                trace[b].append(t2 - t1)
+                image.setdefault(b, img)
+    rows = []
+    for b in BUILDERS:
+        diff = float(np.abs(image[b].astype(np.float64) - image["sah"]).max())
+        assert diff <= BUILDER_TOLERANCE, f"{b} image differs from sah by {diff}"
+        bs, ts = statistics.median(build[b]), statistics.median(trace[b])
+        rows.append(row(series="bvh", variant=b, label=b, triangles=scene.triangles.count,
+                        resolution=f"{W}x{H}", repeats=args.repeats, read_s=read_s,
+                        build_s=bs, trace_s=ts, time_s=bs + ts, max_abs_diff=diff))
+    return rows
+
+
+# ----------------------------------------------------------------------------- output
+
+def fmt(value, digits=3):
+    if value == "" or value is None:
+        return ""
+    if isinstance(value, (int, np.integer)) or isinstance(value, str):
+        return str(value)
+    return f"{value:.{digits}g}"
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: fmt(v, 6) for k, v in r.items()})
+
+
+def print_table(rows: list[dict]) -> None:
+    cols = ("series", "variant", "label", "triangles", "build_s", "trace_s", "time_s", "rmse",
+            "edge_frac", "silhouette_frac", "max_abs_diff")
+    table = [cols] + [tuple(fmt(r[c]) for c in cols) for r in rows]
+    widths = [max(len(t[i]) for t in table) for i in range(len(cols))]
+    for k, t in enumerate(table):
+        print("  ".join(s.rjust(w) if k else s.ljust(w) for s, w in zip(t, widths)))
+
+
+def plot(path: str, rows: list[dict], floor: dict, args) -> None:
+    by = lambda s, v: [r for r in rows if r["series"] == s and r["variant"] == v]  # noqa: E731
+    fig, axes = plt.subplots(2, 2, figsize=(13, 9.5))
+    W, H = SAMPLING_RES
+    styles = {"stratified": dict(marker="o", color="tab:blue",
+                                 label="stratified jitter (RenderSettings(spp=N))"),
+              "grid": dict(marker="s", color="tab:orange", ls="--",
+                           label="regular n×n grid (n·W×n·H at 1 spp, box-averaged)")}
+    for ax, key, ylabel in ((axes[0, 0], "rmse", "RMSE over R, G, B (vs reference)"),
+                            (axes[0, 1], "edge_frac",
+                             f"edge pixels off by > {EDGE_TOLERANCE:g} (fraction)")):
+        for variant, style in styles.items():
+            pts = by("sampling", variant)
+            x = [r["time_s"] for r in pts]
+            y = [max(r[key], 1e-6) for r in pts]
+            ax.plot(x, y, **style)
+            for r, xi, yi in zip(pts, x, y):
+                ax.annotate(f"{r['spp']}", (xi, yi), textcoords="offset points",
+                            xytext=(6, 4 if variant == "stratified" else -12), fontsize=8,
+                            color=style["color"])
+        ax.axhline(floor[key], color="grey", ls=":", lw=1,
+                   label=f"reference noise ({REFERENCE_SPP} vs {REFERENCE_SPP} spp)")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(f"render time, build + trace (s, {args.threads} threads)")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.25)
+        ax.legend(fontsize=8, loc="lower left")
+    axes[0, 0].set_title(f"Samples per pixel (labels): showcase.usda {W}×{H}\n"
+                         f"error vs {REFERENCE_SPP}-spp reference", fontsize=10)
+    axes[0, 1].set_title(f"Edge pixels ({floor['edge_pixels']} of {W * H}: partial alpha or "
+                         f"RGB step > {GRADIENT_THRESHOLD:g})", fontsize=10)
+
+    ax = axes[1, 0]
+    analytic = by("spheres", "analytic")[0]
+    colors = {"smooth": "tab:green", "flat": "tab:red"}
+    for variant in ("smooth", "flat"):
+        pts = by("spheres", variant)
+        x = [r["time_s"] for r in pts]
+        name = "authored analytic normals" if variant == "smooth" else "flat (no normals)"
+        ax.plot(x, [max(r["rmse"], 1e-6) for r in pts], marker="o", color=colors[variant],
+                label=f"mesh, {name}: shading RMSE")
+        if variant == "smooth":  # the silhouette does not depend on the normals
+            ax.plot(x, [max(r["silhouette_frac"], 1e-6) for r in pts], marker="^", ls="--",
+                    color="black", label="mesh: silhouette error (fraction of pixels)")
+            for r, xi in zip(pts, x):
+                ax.annotate(r["label"], (xi, max(r["silhouette_frac"], 1e-6)), fontsize=7,
+                            textcoords="offset points", xytext=(4, 5))
+    ax.axvline(analytic["time_s"], color="tab:purple", ls=":",
+               label=f"UsdGeom.Sphere (analytic, error 0): {analytic['time_s'] * 1e3:.1f} ms")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(f"render time, build + trace (s, median of {args.repeats})")
+    ax.set_ylabel("error vs analytic spheres")
+    ax.set_title(f"Tessellated vs analytic spheres (3 spheres, {SPHERE_RES[0]}×{SPHERE_RES[1]}, "
+                 "1 spp)\nlabels: segments around × pole to pole", fontsize=10)
+    ax.grid(True, which="both", alpha=0.25)
+    ax.legend(fontsize=8, loc="lower left")
+
+    ax = axes[1, 1]
+    pts = by("bvh", "sah") + by("bvh", "median") + by("bvh", "cubql")
+    ypos = np.arange(len(pts))
+    ax.barh(ypos - 0.2, [r["build_s"] for r in pts], height=0.38, color="tab:gray",
+            label="build (wp.Mesh BVH + arrays)")
+    ax.barh(ypos + 0.2, [r["trace_s"] for r in pts], height=0.38, color="tab:blue",
+            label="trace (camera + 6 shadow rays/hit)")
+    for y, r in zip(ypos, pts):
+        ax.annotate(f"{r['build_s']:.3f} s", (r["build_s"], y - 0.2), fontsize=8, va="center",
+                    textcoords="offset points", xytext=(3, 0))
+        ax.annotate(f"{r['trace_s']:.3f} s   max |Δ| = {r['max_abs_diff']:.2g}",
+                    (r["trace_s"], y + 0.2), fontsize=8, va="center",
+                    textcoords="offset points", xytext=(3, 0))
+    ax.set_yticks(ypos, [f'"{r["label"]}"' for r in pts])
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    lo = min(min(r["build_s"], r["trace_s"]) for r in pts)
+    hi = max(max(r["build_s"], r["trace_s"]) for r in pts)
+    ax.set_xlim(lo / 2, hi * 12)
+    ax.set_xlabel(f"seconds (log, median of {args.repeats})")
+    tris = pts[0]["triangles"]
+    ax.set_title(f"BVH builder (bvh_constructor): {tris / 1e3:.0f}k-triangle blob, "
+                 f"{BLOB_RES[0]}×{BLOB_RES[1]}\nsame image from every builder (error 0)",
+                 fontsize=10)
+    ax.grid(True, which="both", axis="x", alpha=0.25)
+    ax.legend(fontsize=8, loc="lower right")
+
+    fig.suptitle(f"warpshade speed vs accuracy  (seed {args.seed}, {args.threads} threads, "
+                 f"Warp CPU)", fontsize=12)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=os.path.join(HERE, "results"),
+                        help="output folder for accuracy.csv and accuracy.png")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                        help="render threads (default: all cores)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per configuration")
+    parser.add_argument("--blob", default=os.path.join(ROOT, "build", "bench_blob_300k.usdc"),
+                        help="where to write the generated 300k-triangle blob stage")
+    args = parser.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    start = time.perf_counter()
+
+    sampling, floor = sampling_series(args)
+    spheres = tessellation_series(args)
+    builders = builder_series(args)
+    rows = sampling + spheres + builders
+
+    csv_path = os.path.join(args.out, "accuracy.csv")
+    png_path = os.path.join(args.out, "accuracy.png")
+    write_csv(csv_path, rows)
+    plot(png_path, rows, floor, args)
+    print()
+    print_table(rows)
+    print(f"\nedge pixels: {floor['edge_pixels']} of {SAMPLING_RES[0] * SAMPLING_RES[1]}; "
+          f"reference: {REFERENCE_SPP} spp in {floor['ref_seconds']:.2f} s; "
+          f"total {time.perf_counter() - start:.1f} s")
+    print(f"wrote {os.path.relpath(csv_path)} and {os.path.relpath(png_path)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Rays per second per core: warpshade's Warp queries against Embree (embreex) on the same rays.
+
+The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
+the renderer traces: from each primary hit facing the camera, towards every shadowed light that
+faces the point (N·L > 0), offset as in docs/contract.md. Both engines trace the identical
+arrays on one core (one Warp launch runs on one core; embreex traces on one thread).
+
+    python bench/rays.py STAGE [--repeat 3]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import warp as wp
+
+from warpshade import RenderSettings, runtime, usd
+from warpshade.accel import Geometry
+from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
+from warpshade.scene import LIGHT_POINT
+
+
+@wp.kernel
+def closest_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
+                   directions: wp.array(dtype=wp.vec3), t_out: wp.array(dtype=float),
+                   face_out: wp.array(dtype=int), u_out: wp.array(dtype=float),
+                   v_out: wp.array(dtype=float)):
+    i = wp.tid()
+    q = wp.mesh_query_ray(mesh, origins[i], directions[i], 1.0e30)
+    face_out[i] = -1
+    if q.result:
+        t_out[i] = q.t
+        face_out[i] = q.face
+        u_out[i] = q.u
+        v_out[i] = q.v
+
+
+@wp.kernel
+def occluded_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
+                    directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+                    out: wp.array(dtype=int)):
+    i = wp.tid()
+    out[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], directions[i], t_max[i]), 1, 0)
+
+
+def camera_rays(scene):
+    width, height = scene.resolution
+    cam = scene.camera
+    i, j = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    x = 2 * i / width - 1
+    y = 1 - 2 * j / height
+    d = np.stack([x * cam.horizontal_aperture / 2 / cam.focal_length,
+                  y * cam.vertical_aperture / 2 / cam.focal_length, -np.ones_like(x)], -1)
+    m = cam.world_from_camera
+    d = d.reshape(-1, 3) @ m[:3, :3].T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(m[:3, 3], d.shape)
+    return o.astype(np.float32), d.astype(np.float32)
+
+
+def shadow_rays(scene, o, d, t, face, u, v):
+    tris = scene.triangles
+    hit = face >= 0
+    p = (o[hit] + t[hit, None] * d[hit]).astype(np.float64)
+    f = face[hit]
+    pts = tris.points[tris.indices[f]].astype(np.float64)
+    ng = np.cross(pts[:, 1] - pts[:, 0], pts[:, 2] - pts[:, 0])
+    ng /= np.linalg.norm(ng, axis=1, keepdims=True)
+    nrm = tris.normals[tris.normal_index[f]].astype(np.float64)
+    n = u[hit, None] * nrm[:, 0] + v[hit, None] * nrm[:, 1] + (1 - u[hit] - v[hit])[:, None] * nrm[:, 2]
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    front = np.einsum("ij,ij->i", -d[hit], n) >= 0
+    lift = OFFSET_SCENE_FRACTION * scene.extent + OFFSET_POSITION_FRACTION * np.abs(p).max(1)
+    origins, dirs, tmax = [], [], []
+    lights = scene.lights
+    for k in range(lights.count):
+        if not lights.shadowed[k]:
+            continue
+        if lights.kind[k] == LIGHT_POINT:
+            to_light = lights.vector[k] - p
+            to_light /= np.linalg.norm(to_light, axis=1, keepdims=True)
+        else:
+            to_light = np.broadcast_to(lights.vector[k], p.shape)
+        facing = front & (np.einsum("ij,ij->i", n, to_light) > 0)
+        side = np.where(np.einsum("ij,ij->i", ng, to_light) < 0, -1.0, 1.0)
+        start = p + (side * lift)[:, None] * ng
+        if lights.kind[k] == LIGHT_POINT:
+            delta = lights.vector[k] - start
+            dist = np.linalg.norm(delta, axis=1)
+            direction, limit = delta / dist[:, None], dist
+        else:
+            direction, limit = to_light, np.full(len(p), 1e30)
+        origins.append(start[facing])
+        dirs.append(direction[facing])
+        tmax.append(limit[facing])
+    return (np.concatenate(origins).astype(np.float32), np.concatenate(dirs).astype(np.float32),
+            np.concatenate(tmax).astype(np.float32))
+
+
+def median_seconds(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def measure(stage_path: str, repeat: int = 3) -> dict:
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+
+    runtime.init()
+    scene = usd.load_scene(usd.open_stage(stage_path), RenderSettings())
+    geometry = Geometry(scene)
+    mesh = geometry.mesh
+    o, d = camera_rays(scene)
+    n = len(o)
+    arrays = {k: wp.array(v, dtype=wp.vec3) for k, v in (("o", o), ("d", d))}
+    t_out, u_out, v_out = (wp.zeros(n, dtype=float) for _ in range(3))
+    face_out = wp.zeros(n, dtype=int)
+
+    def warp_primary():
+        wp.launch(closest_kernel, dim=n, inputs=[mesh.id, arrays["o"], arrays["d"], t_out,
+                                                  face_out, u_out, v_out])
+    warp_primary()  # compile / load
+    warp_p = median_seconds(warp_primary, repeat)
+    so, sd, st = shadow_rays(scene, o, d, t_out.numpy(), face_out.numpy(), u_out.numpy(),
+                             v_out.numpy())
+    s_arrays = [wp.array(so, dtype=wp.vec3), wp.array(sd, dtype=wp.vec3),
+                wp.array(st, dtype=float)]
+    s_out = wp.zeros(len(so), dtype=int)
+
+    def warp_shadow():
+        wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
+    warp_shadow()
+    warp_s = median_seconds(warp_shadow, repeat)
+
+    embree = rtcs.EmbreeScene()
+    start = time.perf_counter()
+    TriangleMesh(embree, scene.triangles.points, scene.triangles.indices)
+    embree_build = time.perf_counter() - start
+    embree.run(o[:16], d[:16])  # commit
+    embree_p = median_seconds(lambda: embree.run(o, d), repeat)
+    embree_s = median_seconds(lambda: embree.run(so, sd, dists=st.copy(), query="OCCLUDED"),
+                              repeat)
+    e_hits = embree.run(so, sd, dists=st.copy(), query="OCCLUDED")
+    occluded_agree = float(np.mean((np.asarray(e_hits) >= 0) == (s_out.numpy() == 1)))
+    return {
+        "triangles": int(scene.triangles.count), "primary_rays": n, "shadow_rays": len(so),
+        "warp_primary_mrays_per_s": n / warp_p / 1e6,
+        "embree_primary_mrays_per_s": n / embree_p / 1e6,
+        "warp_shadow_mrays_per_s": len(so) / warp_s / 1e6,
+        "embree_shadow_mrays_per_s": len(so) / embree_s / 1e6,
+        "shadow_agreement": occluded_agree, "embree_build_s": embree_build,
+    }
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("stage")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    print(json.dumps(measure(args.stage, args.repeat), indent=1))
