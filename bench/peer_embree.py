@@ -180,9 +180,11 @@ def read_mesh(mesh, t, surfaces):
                   "vertex": tris, "varying": tris, "faceVarying": corner}.get(interpolation)
         if lookup is None or (len(lookup) and lookup.max() >= len(values)):
             raise PeerError(f"{path}: normals: bad interpolation {interpolation!r} or too few values")
-        corners = normalize(values @ to_normal)[lookup]
-        zero = ~np.any(corners != 0, axis=-1)
-        corners = np.where(zero[..., None], ng[:, None, :], corners)
+        world_values = normalize(values @ to_normal)
+        corners = world_values[lookup]
+        if not world_values.any(axis=1).all():  # zero-length normals: use the face normal
+            zero = ~corners.any(axis=-1)
+            corners = np.where(zero[..., None], ng[:, None, :], corners)
     elif scheme in ("catmullClark", "loop"):
         face_area = segment_sum(tri_face, area, n_faces)
         face_of_corner = np.repeat(np.arange(n_faces), counts)
@@ -265,7 +267,9 @@ def read_stage(path, shadows_all):
     scene = {key: np.concatenate([p[key] for p in parts])
              for key in ("points", "ng", "normals", "surface", "double_sided")}
     scene["tris"] = np.concatenate([p["tris"] + o for p, o in zip(parts, offsets)])
-    used = scene["points"][np.unique(scene["tris"])]
+    used = np.zeros(len(scene["points"]), bool)
+    used[scene["tris"].ravel()] = True
+    used = scene["points"][used]
     scene["diagonal"] = float(np.linalg.norm(used.max(0) - used.min(0)))
     ma, md, ms, mh = (np.array(column) for column in zip(*surfaces.rows))
     scene.update(ma=ma, md=md, ms=ms, mh=mh, lights=lights, ambient=ambient)

@@ -43,6 +43,14 @@ def test_supersampling_converges_to_pixel_coverage():
     np.testing.assert_allclose(many[:, col, 0], 0.5 * 0.18, rtol=1e-5)
 
 
+def test_random_sampler_is_unstratified_but_unbiased():
+    x, _ = ortho_pixel_points(W, H)
+    col = int(np.argmin(np.abs(x[0] - 0.05)))
+    alpha = render(half_plane_stage(), (W, H), spp=64, sampler="random")[:, col, 3]
+    assert np.any(np.abs(alpha - 0.5) > 1e-6)          # not the exact stratified answer
+    assert abs(alpha.mean() - 0.5) < 0.05               # 30 rows × 64 samples, σ ≈ 0.011
+
+
 def test_same_seed_same_image_across_threads_and_tiles_and_different_seed_differs():
     stage = half_plane_stage()
     ball = UsdGeom.Sphere.Define(stage, "/Ball")
@@ -95,7 +103,8 @@ def test_the_only_render_settings_prim_is_used_without_metadata():
 
 def test_settings_reject_bad_values_up_front():
     for bad in ({"spp": 0}, {"threads": 0}, {"resolution": (0, 5)},
-                {"resolution": (20000, 5)}, {"camera": "Cam"}, {"seed": -1}):
+                {"resolution": (20000, 5)}, {"camera": "Cam"}, {"seed": -1},
+                {"sampler": "sobol"}):
         with pytest.raises(warpshade.SettingsError):
             warpshade.RenderSettings(**bad)
 

@@ -79,5 +79,7 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
         "warpshade:camera": scene.camera.path,
         "warpshade:time": "earliest" if scene.time is None else f"{scene.time:g}",
         "warpshade:spp": str(settings.spp),
+        "warpshade:sampler": settings.sampler,
+        "warpshade:seed": str(settings.seed),
         "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
     }

@@ -38,6 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--shadows", action="store_true", help="every light casts shadows")
     render.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     render.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
+    render.add_argument("--sampler", choices=("stratified", "random"), default="stratified",
+                        help="sample placement for --spp > 1 (default stratified)")
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
     render.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bar and no summary")
@@ -89,7 +91,7 @@ def _render(args) -> int:
 
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
-                              seed=args.seed)
+                              seed=args.seed, sampler=args.sampler)
     bar = ProgressBar("rendering") if (sys.stderr.isatty() and not args.quiet) else None
     try:
         result = render_file(args.stage, settings, exr_path=args.output,

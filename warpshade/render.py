@@ -106,7 +106,8 @@ def _make_render_kernel(features: KernelFeatures):
     @wp.kernel(module="unique")
     def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
                     cam: CameraData, offset_scene: float, width: int, height: int, row0: int,
-                    spp: int, nx: int, ny: int, seed: int, image: wp.array(dtype=wp.vec4)):
+                    spp: int, nx: int, ny: int, stratified: int, seed: int,
+                    image: wp.array(dtype=wp.vec4)):
         tid = wp.tid()
         j = row0 + tid / width
         i = tid - (tid / width) * width
@@ -119,9 +120,12 @@ def _make_render_kernel(features: KernelFeatures):
             sx = 0.5
             sy = 0.5
             if wp.static(JITTER):
-                # Stratified jitter: one uniform point in cell (s mod nx, s div nx).
-                sx = (float(s % nx) + wp.randf(state)) / float(nx)
-                sy = (float(s / nx) + wp.randf(state)) / float(ny)
+                sx = wp.randf(state)
+                sy = wp.randf(state)
+                if stratified != 0:
+                    # Stratified jitter: one uniform point in cell (s mod nx, s div nx).
+                    sx = (float(s % nx) + sx) / float(nx)
+                    sy = (float(s / nx) + sy) / float(ny)
             x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
             y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
             ray = camera_ray(cam, x_ndc, y_ndc)
@@ -177,11 +181,14 @@ class Renderer:
             jitter=spp > 1,
         )
 
-    def render(self, settings: RenderSettings, progress=None) -> np.ndarray:
+    def render(self, settings: RenderSettings, progress=None,
+               features: KernelFeatures | None = None) -> np.ndarray:
         """Render at the scene's resolution. Returns float32 (H, W, 4) RGBA, row 0 at the top.
-        `progress(done_rows, total_rows)` is called from worker threads as tiles finish."""
+        `progress(done_rows, total_rows)` is called from worker threads as tiles finish.
+        `features` overrides the scene's own kernel feature set (benchmarks use it to measure
+        what specialisation saves); it must include every feature the scene needs."""
         width, height = self.scene.resolution
-        kernel = render_kernel(self.features(settings.spp))
+        kernel = render_kernel(features or self.features(settings.spp))
         wp.load_module(kernel.module, device=DEVICE)
         image = wp.zeros(width * height, dtype=wp.vec4, device=DEVICE)
         nx, ny = stratification(settings.spp)
@@ -195,7 +202,7 @@ class Renderer:
             wp.launch(kernel, dim=count * width, device=DEVICE,
                       inputs=[self.geometry.data, self.materials, self.lights, self.camera,
                               self.offset_scene, width, height, row0, settings.spp, nx, ny,
-                              settings.seed, image])
+                              int(settings.sampler == "stratified"), settings.seed, image])
             if progress is not None:
                 with done_lock:
                     done[0] += count

@@ -17,6 +17,7 @@ MAX_PIXEL_SAMPLES = 1 << 32  # width · height · spp
 MAX_SPP = 65536
 # Rows per tile: bands of 16+ rows pulled by threads balance the two cores (see README).
 DEFAULT_TILE_ROWS = 16
+SAMPLERS = ("stratified", "random")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +32,8 @@ class RenderSettings:
     shadows: every light casts shadows (otherwise only lights with ShadowAPI enabled).
     threads: worker threads for tiles (default: the machine's cores).
     seed: the sampling seed for spp > 1.
+    sampler: "stratified" (jittered on an nx × ny grid) or "random" (uniform in the pixel),
+        for spp > 1.
     tile_rows: image rows per tile.
     """
 
@@ -41,6 +44,7 @@ class RenderSettings:
     shadows: bool = False
     threads: int | None = None
     seed: int = 0
+    sampler: str = "stratified"
     tile_rows: int = DEFAULT_TILE_ROWS
 
     def __post_init__(self):
@@ -54,6 +58,8 @@ class RenderSettings:
             raise SettingsError(f"tile_rows: {self.tile_rows!r} is not a whole number >= 1")
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
             raise SettingsError(f"seed: {self.seed!r} is not a whole number from 0 to 2^31-1")
+        if self.sampler not in SAMPLERS:
+            raise SettingsError(f"sampler: {self.sampler!r} is not one of {', '.join(SAMPLERS)}")
         if self.camera is not None and not self.camera.startswith("/"):
             raise SettingsError(f"camera: {self.camera!r} is not an absolute prim path")
 
