@@ -74,19 +74,22 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         diag.warn("meshes without points or faces are skipped", str(prim.GetPath()))
         return None
     points = np.asarray(points, np.float64).reshape(-1, 3)
-    counts = np.asarray(counts, np.int64)
-    fvi = np.asarray(fvi, np.int64)
+    counts = np.asarray(counts, np.int32)
+    fvi = np.asarray(fvi, np.int32)
+    if len(fvi) >= 2**31 - 1:
+        _fail(prim, "faceVertexIndices", f"{len(fvi)} face-vertices is more than 2^31")
     if not np.all(np.isfinite(points)):
         _fail(prim, "points", "has NaN or infinite coordinates")
-    if np.any(counts < 0) or counts.sum() != len(fvi):
-        _fail(prim, "faceVertexCounts",
-              f"counts sum to {counts.sum()} but faceVertexIndices has {len(fvi)} entries")
+    if np.any(counts < 0) or counts.sum(dtype=np.int64) != len(fvi):
+        _fail(prim, "faceVertexCounts", f"counts sum to {counts.sum(dtype=np.int64)} but "
+                                        f"faceVertexIndices has {len(fvi)} entries")
     if len(fvi) and (fvi.min() < 0 or fvi.max() >= len(points)):
         bad = fvi[(fvi < 0) | (fvi >= len(points))][0]
         _fail(prim, "faceVertexIndices", f"index {bad} out of range ({len(points)} points)")
 
     # Fan triangulation in face-vertex ("corner") index space: (s, s+k, s+k+1), k = 1..n-2.
-    face_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    # Index arithmetic in int32: half the memory of NumPy's default on million-face meshes.
+    face_start = np.concatenate([[0], np.cumsum(counts, dtype=np.int32)[:-1]]).astype(np.int32)
     keep = counts >= 3
     if np.any(~keep):
         diag.warn("faces with fewer than 3 vertices are skipped", str(prim.GetPath()))
@@ -94,10 +97,10 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     if holes is not None and len(holes):
         holes = np.asarray(holes, np.int64)
         keep[holes[(holes >= 0) & (holes < len(counts))]] = False
-    tris_per_face = np.where(keep, counts - 2, 0)
-    face = np.repeat(np.arange(len(counts)), tris_per_face)
-    first_tri = np.concatenate([[0], np.cumsum(tris_per_face)[:-1]])
-    k = np.arange(len(face)) - first_tri[face] + 1
+    tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
+    face = np.repeat(np.arange(len(counts), dtype=np.int32), tris_per_face)
+    first_tri = np.concatenate([[0], np.cumsum(tris_per_face, dtype=np.int32)[:-1]])
+    k = (np.arange(len(face), dtype=np.int32) - first_tri[face].astype(np.int32) + 1)
     c0 = face_start[face]
     c1 = c0 + k
     c2 = c1 + 1
