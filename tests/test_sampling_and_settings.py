@@ -117,3 +117,13 @@ def test_oversized_work_from_the_stage_is_refused_before_rendering():
     with pytest.raises(warpshade.SettingsError, match="exceeds"):
         warpshade.render_stage(stage, warpshade.RenderSettings(spp=64))
 
+
+
+def test_ray_budget_counts_shadow_rays_and_names_the_limit():
+    stage = half_plane_stage()
+    from pxr import UsdLux
+    UsdLux.ShadowAPI.Apply(stage.GetPrimAtPath("/Sun")).CreateShadowEnableAttr(True)
+    # 40·30·4 samples · (1 + 1 shadowed light) = 9600 rays.
+    render(stage, (W, H), spp=4, max_rays=9600)
+    with pytest.raises(warpshade.SettingsError, match="9.6e\\+03 rays, over the budget"):
+        render(stage, (W, H), spp=4, max_rays=9599)

@@ -11,7 +11,7 @@ from . import __version__, film, usd
 from .errors import WarpshadeError
 from .render import Renderer
 from .scene import Scene
-from .settings import RenderSettings, check_resolution
+from .settings import RenderSettings, check_ray_budget, check_resolution
 
 
 @dataclasses.dataclass
@@ -52,6 +52,8 @@ def render_stage(stage, settings: RenderSettings | None = None, *, exr_path: str
     t0 = time.perf_counter()
     scene = usd.load_scene(stage, settings)
     check_resolution(scene.resolution, settings.spp)
+    check_ray_budget(scene.resolution, settings.spp, int(scene.lights.shadowed.sum()),
+                     settings.max_rays)
     t1 = time.perf_counter()
     renderer = Renderer(scene)
     t2 = time.perf_counter()

@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--sampler", choices=("stratified", "random"), default="stratified",
                         help="sample placement for --spp > 1 (default stratified)")
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
+    render.add_argument("--max-rays", type=int, default=RenderSettings.max_rays,
+                        help="refuse frames tracing more rays, W*H*spp*(1+shadowed lights) "
+                             "(default %(default).3g)")
     render.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bar and no summary")
     warm = commands.add_parser("warmup", help="compile every render kernel into Warp's cache")
@@ -91,7 +94,7 @@ def _render(args) -> int:
 
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
-                              seed=args.seed, sampler=args.sampler)
+                              seed=args.seed, sampler=args.sampler, max_rays=args.max_rays)
     bar = ProgressBar("rendering") if (sys.stderr.isatty() and not args.quiet) else None
     try:
         result = render_file(args.stage, settings, exr_path=args.output,

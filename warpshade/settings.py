@@ -15,6 +15,9 @@ from .errors import SettingsError
 MAX_SIDE = 16384
 MAX_PIXEL_SAMPLES = 1 << 32  # width · height · spp
 MAX_SPP = 65536
+# Default budget of rays per frame: W·H·spp·(1 + shadowed lights). A 4K frame at 16 spp with
+# eight shadowed lights is 1.2e10; the budget refuses what would run for hours on a CPU.
+DEFAULT_MAX_RAYS = 20_000_000_000
 # Rows per tile: bands of 16+ rows pulled by threads balance the two cores (see README).
 DEFAULT_TILE_ROWS = 16
 SAMPLERS = ("stratified", "random")
@@ -35,6 +38,7 @@ class RenderSettings:
     sampler: "stratified" (jittered on an nx × ny grid) or "random" (uniform in the pixel),
         for spp > 1.
     tile_rows: image rows per tile.
+    max_rays: refuse a frame whose rays, W·H·spp·(1 + shadowed lights), exceed this.
     """
 
     resolution: tuple[int, int] | None = None
@@ -46,6 +50,7 @@ class RenderSettings:
     seed: int = 0
     sampler: str = "stratified"
     tile_rows: int = DEFAULT_TILE_ROWS
+    max_rays: int = DEFAULT_MAX_RAYS
 
     def __post_init__(self):
         if self.resolution is not None:
@@ -58,6 +63,8 @@ class RenderSettings:
             raise SettingsError(f"tile_rows: {self.tile_rows!r} is not a whole number >= 1")
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
             raise SettingsError(f"seed: {self.seed!r} is not a whole number from 0 to 2^31-1")
+        if not isinstance(self.max_rays, int) or self.max_rays < 1:
+            raise SettingsError(f"max_rays: {self.max_rays!r} is not a whole number >= 1")
         if self.sampler not in SAMPLERS:
             raise SettingsError(f"sampler: {self.sampler!r} is not one of {', '.join(SAMPLERS)}")
         if self.camera is not None and not self.camera.startswith("/"):
@@ -85,6 +92,17 @@ def check_resolution(resolution, spp: int = 1, source: str = "resolution") -> tu
         raise SettingsError(f"{source}: {width}x{height} at {spp} spp exceeds "
                             f"{MAX_PIXEL_SAMPLES} samples")
     return width, height
+
+
+def check_ray_budget(resolution, spp: int, shadowed_lights: int, max_rays: int) -> int:
+    """Rays a frame traces at most; raise SettingsError naming the budget when over it."""
+    width, height = resolution
+    rays = width * height * spp * (1 + shadowed_lights)
+    if rays > max_rays:
+        raise SettingsError(f"{width}x{height} at {spp} spp with {shadowed_lights} shadowed "
+                            f"lights is {rays:.3g} rays, over the budget of {max_rays:.3g} "
+                            "(max_rays)")
+    return rays
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
