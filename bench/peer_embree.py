@@ -60,7 +60,7 @@ class Surfaces:
     """The (ma, md, ms, mh) table; each bound material is resolved once."""
 
     def __init__(self, t):
-        self.t, self.rows, self.by_material = t, [], {}
+        self.t, self.rows, self.by_material, self.warned = t, [], {}, set()
 
     def index(self, prim, display_color):
         material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
@@ -91,7 +91,9 @@ class Surfaces:
             source = sources[0]
             if (source.sourceType != UsdShade.AttributeType.Input
                     or source.source.GetPrim().IsA(UsdShade.Shader)):
-                warn(f"{material}: input {name} is driven by a shader; its own value is used")
+                if material not in self.warned:
+                    self.warned.add(material)
+                    warn(f"{material}: inputs driven by a texture or shader use their own value")
                 current = own
                 break
             current = source.source.GetInput(source.sourceName)
@@ -281,6 +283,8 @@ def find_camera(stage, t, cameras, camera_path, res):
     settings_path = stage.GetMetadata("renderSettingsPrimPath")
     if settings_path:
         settings = UsdRender.Settings(stage.GetPrimAtPath(settings_path))
+        if not settings:
+            raise PeerError(f"renderSettingsPrimPath {settings_path!r} is not a RenderSettings prim")
     if res is None and settings and settings.GetResolutionAttr().HasAuthoredValue():
         res = tuple(settings.GetResolutionAttr().Get(t))
     targets = settings.GetCameraRel().GetForwardedTargets() if settings else []
