@@ -1,0 +1,166 @@
+"""warpshade's speed, measured: against the Embree + NumPy peer (whole processes, alternated),
+rays per second per core against Embree, 1 vs 2 threads, cold start, memory, and what kernel
+specialisation saves. Writes bench/results/performance.json and performance.csv.
+
+    python bench/performance.py [--stage build/blob.usdc] [--runs 5]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+PYTHON = sys.executable
+
+
+def run_process(argv, env=None) -> tuple[float, float]:
+    """Run a whole process; (wall seconds, peak RSS MiB). Fails loudly on a non-zero exit."""
+    start = time.perf_counter()
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - start
+    stderr = proc.stderr.read().decode()
+    proc.stderr.close()
+    if status != 0:
+        raise SystemExit(f"{' '.join(map(str, argv))} failed:\n{stderr}")
+    return wall, usage.ru_maxrss / 1024.0
+
+
+def images_agree(a_path, b_path) -> dict:
+    from warpshade.film import read_exr
+    a, b = read_exr(str(a_path)).astype(np.float64), read_exr(str(b_path)).astype(np.float64)
+    limit = 2e-3 + 2e-3 * np.abs(a[..., :3])
+    off = np.any(np.abs(a[..., :3] - b[..., :3]) > limit, axis=-1).mean()
+    return {"pixels_off": float(off), "alpha_mismatch": float((a[..., 3] != b[..., 3]).mean())}
+
+
+def peer_comparison(stage: Path, runs: int, out: Path) -> dict:
+    """Whole-process time of `warpshade render` and of the peer, alternated A B A B …"""
+    ours = [PYTHON, "-m", "warpshade.cli", "render", str(stage), "-o", str(out / "ws.exr"), "-q"]
+    peer = [PYTHON, str(ROOT / "bench" / "peer_embree.py"), str(stage), "-o",
+            str(out / "peer.exr")]
+    run_process(ours)  # kernel cache warm, files in the page cache, for both
+    run_process(peer)
+    times = {"warpshade": [], "peer": []}
+    rss = {"warpshade": [], "peer": []}
+    for _ in range(runs):
+        for name, argv in (("warpshade", ours), ("peer", peer)):
+            wall, peak = run_process(argv)
+            times[name].append(wall)
+            rss[name].append(peak)
+    median = {k: statistics.median(v) for k, v in times.items()}
+    return {"warpshade_s": median["warpshade"], "peer_s": median["peer"],
+            "ratio": median["warpshade"] / median["peer"],
+            "warpshade_runs_s": times["warpshade"], "peer_runs_s": times["peer"],
+            "warpshade_peak_rss_mib": max(rss["warpshade"]), "peer_peak_rss_mib": max(rss["peer"]),
+            **images_agree(out / "peer.exr", out / "ws.exr")}
+
+
+def cold_start(stage: Path, out: Path) -> dict:
+    """First run with an empty Warp kernel cache against a warm run."""
+    cache = tempfile.mkdtemp(prefix="warp-cold-")
+    env = dict(os.environ, WARP_CACHE_PATH=cache)
+    argv = [PYTHON, "-m", "warpshade.cli", "render", str(stage), "-o", str(out / "cold.exr"),
+            "-q"]
+    cold, _ = run_process(argv, env)
+    warm = statistics.median(run_process(argv, env)[0] for _ in range(3))
+    return {"cold_s": cold, "warm_s": warm, "compile_s": cold - warm}
+
+
+def in_process(stage: Path, repeat: int = 3) -> dict:
+    """Trace-time figures from one loaded scene: threads, and specialisation savings."""
+    import dataclasses
+
+    from warpshade import RenderSettings, usd
+    from warpshade.accel import TraceFeatures
+    from warpshade.render import KernelFeatures, Renderer
+    from warpshade.shading import ShadeFeatures
+
+    def trace_seconds(renderer, settings, features=None):
+        renderer.render(settings, features=features)  # load the kernel
+        times = []
+        for _ in range(repeat):
+            start = time.perf_counter()
+            image = renderer.render(settings, features=features)
+            times.append(time.perf_counter() - start)
+        return statistics.median(times), image
+
+    base = usd.load_scene(usd.open_stage(str(stage)), RenderSettings())
+    renderer = Renderer(base)
+    one, _ = trace_seconds(renderer, RenderSettings(threads=1))
+    two, _ = trace_seconds(renderer, RenderSettings(threads=2))
+    results = {"trace_1_thread_s": one, "trace_2_threads_s": two, "thread_speedup": one / two}
+
+    everything = KernelFeatures(trace=TraceFeatures(triangles=True, shapes=True, smooth=True),
+                                shade=ShadeFeatures(specular=True), shadows=True, jitter=False)
+    variants = {
+        "no_shadows": dataclasses.replace(base, lights=dataclasses.replace(
+            base.lights, shadowed=np.zeros_like(base.lights.shadowed))),
+        "no_specular": dataclasses.replace(base, materials=dataclasses.replace(
+            base.materials, specular=np.zeros_like(base.materials.specular))),
+    }
+    for name, scene in variants.items():
+        r = Renderer(scene)
+        special, a = trace_seconds(r, RenderSettings())
+        general, b = trace_seconds(r, RenderSettings(), features=everything)
+        assert np.array_equal(a, b), f"{name}: specialised and general kernels disagree"
+        results[f"{name}_specialised_s"] = special
+        results[f"{name}_general_s"] = general
+        results[f"{name}_saving"] = 1.0 - special / general
+    results["triangles"] = int(base.triangles.count)
+    return results
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--stage", default=str(ROOT / "build" / "blob.usdc"))
+    parser.add_argument("--triangles", type=int, default=1_300_000)
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--out", default=str(ROOT / "bench" / "results"))
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(args.stage)
+    if not stage.exists():
+        import scenes
+        stage.parent.mkdir(parents=True, exist_ok=True)
+        scenes.write_stage(str(stage), args.triangles)
+    scratch = Path(tempfile.mkdtemp(prefix="warpshade-bench-"))
+
+    import rays
+
+    results = {"stage": str(stage), "machine_cores": os.cpu_count()}
+    results["peer"] = peer_comparison(stage, args.runs, scratch)
+    results["rays"] = rays.measure(str(stage))
+    results["in_process"] = in_process(stage)
+    results["cold_start"] = cold_start(stage, scratch)
+    tri_m = results["in_process"]["triangles"] / 1e6
+    results["memory"] = {
+        "warpshade_mib_per_mtri": results["peer"]["warpshade_peak_rss_mib"] / tri_m,
+        "peer_mib_per_mtri": results["peer"]["peer_peak_rss_mib"] / tri_m}
+    (out / "performance.json").write_text(json.dumps(results, indent=1))
+    with open(out / "performance.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["group", "figure", "value"])
+        for group, values in results.items():
+            if isinstance(values, dict):
+                for key, value in values.items():
+                    if not isinstance(value, list):
+                        writer.writerow([group, key, value])
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
