@@ -146,6 +146,8 @@ class _Scene:
     lights: list[_Light]
     ambient: np.ndarray  # Ia, the sum over dome lights
     scene_diagonal: float  # world bounding-box diagonal of all rendered geometry
+    camera_position: np.ndarray | None = None  # world origin of the camera (contract: |P| is
+    # measured from it in the shadow offset)
 
 
 class _WarningLog:
@@ -844,7 +846,7 @@ def _shade(scene: _Scene, origins, directions, hit: _Hit) -> np.ndarray:
     # Shadow-ray origin offset, per hit point (see the contract's Shadows section).
     offset = (
         SHADOW_OFFSET_PER_SCENE_DIAGONAL * scene.scene_diagonal
-        + SHADOW_OFFSET_PER_POSITION * np.abs(points).max(axis=1)
+        + SHADOW_OFFSET_PER_POSITION * np.abs(points - scene.camera_position).max(axis=1)
     )
 
     for light in scene.lights:
@@ -923,6 +925,9 @@ def render_reference(stage, width, height, camera_path, time=None, shadows_all=F
     log = _WarningLog()
     scene = _load_scene(stage, time_code, shadows_all, log)
     origins, directions = _camera_rays(stage, camera_path, width, height, offsets, time_code)
+    camera_world = np.array(UsdGeom.Camera(stage.GetPrimAtPath(camera_path))
+                            .ComputeLocalToWorldTransform(time_code), dtype=np.float64)
+    scene.camera_position = camera_world[3, :3]
     log.emit()
 
     origins = origins.reshape(-1, 3)

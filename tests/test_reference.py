@@ -455,14 +455,16 @@ def test_shadow_offset_is_scene_and_position_scaled(shift, height_over_offset):
     # just above the contract's offset 1e-4 * diagonal + 1e-5 * max|P|. Floor points at x0 < 0 near
     # the film's edge send shadow rays along L = (1, 0, 1)/sqrt2 from height `offset`: a film
     # below that height cannot block them; one above it blocks those that cross z = h at x >= 0,
-    # i.e. x0 + (h - offset) >= 0. Shifting the scene by 2000 in x adds 0.02 to the offset.
+    # i.e. x0 + (h - offset) >= 0. |P| is measured from the camera (the contract): shifting the
+    # scene by 2000 in x moves the camera too, and raising the camera by 2000 adds 0.02.
     stage = Usd.Stage.CreateInMemory()
     world = UsdGeom.Xform.Define(stage, "/World")
     world.AddTranslateOp().Set(Gf.Vec3d(shift, 0.0, 0.0))
-    camera = _ortho_camera(stage, 0.004, 0.001, path="/World/Camera")
+    camera_z = 10.0 + shift
+    camera = _ortho_camera(stage, 0.004, 0.001, z=camera_z, path="/World/Camera")
     half = 50.0
     diagonal_estimate = math.sqrt(2.0) * 2.0 * half
-    offset_estimate = 1e-4 * diagonal_estimate + 1e-5 * shift
+    offset_estimate = 1e-4 * diagonal_estimate + 1e-5 * camera_z
     h = float(_stored(height_over_offset * offset_estimate))
     _quad(stage, "/World/Floor", half=half)
     _mesh(stage, "/World/Film", [(0, -1, h), (1, -1, h), (1, 1, h), (0, 1, h)], [4], [0, 1, 2, 3])
@@ -474,7 +476,7 @@ def test_shadow_offset_is_scene_and_position_scaled(shift, height_over_offset):
     x, _y = _ortho_pixel_positions(8, 2, 0.004, 0.001)
     floor = x < 0
     diagonal = math.sqrt((2 * half) ** 2 + (2 * half) ** 2 + h**2)
-    offset = 1e-4 * diagonal + 1e-5 * np.abs(x + shift)  # |P.x| is the largest coordinate
+    offset = 1e-4 * diagonal + 1e-5 * camera_z  # |P.z − C.z| is the largest coordinate
     blocked = (h > offset) & (x + (h - offset) >= 0)
     assert blocked[floor].any() == (height_over_offset > 1.0)
     assert not blocked[floor].all()

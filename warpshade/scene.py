@@ -1,7 +1,9 @@
-"""The renderer's view of a stage at one time: flat NumPy arrays, world space, no USD types.
+"""The renderer's view of a stage at one time: flat NumPy arrays, no USD types.
 
 `usd` builds a `Scene` from a stage; the Warp side (`accel`, `render`) only reads it. Matrices
-here are column-vector convention (``p_world = world_from_object @ [p, 1]``).
+here are column-vector convention (``p_world = world_from_object @ [p, 1]``). "World" here means
+camera-relative world space: world coordinates minus `Scene.origin` (the camera position, kept
+in float64), so float32 keeps its precision however far the scene is from the USD origin.
 """
 from __future__ import annotations
 
@@ -120,7 +122,8 @@ class Scene:
     camera: Camera
     resolution: tuple[int, int]
     prim_paths: list[str]
-    bounds: tuple[np.ndarray, np.ndarray]  # world lower, upper of everything rendered
+    bounds: tuple[np.ndarray, np.ndarray]  # lower, upper of everything rendered
+    origin: np.ndarray                     # world position of the camera-relative origin
     time: float
     notes: list[str] = dataclasses.field(default_factory=list)  # what was decided for the user
 

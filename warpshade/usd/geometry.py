@@ -25,7 +25,7 @@ class MeshPart:
     Shading normals are indexed: corner c of triangle t uses normals[normal_index[t, c]], so
     vertex-interpolated normals are stored once per point, not three times per triangle."""
 
-    points: np.ndarray        # (P, 3) float32
+    points: np.ndarray        # (P, 3) float64 (cast after moving to camera-relative space)
     indices: np.ndarray       # (T, 3) int32 into points
     normals: np.ndarray       # (Q, 3) float32, unit
     normal_index: np.ndarray  # (T, 3) int32 into normals
@@ -116,9 +116,9 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         # is front in object space stays front (the front normal maps by the inverse transpose).
         corners = corners[:, [0, 2, 1]]
         indices = indices[:, [0, 2, 1]]
-    world_points = (points @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+    world_points = points @ m[:3, :3].T + m[:3, 3]
     p0, p1, p2 = (world_points[indices[:, i]] for i in range(3))
-    ng, nondegenerate = _normalize_rows(np.cross(p1 - p0, p2 - p0))
+    ng, nondegenerate = _normalize_rows(np.cross(p1 - p0, p2 - p0).astype(np.float32))
     if not np.all(nondegenerate):
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
 
@@ -240,6 +240,6 @@ def transform_part(part, world_from_part: np.ndarray):
     indices, normal_index = part.indices, part.normal_index
     if np.linalg.det(linear) < 0:
         indices, normal_index = indices[:, [0, 2, 1]], normal_index[:, [0, 2, 1]]
-    points = (part.points @ linear.T + world_from_part[:3, 3]).astype(np.float32)
+    points = part.points @ linear.T + world_from_part[:3, 3]
     return dataclasses.replace(part, points=points, indices=indices, normals=normals,
                                normal_index=normal_index)

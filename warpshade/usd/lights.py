@@ -72,10 +72,14 @@ class LightCollector:
             return False
         return bool(UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Get(self._time))
 
-    def build(self) -> Lights:
+    def build(self, origin) -> Lights:
+        """The lights, point positions relative to `origin` (see `warpshade.scene`)."""
+        kind = np.asarray(self.kind, np.int32)
+        vector = np.asarray(self.vector, np.float64).reshape(-1, 3)
+        vector[kind == LIGHT_POINT] -= origin
         return Lights(
-            kind=np.asarray(self.kind, np.int32),
-            vector=np.asarray(self.vector, np.float32).reshape(-1, 3),
+            kind=kind,
+            vector=vector.astype(np.float32),
             intensity=np.asarray(self.intensity, np.float32).reshape(-1, 3),
             shadowed=np.asarray(self.shadowed, np.int32),
             ambient=self.ambient.astype(np.float32),

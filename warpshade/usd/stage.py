@@ -66,29 +66,37 @@ def load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
         raise SceneError("no renderable geometry (Mesh, Sphere or Cube) at time "
                          f"{_time_text(time)}", layer=layer)
 
-    lights = walk.lights.build()
-    if lights.count == 0 and not lights.ambient.any():
+    if not walk.lights.kind and not walk.lights.ambient.any():
         diag.warn("no lights (and no DomeLight ambient): every pixel is black, A marks the hits")
-    triangles = _concatenate_meshes(walk.mesh_parts, walk.part_prims)
-    shapes = _shape_arrays(walk.shape_parts)
-    lower = np.minimum(triangles.points.min(axis=0) if triangles.count else np.inf,
-                       shapes.lower.min(axis=0) if shapes.count else np.inf)
-    upper = np.maximum(triangles.points.max(axis=0) if triangles.count else -np.inf,
-                       shapes.upper.max(axis=0) if shapes.count else -np.inf)
-
+    lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts)
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
     camera = _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
                             (lower, upper), resolution, diag)
+    # Camera-relative space: everything moves by −(camera position) in float64 before it is
+    # cast to float32, so a scene far from the world origin keeps its float32 precision.
+    origin = camera.world_from_camera[:3, 3].copy()
+    camera.world_from_camera = camera.world_from_camera.copy()
+    camera.world_from_camera[:3, 3] = 0.0
     ma, md, ms, mh = walk.materials.arrays()
-    return Scene(triangles=triangles, shapes=shapes,
+    return Scene(triangles=_concatenate_meshes(walk.mesh_parts, walk.part_prims, origin),
+                 shapes=_shape_arrays(walk.shape_parts, origin),
                  materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh),
-                 lights=lights, camera=camera, resolution=resolution,
-                 prim_paths=walk.prim_paths, bounds=(lower, upper),
-                 time=None if time.IsEarliestTime() else time.GetValue(),
+                 lights=walk.lights.build(origin), camera=camera, resolution=resolution,
+                 prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
+                 origin=origin, time=None if time.IsEarliestTime() else time.GetValue(),
                  notes=diag.emit())
 
+
+def _world_bounds(mesh_parts, shape_parts):
+    lows = [p.points.min(axis=0) for p in mesh_parts]
+    highs = [p.points.max(axis=0) for p in mesh_parts]
+    for part, _ in shape_parts:
+        low, high = shape_world_bounds(part)
+        lows.append(low)
+        highs.append(high)
+    return np.min(lows, axis=0), np.max(highs, axis=0)
 
 
 class _Traversal:
@@ -234,7 +242,7 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
     return cameras.framing_camera(*bounds, resolution, up_axis)
 
 
-def _concatenate_meshes(parts, part_prims) -> Triangles:
+def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
     if not parts:
         return Triangles(points=np.zeros((0, 3), np.float32), indices=np.zeros((0, 3), np.int32),
                          normals=np.zeros((0, 3), np.float32),
@@ -244,7 +252,7 @@ def _concatenate_meshes(parts, part_prims) -> Triangles:
     offsets = np.cumsum([0] + [len(p.points) for p in parts])
     normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
     return Triangles(
-        points=np.concatenate([p.points for p in parts]).astype(np.float32),
+        points=(np.concatenate([p.points for p in parts]) - origin).astype(np.float32),
         indices=np.concatenate([p.indices + o for p, o in zip(parts, offsets)]).astype(np.int32),
         normals=np.concatenate([p.normals for p in parts]).astype(np.float32),
         normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)])
@@ -258,13 +266,15 @@ def _concatenate_meshes(parts, part_prims) -> Triangles:
     )
 
 
-def _shape_arrays(parts) -> Shapes:
+def _shape_arrays(parts, origin) -> Shapes:
     n = len(parts)
-    bounds = [shape_world_bounds(p) for p, _ in parts]
+    bounds = [np.asarray(shape_world_bounds(p)) - origin for p, _ in parts]
+    moved = np.eye(4)
+    moved[:3, 3] = -origin
     return Shapes(
         kind=np.array([p.kind for p, _ in parts], np.int32),
-        object_from_world=np.array([np.linalg.inv(p.world_from_object) for p, _ in parts],
-                                   np.float32).reshape(n, 4, 4),
+        object_from_world=np.array([np.linalg.inv(moved @ p.world_from_object)
+                                    for p, _ in parts], np.float32).reshape(n, 4, 4),
         size=np.array([p.size for p, _ in parts], np.float32),
         material=np.array([p.material for p, _ in parts], np.int32),
         double_sided=np.array([int(p.double_sided) for p, _ in parts], np.int32),
