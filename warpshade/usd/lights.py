@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import UsdLux
 
+from ..errors import SceneError
 from ..scene import LIGHT_DISTANT, LIGHT_POINT, Lights
 from .diagnostics import Diagnostics
 
@@ -21,12 +22,31 @@ def is_light(prim) -> bool:
     return prim.HasAPI(UsdLux.LightAPI)
 
 
-def light_intensity(light: UsdLux.LightAPI, time) -> np.ndarray:
-    """Is = color · intensity · 2^exposure (RGB, float64)."""
-    color = np.asarray(light.GetColorAttr().Get(time), np.float64)
-    intensity = float(light.GetIntensityAttr().Get(time))
-    exposure = float(light.GetExposureAttr().Get(time))
-    return color * intensity * 2.0 ** exposure
+# Largest finite float32: an intensity above it is clamped so that products with 0 stay 0 (an
+# infinite Is would turn a zero diffuse factor into NaN).
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def light_intensity(light: UsdLux.LightAPI, time, diag: Diagnostics) -> np.ndarray:
+    """Is = color · intensity · 2^exposure (RGB, float64), clamped to float32's range.
+    Raises SceneError naming the attribute when a value is not finite."""
+    prim = light.GetPrim()
+    values = {}
+    for name, attr in (("inputs:color", light.GetColorAttr()),
+                       ("inputs:intensity", light.GetIntensityAttr()),
+                       ("inputs:exposure", light.GetExposureAttr())):
+        value = np.asarray(attr.Get(time), np.float64)
+        if not np.all(np.isfinite(value)):
+            raise SceneError(f"{value.tolist()!r} is not finite", prim=str(prim.GetPath()),
+                             attribute=name)
+        values[name] = value
+    with np.errstate(over="ignore"):
+        is_ = values["inputs:color"] * values["inputs:intensity"] * 2.0 ** values["inputs:exposure"]
+    if np.any(np.abs(is_) > FLOAT32_MAX):
+        diag.warn("light intensities beyond float32 range are clamped to ±3.4e38",
+                  str(prim.GetPath()))
+        is_ = np.clip(is_, -FLOAT32_MAX, FLOAT32_MAX)
+    return is_
 
 
 class LightCollector:
@@ -41,7 +61,7 @@ class LightCollector:
         """Add one light prim; `world_from_light` is its 4×4 column-convention transform."""
         light = UsdLux.LightAPI(prim)
         type_name = prim.GetTypeName()
-        is_ = light_intensity(light, self._time)
+        is_ = light_intensity(light, self._time, self._diag)
         if type_name in DOME_TYPES:
             if UsdLux.DomeLight(prim) and UsdLux.DomeLight(prim).GetTextureFileAttr().Get(self._time):
                 self._diag.warn("dome light textures are ignored (uniform ambient)", str(prim.GetPath()))
@@ -73,6 +93,7 @@ class LightCollector:
         return bool(UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Get(self._time))
 
     def build(self, origin) -> Lights:
+        ambient = np.clip(self.ambient, -FLOAT32_MAX, FLOAT32_MAX)
         """The lights, point positions relative to `origin` (see `warpshade.scene`)."""
         kind = np.asarray(self.kind, np.int32)
         vector = np.asarray(self.vector, np.float64).reshape(-1, 3)
@@ -82,7 +103,7 @@ class LightCollector:
             vector=vector.astype(np.float32),
             intensity=np.asarray(self.intensity, np.float32).reshape(-1, 3),
             shadowed=np.asarray(self.shadowed, np.int32),
-            ambient=self.ambient.astype(np.float32),
+            ambient=ambient.astype(np.float32),
             prim_paths=self.paths,
         )
 

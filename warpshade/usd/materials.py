@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import UsdGeom, UsdShade
 
+from ..errors import SceneError
 from .diagnostics import Diagnostics
 
 PHONG_ID = "WarpshadePhong"
@@ -56,6 +57,16 @@ class MaterialTable:
 
     def _add(self, key, ma, md, ms, mh) -> int:
         if key not in self._index:
+            path = key[1] if key[0] == "material" else None
+            for name, value in (("ambient", ma), ("diffuse", md), ("specular", ms),
+                                ("shininess", mh)):
+                if not np.all(np.isfinite(np.asarray(value, np.float64))):
+                    raise SceneError(f"{name} {np.asarray(value).tolist()!r} is not finite",
+                                     prim=path)
+            if mh < 0:
+                # max(0, R·V)^mh with mh < 0 is infinite where R·V = 0; no shininess is below 0.
+                self._diag.warn("negative shininess is clamped to 0", path or "")
+                mh = 0.0
             self._index[key] = len(self._rows)
             self._rows.append((np.asarray(ma, np.float32), np.asarray(md, np.float32),
                                np.asarray(ms, np.float32), np.float32(mh)))
