@@ -18,6 +18,7 @@ import warp as wp
 from . import runtime
 from .accel import Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
+from .errors import WarpshadeError
 from .lights import UNBOUNDED, LightData, light_data, sample_light
 from .runtime import DEVICE
 from .scene import Scene
@@ -160,6 +161,10 @@ def warmup(progress=None) -> int:
     return len(features)
 
 
+class RenderCanceled(WarpshadeError):
+    """The render was canceled (`Renderer.render(cancel=...)`)."""
+
+
 class Renderer:
     """Renders one `Scene` (keep the object to re-render it: the BVHs and arrays stay)."""
 
@@ -182,11 +187,14 @@ class Renderer:
         )
 
     def render(self, settings: RenderSettings, progress=None,
-               features: KernelFeatures | None = None) -> np.ndarray:
+               features: KernelFeatures | None = None, cancel=None) -> np.ndarray:
         """Render at the scene's resolution. Returns float32 (H, W, 4) RGBA, row 0 at the top.
+
         `progress(done_rows, total_rows)` is called from worker threads as tiles finish.
-        `features` overrides the scene's own kernel feature set (benchmarks use it to measure
-        what specialisation saves); it must include every feature the scene needs."""
+        `cancel` (anything with `is_set()`, e.g. a threading.Event) is checked before each
+        tile; when set, RenderCanceled is raised once the tiles in flight finish. `features`
+        overrides the scene's own kernel feature set (benchmarks use it to measure what
+        specialisation saves); it must include every feature the scene needs."""
         width, height = self.scene.resolution
         kernel = render_kernel(features or self.features(settings.spp))
         wp.load_module(kernel.module, device=DEVICE)
@@ -198,6 +206,8 @@ class Renderer:
         done_lock = threading.Lock()
 
         def tile(row0: int) -> None:
+            if cancel is not None and cancel.is_set():
+                raise RenderCanceled("render canceled")
             count = min(rows, height - row0)
             wp.launch(kernel, dim=count * width, device=DEVICE,
                       inputs=[self.geometry.data, self.materials, self.lights, self.camera,
@@ -213,7 +223,11 @@ class Renderer:
             for row0 in starts:
                 tile(row0)
         else:
-            with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            pool = concurrent.futures.ThreadPoolExecutor(threads)
+            try:
                 for future in [pool.submit(tile, r) for r in starts]:
                     future.result()
+            finally:
+                # On an error, a cancel or Ctrl-C, drop the tiles not started yet.
+                pool.shutdown(wait=True, cancel_futures=True)
         return image.numpy().reshape(height, width, 4)
