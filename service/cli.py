@@ -1,0 +1,278 @@
+"""The service's commands on the `warpshade` command line (registered by warpshade/cli.py):
+
+    warpshade serve --data DIR [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]
+    warpshade worker --data DIR
+    warpshade submit STAGE [--frames 1-48] [--res WxH] [--spp N] [--camera PATH]
+                     [--priority P] [--server URL] [--wait]
+    warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
+
+Client commands talk to `--server` (default $WARPSHADE_SERVER, else http://127.0.0.1:8470)
+with the bearer token in $WARPSHADE_TOKEN. Each prints one line and exits 1 on error.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+from warpshade.errors import WarpshadeError
+from warpshade.settings import parse_resolution
+
+from .settings import DEFAULT_PORT, ServiceSettings, token_from_env
+
+# How often `submit --wait` asks for the job's state.
+WAIT_POLL = 0.5
+FINISHED = ("succeeded", "failed", "canceled")
+
+
+def add_commands(commands) -> None:
+    """Register serve, worker, submit, jobs, status, cancel, pause, resume, retry, logs."""
+    defaults = ServiceSettings.__dataclass_fields__
+
+    def help_of(name):
+        return defaults[name].metadata["description"]
+
+    serve = commands.add_parser("serve", help="run the job service: HTTP API and local workers")
+    serve.add_argument("--data", required=True, metavar="DIR", help=help_of("data_dir"))
+    serve.add_argument("--host", default="127.0.0.1", help=help_of("host") + " (default "
+                       "127.0.0.1; others need WARPSHADE_TOKEN)")
+    serve.add_argument("--port", type=int, default=DEFAULT_PORT,
+                       help=f"{help_of('port')} (default {DEFAULT_PORT})")
+    serve.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                       help="local worker processes (default: one per core)")
+    serve.add_argument("--scene-root", metavar="DIR", help=help_of("scene_root"))
+    serve.add_argument("--max-upload-mb", type=float, default=256.0,
+                       help="largest scene upload in MiB (default 256)")
+    serve.add_argument("--max-frames", type=int, default=defaults["max_frames"].default,
+                       help=help_of("max_frames"))
+    serve.add_argument("--max-samples", type=int,
+                       default=defaults["max_samples_per_frame"].default,
+                       help=help_of("max_samples_per_frame"))
+    _worker_options(serve)
+    serve.set_defaults(run=_serve)
+
+    worker = commands.add_parser("worker", help="run one worker alone against --data")
+    worker.add_argument("--data", required=True, metavar="DIR", help=help_of("data_dir"))
+    _worker_options(worker)
+    worker.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
+    worker.set_defaults(run=_worker)
+
+    submit = commands.add_parser("submit", help="submit a render job")
+    submit.add_argument("stage", help="a local USD file (uploaded), an uploaded scene id, or "
+                                      "a path under the server's --scene-root")
+    submit.add_argument("--frames", default="1", help="frames (USD time codes): N, A-B, "
+                                                      "A-BxSTEP, comma-separated (default 1)")
+    submit.add_argument("--res", type=_resolution, metavar="WxH",
+                        help="resolution (default: the stage's render settings)")
+    submit.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1)")
+    submit.add_argument("--camera", help="camera prim path")
+    submit.add_argument("--shadows", action="store_true", help="every light casts shadows")
+    submit.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
+    submit.add_argument("--priority", type=int, default=0, help="higher runs first (default 0)")
+    submit.add_argument("--name", help="output file name (default: the stage's stem)")
+    submit.add_argument("--output", help="frame path template under DIR/outputs (default "
+                                         "{job}/{name}.{frame:04d}.exr)")
+    submit.add_argument("--wait", action="store_true",
+                        help="wait for the job to finish (progress bar on a terminal)")
+    submit.add_argument("-q", "--quiet", action="store_true", help="print only the job id")
+    _server_option(submit)
+    submit.set_defaults(run=_submit)
+
+    jobs = commands.add_parser("jobs", help="list jobs, newest first")
+    jobs.add_argument("--state", choices=["queued", "running", "paused", "succeeded", "failed",
+                                          "canceled"])
+    jobs.add_argument("--json", action="store_true", help="print the server's JSON")
+    _server_option(jobs)
+    jobs.set_defaults(run=_jobs)
+
+    status = commands.add_parser("status", help="a job's state, frames and outputs")
+    status.add_argument("id", type=int)
+    status.add_argument("--json", action="store_true", help="print the server's JSON")
+    _server_option(status)
+    status.set_defaults(run=_status)
+
+    for verb, text in (("cancel", "cancel a job (running frames stop within a heartbeat)"),
+                       ("pause", "claim no more frames of a job"),
+                       ("resume", "resume a paused job"),
+                       ("retry", "queue a job's failed and canceled frames again")):
+        action = commands.add_parser(verb, help=text)
+        action.add_argument("id", type=int)
+        _server_option(action)
+        action.set_defaults(run=_action, verb=verb)
+
+    logs = commands.add_parser("logs", help="the attempt logs of a job's frames")
+    logs.add_argument("id", type=int)
+    logs.add_argument("frame", type=int, nargs="?", help="one frame (default: every frame)")
+    _server_option(logs)
+    logs.set_defaults(run=_logs)
+
+
+def _worker_options(parser) -> None:
+    defaults = ServiceSettings.__dataclass_fields__
+    parser.add_argument("--lease-ttl", type=float, default=defaults["lease_ttl"].default,
+                        metavar="S", help=defaults["lease_ttl"].metadata["description"] +
+                        f" (default {defaults['lease_ttl'].default:g})")
+    parser.add_argument("--threads", type=int, default=1,
+                        help=defaults["render_threads"].metadata["description"] + " (default 1)")
+    parser.add_argument("--max-lost", type=int, default=defaults["max_lost"].default,
+                        help=defaults["max_lost"].metadata["description"])
+    parser.add_argument("--max-retries", type=int, default=defaults["max_retries"].default,
+                        help=defaults["max_retries"].metadata["description"])
+    parser.add_argument("--poll", type=float, default=defaults["poll_interval"].default,
+                        metavar="S", help=defaults["poll_interval"].metadata["description"])
+    parser.add_argument("--database-url", help=defaults["database_url"].metadata["description"])
+
+
+def _server_option(parser) -> None:
+    parser.add_argument("--server", metavar="URL", help="service URL (default "
+                        "$WARPSHADE_SERVER, else http://127.0.0.1:8470)")
+
+
+def _resolution(text: str):
+    try:
+        return parse_resolution(text)
+    except WarpshadeError as error:
+        raise argparse.ArgumentTypeError(str(error).removeprefix("--res: ")) from None
+
+
+def _settings(args, **extra) -> ServiceSettings:
+    return ServiceSettings(data_dir=Path(args.data), lease_ttl=args.lease_ttl,
+                           render_threads=args.threads, max_lost=args.max_lost,
+                           max_retries=args.max_retries, poll_interval=args.poll,
+                           database_url=args.database_url, token=token_from_env(), **extra)
+
+
+# -- serve and worker -----------------------------------------------------------------------
+
+def _serve(args) -> int:
+    from .server import Service
+
+    settings = _settings(args, host=args.host, port=args.port, workers=args.workers,
+                         scene_root=Path(args.scene_root) if args.scene_root else None,
+                         max_upload_bytes=int(args.max_upload_mb * (1 << 20)),
+                         max_frames=args.max_frames, max_samples_per_frame=args.max_samples)
+    return Service(settings).run()
+
+
+def _worker(args) -> int:
+    from .server import exit_with_parent
+    from .worker import Worker
+
+    worker = Worker(_settings(args))
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: worker.stop())
+    if args.parent_pid:
+        exit_with_parent(args.parent_pid, worker.stop)
+    worker.run()
+    return 0
+
+
+# -- clients --------------------------------------------------------------------------------
+
+def _client(args):
+    from .client import Client
+
+    return Client(args.server, token_from_env())
+
+
+def _submit(args) -> int:
+    from warpshade.progress import ProgressBar
+
+    with _client(args) as client:
+        scene = args.stage
+        if os.path.isfile(args.stage):
+            scene = client.upload(args.stage)
+        job = client.submit(scene=scene, frames=args.frames,
+                            resolution=list(args.res) if args.res else None, spp=args.spp,
+                            camera=args.camera, shadows=args.shadows, seed=args.seed,
+                            priority=args.priority, name=args.name, output=args.output)
+        print(job["id"], flush=True)
+        if not args.quiet:
+            print(f"warpshade: job {job['id']} {job['state']}: {job['frames']['total']} frames "
+                  f"of {job['name']}", file=sys.stderr)
+        if not args.wait:
+            return 0
+        bar = ProgressBar(f"job {job['id']}") if sys.stderr.isatty() and not args.quiet else None
+        try:
+            while job["state"] not in FINISHED:
+                if bar is not None:
+                    counts = job["frames"]
+                    bar(counts["succeeded"] + counts["failed"] + counts["canceled"],
+                        counts["total"])
+                time.sleep(WAIT_POLL)
+                job = client.job(job["id"])
+        finally:
+            if bar is not None:
+                bar(1, 1)
+                bar.close()
+        return _report(job, args.quiet)
+
+
+def _report(job: dict, quiet: bool) -> int:
+    counts = job["frames"]
+    if job["state"] == "succeeded":
+        if not quiet:
+            folder = os.path.dirname(job["outputs"][0]["path"]) if job["outputs"] else "-"
+            print(f"warpshade: job {job['id']} succeeded: {counts['total']} frames in {folder}",
+                  file=sys.stderr)
+        return 0
+    print(f"warpshade: error: job {job['id']} {job['state']}: {counts['succeeded']} of "
+          f"{counts['total']} frames succeeded", file=sys.stderr)
+    for error in job.get("errors") or []:
+        print(f"warpshade: error: frame {error['frame']}: {error['error']}", file=sys.stderr)
+    return 1
+
+
+def _jobs(args) -> int:
+    with _client(args) as client:
+        jobs = client.jobs(args.state)
+    if args.json:
+        print(json.dumps(jobs, indent=2))
+        return 0
+    print(f"{'ID':>6}  {'STATE':<10} {'DONE':>11}  {'PRI':>4}  {'CREATED':<19}  NAME")
+    for job in jobs:
+        counts = job["frames"]
+        created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(job["created_at"]))
+        print(f"{job['id']:>6}  {job['state']:<10} {counts['succeeded']:>5}/{counts['total']:<5}"
+              f"  {job['priority']:>4}  {created}  {job['name']}")
+    return 0
+
+
+def _status(args) -> int:
+    with _client(args) as client:
+        job = client.job(args.id)
+        frames = client.frames(args.id)
+    if args.json:
+        print(json.dumps({**job, "frame_list": frames}, indent=2))
+        return 0
+    counts = job["frames"]
+    by_state = ", ".join(f"{counts[s]} {s}" for s in ("succeeded", "running", "queued",
+                                                      "failed", "canceled") if counts[s])
+    print(f"job {job['id']} {job['name']}: {job['state']} ({by_state}); scene {job['scene']}; "
+          f"priority {job['priority']}")
+    outputs = {o["frame"]: o["path"] for o in job["outputs"] or []}
+    print(f"{'FRAME':>6}  {'STATE':<10} {'ATTEMPT':>7}  OUTPUT / ERROR")
+    for f in frames:
+        detail = outputs.get(f["frame"]) or f["error"] or (f["worker"] or "")
+        print(f"{f['frame']:>6}  {f['state']:<10} {f['attempt']:>7}  {detail}")
+    return 0
+
+
+def _action(args) -> int:
+    with _client(args) as client:
+        job = client.action(args.id, args.verb)
+    print(f"job {job['id']}: {job['state']}")
+    return 0
+
+
+def _logs(args) -> int:
+    with _client(args) as client:
+        frames = ([args.frame] if args.frame is not None
+                  else [f["frame"] for f in client.frames(args.id)])
+        for frame in frames:
+            sys.stdout.write(client.log(args.id, frame))
+    return 0

@@ -1,0 +1,199 @@
+"""`warpshade serve`: the HTTP API, a sweeper, and N local worker processes, supervised.
+
+- The API runs in this process (uvicorn on a socket bound here, so `--port 0` works and the
+  address is known before the first request).
+- The sweeper sends expired leases back to the queue every `lease_ttl / 2` (workers also sweep
+  before each claim), and checks published outputs once at start and every `check_interval`.
+- Each worker is its own process (`warpshade worker --parent-pid ...`): a crash of one render
+  costs one lease, never the service. A worker that exits is started again. Workers get
+  SIGTERM when this process ends, even when it is SIGKILLed (Linux: PR_SET_PDEATHSIG; else
+  they notice their parent is gone), and hand their frames back.
+
+On start, `DIR/serve.json` records the URL and pid, for scripts and tests.
+"""
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import uvicorn
+
+from warpshade.errors import WarpshadeError
+
+from .api import create_app
+from .settings import ServiceSettings
+from .store import open_store
+
+log = logging.getLogger("warpshade.service")
+# A worker that keeps dying is started again no faster than this.
+RESTART_DELAY = 1.0
+# How long stopping workers may take to hand their frames back before they are killed.
+STOP_GRACE = 10.0
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Service:
+    def __init__(self, settings: ServiceSettings):
+        if not is_loopback(settings.host) and not settings.token:
+            raise WarpshadeError(f"--host {settings.host}: refusing to serve a non-loopback "
+                                 "address without a token (set WARPSHADE_TOKEN)")
+        self.settings = settings
+        self.store = open_store(settings)
+        self._stop = threading.Event()
+        self._workers: list[subprocess.Popen | None] = [None] * settings.workers
+        self._workers_lock = threading.Lock()
+
+    def run(self) -> int:
+        settings = self.settings
+        sock = self._bind()
+        host, port = sock.getsockname()[:2]
+        url = f"http://{host if ':' not in host else f'[{host}]'}:{port}"
+        requeued = self.store.check_outputs(settings.outputs_dir, grace=settings.lease_ttl)
+        for job_id, frame, reason in requeued:
+            log.warning("job %s frame %s: %s; re-queued", job_id, frame, reason)
+        threads = [threading.Thread(target=self._sweep_loop, name="sweeper", daemon=True),
+                   threading.Thread(target=self._supervise, name="supervisor", daemon=True)]
+        for t in threads:
+            t.start()
+        app = create_app(settings, self.store)
+        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False,
+                                               timeout_graceful_shutdown=5))
+        (settings.data_dir / "serve.json").write_text(json.dumps(
+            {"url": url, "pid": os.getpid(), "workers": settings.workers}))
+        print(f"warpshade: serving {url} (data {settings.data_dir}, {settings.workers} "
+              f"workers, lease {settings.lease_ttl:g}s)", file=sys.stderr, flush=True)
+        try:
+            server.run(sockets=[sock])
+        finally:
+            self._stop.set()
+            for t in threads:
+                t.join(timeout=STOP_GRACE)
+            self._stop_workers()
+        return 0
+
+    def _bind(self) -> socket.socket:
+        host, port = self.settings.host, self.settings.port
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as error:
+            sock.close()
+            raise WarpshadeError(f"--host {host} --port {port}: cannot bind: "
+                                 f"{error.strerror}") from None
+        sock.listen(256)
+        sock.set_inheritable(False)
+        return sock
+
+    # -- the sweeper ---------------------------------------------------------------------
+
+    def _sweep_loop(self) -> None:
+        settings = self.settings
+        last_check = time.monotonic()
+        while not self._stop.wait(settings.sweep_interval):
+            try:
+                for swept in self.store.sweep():
+                    log.warning("job %s frame %s attempt %s: lease expired (worker %s); %s",
+                                swept.job_id, swept.frame, swept.attempt, swept.worker_id,
+                                "failed" if swept.failed else "re-queued")
+                    remove_partial_outputs(settings.outputs_dir / swept.output, swept.attempt)
+                if time.monotonic() - last_check >= settings.check_interval:
+                    last_check = time.monotonic()
+                    for job_id, frame, reason in self.store.check_outputs(
+                            settings.outputs_dir, grace=settings.lease_ttl):
+                        log.warning("job %s frame %s: %s; re-queued", job_id, frame, reason)
+            except Exception as error:  # noqa: BLE001 - a busy database: the next sweep retries
+                log.warning("sweep failed: %s: %s", type(error).__name__, error)
+
+    # -- local workers -------------------------------------------------------------------
+
+    def worker_command(self) -> list[str]:
+        s = self.settings
+        command = [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(s.data_dir),
+                   "--lease-ttl", repr(s.lease_ttl), "--threads", str(s.render_threads),
+                   "--max-lost", str(s.max_lost), "--max-retries", str(s.max_retries),
+                   "--poll", repr(s.poll_interval), "--parent-pid", str(os.getpid())]
+        if s.database_url:
+            command += ["--database-url", s.database_url]
+        return command
+
+    def _supervise(self) -> None:
+        while not self._stop.is_set():
+            with self._workers_lock:
+                for i, proc in enumerate(self._workers):
+                    if proc is not None and proc.poll() is None:
+                        continue
+                    if proc is not None:
+                        log.warning("worker process %s exited with %s; starting another",
+                                    proc.pid, proc.returncode)
+                    if self._stop.is_set():
+                        break
+                    self._workers[i] = subprocess.Popen(self.worker_command(),
+                                                        stdin=subprocess.DEVNULL)
+            self._stop.wait(RESTART_DELAY)
+
+    def _stop_workers(self) -> None:
+        with self._workers_lock:
+            procs = [p for p in self._workers if p is not None and p.poll() is None]
+            for proc in procs:
+                proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + STOP_GRACE
+            for proc in procs:
+                try:
+                    proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.warning("worker process %s did not stop; killing it", proc.pid)
+                    proc.kill()
+                    proc.wait()
+
+
+def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
+    """Delete what a lost attempt may have left beside its final path: its temporary EXR
+    (see worker.py) and the writer's own temporary file inside it."""
+    removed = []
+    pattern = f".{final.name}.attempt{attempt}.*"
+    for path in [*final.parent.glob(pattern), *final.parent.glob("." + pattern)]:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
+def exit_with_parent(parent_pid: int, on_exit) -> None:
+    """Have this worker process get SIGTERM when `parent_pid` ends (Linux), and watch for it
+    on a thread elsewhere: `on_exit()` is called once the parent is gone."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        on_exit()
+
+    if os.getppid() != parent_pid:
+        on_exit()
+        return
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()

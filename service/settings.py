@@ -1,0 +1,110 @@
+"""The one typed settings object of the render job service: every knob with its default, its
+description and its limits, in one table. `warpshade serve` / `warpshade worker` build it from
+their flags (and `WARPSHADE_TOKEN`), tests build it by hand; nothing builds it at import time.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+from warpshade.errors import SettingsError
+
+DEFAULT_PORT = 8470
+
+
+def _field(default, description: str, **limits):
+    return dataclasses.field(default=default, metadata={"description": description, **limits})
+
+
+@dataclasses.dataclass(frozen=True)
+class ServiceSettings:
+    """Where the service keeps its state and how it schedules work. Times are in seconds."""
+
+    data_dir: Path = _field(Path("warpshade-data"),
+                            "folder for the job database (SQLite, WAL), uploaded scenes and "
+                            "outputs (DIR/outputs/<job>/<name>.<frame:04d>.exr)")
+    database_url: str | None = _field(None, "SQLAlchemy URL of the job store; default "
+                                            "sqlite:///DIR/jobs.sqlite")
+    host: str = _field("127.0.0.1", "address the HTTP API binds")
+    port: int = _field(DEFAULT_PORT, "TCP port of the HTTP API (0: any free port)",
+                       min=0, max=65535)
+    workers: int = _field(1, "local worker processes started by `serve`", min=0, max=256)
+    lease_ttl: float = _field(30.0, "a claimed frame goes back to the queue when its worker "
+                                    "has not renewed the lease for this long", min=0.5,
+                              max=86400.0)
+    token: str | None = _field(None, "bearer token required on every /v1 request when set "
+                                     "(WARPSHADE_TOKEN)")
+    scene_root: Path | None = _field(None, "folder whose USD files jobs may name by path; "
+                                           "none: only uploaded scenes")
+    render_threads: int = _field(1, "threads per render in one worker (a render stops at "
+                                    "the next tile when canceled only with 1 thread)",
+                                 min=1, max=1024)
+    max_lost: int = _field(3, "a frame whose worker died or hung this many times is failed",
+                           min=1, max=100)
+    max_retries: int = _field(1, "re-runs of a frame after an internal error (scene errors "
+                                 "fail at once: they would fail the same way again)",
+                              min=0, max=100)
+    max_upload_bytes: int = _field(256 << 20, "largest scene upload", min=1)
+    max_frames: int = _field(10000, "most frames in one job", min=1)
+    max_samples_per_frame: int = _field(1 << 28, "largest width · height · spp of one frame "
+                                                 "(1 << 28: 4096x4096 at 16 spp)", min=1)
+    max_jobs_listed: int = _field(1000, "most jobs one GET /v1/jobs returns", min=1)
+    poll_interval: float = _field(0.25, "how often an idle worker looks for work",
+                                  min=0.01, max=60.0)
+    check_interval: float = _field(300.0, "how often `serve` re-checks the size and sha256 of "
+                                          "published frames (also once at start)",
+                                   min=1.0)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            low, high = f.metadata.get("min"), f.metadata.get("max")
+            if value is None or (low is None and high is None):
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise SettingsError(f"{f.name}: {value!r} is not a number")
+            if (low is not None and value < low) or (high is not None and value > high):
+                bounds = f"{low if low is not None else '-inf'}..{high if high is not None else 'inf'}"
+                raise SettingsError(f"{f.name}: {value!r} is outside {bounds}")
+        object.__setattr__(self, "data_dir", Path(self.data_dir).absolute())
+        if self.scene_root is not None:
+            root = Path(self.scene_root)
+            if not root.is_dir():
+                raise SettingsError(f"scene_root: {root} is not a folder")
+            object.__setattr__(self, "scene_root", root.resolve())
+
+    # Derived intervals: a lease survives two missed heartbeats; a sweep runs twice per TTL,
+    # so a dead worker's frame is back in the queue within lease_ttl + sweep_interval.
+    @property
+    def heartbeat_interval(self) -> float:
+        return self.lease_ttl / 3.0
+
+    @property
+    def sweep_interval(self) -> float:
+        return self.lease_ttl / 2.0
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{self.data_dir / 'jobs.sqlite'}"
+
+    @property
+    def scenes_dir(self) -> Path:
+        return self.data_dir / "scenes"
+
+    @property
+    def outputs_dir(self) -> Path:
+        return self.data_dir / "outputs"
+
+    def replace(self, **changes) -> "ServiceSettings":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def describe(cls) -> list[tuple[str, object, str]]:
+        """(name, default, description) of every setting."""
+        return [(f.name, f.default, f.metadata["description"]) for f in dataclasses.fields(cls)]
+
+
+def token_from_env() -> str | None:
+    """WARPSHADE_TOKEN, or None when unset or empty."""
+    return os.environ.get("WARPSHADE_TOKEN") or None

@@ -1,0 +1,596 @@
+"""The job store: jobs → frame tasks → attempts, plus workers and uploaded scenes, in SQL
+(SQLAlchemy Core).
+
+Every state change is one short transaction, and every change a worker makes to its frame is
+fenced by the frame's attempt number: ``UPDATE frames ... WHERE id = :frame AND attempt =
+:attempt AND state = 'running'``. A worker whose lease was swept, or whose job was canceled,
+changes nothing and learns so from the row count.
+
+One class serves every database SQLAlchemy speaks; what differs is how a claim is made
+exclusive:
+- SQLite (the embedded default, one file in WAL mode): write transactions start with
+  ``BEGIN IMMEDIATE``, which takes the database's write lock up front, so two claims never
+  read the same queued row and no transaction has to upgrade a read lock (no deadlocks).
+- PostgreSQL (issue 5): the candidate rows are read ``FOR UPDATE SKIP LOCKED``, so claimers on
+  many machines lock different rows instead of waiting on one. The statements are written
+  with ``with_for_update(skip_locked=True)`` already; SQLite ignores the clause.
+The fencing ``WHERE attempt = ...`` makes every update safe on its own in either case.
+
+Times are seconds since the epoch from `clock` (one machine's clock for SQLite; for many
+machines the PostgreSQL store should take ``now()`` from the database instead).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import sqlalchemy as sa
+from sqlalchemy import event
+
+from .errors import Conflict, NotFound
+
+# Frame task states. queued → running → succeeded | failed | canceled; running → queued when
+# its lease is swept or its worker hands it back.
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
+FRAME_STATES = (QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED)
+# Attempt outcomes: running while it holds the lease; lost when its lease was swept (worker
+# died or hung); released when its worker stopped and gave the frame back; stopped when the
+# job was canceled under it.
+ATTEMPT_STATES = ("running", "succeeded", "failed", "lost", "released", "stopped")
+# Job states, derived from the job's flags and its frames' states.
+JOB_STATES = ("queued", "running", "paused", "succeeded", "failed", "canceled")
+
+metadata = sa.MetaData()
+
+scenes = sa.Table(
+    "scenes", metadata,
+    sa.Column("id", sa.String(64), primary_key=True),       # sha256 of the bytes
+    sa.Column("filename", sa.String(255), nullable=False),
+    sa.Column("format", sa.String(8), nullable=False),      # usda, usdc, usdz, usd
+    sa.Column("size", sa.BigInteger, nullable=False),
+    sa.Column("created_at", sa.Float, nullable=False),
+)
+
+jobs = sa.Table(
+    "jobs", metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("name", sa.String(100), nullable=False),
+    sa.Column("scene", sa.Text, nullable=False),            # as submitted: id or path
+    sa.Column("scene_path", sa.Text, nullable=False),       # absolute file workers open
+    sa.Column("render", sa.JSON, nullable=False),           # shared RenderSettings fields
+    sa.Column("output", sa.Text, nullable=False),           # template under DIR/outputs
+    sa.Column("priority", sa.Integer, nullable=False, default=0),
+    sa.Column("paused", sa.Boolean, nullable=False, default=False),
+    sa.Column("canceled", sa.Boolean, nullable=False, default=False),
+    sa.Column("created_at", sa.Float, nullable=False),
+    sa.Column("finished_at", sa.Float),
+)
+
+frames = sa.Table(
+    "frames", metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("job_id", sa.Integer, sa.ForeignKey("jobs.id"), nullable=False),
+    sa.Column("frame", sa.Integer, nullable=False),
+    sa.Column("state", sa.String(16), nullable=False, default=QUEUED),
+    sa.Column("attempt", sa.Integer, nullable=False, default=0),    # rises with every claim
+    sa.Column("lost", sa.Integer, nullable=False, default=0),       # leases swept in a row
+    sa.Column("failures", sa.Integer, nullable=False, default=0),   # internal errors
+    sa.Column("worker_id", sa.String(100)),
+    sa.Column("lease_expires", sa.Float),
+    sa.Column("output", sa.Text, nullable=False, unique=True),      # relative to DIR/outputs
+    sa.Column("size", sa.BigInteger),
+    sa.Column("sha256", sa.String(64)),
+    sa.Column("error", sa.Text),
+    sa.Column("seconds", sa.Float),
+    sa.Column("started_at", sa.Float),
+    sa.Column("finished_at", sa.Float),
+    sa.UniqueConstraint("job_id", "frame"),
+    sa.Index("frames_by_state", "state", "job_id", "frame"),
+)
+
+attempts = sa.Table(
+    "attempts", metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("frame_id", sa.Integer, sa.ForeignKey("frames.id"), nullable=False),
+    sa.Column("attempt", sa.Integer, nullable=False),
+    sa.Column("worker_id", sa.String(100), nullable=False),
+    sa.Column("state", sa.String(16), nullable=False),
+    sa.Column("started_at", sa.Float, nullable=False),
+    sa.Column("finished_at", sa.Float),
+    sa.Column("error", sa.Text),
+    sa.Column("log", sa.Text, nullable=False, default=""),
+    sa.UniqueConstraint("frame_id", "attempt"),
+)
+
+workers = sa.Table(
+    "workers", metadata,
+    sa.Column("id", sa.String(100), primary_key=True),
+    sa.Column("host", sa.String(255), nullable=False),
+    sa.Column("pid", sa.Integer, nullable=False),
+    sa.Column("state", sa.String(16), nullable=False),      # idle, rendering, stopped
+    sa.Column("frame_id", sa.Integer),
+    sa.Column("started_at", sa.Float, nullable=False),
+    sa.Column("last_heartbeat", sa.Float, nullable=False),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """A frame leased to one worker under one attempt number."""
+
+    frame_id: int
+    job_id: int
+    frame: int
+    attempt: int
+    scene_path: str
+    render: dict
+    output: str           # relative to DIR/outputs
+    lease_expires: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Swept:
+    """A lease that expired: its frame went back to the queue, or failed after `max_lost`."""
+
+    frame_id: int
+    job_id: int
+    frame: int
+    attempt: int
+    worker_id: str | None
+    output: str
+    failed: bool
+
+
+def job_state(job, counts: dict[str, int]) -> str:
+    """A job's state from its flags and its frames' states."""
+    total = sum(counts.values())
+    if job.canceled:
+        return "canceled"
+    if counts.get(SUCCEEDED, 0) == total:
+        return "succeeded"
+    active = counts.get(QUEUED, 0) + counts.get(RUNNING, 0)
+    if active == 0:
+        return "failed" if counts.get(FAILED, 0) else "canceled"
+    if job.paused:
+        return "paused"
+    return "running" if counts.get(RUNNING, 0) else "queued"
+
+
+def sha256_file(path: str | os.PathLike) -> tuple[int, str]:
+    """(size, hex sha256) of a file."""
+    digest = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+            size += len(chunk)
+    return size, digest.hexdigest()
+
+
+class JobStore:
+    """The service's state behind one SQLAlchemy engine. Safe to share between threads; every
+    process (API, each worker) opens its own."""
+
+    def __init__(self, url: str, *, clock: Callable[[], float] = time.time,
+                 max_lost: int = 3, max_retries: int = 1):
+        self.url = url
+        self.clock = clock
+        self.max_lost = max_lost
+        self.max_retries = max_retries
+        self.sqlite = url.startswith("sqlite")
+        if self.sqlite:
+            database = sa.engine.make_url(url).database
+            if database and database != ":memory:":
+                Path(database).parent.mkdir(parents=True, exist_ok=True)
+            # A generous busy timeout: writers queue on SQLite's one write lock.
+            self.engine = sa.create_engine(url, connect_args={"timeout": 60,
+                                                              "check_same_thread": False})
+            self._sqlite_transactions(self.engine)
+        else:
+            self.engine = sa.create_engine(url, pool_pre_ping=True)
+        metadata.create_all(self.engine)
+
+    @staticmethod
+    def _sqlite_transactions(engine) -> None:
+        """WAL (readers never block the writer, and survive a crash of any process), and
+        explicit transactions: BEGIN IMMEDIATE for writes, plain BEGIN for reads (the
+        SQLAlchemy recipe for pysqlite, which otherwise begins transactions lazily)."""
+
+        @event.listens_for(engine, "connect")
+        def _connect(dbapi_connection, _record):
+            dbapi_connection.isolation_level = None
+            cursor = dbapi_connection.cursor()
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA synchronous=FULL")  # a committed publish survives power loss
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.close()
+
+        @event.listens_for(engine, "begin")
+        def _begin(connection):
+            immediate = connection.get_execution_options().get("write", False)
+            connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    def _write(self):
+        return self.engine.execution_options(write=True).begin()
+
+    def _read(self):
+        return self.engine.begin()
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # -- scenes -------------------------------------------------------------------------
+
+    def add_scene(self, scene_id: str, filename: str, fmt: str, size: int) -> None:
+        with self._write() as conn:
+            if conn.execute(sa.select(scenes.c.id).where(scenes.c.id == scene_id)).first():
+                return  # content-addressed: the same bytes are the same scene
+            conn.execute(scenes.insert().values(id=scene_id, filename=filename, format=fmt,
+                                                size=size, created_at=self.clock()))
+
+    def scene(self, scene_id: str):
+        with self._read() as conn:
+            return conn.execute(sa.select(scenes).where(scenes.c.id == scene_id)).first()
+
+    # -- jobs ---------------------------------------------------------------------------
+
+    def create_job(self, spec) -> int:
+        """Insert a job (a `jobs.JobSpec`) and one queued task per frame; returns the job id.
+        Raises Conflict when a frame's output path belongs to another job."""
+        now = self.clock()
+        with self._write() as conn:
+            job_id = conn.execute(jobs.insert().values(
+                name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
+                render=spec.render, output=spec.output, priority=spec.priority, paused=False,
+                canceled=False, created_at=now)).inserted_primary_key[0]
+            outputs = [spec.output_path(job_id, f) for f in spec.frames]
+            taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
+                                 .where(frames.c.output.in_(outputs)).limit(1)).first()
+            if taken:
+                raise Conflict(f"output: {taken.output} already belongs to job {taken.job_id}")
+            conn.execute(frames.insert(), [
+                {"job_id": job_id, "frame": f, "state": QUEUED, "attempt": 0, "lost": 0,
+                 "failures": 0, "output": out} for f, out in zip(spec.frames, outputs)])
+        return job_id
+
+    def job(self, job_id: int):
+        with self._read() as conn:
+            row = conn.execute(sa.select(jobs).where(jobs.c.id == job_id)).first()
+        if row is None:
+            raise NotFound(f"job {job_id}: no such job")
+        return row
+
+    def frame_counts(self, job_ids=None) -> dict[int, dict[str, int]]:
+        query = sa.select(frames.c.job_id, frames.c.state, sa.func.count()).group_by(
+            frames.c.job_id, frames.c.state)
+        if job_ids is not None:
+            query = query.where(frames.c.job_id.in_(list(job_ids)))
+        counts: dict[int, dict[str, int]] = {}
+        with self._read() as conn:
+            for job_id, state, count in conn.execute(query):
+                counts.setdefault(job_id, {})[state] = count
+        return counts
+
+    def list_jobs(self, limit: int, state: str | None = None) -> list[tuple[object, dict]]:
+        """(job row, frame counts by state), newest first."""
+        with self._read() as conn:
+            rows = conn.execute(sa.select(jobs).order_by(jobs.c.id.desc()).limit(limit)).all()
+        counts = self.frame_counts([r.id for r in rows])
+        listed = [(r, counts.get(r.id, {})) for r in rows]
+        if state is not None:
+            listed = [(r, c) for r, c in listed if job_state(r, c) == state]
+        return listed
+
+    def frames_of(self, job_id: int):
+        self.job(job_id)
+        with self._read() as conn:
+            return conn.execute(sa.select(frames).where(frames.c.job_id == job_id)
+                                .order_by(frames.c.frame)).all()
+
+    def frame(self, job_id: int, frame: int):
+        with self._read() as conn:
+            row = conn.execute(sa.select(frames).where(frames.c.job_id == job_id,
+                                                       frames.c.frame == frame)).first()
+        if row is None:
+            self.job(job_id)
+            raise NotFound(f"job {job_id}: no frame {frame}")
+        return row
+
+    def attempts_of(self, frame_id: int):
+        with self._read() as conn:
+            return conn.execute(sa.select(attempts).where(attempts.c.frame_id == frame_id)
+                                .order_by(attempts.c.attempt)).all()
+
+    def cancel(self, job_id: int) -> None:
+        """Cancel every queued and running frame; a running render stops at its worker's next
+        heartbeat (the renewal finds the frame no longer running under its attempt)."""
+        now = self.clock()
+        with self._write() as conn:
+            self._locked_job(conn, job_id)
+            conn.execute(jobs.update().where(jobs.c.id == job_id)
+                         .values(canceled=True, finished_at=now))
+            conn.execute(frames.update().where(frames.c.job_id == job_id,
+                                               frames.c.state.in_([QUEUED, RUNNING]))
+                         .values(state=CANCELED, lease_expires=None, worker_id=None,
+                                 finished_at=now))
+
+    def set_paused(self, job_id: int, paused: bool) -> None:
+        """Pause: no new frame of the job is claimed (running ones finish). Resume: undo."""
+        with self._write() as conn:
+            job = self._locked_job(conn, job_id)
+            if job.canceled:
+                raise Conflict(f"job {job_id}: is canceled (retry it to run it again)")
+            conn.execute(jobs.update().where(jobs.c.id == job_id).values(paused=paused))
+
+    def retry(self, job_id: int) -> int:
+        """Queue the job's failed and canceled frames again, with fresh retry budgets, and
+        lift a cancel. Returns how many frames were queued."""
+        with self._write() as conn:
+            self._locked_job(conn, job_id)
+            count = conn.execute(frames.update().where(
+                frames.c.job_id == job_id, frames.c.state.in_([FAILED, CANCELED])).values(
+                state=QUEUED, lost=0, failures=0, error=None, finished_at=None)).rowcount
+            conn.execute(jobs.update().where(jobs.c.id == job_id)
+                         .values(canceled=False, finished_at=None))
+        return count
+
+    def _locked_job(self, conn, job_id: int):
+        row = conn.execute(sa.select(jobs).where(jobs.c.id == job_id)
+                           .with_for_update()).first()
+        if row is None:
+            raise NotFound(f"job {job_id}: no such job")
+        return row
+
+    # -- leases -------------------------------------------------------------------------
+
+    def claim(self, worker_id: str, lease_ttl: float) -> Claim | None:
+        """Lease the next frame to `worker_id`: highest job priority first, then the oldest
+        job, then the lowest frame; skip paused and canceled jobs. Expired leases are swept
+        first, in the same transaction. Returns None when nothing is queued."""
+        now = self.clock()
+        with self._write() as conn:
+            self._sweep(conn, now)
+            candidate = conn.execute(
+                sa.select(frames.c.id, frames.c.attempt)
+                .join(jobs, jobs.c.id == frames.c.job_id)
+                .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
+                       jobs.c.canceled == sa.false())
+                .order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame)
+                .limit(1).with_for_update(of=frames, skip_locked=True)).first()
+            if candidate is None:
+                return None
+            attempt = candidate.attempt + 1
+            expires = now + lease_ttl
+            claimed = conn.execute(frames.update().where(
+                frames.c.id == candidate.id, frames.c.state == QUEUED,
+                frames.c.attempt == candidate.attempt).values(
+                state=RUNNING, attempt=attempt, worker_id=worker_id, lease_expires=expires,
+                started_at=now, finished_at=None)).rowcount
+            if claimed != 1:
+                return None
+            conn.execute(attempts.insert().values(frame_id=candidate.id, attempt=attempt,
+                                                  worker_id=worker_id, state="running",
+                                                  started_at=now, log=""))
+            conn.execute(workers.update().where(workers.c.id == worker_id).values(
+                state="rendering", frame_id=candidate.id, last_heartbeat=now))
+            row = conn.execute(
+                sa.select(frames.c.job_id, frames.c.frame, frames.c.output, jobs.c.scene_path,
+                          jobs.c.render).join(jobs, jobs.c.id == frames.c.job_id)
+                .where(frames.c.id == candidate.id)).one()
+        return Claim(frame_id=candidate.id, job_id=row.job_id, frame=row.frame,
+                     attempt=attempt, scene_path=row.scene_path, render=row.render,
+                     output=row.output, lease_expires=expires)
+
+    def renew(self, claim: Claim, worker_id: str, lease_ttl: float, log: str | None = None) -> bool:
+        """Extend the lease (a heartbeat). False when the frame is no longer running under
+        this attempt (canceled, swept, re-queued): the worker must stop and publish nothing."""
+        now = self.clock()
+        with self._write() as conn:
+            ok = conn.execute(frames.update().where(
+                frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
+                frames.c.state == RUNNING).values(lease_expires=now + lease_ttl)).rowcount == 1
+            if log is not None:
+                conn.execute(self._attempt(claim).values(log=log))
+            conn.execute(workers.update().where(workers.c.id == worker_id)
+                         .values(last_heartbeat=now))
+        return ok
+
+    def publish(self, claim: Claim, size: int, sha256: str, seconds: float, log: str) -> bool:
+        """Commit "succeeded" for this attempt only. True: the caller now renames its file
+        into place. False: the attempt was superseded; the caller must discard its file."""
+        now = self.clock()
+        with self._write() as conn:
+            ok = conn.execute(frames.update().where(
+                frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
+                frames.c.state == RUNNING).values(
+                state=SUCCEEDED, size=size, sha256=sha256, seconds=seconds, error=None,
+                lost=0, worker_id=None, lease_expires=None, finished_at=now)).rowcount == 1
+            conn.execute(self._attempt(claim).values(
+                state="succeeded" if ok else self._superseded_state(conn, claim),
+                finished_at=now, log=log))
+            if ok:
+                self._finish_job_if_done(conn, claim.job_id, now)
+        return ok
+
+    def fail(self, claim: Claim, error: str, log: str, retryable: bool) -> str | None:
+        """Record an attempt's error. A retryable (internal) error re-queues the frame while
+        its retry budget lasts; otherwise the frame fails with `error`. Returns the frame's
+        new state, or None when the attempt was superseded."""
+        now = self.clock()
+        with self._write() as conn:
+            row = conn.execute(sa.select(frames.c.failures).where(
+                frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
+                frames.c.state == RUNNING).with_for_update()).first()
+            if row is None:
+                conn.execute(self._attempt(claim).values(
+                    state=self._superseded_state(conn, claim), finished_at=now, error=error,
+                    log=log))
+                return None
+            again = retryable and row.failures < self.max_retries
+            state = QUEUED if again else FAILED
+            conn.execute(frames.update().where(frames.c.id == claim.frame_id).values(
+                state=state, failures=row.failures + 1, error=error, worker_id=None,
+                lease_expires=None, finished_at=None if again else now))
+            conn.execute(self._attempt(claim).values(state="failed", finished_at=now,
+                                                     error=error, log=log))
+            if not again:
+                self._finish_job_if_done(conn, claim.job_id, now)
+        return state
+
+    def release(self, claim: Claim, log: str) -> bool:
+        """A worker that stops (SIGTERM) hands its frame back; this costs no retry budget."""
+        now = self.clock()
+        with self._write() as conn:
+            ok = conn.execute(frames.update().where(
+                frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
+                frames.c.state == RUNNING).values(
+                state=QUEUED, worker_id=None, lease_expires=None)).rowcount == 1
+            conn.execute(self._attempt(claim).values(
+                state="released" if ok else self._superseded_state(conn, claim),
+                finished_at=now, log=log))
+        return ok
+
+    def end_superseded(self, claim: Claim, log: str) -> None:
+        """Close the record of an attempt that stopped because its lease was taken away."""
+        with self._write() as conn:
+            conn.execute(self._attempt(claim).values(
+                state=self._superseded_state(conn, claim), finished_at=self.clock(), log=log))
+
+    def _attempt(self, claim: Claim):
+        return attempts.update().where(attempts.c.frame_id == claim.frame_id,
+                                       attempts.c.attempt == claim.attempt)
+
+    @staticmethod
+    def _superseded_state(conn, claim: Claim) -> str:
+        """Why an attempt lost its frame: swept (lost) or canceled under it (stopped)."""
+        current = conn.execute(sa.select(attempts.c.state).where(
+            attempts.c.frame_id == claim.frame_id, attempts.c.attempt == claim.attempt)).scalar()
+        return "lost" if current == "lost" else "stopped"
+
+    def sweep(self) -> list[Swept]:
+        """Send frames whose lease expired back to the queue (or fail them after `max_lost`
+        losses in a row). Claims sweep too; `serve` also sweeps on a timer."""
+        with self._write() as conn:
+            return self._sweep(conn, self.clock())
+
+    def _sweep(self, conn, now: float) -> list[Swept]:
+        expired = conn.execute(sa.select(frames.c.id, frames.c.attempt, frames.c.lost,
+                                         frames.c.worker_id, frames.c.job_id, frames.c.frame,
+                                         frames.c.output)
+                               .where(frames.c.state == RUNNING, frames.c.lease_expires < now)
+                               .with_for_update(skip_locked=True)).all()
+        swept = []
+        for row in expired:
+            lost = row.lost + 1
+            failed = lost >= self.max_lost
+            values = dict(state=QUEUED, lost=lost, worker_id=None, lease_expires=None)
+            if failed:
+                values.update(state=FAILED, finished_at=now, error=(
+                    f"lost its worker {lost} times in a row (the worker died or stopped "
+                    f"heartbeating while rendering this frame; last: {row.worker_id})"))
+            conn.execute(frames.update().where(frames.c.id == row.id,
+                                               frames.c.attempt == row.attempt).values(**values))
+            conn.execute(attempts.update().where(
+                attempts.c.frame_id == row.id, attempts.c.attempt == row.attempt).values(
+                state="lost", finished_at=now,
+                error=f"lease expired: no heartbeat from {row.worker_id}"))
+            if failed:
+                self._finish_job_if_done(conn, row.job_id, now)
+            swept.append(Swept(row.id, row.job_id, row.frame, row.attempt, row.worker_id,
+                               row.output, failed))
+        return swept
+
+    def _finish_job_if_done(self, conn, job_id: int, now: float) -> None:
+        active = conn.execute(sa.select(sa.func.count()).where(
+            frames.c.job_id == job_id, frames.c.state.in_([QUEUED, RUNNING]))).scalar()
+        if active == 0:
+            conn.execute(jobs.update().where(jobs.c.id == job_id, jobs.c.finished_at.is_(None))
+                         .values(finished_at=now))
+
+    # -- published outputs --------------------------------------------------------------
+
+    def check_outputs(self, outputs_dir: Path, grace: float, job_id: int | None = None) -> list[tuple[int, int, str]]:
+        """Re-queue every succeeded frame whose file is missing or whose size or sha256
+        differs from the record. Frames published less than `grace` seconds ago are left
+        alone (their worker may be between its commit and its rename). Returns (job, frame,
+        reason) of each frame re-queued."""
+        now = self.clock()
+        query = sa.select(frames.c.id, frames.c.job_id, frames.c.frame, frames.c.output,
+                          frames.c.size, frames.c.sha256, frames.c.attempt).where(
+            frames.c.state == SUCCEEDED, frames.c.finished_at < now - grace)
+        if job_id is not None:
+            query = query.where(frames.c.job_id == job_id)
+        with self._read() as conn:
+            published = conn.execute(query).all()
+        bad = []
+        for row in published:  # hashing happens outside any transaction
+            path = Path(outputs_dir) / row.output
+            if not path.is_file():
+                bad.append((row, "output missing"))
+                continue
+            size, digest = sha256_file(path)
+            if (size, digest) != (row.size, row.sha256):
+                bad.append((row, f"output changed (size {size}, sha256 {digest[:12]}, "
+                                 f"recorded {row.size}, {row.sha256[:12]})"))
+        requeued = []
+        with self._write() as conn:
+            for row, reason in bad:
+                changed = conn.execute(frames.update().where(
+                    frames.c.id == row.id, frames.c.state == SUCCEEDED,
+                    frames.c.attempt == row.attempt, frames.c.sha256 == row.sha256).values(
+                    state=QUEUED, size=None, sha256=None, finished_at=None,
+                    error=f"{reason}; re-queued")).rowcount
+                if changed:
+                    conn.execute(jobs.update().where(jobs.c.id == row.job_id)
+                                 .values(finished_at=None))
+                    requeued.append((row.job_id, row.frame, reason))
+        return requeued
+
+    # -- workers ------------------------------------------------------------------------
+
+    def register_worker(self, worker_id: str, host: str, pid: int) -> None:
+        now = self.clock()
+        with self._write() as conn:
+            conn.execute(workers.insert().values(id=worker_id, host=host, pid=pid, state="idle",
+                                                 started_at=now, last_heartbeat=now))
+
+    def worker_idle(self, worker_id: str) -> None:
+        with self._write() as conn:
+            conn.execute(workers.update().where(workers.c.id == worker_id).values(
+                state="idle", frame_id=None, last_heartbeat=self.clock()))
+
+    def worker_stopped(self, worker_id: str) -> None:
+        with self._write() as conn:
+            conn.execute(workers.update().where(workers.c.id == worker_id).values(
+                state="stopped", frame_id=None, last_heartbeat=self.clock()))
+
+    def list_workers(self, lease_ttl: float, include_stopped: bool = False) -> list[dict]:
+        """Workers with their current frame; one silent for longer than a lease is "lost"."""
+        now = self.clock()
+        query = (sa.select(workers, frames.c.job_id, frames.c.frame)
+                 .outerjoin(frames, frames.c.id == workers.c.frame_id)
+                 .order_by(workers.c.started_at))
+        if not include_stopped:
+            query = query.where(workers.c.state != "stopped")
+        with self._read() as conn:
+            rows = conn.execute(query).all()
+        listed = []
+        for r in rows:
+            state = r.state
+            if state != "stopped" and now - r.last_heartbeat > lease_ttl:
+                state = "lost"
+            listed.append({"id": r.id, "host": r.host, "pid": r.pid, "state": state,
+                           "job": r.job_id, "frame": r.frame, "started_at": r.started_at,
+                           "last_heartbeat": r.last_heartbeat})
+        return listed
+
+
+def open_store(settings) -> JobStore:
+    """The store a `ServiceSettings` names (creating DIR and the tables when new)."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    return JobStore(settings.db_url, max_lost=settings.max_lost,
+                    max_retries=settings.max_retries)

@@ -1,0 +1,435 @@
+"""The job service's core, stepped by hand: `Worker.run_one()` against a `JobStore` with a
+fake clock, no server and no waiting. Leases expire by moving the clock; heartbeats happen
+when a test calls `worker.heartbeat()` (the lease TTL is 600 s, so the heartbeat thread never
+beats during a test)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import warpshade
+from warpshade.film import read_exr
+from service import jobs
+from service.settings import ServiceSettings
+from service.errors import Conflict
+from service.store import JobStore, job_state, sha256_file
+from service.worker import Worker
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes" / "usd"
+TTL = 600.0
+
+
+class Clock:
+    def __init__(self):
+        self.now = 1_000_000.0
+
+    def __call__(self):
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
+
+
+@pytest.fixture
+def service(tmp_path):
+    return Service(tmp_path, SCENES)
+
+
+class Service:
+    """Settings, a store on a fake clock, and helpers to submit and run jobs."""
+
+    def __init__(self, tmp_path, scene_root, **overrides):
+        self.clock = Clock()
+        self.settings = ServiceSettings(data_dir=tmp_path / "data", scene_root=scene_root,
+                                        lease_ttl=TTL, **overrides)
+        self.store = JobStore(self.settings.db_url, clock=self.clock,
+                              max_lost=self.settings.max_lost,
+                              max_retries=self.settings.max_retries)
+        self.tmp_path = tmp_path
+
+    def submit(self, scene="cornell_box.usda", **request) -> int:
+        request.setdefault("resolution", [32, 24])
+        return self.store.create_job(jobs.make_spec(self.settings, scene=scene, **request))
+
+    def worker(self, **kw) -> Worker:
+        return Worker(self.settings, self.store, **kw)
+
+    def drain(self, worker: Worker | None = None) -> list:
+        worker = worker or self.worker()
+        outcomes = []
+        while (outcome := worker.run_one()) is not None:
+            outcomes.append(outcome)
+        return outcomes
+
+    def frame(self, job_id: int, frame: int):
+        return self.store.frame(job_id, frame)
+
+    def output(self, job_id: int, frame: int) -> Path:
+        return self.settings.outputs_dir / self.frame(job_id, frame).output
+
+    def attempts(self, job_id: int, frame: int):
+        return self.store.attempts_of(self.frame(job_id, frame).id)
+
+    def job_state(self, job_id: int) -> str:
+        job = self.store.job(job_id)
+        return job_state(job, self.store.frame_counts([job_id]).get(job_id, {}))
+
+
+def direct_render(tmp_path, scene: Path, frame: int, resolution=(32, 24), **settings) -> Path:
+    """What `warpshade render --frame F` writes for the same frame."""
+    out = tmp_path / f"direct-{scene.stem}-{frame}-{len(list(tmp_path.iterdir()))}.exr"
+    warpshade.render_file(str(scene), warpshade.RenderSettings(
+        resolution=resolution, time=float(frame), threads=1, **settings), exr_path=str(out))
+    return out
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+# -- rendering and publishing ---------------------------------------------------------------
+
+def test_frames_are_rendered_published_and_equal_a_direct_render(service, tmp_path):
+    job = service.submit(frames="1-3")
+    outcomes = service.drain()
+    assert [(o.frame, o.state, o.attempt) for o in outcomes] == [
+        (1, "succeeded", 1), (2, "succeeded", 1), (3, "succeeded", 1)]
+    assert service.job_state(job) == "succeeded"
+    for frame in (1, 2, 3):
+        path = service.output(job, frame)
+        assert path == service.settings.data_dir / "outputs" / str(job) / f"cornell_box.{frame:04d}.exr"
+        assert path.read_bytes() == direct_render(tmp_path, SCENES / "cornell_box.usda",
+                                                  frame).read_bytes()
+        row = service.frame(job, frame)
+        assert (row.size, row.sha256) == sha256_file(path)
+    assert leftovers(path.parent) == []
+
+
+def test_scene_and_bvh_are_kept_between_frames_of_static_geometry(service):
+    service.submit(frames="1-3")
+    assert [o.geometry for o in service.drain()] == ["built", "kept", "kept"]
+
+
+def test_priority_first_then_first_come_first_served_and_pause(service):
+    low = service.submit(frames="1", priority=0)
+    high = service.submit(frames="1-2", priority=5)
+    also_high = service.submit(frames="1", priority=5)
+    paused = service.submit(frames="1", priority=9)
+    service.store.set_paused(paused, True)
+    order = [(o.job_id, o.frame) for o in service.drain()]
+    assert order == [(high, 1), (high, 2), (also_high, 1), (low, 1)]
+    assert service.job_state(paused) == "paused"
+    service.store.set_paused(paused, False)
+    assert [(o.job_id, o.frame) for o in service.drain()] == [(paused, 1)]
+    assert service.job_state(paused) == "succeeded"
+
+
+def test_canceled_queued_frames_are_never_rendered(service):
+    job = service.submit(frames="1-3")
+    service.store.cancel(job)
+    assert service.drain() == []
+    assert service.job_state(job) == "canceled"
+    assert service.store.retry(job) == 3
+    assert service.job_state(job) == "queued"
+    assert len(service.drain()) == 3
+    assert service.job_state(job) == "succeeded"
+
+
+# -- cancel, stop, leases and fencing --------------------------------------------------------
+
+def test_cancel_stops_a_running_render_at_the_next_heartbeat(service):
+    # 32x48: three tiles of 16 rows; the cancel and one heartbeat happen after the first.
+    job = service.submit(frames="1", resolution=[32, 48])
+    tiles = []
+
+    def on_progress(claim, done, total):
+        tiles.append(done)
+        if len(tiles) == 1:
+            service.store.cancel(job)
+            assert worker.heartbeat() is False  # this beat finds the frame canceled
+
+    worker = service.worker(on_progress=on_progress)
+    outcome = worker.run_one()
+    assert outcome.state == "superseded"
+    assert tiles == [16]  # nothing rendered after the beat that saw the cancel
+    assert service.job_state(job) == "canceled"
+    [attempt] = service.attempts(job, 1)
+    assert attempt.state == "stopped"
+    assert "canceled" in attempt.log and "nothing published" in attempt.log
+    output = service.output(job, 1)
+    assert not output.exists()
+    assert not output.parent.exists() or leftovers(output.parent) == []
+
+
+def test_a_stale_worker_cannot_overwrite_the_current_attempts_frame(service):
+    job = service.submit(frames="1", resolution=[32, 48])
+    b = service.worker(worker_id="worker-b")
+    seen = []
+
+    def stalls_past_its_lease(claim, done, total):
+        if not seen:
+            seen.append(claim.attempt)
+            service.clock.advance(TTL + 1)  # A stops heartbeating (SIGSTOP) past its lease
+            taken = b.run_one()             # B sweeps A's lease, renders attempt 2, publishes
+            assert (taken.attempt, taken.state) == (2, "succeeded")
+
+    a = service.worker(worker_id="worker-a", on_progress=stalls_past_its_lease)
+    outcome = a.run_one()  # A wakes, finishes its render, and tries to publish attempt 1
+    assert (outcome.attempt, outcome.state) == (1, "superseded")
+    row = service.frame(job, 1)
+    assert (row.state, row.attempt, row.lost) == ("succeeded", 2, 0)
+    path = service.output(job, 1)
+    assert (row.size, row.sha256) == sha256_file(path)
+    first, second = service.attempts(job, 1)
+    assert (first.worker_id, first.state) == ("worker-a", "lost")
+    assert "publish refused" in first.log
+    assert (second.worker_id, second.state) == ("worker-b", "succeeded")
+    assert leftovers(path.parent) == []
+
+
+def test_lost_leases_do_not_use_retries_but_a_frame_that_keeps_killing_workers_fails(service):
+    job = service.submit(frames="1")
+    for attempt in (1, 2, 3):
+        claim = service.store.claim(f"doomed-{attempt}", TTL)
+        assert claim.attempt == attempt
+        service.clock.advance(TTL + 1)  # the worker died: no heartbeat
+    assert service.store.claim("next", TTL) is None  # the third loss failed the frame
+    row = service.frame(job, 1)
+    assert (row.state, row.lost, row.failures) == ("failed", 3, 0)
+    assert "lost its worker 3 times" in row.error and "doomed-3" in row.error
+    assert [a.state for a in service.attempts(job, 1)] == ["lost", "lost", "lost"]
+    assert service.job_state(job) == "failed"
+
+
+def test_one_lost_lease_is_rerun_and_succeeds(service):
+    job = service.submit(frames="1")
+    service.store.claim("died", TTL)
+    service.clock.advance(TTL + 1)
+    [outcome] = service.drain()
+    assert (outcome.attempt, outcome.state) == (2, "succeeded")
+    assert [a.state for a in service.attempts(job, 1)] == ["lost", "succeeded"]
+    assert service.frame(job, 1).lost == 0
+
+
+def test_a_renewed_lease_is_not_swept(service):
+    job = service.submit(frames="1")
+    claim = service.store.claim("alive", TTL)
+    service.clock.advance(TTL * 0.9)
+    assert service.store.renew(claim, "alive", TTL)
+    service.clock.advance(TTL * 0.9)
+    assert service.store.sweep() == []
+    assert service.frame(job, 1).state == "running"
+
+
+def test_a_stopping_worker_hands_its_frame_back_without_cost(service):
+    job = service.submit(frames="1", resolution=[32, 48])
+    worker = service.worker(on_progress=lambda claim, done, total: worker.stop())
+    assert worker.run_one().state == "released"
+    row = service.frame(job, 1)
+    assert (row.state, row.lost, row.failures) == ("queued", 0, 0)
+    [outcome] = service.drain()
+    assert (outcome.attempt, outcome.state) == (2, "succeeded")
+    assert [a.state for a in service.attempts(job, 1)] == ["released", "succeeded"]
+
+
+# -- errors ---------------------------------------------------------------------------------
+
+def test_a_scene_error_fails_the_frame_at_once_and_names_the_prim(service):
+    bad = service.submit(frames="1-2", camera="/World/NoSuchCamera")
+    good = service.submit(frames="1")
+    outcomes = {(o.job_id, o.frame): o for o in service.drain()}
+    assert outcomes[(good, 1)].state == "succeeded"
+    for frame in (1, 2):
+        row = service.frame(bad, frame)
+        assert row.state == "failed"
+        assert "/World/NoSuchCamera" in row.error
+        assert len(service.attempts(bad, frame)) == 1  # not retried: it would fail again
+    assert service.job_state(bad) == "failed"
+
+
+def test_an_internal_error_is_retried_within_its_budget(service, monkeypatch):
+    job = service.submit(frames="1-2")
+    worker = service.worker()
+    real_prepare = worker.scenes.prepare
+    calls = []
+
+    def flaky(path, settings):
+        calls.append(settings.time)
+        if settings.time == 1.0 or len(calls) <= 1:
+            raise RuntimeError("disk hiccup")
+        return real_prepare(path, settings)
+
+    monkeypatch.setattr(worker.scenes, "prepare", flaky)
+    outcomes = service.drain(worker)
+    assert [(o.frame, o.state) for o in outcomes] == [(1, "queued"), (1, "failed"),
+                                                      (2, "succeeded")]
+    row = service.frame(job, 1)
+    assert row.failures == 2 and row.error == "internal error: RuntimeError: disk hiccup"
+    assert "Traceback" in service.attempts(job, 1)[0].log
+
+
+def test_missing_or_changed_outputs_are_requeued_and_rendered_again(service):
+    job = service.submit(frames="1-3")
+    service.drain()
+    originals = {f: service.output(job, f).read_bytes() for f in (1, 2, 3)}
+    assert service.store.check_outputs(service.settings.outputs_dir, grace=10) == []
+    service.output(job, 1).unlink()
+    service.output(job, 2).write_bytes(b"not the frame")
+    # Just published (inside the grace period): a worker may be between commit and rename.
+    assert service.store.check_outputs(service.settings.outputs_dir, grace=10) == []
+    service.clock.advance(11)
+    requeued = service.store.check_outputs(service.settings.outputs_dir, grace=10)
+    assert [(j, f) for j, f, _ in requeued] == [(job, 1), (job, 2)]
+    assert "missing" in requeued[0][2] and "changed" in requeued[1][2]
+    assert service.job_state(job) == "queued"
+    assert [(o.frame, o.attempt) for o in service.drain()] == [(1, 2), (2, 2)]
+    assert {f: service.output(job, f).read_bytes() for f in (1, 2, 3)} == originals
+    assert service.job_state(job) == "succeeded"
+
+
+# -- geometry kept, refit or rebuilt between frames -----------------------------------------
+
+ANIMATED = """#usda 1.0
+(
+    startTimeCode = 1
+    endTimeCode = 3
+    upAxis = "Y"
+)
+def Camera "Cam"
+{{
+    float focalLength = 35
+    float horizontalAperture = 24
+    float verticalAperture = 18
+    double3 xformOp:translate{camera}
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}}
+def DistantLight "Sun"
+{{
+    float inputs:intensity = 1
+    float3 xformOp:rotateXYZ.timeSamples = {{ 1: (-30, 20, 0), 3: (-60, -20, 0) }}
+    uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+}}
+def Mesh "Quad"
+{{
+    int[] faceVertexCounts = [4, 3]
+    int[] faceVertexIndices = [0, 1, 2, 3, 0, 2, 4]
+    point3f[] points{points}
+    color3f[] primvars:displayColor = [(0.8, 0.5, 0.3)]
+}}
+def Sphere "Ball"
+{{
+    double radius = 0.6
+    double3 xformOp:translate{ball}
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+    token visibility{visibility}
+}}
+"""
+STILL_POINTS = " = [(-2, -1, 0), (2, -1, 0), (2, 1, -1), (-2, 1, 0), (0, -2, 0)]"
+MOVING_POINTS = (".timeSamples = { 1: [(-2, -1, 0), (2, -1, 0), (2, 1, -1), (-2, 1, 0), (0, -2, 0)],"
+                 " 3: [(-2, -1, 1), (2, -1, 0), (2, 1, -2), (-2, 1.5, 0), (0, -2, 0.5)] }")
+
+
+STILL_CAMERA = " = (0, 0, 6)"
+MOVING_CAMERA = ".timeSamples = { 1: (0, 0, 6), 2: (0.3, 0.1, 6), 3: (-0.2, 0, 5) }"
+STILL_BALL = " = (0.5, 0, 1)"
+SHOWN = ' = "inherited"'
+
+
+@pytest.mark.parametrize("camera, points, ball, visibility, expected", [
+    (STILL_CAMERA, STILL_POINTS, STILL_BALL, SHOWN, ["built", "kept", "kept"]),
+    (MOVING_CAMERA, STILL_POINTS, STILL_BALL, SHOWN, ["built", "refit", "refit"]),
+    (STILL_CAMERA, MOVING_POINTS, STILL_BALL, SHOWN, ["built", "refit", "refit"]),
+    (STILL_CAMERA, STILL_POINTS, ".timeSamples = { 1: (0.5, 0, 1), 3: (-0.5, 0.4, 1) }", SHOWN,
+     ["built", "refit", "refit"]),
+    (STILL_CAMERA, STILL_POINTS, STILL_BALL, '.timeSamples = { 1: "inherited", 2: "invisible" }',
+     ["built", "rebuilt", "kept"]),
+], ids=["light-moves", "camera-moves", "points-move", "sphere-moves", "sphere-hides"])
+def test_each_frame_equals_a_direct_render_whatever_is_kept(tmp_path, camera, points, ball,
+                                                            visibility, expected):
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    stage = scenes / "animated.usda"
+    stage.write_text(ANIMATED.format(camera=camera, points=points, ball=ball,
+                                     visibility=visibility))
+    service = Service(tmp_path, scenes)
+    job = service.submit("animated.usda", frames="1-3", resolution=[48, 36], spp=4)
+    outcomes = service.drain()
+    assert [o.geometry for o in outcomes] == expected
+    images = []
+    for frame in (1, 2, 3):
+        direct = read_exr(str(direct_render(tmp_path, stage, frame, (48, 36), spp=4)))
+        served = read_exr(str(service.output(job, frame)))
+        # A refit BVH is a different tree over the same triangles: only rays through shared
+        # edges may pick the other triangle. Allow that many pixels (none seen so far).
+        differ = np.any(np.abs(served - direct) > 1e-6, axis=-1)
+        assert differ.mean() <= (0.01 if "refit" in expected else 0.0), differ.sum()
+        images.append(served)
+    assert not np.array_equal(images[0], images[2])  # the frames do differ
+
+
+# -- job requests ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, frames", [
+    ("1-3", (1, 2, 3)), ("7", (7,)), ("1-9x4", (1, 5, 9)), ("3, 1-2 ,3", (1, 2, 3)),
+    ("0", (0,)),
+])
+def test_frame_lists(text, frames):
+    assert jobs.parse_frames(text, limit=100) == frames
+
+
+@pytest.mark.parametrize("text, message", [
+    ("abc", "'abc' is not N, A-B or A-BxSTEP"), ("", "is not a frame list"),
+    ("5-1", "empty range"), ("1-1000", "more than 100 frames"), ("-3", "is not N"),
+    ("1-5x0", "empty range"),
+])
+def test_bad_frame_lists_name_the_field(text, message):
+    with pytest.raises(jobs.InvalidRequest, match="frames") as error:
+        jobs.parse_frames(text, limit=100)
+    assert message in str(error.value)
+
+
+@pytest.mark.parametrize("template, message", [
+    ("/etc/{frame}.exr", "inside the output root"), ("../{frame}.exr", "inside the output root"),
+    ("a/../../{frame}.exr", "inside the output root"), ("{job}.exr", "must contain {frame}"),
+    ("{frame}.png", "must end in .exr"), ("{user}{frame}.exr", "unknown field {user}"),
+    ("{frame", "not a valid template"),
+])
+def test_output_templates_may_not_leave_the_output_root(template, message):
+    with pytest.raises(jobs.InvalidRequest) as error:
+        jobs.check_output_template(template)
+    assert str(error.value).startswith("output: ") and message in str(error.value)
+
+
+def test_a_custom_output_template_and_output_conflicts(service):
+    job = service.submit(frames="1-2", output="shots/{name}_v1/{frame:03d}.exr", name="hero")
+    service.drain()
+    assert service.output(job, 2) == service.settings.outputs_dir / "shots" / "hero_v1" / "002.exr"
+    assert service.output(job, 2).is_file()
+    with pytest.raises(Conflict, match=r"output: shots/hero_v1/002.exr already belongs to job"):
+        service.submit(frames="2-3", output="shots/{name}_v1/{frame:03d}.exr", name="hero")
+
+
+def test_scene_paths_stay_inside_the_scene_root(tmp_path):
+    root = tmp_path / "root"
+    (root / "sub").mkdir(parents=True)
+    (root / "sub" / "ok.usda").write_text("#usda 1.0\n")
+    (tmp_path / "outside.usda").write_text("#usda 1.0\n")
+    (root / "escape.usda").symlink_to(tmp_path / "outside.usda")
+    settings = ServiceSettings(data_dir=tmp_path / "d", scene_root=root)
+    assert jobs.resolve_scene("sub/ok.usda", settings, lambda i: None) == str(root / "sub" / "ok.usda")
+    for ref, message in [("../outside.usda", "may not contain '..'"),
+                         ("sub/../sub/ok.usda", "may not contain '..'"),
+                         (str(tmp_path / "outside.usda"), "outside the scene root"),
+                         ("escape.usda", "outside the scene root"),
+                         ("sub/missing.usda", "is not a file"),
+                         ("sub", "is not a file"),
+                         ("a" * 64, "no uploaded scene")]:
+        with pytest.raises(jobs.InvalidRequest, match="^scene: ") as error:
+            jobs.resolve_scene(ref, settings, lambda i: None)
+        assert message in str(error.value), ref
+    no_root = ServiceSettings(data_dir=tmp_path / "d")
+    with pytest.raises(jobs.InvalidRequest, match="no --scene-root"):
+        jobs.resolve_scene("sub/ok.usda", no_root, lambda i: None)
