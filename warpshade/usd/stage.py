@@ -55,8 +55,17 @@ def load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
     """Read everything the renderer needs from `stage` at the settings' time.
 
     Raises SceneError (naming the layer, prim and attribute) when the stage cannot be rendered
-    as asked: no geometry, an unknown camera path, invalid topology. Warnings for what the
-    model does not cover are logged on the "warpshade" logger and kept in `Scene.notes`."""
+    as asked: no geometry, an unknown camera path, invalid topology, an error USD itself raises
+    while reading (an invalid xformOpOrder, say). Warnings for what the model does not cover
+    are logged on the "warpshade" logger and kept in `Scene.notes`."""
+    try:
+        return _load_scene(stage, settings)
+    except Tf.ErrorException as error:
+        raise SceneError(f"USD error: {_first_line(error)}",
+                         layer=stage.GetRootLayer().identifier) from None
+
+
+def _load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
     time = render_time(stage, settings)
     layer = stage.GetRootLayer().identifier
     diag = Diagnostics()
@@ -119,33 +128,40 @@ class _Traversal:
         return np.array(self.xforms.GetLocalToWorldTransform(prim), np.float64).T
 
     def visit(self, root, to_world: np.ndarray | None = None) -> None:
-        time = self.time
         iterator = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
         for prim in iterator:
-            if prim.IsA(UsdGeom.Imageable):
-                imageable = UsdGeom.Imageable(prim)
-                if imageable.GetVisibilityAttr().Get(time) == UsdGeom.Tokens.invisible:
-                    iterator.PruneChildren()  # invisibility is inherited
-                    continue
-                if imageable.ComputePurpose() not in RENDERED_PURPOSES:
-                    iterator.PruneChildren()  # so is a guide or proxy purpose
-                    continue
-            if prim.IsA(UsdGeom.PointInstancer):
-                self._instancer(prim, to_world)
-                iterator.PruneChildren()  # prototypes render only through the instancer
-            elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
-                self._gprim(prim, to_world)
-            elif prim.IsA(UsdGeom.Gprim):
-                self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
-                               str(prim.GetPath()))
-            elif to_world is not None:
-                continue  # cameras, lights and settings inside prototypes are not instanced
-            elif prim.IsA(UsdGeom.Camera):
-                self.cameras.append(prim)
-            elif is_light(prim):
-                self.lights.add(prim, self.world(prim))
-            elif prim.IsA(UsdRender.Settings):
-                self.settings_prims.append(prim)
+            try:
+                self._visit_prim(prim, iterator, to_world)
+            except Tf.ErrorException as error:
+                raise SceneError(f"USD error: {_first_line(error)}",
+                                 layer=self.stage.GetRootLayer().identifier,
+                                 prim=str(prim.GetPath())) from None
+
+    def _visit_prim(self, prim, iterator, to_world) -> None:
+        if prim.IsA(UsdGeom.Imageable):
+            imageable = UsdGeom.Imageable(prim)
+            if imageable.GetVisibilityAttr().Get(self.time) == UsdGeom.Tokens.invisible:
+                iterator.PruneChildren()  # invisibility is inherited
+                return
+            if imageable.ComputePurpose() not in RENDERED_PURPOSES:
+                iterator.PruneChildren()  # so is a guide or proxy purpose
+                return
+        if prim.IsA(UsdGeom.PointInstancer):
+            self._instancer(prim, to_world)
+            iterator.PruneChildren()  # prototypes render only through the instancer
+        elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
+            self._gprim(prim, to_world)
+        elif prim.IsA(UsdGeom.Gprim):
+            self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
+                           str(prim.GetPath()))
+        elif to_world is not None:
+            return  # cameras, lights and settings inside prototypes are not instanced
+        elif prim.IsA(UsdGeom.Camera):
+            self.cameras.append(prim)
+        elif is_light(prim):
+            self.lights.add(prim, self.world(prim))
+        elif prim.IsA(UsdRender.Settings):
+            self.settings_prims.append(prim)
 
     def _read(self, prim):
         """The gprim read at its own world placement (cached for instancing)."""
