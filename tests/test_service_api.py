@@ -1,0 +1,327 @@
+"""The HTTP API against a real uvicorn server on a free loopback port (in a thread), with the
+frames rendered by `Worker.run_one()` steps in the test process: every route, every bad input
+answered with a 4xx naming the field, the bearer token, uploads."""
+from __future__ import annotations
+
+import hashlib
+import json
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from service.api import create_app
+from service.settings import ServiceSettings
+from service.store import sha256_file
+from service.worker import Worker
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ROOT / "scenes" / "usd"
+CORNELL = SCENES / "cornell_box.usda"
+STARTUP_TIMEOUT = 20.0
+
+
+class LiveServer:
+    """`create_app(settings)` served by uvicorn on 127.0.0.1:<free port> in a thread."""
+
+    def __init__(self, settings: ServiceSettings):
+        self.settings = settings
+        self.app = create_app(settings)
+        self.store = self.app.state.store
+        sock = socket.socket()
+        sock.bind(("127.0.0.1", 0))
+        sock.listen(64)
+        self.url = f"http://127.0.0.1:{sock.getsockname()[1]}"
+        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]},
+                                       daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + STARTUP_TIMEOUT
+        while not self.server.started:  # bounded: the server's own start-up, not work
+            assert self.thread.is_alive() and time.monotonic() < deadline, "server did not start"
+            time.sleep(0.01)
+        token = settings.token
+        self.http = httpx.Client(base_url=self.url, timeout=30,
+                                 headers={"Authorization": f"Bearer {token}"} if token else {})
+
+    def close(self):
+        self.http.close()
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+
+    def worker(self) -> Worker:
+        return Worker(self.settings, self.store)
+
+    def drain(self) -> list:
+        worker, outcomes = self.worker(), []
+        while (outcome := worker.run_one()) is not None:
+            outcomes.append(outcome)
+        return outcomes
+
+    def upload(self, data: bytes, filename="scene.usda") -> httpx.Response:
+        return self.http.post("/v1/scenes", params={"filename": filename}, content=data)
+
+    def submit(self, **job) -> httpx.Response:
+        job.setdefault("resolution", [32, 24])
+        return self.http.post("/v1/jobs", json=job)
+
+
+@pytest.fixture
+def live(tmp_path):
+    server = LiveServer(ServiceSettings(data_dir=tmp_path / "data", scene_root=SCENES,
+                                        max_upload_bytes=1 << 20,
+                                        max_samples_per_frame=1 << 24, max_frames=500))
+    yield server
+    server.close()
+
+
+def png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", data[16:24])
+
+
+# -- the whole path of a job ----------------------------------------------------------------
+
+def test_upload_submit_render_and_fetch_every_output(live):
+    data = CORNELL.read_bytes()
+    uploaded = live.upload(data, "cornell_box.usda")
+    assert uploaded.status_code == 201, uploaded.text
+    scene = uploaded.json()["scene"]
+    assert scene == hashlib.sha256(data).hexdigest()
+    assert (live.settings.data_dir / "scenes" / f"{scene}.usda").read_bytes() == data
+    assert live.upload(data, "again.usda").json()["scene"] == scene  # content-addressed
+
+    created = live.submit(scene=scene, frames="1-2")
+    assert created.status_code == 201, created.text
+    job = created.json()
+    assert (job["state"], job["name"], job["frames"]["total"]) == ("queued", "cornell_box", 2)
+    assert [(o.frame, o.state) for o in live.drain()] == [(1, "succeeded"), (2, "succeeded")]
+
+    job = live.http.get(f"/v1/jobs/{job['id']}").json()
+    assert job["state"] == "succeeded" and job["frames"]["succeeded"] == 2
+    for output in job["outputs"]:
+        path = Path(output["path"])
+        assert path == live.settings.data_dir / "outputs" / str(job["id"]) / \
+            f"cornell_box.{output['frame']:04d}.exr"
+        assert (output["size"], output["sha256"]) == sha256_file(path)
+        image = live.http.get(output["url"])
+        assert image.status_code == 200 and image.content == path.read_bytes()
+    preview = live.http.get(f"/v1/jobs/{job['id']}/frames/1/preview.png")
+    assert preview.headers["content-type"] == "image/png"
+    assert png_size(preview.content) == (32, 24)
+    log = live.http.get(f"/v1/jobs/{job['id']}/frames/2/log").text
+    assert f"job {job['id']} frame 2 attempt 1: succeeded" in log
+    assert "rendered 32x24 at 1 spp" in log and "publishing" in log
+    frame = live.http.get(f"/v1/jobs/{job['id']}/frames/2").json()
+    assert [(a["attempt"], a["state"]) for a in frame["attempts"]] == [(1, "succeeded")]
+    frames = live.http.get(f"/v1/jobs/{job['id']}/frames").json()["frames"]
+    assert [(f["frame"], f["state"]) for f in frames] == [(1, "succeeded"), (2, "succeeded")]
+    listed = live.http.get("/v1/jobs").json()["jobs"]
+    assert [(j["id"], j["state"]) for j in listed] == [(job["id"], "succeeded")]
+    assert live.http.get("/v1/jobs", params={"state": "failed"}).json()["jobs"] == []
+
+
+def test_a_path_under_the_scene_root_and_a_usdz_upload(live, tmp_path):
+    from pxr import UsdUtils
+
+    by_path = live.submit(scene="showcase.usda", frames="1").json()
+    package = tmp_path / "shadows.usdz"
+    assert UsdUtils.CreateNewUsdzPackage(str(SCENES / "shadows.usda"), str(package))
+    scene = live.upload(package.read_bytes(), "shadows.usdz").json()["scene"]
+    by_upload = live.submit(scene=scene, frames="1").json()
+    assert {o.state for o in live.drain()} == {"succeeded"}
+    for job, name in ((by_path, "showcase"), (by_upload, "shadows")):
+        got = live.http.get(f"/v1/jobs/{job['id']}").json()
+        assert got["state"] == "succeeded" and Path(got["outputs"][0]["path"]).name == \
+            f"{name}.0001.exr"
+
+
+def test_pause_resume_cancel_retry(live):
+    job = live.submit(scene="cornell_box.usda", frames="1-3").json()["id"]
+    post = lambda verb: live.http.post(f"/v1/jobs/{job}/{verb}")  # noqa: E731
+    assert post("pause").json()["state"] == "paused"
+    assert live.drain() == []
+    assert post("resume").json()["state"] == "queued"
+    assert live.worker().run_one().frame == 1
+    canceled = post("cancel").json()
+    assert canceled["state"] == "canceled"
+    assert (canceled["frames"]["succeeded"], canceled["frames"]["canceled"]) == (1, 2)
+    assert post("pause").status_code == 409
+    assert live.drain() == []
+    retried = post("retry").json()
+    assert (retried["state"], retried["frames"]["queued"]) == ("queued", 2)
+    assert len(live.drain()) == 2
+    assert live.http.get(f"/v1/jobs/{job}").json()["state"] == "succeeded"
+
+
+def test_workers_are_listed_with_their_frame(live):
+    worker = live.worker()
+    seen = []
+    worker.on_progress = lambda claim, done, total: seen.append(
+        live.http.get("/v1/workers").json()["workers"]) if not seen else None
+    job = live.submit(scene="cornell_box.usda", frames="4").json()["id"]
+    worker.run_one()
+    [listed] = [w for w in seen[0] if w["id"] == worker.id]
+    assert (listed["state"], listed["job"], listed["frame"]) == ("rendering", job, 4)
+    [after] = [w for w in live.http.get("/v1/workers").json()["workers"] if w["id"] == worker.id]
+    assert (after["state"], after["job"], after["pid"]) == ("idle", None, worker.pid)
+
+
+def test_a_corrupt_upload_fails_its_frames_clearly_while_other_jobs_go_on(live):
+    corrupt = b"#usda 1.0\n(\n    upAxis = \"Y\"\n)\ndef Mesh \"Broken\" {\n  point3f[] points = [(0, 0\n"
+    scene = live.upload(corrupt, "broken.usda").json()["scene"]
+    bad = live.submit(scene=scene, frames="1-2").json()["id"]
+    good = live.submit(scene="cornell_box.usda", frames="1-2").json()["id"]
+    outcomes = live.drain()
+    assert sorted((o.job_id, o.state) for o in outcomes) == sorted(
+        [(bad, "failed"), (bad, "failed"), (good, "succeeded"), (good, "succeeded")])
+    job = live.http.get(f"/v1/jobs/{bad}").json()
+    assert job["state"] == "failed"
+    assert [e["frame"] for e in job["errors"]] == [1, 2]
+    for error in job["errors"]:
+        assert f"{scene}.usda: cannot be opened as USD" in error["error"]
+    log = live.http.get(f"/v1/jobs/{bad}/frames/1/log").text
+    assert "error: " in log and "cannot be opened as USD" in log
+    assert live.http.get(f"/v1/jobs/{good}").json()["state"] == "succeeded"
+
+
+# -- bad input: 4xx, and the message names the field ----------------------------------------
+
+BAD_JOBS = [
+    ({"scene": "cornell_box.usda", "colour": "red"}, 422, "colour: unknown field"),
+    ({"scene": "/etc/passwd"}, 422, "scene: '/etc/passwd' is outside the scene root"),
+    ({"scene": "../scenes/usd/cornell_box.usda"}, 422, "scene: '../scenes/usd/cornell_box.usda' "
+                                                       "may not contain '..'"),
+    ({"scene": "nope.usda"}, 422, "scene: 'nope.usda' is not a file under the scene root"),
+    ({"scene": "0" * 64}, 422, f"scene: no uploaded scene {'0' * 64}"),
+    ({}, 422, "scene: Field required"),
+    ({"scene": "cornell_box.usda", "resolution": [100000, 100000]}, 422,
+     "resolution.0: Input should be less than or equal to 16384"),
+    ({"scene": "cornell_box.usda", "resolution": [16384, 16384], "spp": 64}, 422,
+     "resolution: 16384x16384 at 64 spp is 17179869184 samples a frame, more than this "
+     "service's limit of 16777216"),
+    ({"scene": "cornell_box.usda", "resolution": [32]}, 422,
+     "resolution: List should have at least 2 items"),
+    ({"scene": "cornell_box.usda", "resolution": "32x24"}, 422,
+     "resolution: Input should be a valid list"),
+    ({"scene": "cornell_box.usda", "frames": "abc"}, 422,
+     "frames: 'abc' is not N, A-B or A-BxSTEP"),
+    ({"scene": "cornell_box.usda", "frames": "1-1000"}, 422, "frames: '1-1000' is more than 500"),
+    ({"scene": "cornell_box.usda", "frames": 12}, 422, "frames: Input should be a valid string"),
+    ({"scene": "cornell_box.usda", "spp": 0}, 422, "spp: Input should be greater than or equal to 1"),
+    ({"scene": "cornell_box.usda", "spp": "4"}, 422, "spp: Input should be a valid integer"),
+    ({"scene": "cornell_box.usda", "shadows": "yes"}, 422, "shadows: Input should be a valid boolean"),
+    ({"scene": "cornell_box.usda", "camera": "Camera"}, 422,
+     "camera: 'Camera' is not an absolute prim path"),
+    ({"scene": "cornell_box.usda", "priority": 5000}, 422,
+     "priority: Input should be less than or equal to 1000"),
+    ({"scene": "cornell_box.usda", "output": "../{frame}.exr"}, 422,
+     "output: '../{frame}.exr' must stay inside the output root"),
+    ({"scene": "cornell_box.usda", "name": "///"}, 422, "name: '///' has no usable characters"),
+]
+
+
+@pytest.mark.parametrize("body, status, detail", BAD_JOBS,
+                         ids=[d.split(":")[0] + "-" + str(i) for i, (_, _, d) in enumerate(BAD_JOBS)])
+def test_bad_jobs_get_a_4xx_naming_the_field(live, body, status, detail):
+    response = live.http.post("/v1/jobs", json=body)
+    assert response.status_code == status, response.text
+    assert response.json()["detail"].startswith(detail), response.json()
+    assert live.http.get("/v1/jobs").json()["jobs"] == []  # nothing was queued
+
+
+@pytest.mark.parametrize("raw, detail", [
+    (b'{"scene": "cornell_box.usda", ', "body: malformed JSON"),
+    (b"scene=cornell_box.usda", "body: malformed JSON"),
+    (b'["cornell_box.usda"]', "body: must be a JSON object"),
+])
+def test_malformed_bodies_get_a_4xx(live, raw, detail):
+    response = live.http.post("/v1/jobs", content=raw, headers={"Content-Type": "application/json"})
+    assert 400 <= response.status_code < 500
+    assert response.json()["detail"].startswith(detail), response.json()
+
+
+def test_an_output_another_job_owns_is_a_conflict(live):
+    template = {"output": "shared/{frame}.exr"}
+    assert live.submit(scene="cornell_box.usda", frames="1-2", **template).status_code == 201
+    response = live.submit(scene="showcase.usda", frames="2-3", **template)
+    assert response.status_code == 409
+    assert response.json()["detail"] == "output: shared/2.exr already belongs to job 1"
+
+
+@pytest.mark.parametrize("data, filename, status, detail", [
+    (b"#usda 1.0\n", "scene.txt", 422, "filename: 'scene.txt' is not a USD file name"),
+    (b"#usda 1.0\n", "../x.usda", 422, "filename: '../x.usda' is not a USD file name"),
+    (b"hello", "scene.usdc", 422, "body: is not a .usdc file (it does not start with 'PXR-USDC')"),
+    (b"PXR-USDC", "scene.usda", 422, "body: is not a .usda file"),
+    (b"", "scene.usda", 422, "body: is empty"),
+    (b"#usda 1.0\n" + b" " * (1 << 20), "big.usda", 413, "body: 1048586 bytes is more than the "
+                                                          "upload limit of 1048576 bytes"),
+])
+def test_bad_uploads_get_a_4xx_naming_the_field(live, data, filename, status, detail):
+    response = live.upload(data, filename)
+    assert response.status_code == status, response.text
+    assert response.json()["detail"].startswith(detail), response.json()
+    assert [p.name for p in (live.settings.data_dir / "scenes").iterdir()] == []
+
+
+def test_an_upload_without_a_file_name(live):
+    response = live.http.post("/v1/scenes", content=b"#usda 1.0\n")
+    assert response.status_code == 422
+    assert response.json()["detail"] == "filename: Field required"
+
+
+def test_unknown_jobs_and_frames_are_404(live):
+    assert live.http.get("/v1/jobs/999").json() == {"detail": "job 999: no such job"}
+    assert live.http.get("/v1/jobs/999").status_code == 404
+    assert live.http.post("/v1/jobs/999/cancel").status_code == 404
+    job = live.submit(scene="cornell_box.usda", frames="1").json()["id"]
+    missing = live.http.get(f"/v1/jobs/{job}/frames/7/log")
+    assert (missing.status_code, missing.json()["detail"]) == (404, f"job {job}: no frame 7")
+    queued = live.http.get(f"/v1/jobs/{job}/frames/1/image.exr")
+    assert (queued.status_code, queued.json()["detail"]) == (
+        404, f"job {job}: frame 1 has no image (queued)")
+
+
+# -- token, OpenAPI, health -----------------------------------------------------------------
+
+def test_a_token_is_required_when_set(tmp_path):
+    server = LiveServer(ServiceSettings(data_dir=tmp_path / "d", scene_root=SCENES,
+                                        token="s3cret"))
+    try:
+        anonymous = httpx.get(f"{server.url}/v1/jobs")
+        assert anonymous.status_code == 401
+        assert anonymous.json()["detail"].startswith("Authorization: a bearer token is required")
+        assert anonymous.headers["www-authenticate"] == "Bearer"
+        wrong = httpx.post(f"{server.url}/v1/jobs", json={"scene": "cornell_box.usda"},
+                           headers={"Authorization": "Bearer guess"})
+        assert (wrong.status_code, wrong.json()["detail"]) == (401, "Authorization: wrong bearer token")
+        upload = httpx.post(f"{server.url}/v1/scenes", params={"filename": "a.usda"},
+                            content=b"#usda 1.0\n")
+        assert upload.status_code == 401
+        assert server.http.get("/v1/jobs").status_code == 200
+        assert httpx.get(f"{server.url}/healthz").json() == {"ok": True, "version": "0.1.0"}
+    finally:
+        server.close()
+
+
+def test_openapi_is_served_and_requests_reject_unknown_fields(live):
+    schema = live.http.get("/openapi.json").json()
+    for path in ("/v1/scenes", "/v1/jobs", "/v1/jobs/{job_id}", "/v1/jobs/{job_id}/frames",
+                 "/v1/jobs/{job_id}/frames/{frame}/image.exr",
+                 "/v1/jobs/{job_id}/frames/{frame}/preview.png",
+                 "/v1/jobs/{job_id}/frames/{frame}/log", "/v1/jobs/{job_id}/cancel",
+                 "/v1/jobs/{job_id}/pause", "/v1/jobs/{job_id}/resume", "/v1/jobs/{job_id}/retry",
+                 "/v1/workers", "/healthz"):
+        assert path in schema["paths"], path
+    request = schema["components"]["schemas"]["JobRequest"]
+    assert request["additionalProperties"] is False
+    assert set(request["properties"]) == {"scene", "frames", "resolution", "spp", "camera",
+                                          "shadows", "priority", "seed", "name", "output"}
+    assert live.http.get("/docs").status_code == 200
+    assert json.loads(live.http.get("/healthz").text)["ok"] is True
