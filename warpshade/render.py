@@ -65,8 +65,8 @@ def _make_render_kernel(features: KernelFeatures):
 
     @wp.func
     def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
-              hit_t: float, ng_in: wp.vec3, n_in: wp.vec3, m: int, double_sided: int,
-              origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
+              offset_position: float, hit_t: float, ng_in: wp.vec3, n_in: wp.vec3, m: int,
+              double_sided: int, origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
         p = origin + hit_t * direction
         v = -direction
         ng = ng_in
@@ -88,7 +88,7 @@ def _make_render_kernel(features: KernelFeatures):
                                                 or term[2] != 0.0):
                     # Shadow ray from p, lifted off the surface towards the light's side.
                     scale = wp.max(wp.abs(p[0]), wp.max(wp.abs(p[1]), wp.abs(p[2])))
-                    lift = offset_scene + OFFSET_POSITION_FRACTION * scale
+                    lift = offset_scene + offset_position * scale
                     side = 1.0
                     if wp.dot(ng, ls.direction) < 0.0:
                         side = -1.0
@@ -106,7 +106,8 @@ def _make_render_kernel(features: KernelFeatures):
 
     @wp.kernel(module="unique")
     def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
-                    cam: CameraData, offset_scene: float, width: int, height: int, row0: int,
+                    cam: CameraData, offset_scene: float, offset_position: float, width: int,
+                    height: int, row0: int,
                     spp: int, nx: int, ny: int, stratified: int, seed: int,
                     image: wp.array(dtype=wp.vec4)):
         tid = wp.tid()
@@ -132,7 +133,7 @@ def _make_render_kernel(features: KernelFeatures):
             ray = camera_ray(cam, x_ndc, y_ndc)
             hit = closest_hit(g, ray.origin, ray.direction, float(UNBOUNDED))
             if hit.found != 0:
-                c = shade(g, materials, lights, offset_scene, hit.t, hit.ng, hit.n,
+                c = shade(g, materials, lights, offset_scene, offset_position, hit.t, hit.ng, hit.n,
                           hit.material, hit.double_sided, ray.origin, ray.direction)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
         image[pixel] = total / float(spp)
@@ -175,7 +176,10 @@ class Renderer:
         self.materials = material_data(scene.materials)
         self.lights = light_data(scene.lights)
         self.camera = camera_data(scene.camera)
+        # The shadow-ray lift (docs/contract.md, "Shadows"); attributes so that the stability
+        # report can measure what a fixed epsilon would do instead.
         self.offset_scene = OFFSET_SCENE_FRACTION * scene.extent
+        self.offset_position = OFFSET_POSITION_FRACTION
 
     def features(self, spp: int) -> KernelFeatures:
         lights = self.scene.lights
@@ -211,7 +215,8 @@ class Renderer:
             count = min(rows, height - row0)
             wp.launch(kernel, dim=count * width, device=DEVICE,
                       inputs=[self.geometry.data, self.materials, self.lights, self.camera,
-                              self.offset_scene, width, height, row0, settings.spp, nx, ny,
+                              self.offset_scene, self.offset_position, width, height, row0,
+                              settings.spp, nx, ny,
                               int(settings.sampler == "stratified"), settings.seed, image])
             if progress is not None:
                 with done_lock:

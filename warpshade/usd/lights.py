@@ -41,7 +41,8 @@ def light_intensity(light: UsdLux.LightAPI, time, diag: Diagnostics) -> np.ndarr
                              attribute=name)
         values[name] = value
     with np.errstate(over="ignore"):
-        is_ = values["inputs:color"] * values["inputs:intensity"] * 2.0 ** values["inputs:exposure"]
+        is_ = (values["inputs:color"] * values["inputs:intensity"]
+               * 2.0 ** values["inputs:exposure"])
     if np.any(np.abs(is_) > FLOAT32_MAX):
         diag.warn("light intensities beyond float32 range are clamped to ±3.4e38",
                   str(prim.GetPath()))
@@ -63,8 +64,10 @@ class LightCollector:
         type_name = prim.GetTypeName()
         is_ = light_intensity(light, self._time, self._diag)
         if type_name in DOME_TYPES:
-            if UsdLux.DomeLight(prim) and UsdLux.DomeLight(prim).GetTextureFileAttr().Get(self._time):
-                self._diag.warn("dome light textures are ignored (uniform ambient)", str(prim.GetPath()))
+            texture = prim.GetAttribute("inputs:texture:file")
+            if texture and texture.Get(self._time):
+                self._diag.warn("dome light textures are ignored (uniform ambient)",
+                                str(prim.GetPath()))
             self.ambient += is_
             return
         if type_name == "SphereLight":

@@ -51,21 +51,22 @@ def render_time(stage, settings: RenderSettings) -> Usd.TimeCode:
     return Usd.TimeCode.EarliestTime()
 
 
-def load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
+def load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool = True) -> Scene:
     """Read everything the renderer needs from `stage` at the settings' time.
 
     Raises SceneError (naming the layer, prim and attribute) when the stage cannot be rendered
     as asked: no geometry, an unknown camera path, invalid topology, an error USD itself raises
     while reading (an invalid xformOpOrder, say). Warnings for what the model does not cover
-    are logged on the "warpshade" logger and kept in `Scene.notes`."""
+    are logged on the "warpshade" logger and kept in `Scene.notes`. `camera_relative=False`
+    keeps plain world coordinates (only the stability report uses it, to show the difference)."""
     try:
-        return _load_scene(stage, settings)
+        return _load_scene(stage, settings, camera_relative)
     except Tf.ErrorException as error:
         raise SceneError(f"USD error: {_first_line(error)}",
                          layer=stage.GetRootLayer().identifier) from None
 
 
-def _load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
+def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool) -> Scene:
     time = render_time(stage, settings)
     layer = stage.GetRootLayer().identifier
     diag = Diagnostics()
@@ -85,9 +86,9 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings) -> Scene:
                             (lower, upper), resolution, diag)
     # Camera-relative space: everything moves by −(camera position) in float64 before it is
     # cast to float32, so a scene far from the world origin keeps its float32 precision.
-    origin = camera.world_from_camera[:3, 3].copy()
+    origin = camera.world_from_camera[:3, 3].copy() if camera_relative else np.zeros(3)
     camera.world_from_camera = camera.world_from_camera.copy()
-    camera.world_from_camera[:3, 3] = 0.0
+    camera.world_from_camera[:3, 3] -= origin
     ma, md, ms, mh = walk.materials.arrays()
     return Scene(triangles=_concatenate_meshes(walk.mesh_parts, walk.part_prims, origin),
                  shapes=_shape_arrays(walk.shape_parts, origin),
