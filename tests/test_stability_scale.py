@@ -66,7 +66,7 @@ def test_scaled_scene_renders_the_same_image(scale, unit_image):
     assert off_fraction(image, unit_image) <= 0.01
 
 
-@pytest.mark.parametrize("scale", [1.0, 1e-2, 1e2])
+@pytest.mark.parametrize("scale", [1e-3, 1e-2, 1e-1, 1.0, 10.0, 1e2, 1e3, 1e4, 1e5])
 def test_scene_far_from_the_origin_renders_the_same_image(scale, unit_image):
     image = render(scaled_scene(scale, offset=(1e5, -1e5, 1e5)), (W, H), camera="/Root/Cam")
     assert np.isfinite(image).all()
