@@ -57,22 +57,45 @@ class Geometry:
     """Owns the Warp arrays and BVHs for a scene's geometry (keep it alive while tracing)."""
 
     def __init__(self, scene: Scene, bvh_constructor: str = BVH_CONSTRUCTOR):
+        self.bvh_constructor = bvh_constructor
+        self.data = GeometryData()
+        self.mesh = None
+        self._indices_host = None
+        self._points_host = None
+        self.update(scene)
+
+    def update(self, scene: Scene) -> str:
+        """Take the geometry of `scene` (the next frame of the same stage, say). The triangle
+        BVH is kept when the triangles are the same, refitted when only points moved, and
+        rebuilt when the topology changed. Returns "built", "kept", "refit" or "rebuilt"."""
         tris, shapes = scene.triangles, scene.shapes
-        self.features = TraceFeatures(triangles=tris.count > 0, shapes=shapes.count > 0,
-                                      smooth=tris.count > 0 and not tris.flat)
-        data = GeometryData()
+        features = TraceFeatures(triangles=tris.count > 0, shapes=shapes.count > 0,
+                                 smooth=tris.count > 0 and not tris.flat)
+        data = self.data
         arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
-        if tris.count:
-            self._points = arr(tris.points, wp.vec3)
-            self._indices = arr(tris.indices.ravel(), wp.int32)
-            self.mesh = wp.Mesh(points=self._points, indices=self._indices,
-                                bvh_constructor=bvh_constructor)
-            data.mesh = self.mesh.id
+        same_topology = (self.mesh is not None and tris.count > 0
+                         and np.array_equal(self._indices_host, tris.indices))
+        if same_topology and np.array_equal(self._points_host, tris.points):
+            action = "kept"
+        elif same_topology:
+            self._points.assign(tris.points)
+            self.mesh.refit()
+            action = "refit"
+        else:
+            action = "rebuilt" if self._indices_host is not None else "built"
+            self.mesh = None
+            if tris.count:
+                self._points = arr(tris.points, wp.vec3)
+                self._indices = arr(tris.indices.ravel(), wp.int32)
+                self.mesh = wp.Mesh(points=self._points, indices=self._indices,
+                                    bvh_constructor=self.bvh_constructor)
+                data.mesh = self.mesh.id
+        self._indices_host, self._points_host = tris.indices, tris.points
         data.normals = arr(tris.normals, wp.vec3)
         data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
         data.tri_material = arr(tris.material, wp.int32)
         data.tri_double_sided = arr(tris.double_sided, wp.int32)
-        if shapes.count:
+        if shapes.count:  # a BVH over a few boxes: rebuilt every time, it costs microseconds
             self._lower = arr(shapes.lower, wp.vec3)
             self._upper = arr(shapes.upper, wp.vec3)
             self.shape_bvh = wp.Bvh(self._lower, self._upper)
@@ -82,7 +105,8 @@ class Geometry:
         data.shape_size = arr(shapes.size, wp.float32)
         data.shape_material = arr(shapes.material, wp.int32)
         data.shape_double_sided = arr(shapes.double_sided, wp.int32)
-        self.data = data
+        self.features = features
+        return action
 
 
 def make_queries(features: TraceFeatures):

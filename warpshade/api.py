@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
+import time as time_module
 
 import numpy as np
 
 from . import __version__, film, usd
+from .usd.diagnostics import log
 from .errors import WarpshadeError
 from .render import Renderer
 from .scene import Scene
@@ -39,32 +40,61 @@ def check_output_path(path: str | None, extension: str, flag: str) -> None:
 
 
 def render_stage(stage, settings: RenderSettings | None = None, *, exr_path: str | None = None,
-                 preview_path: str | None = None, progress=None) -> RenderResult:
-    """Render `stage` (a `pxr.Usd.Stage`, already open) with `settings`.
+                 preview_path: str | None = None, progress=None, cancel=None) -> RenderResult:
+    """Render `stage` (a `pxr.Usd.Stage`, already open) with `settings`, at `settings.time`.
 
     Returns the image as float32 (H, W, 4) RGBA (row 0 at the top, A = 1 where a camera ray hit
     geometry) and writes it to `exr_path` (float32 R, G, B, A) and a tone-mapped PNG to
     `preview_path` when given. Raises SceneError / SettingsError / WarpshadeError with a
-    message naming the file, prim or setting at fault."""
-    settings = settings or RenderSettings()
-    check_output_path(exr_path, ".exr", "output")
-    check_output_path(preview_path, ".png", "--preview")
-    t0 = time.perf_counter()
-    scene = usd.load_scene(stage, settings)
-    check_resolution(scene.resolution, settings.spp)
-    check_ray_budget(scene.resolution, settings.spp, int(scene.lights.shadowed.sum()),
-                     settings.max_rays)
-    t1 = time.perf_counter()
-    renderer = Renderer(scene)
-    t2 = time.perf_counter()
-    image = renderer.render(settings, progress=progress)
-    t3 = time.perf_counter()
-    if exr_path:
-        film.write_exr(exr_path, image, exr_attributes(stage, scene, settings))
-    if preview_path:
-        film.write_png(preview_path, image)
-    return RenderResult(image=image, scene=scene,
-                        seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2})
+    message naming the file, prim or setting at fault; RenderCanceled when `cancel` is set."""
+    return StageRenderer(stage, settings).render(exr_path=exr_path, preview_path=preview_path,
+                                                 progress=progress, cancel=cancel)
+
+
+class StageRenderer:
+    """Renders frames of one open stage. Between frames the BVH is kept when the geometry does
+    not change, refitted when only points move, rebuilt when the topology changes; lights,
+    materials, the camera and visibility are re-read at every frame."""
+
+    def __init__(self, stage, settings: RenderSettings | None = None):
+        self.stage = stage
+        self.settings = settings or RenderSettings()
+        self._renderer: Renderer | None = None
+        self._origin = None
+        self._warned: set[str] = set()
+        self.last_update = None  # "built", "kept", "refit" or "rebuilt"
+
+    def render(self, time: float | None = None, *, exr_path: str | None = None,
+               preview_path: str | None = None, progress=None, cancel=None) -> RenderResult:
+        """Render at `time` (default: the settings' time); see `render_stage`."""
+        settings = self.settings if time is None else self.settings.replace(time=time)
+        check_output_path(exr_path, ".exr", "output")
+        check_output_path(preview_path, ".png", "--preview")
+        t0 = time_module.perf_counter()
+        scene = usd.load_scene(self.stage, settings, origin=self._origin, log_warnings=False)
+        for line in scene.notes:  # each warning once per sequence, not once per frame
+            if line not in self._warned:
+                self._warned.add(line)
+                log.warning(line)
+        check_resolution(scene.resolution, settings.spp)
+        check_ray_budget(scene.resolution, settings.spp, int(scene.lights.shadowed.sum()),
+                         settings.max_rays)
+        t1 = time_module.perf_counter()
+        if self._renderer is None:
+            self._renderer = Renderer(scene)
+            self._origin = scene.origin
+            self.last_update = "built"
+        else:
+            self.last_update = self._renderer.update(scene)
+        t2 = time_module.perf_counter()
+        image = self._renderer.render(settings, progress=progress, cancel=cancel)
+        t3 = time_module.perf_counter()
+        if exr_path:
+            film.write_exr(exr_path, image, exr_attributes(self.stage, scene, settings))
+        if preview_path:
+            film.write_png(preview_path, image)
+        return RenderResult(image=image, scene=scene,
+                            seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2})
 
 
 def render_file(path: str, settings: RenderSettings | None = None, **outputs) -> RenderResult:

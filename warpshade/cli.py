@@ -8,7 +8,7 @@ import sys
 import traceback
 
 from . import __version__
-from .errors import WarpshadeError
+from .errors import SettingsError, WarpshadeError
 from .settings import RenderSettings, parse_resolution
 
 EXIT_USER_ERROR = 1
@@ -35,6 +35,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="resolution (default: the stage's render settings, else 640x480)")
     render.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1)")
     render.add_argument("--frame", type=float, metavar="TIME", help="USD time code to render")
+    render.add_argument("--frames", metavar="FRAMESPEC",
+                        help="frames to render into an output path with a frame token "
+                             "(out.####.exr or out.$F4.exr): 101:105, 101:109x2, 1,5,10 "
+                             "(default with a token: the stage's start:end time codes)")
     render.add_argument("--shadows", action="store_true", help="every light casts shadows")
     render.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     render.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
@@ -89,25 +93,48 @@ def _resolution(text: str):
 
 
 def _render(args) -> int:
-    from .api import render_file
+    from . import usd
+    from .api import StageRenderer
+    from .frames import frame_path, has_frame_token, parse_framespec
     from .progress import ProgressBar
 
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
                               seed=args.seed, sampler=args.sampler, max_rays=args.max_rays)
-    bar = ProgressBar("rendering") if (sys.stderr.isatty() and not args.quiet) else None
-    try:
-        result = render_file(args.stage, settings, exr_path=args.output,
-                             preview_path=args.preview, progress=bar)
-    finally:
-        if bar is not None:
-            bar.close()
-    if not args.quiet:
-        width, height = result.scene.resolution
-        s = result.seconds
-        print(f"warpshade: wrote {args.output} ({width}x{height}, {args.spp} spp, camera "
-              f"{result.scene.camera.path}; read {s['read']:.2f}s, build {s['build']:.2f}s, "
-              f"trace {s['trace']:.2f}s)", file=sys.stderr)
+    tokens = has_frame_token(args.output)
+    if args.frames is not None and args.frame is not None:
+        raise SettingsError("--frame and --frames: give one or the other")
+    if args.frames is not None and not tokens:
+        raise SettingsError(f"--frames: the output {args.output!r} needs a frame token "
+                            "(#### or $F4) to write several frames")
+    if args.preview and tokens and not has_frame_token(args.preview):
+        raise SettingsError(f"--preview: {args.preview!r} needs a frame token like the output")
+    stage = usd.open_stage(args.stage)
+    if args.frames is not None:
+        times = parse_framespec(args.frames)
+    elif tokens and args.frame is None:
+        start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+        times = parse_framespec(f"{start:g}:{max(start, end):g}")
+    else:
+        times = [args.frame]
+    renderer = StageRenderer(stage, settings)
+    for k, t in enumerate(times):
+        output = frame_path(args.output, t) if tokens and t is not None else args.output
+        preview = (frame_path(args.preview, t) if args.preview and tokens and t is not None
+                   else args.preview)
+        label = f"frame {t:g} ({k + 1}/{len(times)})" if len(times) > 1 else "rendering"
+        bar = ProgressBar(label) if (sys.stderr.isatty() and not args.quiet) else None
+        try:
+            result = renderer.render(t, exr_path=output, preview_path=preview, progress=bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        if not args.quiet:
+            width, height = result.scene.resolution
+            sec = result.seconds
+            print(f"warpshade: wrote {output} ({width}x{height}, {args.spp} spp, camera "
+                  f"{result.scene.camera.path}; read {sec['read']:.2f}s, {renderer.last_update} "
+                  f"BVH {sec['build']:.2f}s, trace {sec['trace']:.2f}s)", file=sys.stderr)
     return 0
 
 

@@ -65,8 +65,9 @@ def _make_render_kernel(features: KernelFeatures):
 
     @wp.func
     def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
-              offset_position: float, hit_t: float, ng_in: wp.vec3, n_in: wp.vec3, m: int,
-              double_sided: int, origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
+              offset_position: float, eye: wp.vec3, hit_t: float, ng_in: wp.vec3,
+              n_in: wp.vec3, m: int, double_sided: int, origin: wp.vec3,
+              direction: wp.vec3) -> wp.vec3:
         p = origin + hit_t * direction
         v = -direction
         ng = ng_in
@@ -87,7 +88,8 @@ def _make_render_kernel(features: KernelFeatures):
                 if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
                                                 or term[2] != 0.0):
                     # Shadow ray from p, lifted off the surface towards the light's side.
-                    scale = wp.max(wp.abs(p[0]), wp.max(wp.abs(p[1]), wp.abs(p[2])))
+                    e = p - eye  # |P − C|: float32 rounding grows with distance from the camera
+                    scale = wp.max(wp.abs(e[0]), wp.max(wp.abs(e[1]), wp.abs(e[2])))
                     lift = offset_scene + offset_position * scale
                     side = 1.0
                     if wp.dot(ng, ls.direction) < 0.0:
@@ -116,6 +118,8 @@ def _make_render_kernel(features: KernelFeatures):
         if j >= height:
             return
         pixel = j * width + i
+        eye = wp.vec3(cam.world_from_camera[0, 3], cam.world_from_camera[1, 3],
+                      cam.world_from_camera[2, 3])
         total = wp.vec4(0.0, 0.0, 0.0, 0.0)
         state = wp.rand_init(seed, pixel)
         for s in range(spp):
@@ -133,8 +137,8 @@ def _make_render_kernel(features: KernelFeatures):
             ray = camera_ray(cam, x_ndc, y_ndc)
             hit = closest_hit(g, ray.origin, ray.direction, float(UNBOUNDED))
             if hit.found != 0:
-                c = shade(g, materials, lights, offset_scene, offset_position, hit.t, hit.ng, hit.n,
-                          hit.material, hit.double_sided, ray.origin, ray.direction)
+                c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t, hit.ng,
+                          hit.n, hit.material, hit.double_sided, ray.origin, ray.direction)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
         image[pixel] = total / float(spp)
 
@@ -171,8 +175,14 @@ class Renderer:
 
     def __init__(self, scene: Scene):
         runtime.init()
-        self.scene = scene
         self.geometry = Geometry(scene)
+        self.update(scene, geometry=False)
+
+    def update(self, scene: Scene, geometry: bool = True) -> str:
+        """Take the next frame's scene: the BVH is kept, refitted or rebuilt as the geometry
+        requires (see `Geometry.update`); lights, materials and the camera are re-read."""
+        action = self.geometry.update(scene) if geometry else "built"
+        self.scene = scene
         self.materials = material_data(scene.materials)
         self.lights = light_data(scene.lights)
         self.camera = camera_data(scene.camera)
@@ -180,6 +190,7 @@ class Renderer:
         # report can measure what a fixed epsilon would do instead.
         self.offset_scene = OFFSET_SCENE_FRACTION * scene.extent
         self.offset_position = OFFSET_POSITION_FRACTION
+        return action
 
     def features(self, spp: int) -> KernelFeatures:
         lights = self.scene.lights

@@ -27,8 +27,3 @@ class Diagnostics:
             out.append(f"{kind}: {shown}{more}" if paths else kind)
         return out
 
-    def emit(self) -> list[str]:
-        lines = self.lines()
-        for line in lines:
-            log.warning(line)
-        return lines

@@ -10,7 +10,7 @@ from ..errors import SceneError
 from ..scene import Camera, Materials, Scene, Shapes, Triangles
 from ..settings import RenderSettings
 from . import camera as cameras
-from .diagnostics import Diagnostics
+from .diagnostics import Diagnostics, log
 from .geometry import MeshPart, read_mesh, read_shape, shape_world_bounds, transform_part
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
@@ -51,22 +51,31 @@ def render_time(stage, settings: RenderSettings) -> Usd.TimeCode:
     return Usd.TimeCode.EarliestTime()
 
 
-def load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool = True) -> Scene:
+def load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool = True,
+               origin=None, log_warnings: bool = True) -> Scene:
     """Read everything the renderer needs from `stage` at the settings' time.
 
     Raises SceneError (naming the layer, prim and attribute) when the stage cannot be rendered
     as asked: no geometry, an unknown camera path, invalid topology, an error USD itself raises
     while reading (an invalid xformOpOrder, say). Warnings for what the model does not cover
     are logged on the "warpshade" logger and kept in `Scene.notes`. `camera_relative=False`
-    keeps plain world coordinates (only the stability report uses it, to show the difference)."""
+    keeps plain world coordinates (only the stability report uses it, to show the difference);
+    `origin` fixes the camera-relative origin (frames of one sequence share the first frame's,
+    so that static geometry stays bit-identical while the camera moves). With
+    `log_warnings=False` the warnings are only kept in `Scene.notes` (a sequence logs each once)."""
     try:
-        return _load_scene(stage, settings, camera_relative)
+        scene = _load_scene(stage, settings, camera_relative, origin)
     except Tf.ErrorException as error:
         raise SceneError(f"USD error: {_first_line(error)}",
                          layer=stage.GetRootLayer().identifier) from None
+    if log_warnings:
+        for line in scene.notes:
+            log.warning(line)
+    return scene
 
 
-def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool) -> Scene:
+def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool,
+                origin) -> Scene:
     time = render_time(stage, settings)
     layer = stage.GetRootLayer().identifier
     diag = Diagnostics()
@@ -86,7 +95,9 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                             (lower, upper), resolution, diag)
     # Camera-relative space: everything moves by −(camera position) in float64 before it is
     # cast to float32, so a scene far from the world origin keeps its float32 precision.
-    origin = camera.world_from_camera[:3, 3].copy() if camera_relative else np.zeros(3)
+    if origin is None:
+        origin = camera.world_from_camera[:3, 3].copy() if camera_relative else np.zeros(3)
+    origin = np.asarray(origin, np.float64)
     camera.world_from_camera = camera.world_from_camera.copy()
     camera.world_from_camera[:3, 3] -= origin
     ma, md, ms, mh = walk.materials.arrays()
@@ -96,7 +107,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                  lights=walk.lights.build(origin), camera=camera, resolution=resolution,
                  prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
                  origin=origin, time=None if time.IsEarliestTime() else time.GetValue(),
-                 notes=diag.emit())
+                 notes=diag.lines())
 
 
 def _world_bounds(mesh_parts, shape_parts):
