@@ -103,7 +103,7 @@ def test_the_only_render_settings_prim_is_used_without_metadata():
 
 def test_settings_reject_bad_values_up_front():
     for bad in ({"spp": 0}, {"threads": 0}, {"resolution": (0, 5)},
-                {"resolution": (20000, 5)}, {"camera": "Cam"}, {"seed": -1},
+                {"resolution": (20000, 5)}, {"camera": "  "}, {"purposes": ("beauty",)}, {"seed": -1},
                 {"sampler": "sobol"}):
         with pytest.raises(warpshade.SettingsError):
             warpshade.RenderSettings(**bad)

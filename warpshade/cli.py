@@ -28,9 +28,20 @@ def _parser() -> argparse.ArgumentParser:
 
     render = commands.add_parser("render", help="render one frame of a stage to EXR")
     render.add_argument("stage", help="USD file (.usd, .usda, .usdc, .usdz)")
-    render.add_argument("-o", "--output", required=True, help="output .exr path")
-    render.add_argument("--camera", help="camera prim path (default: the render settings' "
-                                         "camera, else the stage's camera, else framing)")
+    render.add_argument("-o", "--output", help="output .exr path (required unless "
+                                                "--list-cameras)")
+    render.add_argument("--camera", help="camera prim path or name (default: the render "
+                                         "settings' camera, else the stage's camera, else "
+                                         "framing)")
+    render.add_argument("--list-cameras", action="store_true",
+                        help="print the stage's cameras, one path a line, and exit")
+    render.add_argument("--purposes", default="default,render",
+                        help="UsdGeom purposes to render, comma-separated (default "
+                             "default,render; also proxy, guide)")
+    render.add_argument("--variant", action="append", default=[], metavar="PRIM:SET=VALUE",
+                        help="select a variant before rendering (repeatable)")
+    render.add_argument("--session-layer", metavar="FILE",
+                        help="a layer composed over the stage (strongest), e.g. overrides")
     render.add_argument("--res", type=_resolution, metavar="WxH",
                         help="resolution (default: the stage's render settings, else 640x480)")
     render.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1)")
@@ -85,6 +96,15 @@ def _warmup(args) -> int:
     return 0
 
 
+def _variant(text: str) -> tuple[str, str, str]:
+    prim, sep, rest = text.partition(":")
+    set_name, eq, value = rest.partition("=")
+    if not (sep and eq and prim.startswith("/") and set_name and value):
+        raise SettingsError(f"--variant: {text!r} is not PRIM:SET=VALUE, e.g. "
+                            "/Asset:modelingVariant=Tall")
+    return prim, set_name, value
+
+
 def _resolution(text: str):
     try:
         return parse_resolution(text)
@@ -98,9 +118,17 @@ def _render(args) -> int:
     from .frames import frame_path, has_frame_token, parse_framespec
     from .progress import ProgressBar
 
+    stage = usd.open_stage(args.stage, args.session_layer,
+                           [_variant(text) for text in args.variant])
+    if args.list_cameras:
+        print("\n".join(usd.list_cameras(stage)))
+        return 0
+    if not args.output:
+        raise SettingsError("-o/--output: an output .exr path is required")
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
-                              seed=args.seed, sampler=args.sampler, max_rays=args.max_rays)
+                              seed=args.seed, sampler=args.sampler, max_rays=args.max_rays,
+                              purposes=tuple(p.strip() for p in args.purposes.split(",")))
     tokens = has_frame_token(args.output)
     if args.frames is not None and args.frame is not None:
         raise SettingsError("--frame and --frames: give one or the other")
@@ -109,7 +137,6 @@ def _render(args) -> int:
                             "(#### or $F4) to write several frames")
     if args.preview and tokens and not has_frame_token(args.preview):
         raise SettingsError(f"--preview: {args.preview!r} needs a frame token like the output")
-    stage = usd.open_stage(args.stage)
     if args.frames is not None:
         times = parse_framespec(args.frames)
     elif tokens and args.frame is None:

@@ -21,6 +21,7 @@ DEFAULT_MAX_RAYS = 20_000_000_000
 # Rows per tile: bands of 16+ rows pulled by threads balance the two cores (see README).
 DEFAULT_TILE_ROWS = 16
 SAMPLERS = ("stratified", "random")
+PURPOSES = ("default", "render", "proxy", "guide")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,8 +29,8 @@ class RenderSettings:
     """What to render and how. ``None`` means "take it from the stage".
 
     resolution: (width, height) in pixels; else the stage's UsdRender.Settings, else 640×480.
-    camera: a camera prim path; else the render settings' camera, else the only camera, else
-        a camera framing the scene's bounds.
+    camera: a camera prim path (or a camera's prim name); else the render settings' camera,
+        else the stage's first camera, else a camera framing the scene's bounds.
     time: a USD time code; else the stage's start time code, else its earliest time sample.
     spp: samples per pixel (1 = one ray through each pixel centre).
     shadows: every light casts shadows (otherwise only lights with ShadowAPI enabled).
@@ -39,6 +40,7 @@ class RenderSettings:
         for spp > 1.
     tile_rows: image rows per tile.
     max_rays: refuse a frame whose rays, W·H·spp·(1 + shadowed lights), exceed this.
+    purposes: the UsdGeom purposes rendered (of default, render, proxy, guide).
     """
 
     resolution: tuple[int, int] | None = None
@@ -51,6 +53,7 @@ class RenderSettings:
     sampler: str = "stratified"
     tile_rows: int = DEFAULT_TILE_ROWS
     max_rays: int = DEFAULT_MAX_RAYS
+    purposes: tuple[str, ...] = ("default", "render")
 
     def __post_init__(self):
         if self.resolution is not None:
@@ -67,8 +70,12 @@ class RenderSettings:
             raise SettingsError(f"max_rays: {self.max_rays!r} is not a whole number >= 1")
         if self.sampler not in SAMPLERS:
             raise SettingsError(f"sampler: {self.sampler!r} is not one of {', '.join(SAMPLERS)}")
-        if self.camera is not None and not self.camera.startswith("/"):
-            raise SettingsError(f"camera: {self.camera!r} is not an absolute prim path")
+        if self.camera is not None and not self.camera.strip():
+            raise SettingsError("camera: empty; give a camera prim path or name")
+        bad = [p for p in self.purposes if p not in PURPOSES]
+        if bad or not self.purposes:
+            raise SettingsError(f"purposes: {', '.join(bad) or 'none given'}: choose from "
+                                f"{', '.join(PURPOSES)}")
 
     @property
     def thread_count(self) -> int:

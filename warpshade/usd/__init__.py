@@ -3,6 +3,6 @@
 USD matrices are row-vector convention (``p_world = p_local · M``); everything leaving this
 package is column-vector convention (``world_from_object = M.T``).
 """
-from .stage import load_scene, open_stage
+from .stage import list_cameras, load_scene, open_stage
 
-__all__ = ["load_scene", "open_stage"]
+__all__ = ["list_cameras", "load_scene", "open_stage"]

@@ -15,25 +15,88 @@ from .geometry import MeshPart, read_mesh, read_shape, shape_world_bounds, trans
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
 
-RENDERED_PURPOSES = {UsdGeom.Tokens.default_, UsdGeom.Tokens.render}
 SHAPE_TYPES = (UsdGeom.Sphere, UsdGeom.Cube)
 
 
-def open_stage(path: str) -> Usd.Stage:
-    """Open a USD layer as a stage. Raises SceneError naming the file on any failure."""
+def open_stage(path: str, session_layer: str | None = None,
+               variants: list[tuple[str, str, str]] = ()) -> Usd.Stage:
+    """Open a USD layer as a stage, with an optional session layer file over it and variant
+    selections (prim path, variant set, variant) authored in the session layer. Raises
+    SceneError naming the file, prim, variant set or variant on any failure."""
+    stage = _open(path, session_layer)
+    if variants:
+        with Usd.EditContext(stage, stage.GetSessionLayer()):
+            for prim_path, set_name, value in variants:
+                select_variant(stage, prim_path, set_name, value)
+    return stage
+
+
+def select_variant(stage, prim_path: str, set_name: str, value: str) -> None:
+    layer = stage.GetRootLayer().identifier
+    prim = stage.GetPrimAtPath(prim_path) if Sdf.Path.IsValidPathString(prim_path) else None
+    if not prim:
+        raise SceneError(f"--variant: no prim at {prim_path}", layer=layer)
+    sets = prim.GetVariantSets()
+    if not sets.HasVariantSet(set_name):
+        raise SceneError(f"--variant: no variant set {set_name!r} (it has "
+                         f"{', '.join(sets.GetNames()) or 'none'})", layer=layer, prim=prim_path)
+    variant_set = sets.GetVariantSet(set_name)
+    names = variant_set.GetVariantNames()
+    if value not in names:
+        raise SceneError(f"--variant: {set_name} has no variant {value!r} (it has "
+                         f"{', '.join(names)})", layer=layer, prim=prim_path)
+    variant_set.SetVariantSelection(value)
+
+
+def _open(path: str, session_layer: str | None) -> Usd.Stage:
     if not os.path.exists(path):
         raise SceneError("no such file", layer=path)
     if os.path.isdir(path):
         raise SceneError("is a folder, not a USD file", layer=path)
     if not Sdf.FileFormat.FindByExtension(os.path.splitext(path)[1].lstrip(".") or "-"):
         raise SceneError("is not a USD file (unknown extension)", layer=path)
+    session = None
+    if session_layer is not None:
+        if not os.path.isfile(session_layer):
+            raise SceneError("--session-layer: no such file", layer=session_layer)
+        try:
+            session = Sdf.Layer.FindOrOpen(session_layer)
+        except Tf.ErrorException as error:
+            raise SceneError(f"--session-layer: cannot be opened as USD: {_first_line(error)}",
+                             layer=session_layer) from None
+        if session is None:
+            raise SceneError("--session-layer: cannot be opened as USD", layer=session_layer)
     try:
-        stage = Usd.Stage.Open(path)
+        stage = (Usd.Stage.Open(path) if session is None
+                 else Usd.Stage.Open(Sdf.Layer.FindOrOpen(path), session))
     except Tf.ErrorException as error:
         raise SceneError(f"cannot be opened as USD: {_first_line(error)}", layer=path) from None
     if stage is None:
         raise SceneError("cannot be opened as USD", layer=path)
     return stage
+
+
+def list_cameras(stage) -> list[str]:
+    """Paths of every camera in the stage (instance proxies included), in traversal order."""
+    return [str(p.GetPath()) for p in Usd.PrimRange(stage.GetPseudoRoot(),
+                                                     Usd.TraverseInstanceProxies())
+            if p.IsA(UsdGeom.Camera)]
+
+
+def resolve_camera(stage, name: str) -> str:
+    """A camera given by path, or by its prim name when that names exactly one camera."""
+    if name.startswith("/"):
+        return name
+    layer = stage.GetRootLayer().identifier
+    paths = list_cameras(stage)
+    matches = [p for p in paths if p.rsplit("/", 1)[-1] == name]
+    if len(matches) == 1:
+        return matches[0]
+    known = ", ".join(paths) or "none"
+    if not matches:
+        raise SceneError(f"--camera: no camera named {name!r} (cameras: {known})", layer=layer)
+    raise SceneError(f"--camera: {len(matches)} cameras are named {name!r}: "
+                     f"{', '.join(matches)}; give the path", layer=layer)
 
 
 def _first_line(error: Exception) -> str:
@@ -129,6 +192,7 @@ class _Traversal:
 
     def __init__(self, stage, time, settings: RenderSettings, diag: Diagnostics):
         self.stage, self.time, self.diag = stage, time, diag
+        self.purposes = set(settings.purposes)
         self.xforms = UsdGeom.XformCache(time)
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
@@ -155,7 +219,7 @@ class _Traversal:
             if imageable.GetVisibilityAttr().Get(self.time) == UsdGeom.Tokens.invisible:
                 iterator.PruneChildren()  # invisibility is inherited
                 return
-            if imageable.ComputePurpose() not in RENDERED_PURPOSES:
+            if imageable.ComputePurpose() not in self.purposes:
                 iterator.PruneChildren()  # so is a guide or proxy purpose
                 return
         if prim.IsA(UsdGeom.PointInstancer):
@@ -254,7 +318,7 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
         return cameras.read_camera(stage, path, time, world, source)
 
     if settings.camera:
-        return read(settings.camera, "--camera")
+        return read(resolve_camera(stage, settings.camera), "--camera")
     path = cameras.settings_camera_path(render_settings)
     if path:
         return read(path, f"{render_settings.GetPath()}.camera")
