@@ -13,7 +13,6 @@ On start, `DIR/serve.json` records the URL and pid, for scripts and tests.
 """
 from __future__ import annotations
 
-import contextlib
 import ipaddress
 import json
 import logging
@@ -24,7 +23,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import uvicorn
 
@@ -33,6 +31,7 @@ from warpshade.errors import WarpshadeError
 from .api import create_app
 from .settings import ServiceSettings
 from .store import open_store
+from .worker import remove_partial_outputs
 
 log = logging.getLogger("warpshade.service")
 # A worker that keeps dying is started again no faster than this.
@@ -164,18 +163,6 @@ class Service:
                     log.warning("worker process %s did not stop; killing it", proc.pid)
                     proc.kill()
                     proc.wait()
-
-
-def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
-    """Delete what a lost attempt may have left beside its final path: its temporary EXR
-    (see worker.py) and the writer's own temporary file inside it."""
-    removed = []
-    pattern = f".{final.name}.attempt{attempt}.*"
-    for path in [*final.parent.glob(pattern), *final.parent.glob("." + pattern)]:
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
-            removed.append(path)
-    return removed
 
 
 def exit_with_parent(parent_pid: int, on_exit) -> None:

@@ -347,13 +347,17 @@ class JobStore:
 
     # -- leases -------------------------------------------------------------------------
 
-    def claim(self, worker_id: str, lease_ttl: float) -> Claim | None:
+    def claim(self, worker_id: str, lease_ttl: float,
+              swept: list[Swept] | None = None) -> Claim | None:
         """Lease the next frame to `worker_id`: highest job priority first, then the oldest
         job, then the lowest frame; skip paused and canceled jobs. Expired leases are swept
-        first, in the same transaction. Returns None when nothing is queued."""
+        first, in the same transaction (appended to `swept` when given). Returns None when
+        nothing is queued."""
         now = self.clock()
         with self._write() as conn:
-            self._sweep(conn, now)
+            expired = self._sweep(conn, now)
+            if swept is not None:
+                swept.extend(expired)
             candidate = conn.execute(
                 sa.select(frames.c.id, frames.c.attempt)
                 .join(jobs, jobs.c.id == frames.c.job_id)

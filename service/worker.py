@@ -154,7 +154,10 @@ class Worker:
 
     def run_one(self) -> Outcome | None:
         """Claim, render and publish one frame. None when no frame is queued."""
-        claim = self.store.claim(self.id, self.settings.lease_ttl)
+        swept: list = []
+        claim = self.store.claim(self.id, self.settings.lease_ttl, swept)
+        for lost in swept:
+            remove_partial_outputs(self.settings.outputs_dir / lost.output, lost.attempt)
         if claim is None:
             return None
         attempt_log = AttemptLog()
@@ -304,6 +307,18 @@ class Worker:
         """Ask the loop to end; a frame being rendered stops at its next tile and goes back
         to the queue without using up its retries."""
         self._stopping.set()
+
+
+def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
+    """Delete what a lost attempt may have left beside its final path: its temporary EXR
+    and the EXR writer's own temporary file, both named after the attempt."""
+    removed = []
+    pattern = f".{final.name}.attempt{attempt}.*"
+    for path in [*final.parent.glob(pattern), *final.parent.glob("." + pattern)]:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+            removed.append(path)
+    return removed
 
 
 def _remove(path: Path) -> None:

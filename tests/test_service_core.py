@@ -433,3 +433,20 @@ def test_scene_paths_stay_inside_the_scene_root(tmp_path):
     no_root = ServiceSettings(data_dir=tmp_path / "d")
     with pytest.raises(jobs.InvalidRequest, match="no --scene-root"):
         jobs.resolve_scene("sub/ok.usda", no_root, lambda i: None)
+
+
+def test_a_lost_attempts_partial_files_are_removed_when_its_lease_is_swept(service):
+    job = service.submit(frames="1")
+    claim = service.store.claim("died-writing", TTL)
+    folder = service.output(job, 1).parent
+    folder.mkdir(parents=True)
+    partial = [folder / ".cornell_box.0001.exr.attempt1.died-writing.tmp.exr",
+               folder / "..cornell_box.0001.exr.attempt1.died-writing.tmp.exr.x1y2.tmp.exr"]
+    for path in partial:
+        path.write_bytes(b"half an EXR")
+    unrelated = folder / ".cornell_box.0001.exr.attempt10.other.tmp.exr"
+    unrelated.write_bytes(b"another attempt's")
+    service.clock.advance(TTL + 1)
+    [outcome] = service.drain()
+    assert (claim.attempt, outcome.attempt, outcome.state) == (1, 2, "succeeded")
+    assert leftovers(folder) == [unrelated.name]
