@@ -127,11 +127,12 @@ def mesh_scene(points, faces):
     empty = Shapes(kind=np.zeros(0, np.int32), object_from_world=np.zeros((0, 4, 4), np.float32),
                    size=np.zeros(0, np.float32), material=np.zeros(0, np.int32),
                    double_sided=np.zeros(0, np.int32), prim=np.zeros(0, np.int32),
-                   lower=np.zeros((0, 3), np.float32), upper=np.zeros((0, 3), np.float32))
+                   instance=np.zeros(0, np.int32), lower=np.zeros((0, 3), np.float32),
+                   upper=np.zeros((0, 3), np.float32))
     tris = Triangles(points=points, indices=faces, normals=np.zeros((n, 3), np.float32),
                      normal_index=np.repeat(np.arange(n, dtype=np.int32)[:, None], 3, 1),
                      material=np.zeros(n, np.int32), double_sided=np.zeros(n, np.int32),
-                     prim=np.zeros(n, np.int32), flat=True)
+                     prim=np.zeros(n, np.int32), instance=np.full(n, -1, np.int32), flat=True)
     return Scene(triangles=tris, shapes=empty, materials=None, lights=None, camera=None,
                  resolution=(1, 1), prim_paths=["/Mesh"], bounds=(points.min(0), points.max(0)),
                  origin=np.zeros(3), time=None)
@@ -177,7 +178,7 @@ def test_rays_at_analytic_cube_edges_and_corners_hit():
                     object_from_world=np.eye(4, dtype=np.float32)[None],
                     size=np.array([1.0], np.float32), material=np.zeros(1, np.int32),
                     double_sided=np.zeros(1, np.int32), prim=np.zeros(1, np.int32),
-                    lower=np.full((1, 3), -1.0, np.float32), upper=np.full((1, 3), 1.0, np.float32))
+                    instance=np.full(1, -1, np.int32), lower=np.full((1, 3), -1.0, np.float32), upper=np.full((1, 3), 1.0, np.float32))
     scene = mesh_scene(*icosphere(0))
     scene.shapes = shapes
     scene.triangles = Triangles(points=np.zeros((0, 3), np.float32),
@@ -185,6 +186,7 @@ def test_rays_at_analytic_cube_edges_and_corners_hit():
                                 normals=np.zeros((0, 3), np.float32),
                                 normal_index=np.zeros((0, 3), np.int32),
                                 material=np.zeros(0, np.int32), double_sided=np.zeros(0, np.int32),
-                                prim=np.zeros(0, np.int32), flat=True)
+                                prim=np.zeros(0, np.int32), instance=np.zeros(0, np.int32),
+                                flat=True)
     found = trace_closest(Geometry(scene), origins, directions.astype(np.float32))
     assert int((found == 0).sum()) == 0, f"{(found == 0).sum()} holes in {len(found)} rays"

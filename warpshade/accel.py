@@ -26,12 +26,16 @@ class GeometryData:
     normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
     tri_material: wp.array(dtype=wp.int32)
     tri_double_sided: wp.array(dtype=wp.int32)
+    tri_prim: wp.array(dtype=wp.int32)
+    tri_instance: wp.array(dtype=wp.int32)
     shape_bvh: wp.uint64
     shape_kind: wp.array(dtype=wp.int32)
     shape_object_from_world: wp.array(dtype=wp.mat44)
     shape_size: wp.array(dtype=wp.float32)
     shape_material: wp.array(dtype=wp.int32)
     shape_double_sided: wp.array(dtype=wp.int32)
+    shape_prim: wp.array(dtype=wp.int32)
+    shape_instance: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -42,6 +46,8 @@ class Hit:
     n: wp.vec3         # unit shading normal
     material: int
     double_sided: int
+    prim: int          # index into Scene.prim_paths
+    instance: int      # PointInstancer instance index, -1 outside instancers
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +101,8 @@ class Geometry:
         data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
         data.tri_material = arr(tris.material, wp.int32)
         data.tri_double_sided = arr(tris.double_sided, wp.int32)
+        data.tri_prim = arr(tris.prim, wp.int32)
+        data.tri_instance = arr(tris.instance, wp.int32)
         if shapes.count:  # a BVH over a few boxes: rebuilt every time, it costs microseconds
             self._lower = arr(shapes.lower, wp.vec3)
             self._upper = arr(shapes.upper, wp.vec3)
@@ -105,6 +113,8 @@ class Geometry:
         data.shape_size = arr(shapes.size, wp.float32)
         data.shape_material = arr(shapes.material, wp.int32)
         data.shape_double_sided = arr(shapes.double_sided, wp.int32)
+        data.shape_prim = arr(shapes.prim, wp.int32)
+        data.shape_instance = arr(shapes.instance, wp.int32)
         self.features = features
         return action
 
@@ -135,6 +145,8 @@ def make_queries(features: TraceFeatures):
                     hit.n = wp.normalize(n)
                 hit.material = g.tri_material[q.face]
                 hit.double_sided = g.tri_double_sided[q.face]
+                hit.prim = g.tri_prim[q.face]
+                hit.instance = g.tri_instance[q.face]
         if wp.static(SHAPES):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)
@@ -148,6 +160,8 @@ def make_queries(features: TraceFeatures):
                     hit.n = s.normal
                     hit.material = g.shape_material[index]
                     hit.double_sided = g.shape_double_sided[index]
+                    hit.prim = g.shape_prim[index]
+                    hit.instance = g.shape_instance[index]
         return hit
 
     @wp.func

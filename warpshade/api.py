@@ -20,6 +20,7 @@ class RenderResult:
     image: np.ndarray          # float32 (H, W, 4) RGBA, row 0 at the top
     scene: Scene
     seconds: dict[str, float]  # "read", "build", "trace"
+    aovs: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # settings.aovs
 
     @property
     def warnings(self) -> list[str]:
@@ -88,12 +89,14 @@ class StageRenderer:
             self.last_update = self._renderer.update(scene)
         t2 = time_module.perf_counter()
         image = self._renderer.render(settings, progress=progress, cancel=cancel)
+        aovs = {name: self._renderer.aovs[name] for name in settings.aovs}
         t3 = time_module.perf_counter()
         if exr_path:
-            film.write_exr(exr_path, image, exr_attributes(self.stage, scene, settings))
+            film.write_exr(exr_path, image, exr_attributes(self.stage, scene, settings),
+                           film.aov_channels(aovs, set(settings.half_aovs)))
         if preview_path:
             film.write_png(preview_path, image)
-        return RenderResult(image=image, scene=scene,
+        return RenderResult(image=image, scene=scene, aovs=aovs,
                             seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2})
 
 
@@ -102,10 +105,37 @@ def render_file(path: str, settings: RenderSettings | None = None, **outputs) ->
     return render_stage(usd.open_stage(path), settings, **outputs)
 
 
+def camera_matrices(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """OpenEXR's worldToCamera and worldToNDC (Imath row-vector convention, p' = p·M).
+
+    Camera space is USD's (looking down −Z, +Y up). NDC is warpshade's pixel mapping: after the
+    divide by w, x and y run from −1 to 1 across the image (y up), as in docs/contract.md."""
+    cam = scene.camera
+    world_from_camera = cam.world_from_camera.copy()
+    world_from_camera[:3, 3] += scene.origin
+    camera_from_world = np.linalg.inv(world_from_camera)
+    if cam.orthographic:
+        projection = np.diag([20.0 / cam.horizontal_aperture, 20.0 / cam.vertical_aperture,
+                              0.0, 1.0])
+        projection[2, 3] = 1.0
+    else:
+        projection = np.zeros((4, 4))
+        projection[0, 0] = 2.0 * cam.focal_length / cam.horizontal_aperture
+        projection[1, 1] = 2.0 * cam.focal_length / cam.vertical_aperture
+        projection[2, 3] = 1.0
+        projection[3, 2] = -1.0
+    # C order: OpenEXR reads the array's memory as rows.
+    return (np.ascontiguousarray(camera_from_world.T, dtype=np.float32),
+            np.ascontiguousarray((projection @ camera_from_world).T, dtype=np.float32))
+
+
 def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
     """Header attributes. Nothing that varies between runs (no timings), so the same command
     writes the same bytes."""
+    world_to_camera, world_to_ndc = camera_matrices(scene)
     return {
+        "worldToCamera": world_to_camera,
+        "worldToNDC": world_to_ndc,
         "software": f"warpshade {__version__}",
         "warpshade:stage": stage.GetRootLayer().identifier,
         "warpshade:camera": scene.camera.path,

@@ -56,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--sampler", choices=("stratified", "random"), default="stratified",
                         help="sample placement for --spp > 1 (default stratified)")
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
+    render.add_argument("--aov", action="append", default=[], metavar="NAME[:half]",
+                        help="add an AOV to the EXR: depth, normal, albedo, position, primId, "
+                             "instanceId; ':half' writes it as half floats; comma lists work")
     render.add_argument("--max-rays", type=int, default=RenderSettings.max_rays,
                         help="refuse frames tracing more rays, W*H*spp*(1+shadowed lights) "
                              "(default %(default).3g)")
@@ -96,6 +99,18 @@ def _warmup(args) -> int:
     return 0
 
 
+def _aovs(values: list[str]) -> dict:
+    names, half = [], []
+    for item in (v.strip() for text in values for v in text.split(",") if v.strip()):
+        name, _, kind = item.partition(":")
+        if kind not in ("", "half", "float"):
+            raise SettingsError(f"--aov: {item!r}: the type after ':' is half or float")
+        names.append(name)
+        if kind == "half":
+            half.append(name)
+    return {"aovs": tuple(dict.fromkeys(names)), "half_aovs": tuple(half)}
+
+
 def _variant(text: str) -> tuple[str, str, str]:
     prim, sep, rest = text.partition(":")
     set_name, eq, value = rest.partition("=")
@@ -118,17 +133,18 @@ def _render(args) -> int:
     from .frames import frame_path, has_frame_token, parse_framespec
     from .progress import ProgressBar
 
-    stage = usd.open_stage(args.stage, args.session_layer,
-                           [_variant(text) for text in args.variant])
-    if args.list_cameras:
-        print("\n".join(usd.list_cameras(stage)))
-        return 0
-    if not args.output:
-        raise SettingsError("-o/--output: an output .exr path is required")
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
                               seed=args.seed, sampler=args.sampler, max_rays=args.max_rays,
-                              purposes=tuple(p.strip() for p in args.purposes.split(",")))
+                              purposes=tuple(p.strip() for p in args.purposes.split(",")),
+                              **_aovs(args.aov))
+    variants = [_variant(text) for text in args.variant]
+    if not args.output and not args.list_cameras:
+        raise SettingsError("-o/--output: an output .exr path is required")
+    stage = usd.open_stage(args.stage, args.session_layer, variants)
+    if args.list_cameras:
+        print("\n".join(usd.list_cameras(stage)))
+        return 0
     tokens = has_frame_token(args.output)
     if args.frames is not None and args.frame is not None:
         raise SettingsError("--frame and --frames: give one or the other")

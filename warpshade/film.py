@@ -47,12 +47,33 @@ def atomic_path(path: str):
             os.close(dir_fd)
 
 
-def write_exr(path: str, rgba: np.ndarray, attributes: dict | None = None) -> None:
-    """Write (H, W, 4) RGBA as a float32 scanline EXR (ZIP), row 0 at the top."""
+# AOV channel names, as OpenEXR and compositors expect them.
+AOV_CHANNELS = {"depth": ("Z",), "normal": ("N.x", "N.y", "N.z"),
+                "albedo": ("albedo.R", "albedo.G", "albedo.B"), "position": ("P.x", "P.y", "P.z"),
+                "primId": ("primId",), "instanceId": ("instanceId",)}
+
+
+def aov_channels(aovs: dict, half: set[str] = frozenset()) -> dict:
+    """AOV arrays (H, W) or (H, W, 3) → EXR channels: float32, or float16 for names in
+    `half` (ids are always float32: float16 holds integers exactly only up to 2048)."""
+    channels = {}
+    for name, array in aovs.items():
+        dtype = np.float16 if name in half and "Id" not in name else np.float32
+        planes = array[..., None] if array.ndim == 2 else array
+        for k, channel in enumerate(AOV_CHANNELS[name]):
+            channels[channel] = np.ascontiguousarray(planes[..., k], dtype=dtype)
+    return channels
+
+
+def write_exr(path: str, rgba: np.ndarray, attributes: dict | None = None,
+              extra_channels: dict | None = None) -> None:
+    """Write (H, W, 4) RGBA as a float32 scanline EXR (ZIP), row 0 at the top, with any
+    `extra_channels` (name → (H, W) array; float16 arrays are written as half)."""
     rgba = np.ascontiguousarray(rgba, dtype=np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update(attributes or {})
     channels = {name: np.ascontiguousarray(rgba[..., c]) for c, name in enumerate("RGBA")}
+    channels.update(extra_channels or {})
     with atomic_path(path) as tmp:
         with OpenEXR.File(header, channels) as exr:
             exr.write(tmp)
@@ -60,9 +81,19 @@ def write_exr(path: str, rgba: np.ndarray, attributes: dict | None = None) -> No
 
 def read_exr(path: str) -> np.ndarray:
     """Read an RGBA EXR back as float32 (H, W, 4)."""
+    channels = read_exr_channels(path)
+    return np.stack([channels[c].astype(np.float32) for c in "RGBA"], axis=-1)
+
+
+def read_exr_channels(path: str) -> dict:
+    """Every channel of an EXR, name → (H, W) array in its stored type."""
     with OpenEXR.File(path, separate_channels=True) as exr:
-        channels = exr.channels()
-        return np.stack([channels[c].pixels.astype(np.float32) for c in "RGBA"], axis=-1)
+        return {name: channel.pixels for name, channel in exr.channels().items()}
+
+
+def read_exr_header(path: str) -> dict:
+    with OpenEXR.File(path, separate_channels=True) as exr:
+        return dict(exr.header())
 
 
 def tone_map(rgba: np.ndarray) -> np.ndarray:

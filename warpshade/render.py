@@ -22,7 +22,7 @@ from .errors import WarpshadeError
 from .lights import UNBOUNDED, LightData, light_data, sample_light
 from .runtime import DEVICE
 from .scene import Scene
-from .settings import RenderSettings
+from .settings import AOVS, RenderSettings
 from .shading import MaterialData, ShadeFeatures, make_light_term, material_data
 
 # Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
@@ -38,6 +38,21 @@ class KernelFeatures:
     shade: ShadeFeatures
     shadows: bool   # some light casts shadows
     jitter: bool    # more than one sample per pixel
+    aovs: bool = False  # write depth, normal, albedo, position, primId, instanceId
+
+
+# Arbitrary output variables beside the colour (docs/contract.md, "AOVs").
+AOV_NAMES = AOVS
+
+
+@wp.struct
+class AovData:
+    depth: wp.array(dtype=wp.float32)     # camera distance of the hit, 0 where missed
+    normal: wp.array(dtype=wp.vec3)       # world shading normal, facing as shaded
+    albedo: wp.array(dtype=wp.vec3)       # md
+    position: wp.array(dtype=wp.vec3)     # hit point, camera-relative (the host adds origin)
+    prim: wp.array(dtype=wp.float32)      # index into Scene.prim_paths, −1 where missed
+    instance: wp.array(dtype=wp.float32)  # PointInstancer instance, −1 where none
 
 
 def stratification(spp: int) -> tuple[int, int]:
@@ -61,21 +76,14 @@ def render_kernel(features: KernelFeatures):
 def _make_render_kernel(features: KernelFeatures):
     closest_hit, occluded = make_queries(features.trace)
     light_term = make_light_term(features.shade)
-    SHADOWS, JITTER = features.shadows, features.jitter
+    SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
 
     @wp.func
     def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
-              offset_position: float, eye: wp.vec3, hit_t: float, ng_in: wp.vec3,
-              n_in: wp.vec3, m: int, double_sided: int, origin: wp.vec3,
-              direction: wp.vec3) -> wp.vec3:
+              offset_position: float, eye: wp.vec3, hit_t: float, ng: wp.vec3, n: wp.vec3,
+              m: int, origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
         p = origin + hit_t * direction
         v = -direction
-        ng = ng_in
-        n = n_in
-        # Sides: a double-sided surface hit from behind is shaded as its front.
-        if double_sided != 0 and wp.dot(direction, ng) > 0.0:
-            ng = -ng
-            n = -n
         color = wp.cw_mul(materials.ambient[m], lights.ambient)
         if wp.dot(v, n) < 0.0:
             return color  # seen from behind: diffuse and specular are 0
@@ -111,7 +119,7 @@ def _make_render_kernel(features: KernelFeatures):
                     cam: CameraData, offset_scene: float, offset_position: float, width: int,
                     height: int, row0: int,
                     spp: int, nx: int, ny: int, stratified: int, seed: int,
-                    image: wp.array(dtype=wp.vec4)):
+                    image: wp.array(dtype=wp.vec4), aov: AovData):
         tid = wp.tid()
         j = row0 + tid / width
         i = tid - (tid / width) * width
@@ -121,6 +129,12 @@ def _make_render_kernel(features: KernelFeatures):
         eye = wp.vec3(cam.world_from_camera[0, 3], cam.world_from_camera[1, 3],
                       cam.world_from_camera[2, 3])
         total = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        depth = float(0.0)
+        normal = wp.vec3(0.0)
+        albedo = wp.vec3(0.0)
+        position = wp.vec3(0.0)
+        prim = float(-1.0)
+        instance = float(-1.0)
         state = wp.rand_init(seed, pixel)
         for s in range(spp):
             sx = 0.5
@@ -137,10 +151,33 @@ def _make_render_kernel(features: KernelFeatures):
             ray = camera_ray(cam, x_ndc, y_ndc)
             hit = closest_hit(g, ray.origin, ray.direction, float(UNBOUNDED))
             if hit.found != 0:
-                c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t, hit.ng,
-                          hit.n, hit.material, hit.double_sided, ray.origin, ray.direction)
+                ng = hit.ng
+                n = hit.n
+                # Sides: a double-sided surface hit from behind is shaded as its front.
+                if hit.double_sided != 0 and wp.dot(ray.direction, ng) > 0.0:
+                    ng = -ng
+                    n = -n
+                c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t, ng, n,
+                          hit.material, ray.origin, ray.direction)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
+                if wp.static(AOVS):
+                    # Continuous AOVs are averaged like the colour; ids come from sample 0.
+                    depth += hit.t
+                    normal = normal + n
+                    albedo = albedo + materials.diffuse[hit.material]
+                    position = position + ray.origin + hit.t * ray.direction
+                    if s == 0:
+                        prim = float(hit.prim)
+                        instance = float(hit.instance)
         image[pixel] = total / float(spp)
+        if wp.static(AOVS):
+            weight = 1.0 / float(spp)
+            aov.depth[pixel] = depth * weight
+            aov.normal[pixel] = normal * weight
+            aov.albedo[pixel] = albedo * weight
+            aov.position[pixel] = position * weight
+            aov.prim[pixel] = prim
+            aov.instance[pixel] = instance
 
     return render_tile
 
@@ -164,6 +201,17 @@ def warmup(progress=None) -> int:
         if progress is not None:
             progress(done, len(features))
     return len(features)
+
+
+def _aov_buffers(count: int) -> AovData:
+    aov = AovData()
+    aov.depth = wp.zeros(count, dtype=wp.float32, device=DEVICE)
+    aov.normal = wp.zeros(count, dtype=wp.vec3, device=DEVICE)
+    aov.albedo = wp.zeros(count, dtype=wp.vec3, device=DEVICE)
+    aov.position = wp.zeros(count, dtype=wp.vec3, device=DEVICE)
+    aov.prim = wp.zeros(count, dtype=wp.float32, device=DEVICE)
+    aov.instance = wp.zeros(count, dtype=wp.float32, device=DEVICE)
+    return aov
 
 
 class RenderCanceled(WarpshadeError):
@@ -203,7 +251,8 @@ class Renderer:
 
     def render(self, settings: RenderSettings, progress=None,
                features: KernelFeatures | None = None, cancel=None) -> np.ndarray:
-        """Render at the scene's resolution. Returns float32 (H, W, 4) RGBA, row 0 at the top.
+        """Render at the scene's resolution. Returns float32 (H, W, 4) RGBA, row 0 at the top;
+        with `settings.aovs`, `self.aovs` then holds every AOV (see `AOV_NAMES`) as float32.
 
         `progress(done_rows, total_rows)` is called from worker threads as tiles finish.
         `cancel` (anything with `is_set()`, e.g. a threading.Event) is checked before each
@@ -211,9 +260,13 @@ class Renderer:
         overrides the scene's own kernel feature set (benchmarks use it to measure what
         specialisation saves); it must include every feature the scene needs."""
         width, height = self.scene.resolution
-        kernel = render_kernel(features or self.features(settings.spp))
+        features = features or self.features(settings.spp)
+        if settings.aovs:
+            features = dataclasses.replace(features, aovs=True)
+        kernel = render_kernel(features)
         wp.load_module(kernel.module, device=DEVICE)
         image = wp.zeros(width * height, dtype=wp.vec4, device=DEVICE)
+        aov = _aov_buffers(width * height if features.aovs else 0)
         nx, ny = stratification(settings.spp)
         rows = settings.tile_rows
         starts = list(range(0, height, rows))
@@ -228,7 +281,7 @@ class Renderer:
                       inputs=[self.geometry.data, self.materials, self.lights, self.camera,
                               self.offset_scene, self.offset_position, width, height, row0,
                               settings.spp, nx, ny,
-                              int(settings.sampler == "stratified"), settings.seed, image])
+                              int(settings.sampler == "stratified"), settings.seed, image, aov])
             if progress is not None:
                 with done_lock:
                     done[0] += count
@@ -246,4 +299,18 @@ class Renderer:
             finally:
                 # On an error, a cancel or Ctrl-C, drop the tiles not started yet.
                 pool.shutdown(wait=True, cancel_futures=True)
+        self.aovs = {}
+        if features.aovs:
+            shape = (height, width)
+            hit = image.numpy().reshape(height, width, 4)[..., 3:4] > 0
+            self.aovs = {
+                "depth": aov.depth.numpy().reshape(shape),
+                "normal": aov.normal.numpy().reshape(shape + (3,)),
+                "albedo": aov.albedo.numpy().reshape(shape + (3,)),
+                # World position: camera-relative plus the origin, where a ray hit.
+                "position": np.where(hit, aov.position.numpy().reshape(shape + (3,))
+                                     + self.scene.origin, 0.0).astype(np.float32),
+                "primId": aov.prim.numpy().reshape(shape),
+                "instanceId": aov.instance.numpy().reshape(shape),
+            }
         return image.numpy().reshape(height, width, 4)

@@ -38,6 +38,7 @@ class Triangles:
     material: np.ndarray
     double_sided: np.ndarray
     prim: np.ndarray
+    instance: np.ndarray  # (T,) int32 PointInstancer instance index, -1 outside instancers
     flat: bool  # every face is flat shaded (no normal interpolation needed)
 
     @property
@@ -57,6 +58,7 @@ class Shapes:
     material: np.ndarray
     double_sided: np.ndarray
     prim: np.ndarray
+    instance: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
 

@@ -22,6 +22,7 @@ DEFAULT_MAX_RAYS = 20_000_000_000
 DEFAULT_TILE_ROWS = 16
 SAMPLERS = ("stratified", "random")
 PURPOSES = ("default", "render", "proxy", "guide")
+AOVS = ("depth", "normal", "albedo", "position", "primId", "instanceId")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,8 @@ class RenderSettings:
     tile_rows: image rows per tile.
     max_rays: refuse a frame whose rays, W·H·spp·(1 + shadowed lights), exceed this.
     purposes: the UsdGeom purposes rendered (of default, render, proxy, guide).
+    aovs: outputs beside the colour: depth, normal, albedo, position, primId, instanceId.
+    half_aovs: those of `aovs` written as half floats (ids stay float32).
     """
 
     resolution: tuple[int, int] | None = None
@@ -54,6 +57,8 @@ class RenderSettings:
     tile_rows: int = DEFAULT_TILE_ROWS
     max_rays: int = DEFAULT_MAX_RAYS
     purposes: tuple[str, ...] = ("default", "render")
+    aovs: tuple[str, ...] = ()
+    half_aovs: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.resolution is not None:
@@ -72,6 +77,9 @@ class RenderSettings:
             raise SettingsError(f"sampler: {self.sampler!r} is not one of {', '.join(SAMPLERS)}")
         if self.camera is not None and not self.camera.strip():
             raise SettingsError("camera: empty; give a camera prim path or name")
+        unknown = [a for a in self.aovs if a not in AOVS]
+        if unknown:
+            raise SettingsError(f"aovs: {', '.join(unknown)}: choose from {', '.join(AOVS)}")
         bad = [p for p in self.purposes if p not in PURPOSES]
         if bad or not self.purposes:
             raise SettingsError(f"purposes: {', '.join(bad) or 'none given'}: choose from "

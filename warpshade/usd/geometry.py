@@ -32,6 +32,7 @@ class MeshPart:
     face_material: np.ndarray  # (T,) int32
     double_sided: bool
     flat: bool                # normals are the face normals
+    instance: int = -1        # PointInstancer instance index, -1 outside instancers
 
 
 @dataclasses.dataclass
@@ -41,6 +42,7 @@ class ShapePart:
     size: float                    # sphere radius or cube half edge
     material: int
     double_sided: bool
+    instance: int = -1
 
 
 def _fail(prim, attribute: str, message: str):

@@ -1,6 +1,7 @@
 """Open a stage and read it, at one time, into a `Scene`."""
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -199,21 +200,23 @@ class _Traversal:
         self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
         self.cameras, self.settings_prims = [], []
         self._read_parts: dict = {}
+        self._prim_index: dict[str, int] = {}
 
     def world(self, prim) -> np.ndarray:
         return np.array(self.xforms.GetLocalToWorldTransform(prim), np.float64).T
 
-    def visit(self, root, to_world: np.ndarray | None = None) -> None:
+    def visit(self, root, to_world: np.ndarray | None = None, instance: int = -1) -> None:
+        """Walk `root`'s subtree; inside a PointInstancer `instance` is the instance index."""
         iterator = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
         for prim in iterator:
             try:
-                self._visit_prim(prim, iterator, to_world)
+                self._visit_prim(prim, iterator, to_world, instance)
             except Tf.ErrorException as error:
                 raise SceneError(f"USD error: {_first_line(error)}",
                                  layer=self.stage.GetRootLayer().identifier,
                                  prim=str(prim.GetPath())) from None
 
-    def _visit_prim(self, prim, iterator, to_world) -> None:
+    def _visit_prim(self, prim, iterator, to_world, instance) -> None:
         if prim.IsA(UsdGeom.Imageable):
             imageable = UsdGeom.Imageable(prim)
             if imageable.GetVisibilityAttr().Get(self.time) == UsdGeom.Tokens.invisible:
@@ -226,7 +229,7 @@ class _Traversal:
             self._instancer(prim, to_world)
             iterator.PruneChildren()  # prototypes render only through the instancer
         elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
-            self._gprim(prim, to_world)
+            self._gprim(prim, to_world, instance)
         elif prim.IsA(UsdGeom.Gprim):
             self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
                            str(prim.GetPath()))
@@ -260,14 +263,18 @@ class _Traversal:
             self._read_parts[key] = part
         return self._read_parts[key]
 
-    def _gprim(self, prim, to_world) -> None:
+    def _gprim(self, prim, to_world, instance: int) -> None:
         part = self._read(prim)
         if part is None:
             return
         if to_world is not None:
             part = transform_part(part, to_world)
-        index = len(self.prim_paths)
-        self.prim_paths.append(str(prim.GetPath()))
+        part = dataclasses.replace(part, instance=instance)
+        path = str(prim.GetPath())
+        if path not in self._prim_index:  # instances of one prototype share its primId
+            self._prim_index[path] = len(self.prim_paths)
+            self.prim_paths.append(path)
+        index = self._prim_index[path]
         if isinstance(part, MeshPart):
             self.mesh_parts.append(part)
             self.part_prims.append(index)
@@ -303,7 +310,8 @@ class _Traversal:
             if not proto:
                 continue
             instance_from_proto = np.array(instance, np.float64).T
-            self.visit(proto, instancer_world @ instance_from_proto @ proto_from_world[proto_index])
+            self.visit(proto, instancer_world @ instance_from_proto @ proto_from_world[proto_index],
+                       instance=k)
 
 def _time_text(time) -> str:
     return "earliest" if time.IsEarliestTime() else f"{time.GetValue():g}"
@@ -340,7 +348,8 @@ def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
                          normals=np.zeros((0, 3), np.float32),
                          normal_index=np.zeros((0, 3), np.int32),
                          material=np.zeros(0, np.int32), double_sided=np.zeros(0, np.int32),
-                         prim=np.zeros(0, np.int32), flat=True)
+                         prim=np.zeros(0, np.int32), instance=np.zeros(0, np.int32),
+                         flat=True)
     offsets = np.cumsum([0] + [len(p.points) for p in parts])
     normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
     return Triangles(
@@ -354,6 +363,7 @@ def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
                                      for p in parts]),
         prim=np.concatenate([np.full(len(p.indices), i, np.int32)
                              for p, i in zip(parts, part_prims)]),
+        instance=np.concatenate([np.full(len(p.indices), p.instance, np.int32) for p in parts]),
         flat=all(p.flat for p in parts),
     )
 
@@ -371,6 +381,7 @@ def _shape_arrays(parts, origin) -> Shapes:
         material=np.array([p.material for p, _ in parts], np.int32),
         double_sided=np.array([int(p.double_sided) for p, _ in parts], np.int32),
         prim=np.array([i for _, i in parts], np.int32),
+        instance=np.array([p.instance for p, _ in parts], np.int32),
         lower=np.array([b[0] for b in bounds], np.float32).reshape(n, 3),
         upper=np.array([b[1] for b in bounds], np.float32).reshape(n, 3),
     )

@@ -1,0 +1,140 @@
+"""AOVs: depth, normal, albedo, position, primId, instanceId in the EXR, checked against closed
+forms; header camera matrices."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, UsdGeom
+
+import warpshade
+from stages import (bind, distant_light, new_stage, ortho_camera, ortho_pixel_points,
+                    perspective_camera, phong_material, quad)
+from warpshade.cli import main
+from warpshade.film import read_exr_channels, read_exr_header
+
+W, H = 40, 30
+ALL = ("depth", "normal", "albedo", "position", "primId", "instanceId")
+
+
+def render_aovs(stage, **settings):
+    settings.setdefault("resolution", (W, H))
+    settings.setdefault("camera", "/Cam")
+    return warpshade.render_stage(stage, warpshade.RenderSettings(aovs=ALL, **settings))
+
+
+def test_depth_and_position_on_a_plane_match_the_ray_geometry():
+    stage = new_stage()
+    perspective_camera(stage, focal=20.0, aperture=(16.0, 12.0))
+    quad(stage, "/Wall", half=50.0, z=-5.0)
+    distant_light(stage, "/Sun", (0, 0, 1))
+    aovs = render_aovs(stage).aovs
+    i, j = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dx = (2 * i / W - 1) * 16.0 / 2 / 20.0
+    dy = (1 - 2 * j / H) * 12.0 / 2 / 20.0
+    np.testing.assert_allclose(aovs["depth"], 5.0 * np.sqrt(dx**2 + dy**2 + 1), rtol=2e-6)
+    np.testing.assert_allclose(aovs["position"][..., 2], -5.0, atol=2e-6)
+    np.testing.assert_allclose(aovs["position"][..., 0], 5.0 * dx, atol=2e-6)
+    np.testing.assert_allclose(aovs["position"][..., 1], 5.0 * dy, atol=2e-6)
+    np.testing.assert_allclose(aovs["normal"], np.broadcast_to([0, 0, 1], (H, W, 3)), atol=1e-7)
+
+
+def test_normals_and_albedo_on_a_sphere():
+    stage = new_stage()
+    ortho_camera(stage)
+    ball = UsdGeom.Sphere.Define(stage, "/Ball")
+    ball.CreateRadiusAttr(1.2)
+    ball.AddTranslateOp().Set(Gf.Vec3d(100.0, 0.0, 0.0))   # position adds the origin back
+    UsdGeom.Xformable(stage.GetPrimAtPath("/Cam")).GetOrderedXformOps()[0].Set(
+        Gf.Vec3d(100.0, 0.0, 10.0))
+    bind(ball, phong_material(stage, "/M", diffuse=(0.3, 0.6, 0.9)))
+    distant_light(stage, "/Sun", (0, 0, 1))
+    aovs = render_aovs(stage).aovs
+    x, y = ortho_pixel_points(W, H)
+    r2 = 1.44 - x**2 - y**2
+    hit = r2 > 0
+    expected = np.stack([x, y, np.sqrt(np.maximum(r2, 0))], -1) / 1.2
+    np.testing.assert_allclose(aovs["normal"][hit], expected[hit], atol=2e-5)
+    np.testing.assert_allclose(aovs["normal"][~hit], 0.0)
+    np.testing.assert_allclose(aovs["albedo"][hit], np.broadcast_to([0.3, 0.6, 0.9], (hit.sum(), 3)),
+                               rtol=1e-6)
+    np.testing.assert_allclose(aovs["position"][hit][:, 0], 100.0 + x[hit], atol=1e-4)
+    np.testing.assert_allclose(aovs["depth"][hit], 10.0 - np.sqrt(r2[hit]), rtol=1e-5)
+    assert np.all(aovs["depth"][~hit] == 0.0)
+
+
+def test_prim_and_instance_ids():
+    stage = new_stage()
+    ortho_camera(stage)
+    inst = UsdGeom.PointInstancer.Define(stage, "/Inst")
+    UsdGeom.Sphere.Define(stage, "/Inst/Protos/Ball").CreateRadiusAttr(0.3)
+    inst.CreatePrototypesRel().SetTargets([Sdf.Path("/Inst/Protos/Ball")])
+    inst.CreateProtoIndicesAttr([0, 0, 0])
+    inst.CreatePositionsAttr([(-1.5, 0, 0), (0, 0, 0), (1.5, 0, 0)])
+    quad(stage, "/Floor", half=3.0, z=-1.0)
+    distant_light(stage, "/Sun", (0, 0, 1))
+    result = render_aovs(stage)
+    prim, instance = result.aovs["primId"], result.aovs["instanceId"]
+    paths = result.scene.prim_paths
+    x, y = ortho_pixel_points(W, H)
+    for k, cx in enumerate((-1.5, 0.0, 1.5)):
+        inside = (x - cx) ** 2 + y**2 < 0.06
+        assert set(np.unique(instance[inside])) == {k}
+        assert {paths[int(p)] for p in np.unique(prim[inside])} == {"/Inst/Protos/Ball"}
+    floor = (np.abs(y) > 0.5)
+    assert {paths[int(p)] for p in np.unique(prim[floor])} == {"/Floor"}
+    assert set(np.unique(instance[floor])) == {-1}
+
+
+def test_misses_have_id_minus_one_and_zero_elsewhere():
+    stage = new_stage()
+    ortho_camera(stage)
+    UsdGeom.Sphere.Define(stage, "/Ball").CreateRadiusAttr(0.5)
+    aovs = render_aovs(stage).aovs
+    miss = aovs["depth"] == 0
+    assert miss.any()
+    assert np.all(aovs["primId"][miss] == -1) and np.all(aovs["instanceId"][miss] == -1)
+    assert np.all(aovs["position"][miss] == 0) and np.all(aovs["normal"][miss] == 0)
+
+
+def test_exr_channels_types_and_camera_matrices(tmp_path):
+    stage = new_stage()
+    eye = np.eye(4)
+    eye[:3, 3] = (0.5, 0.3, 8.0)
+    perspective_camera(stage, world_from_camera=eye, focal=25.0, aperture=(24.0, 18.0))
+    ball = UsdGeom.Sphere.Define(stage, "/Ball")
+    ball.CreateRadiusAttr(0.2)
+    ball.AddTranslateOp().Set(Gf.Vec3d(1.0, -0.8, 0.0))
+    distant_light(stage, "/Sun", (0, 0, 1))
+    path = tmp_path / "s.usda"
+    stage.GetRootLayer().Export(str(path))
+    out = tmp_path / "aov.exr"
+    assert main(["render", str(path), "-o", str(out), "--res", "64x48", "--camera", "/Cam",
+                 "--aov", "depth,normal:half", "--aov", "albedo,position,primId,instanceId",
+                 "-q"]) == 0
+    channels = read_exr_channels(str(out))
+    assert sorted(channels) == sorted(["R", "G", "B", "A", "Z", "N.x", "N.y", "N.z", "albedo.R",
+                                       "albedo.G", "albedo.B", "P.x", "P.y", "P.z", "primId",
+                                       "instanceId"])
+    assert channels["N.x"].dtype == np.float16 and channels["Z"].dtype == np.float32
+    header = read_exr_header(str(out))
+    # The sphere's centre, projected by worldToNDC (row vectors), lands on its silhouette's
+    # centre in the image.
+    ndc = np.array([1.0, -0.8, 0.0, 1.0]) @ header["worldToNDC"].astype(np.float64)
+    ndc = ndc[:2] / ndc[3]
+    col = (ndc[0] + 1) / 2 * 64
+    row = (1 - ndc[1]) / 2 * 48
+    alpha = channels["A"]
+    rows, cols = np.nonzero(alpha)
+    assert abs(cols.mean() + 0.5 - col) < 0.5 and abs(rows.mean() + 0.5 - row) < 0.5
+    # worldToCamera takes the camera position to the origin.
+    np.testing.assert_allclose(np.array([0.5, 0.3, 8.0, 1.0]) @ header["worldToCamera"],
+                               [0, 0, 0, 1], atol=1e-6)
+
+
+def test_bad_aov_names(capsys):
+    with pytest.raises(warpshade.SettingsError, match="aovs: beauty"):
+        warpshade.RenderSettings(aovs=("depth", "beauty"))
+    assert main(["render", "x.usda", "-o", "x.exr", "--aov", "depth:int8"]) == 1
+    assert "--aov: 'depth:int8'" in capsys.readouterr().err
+    assert main(["render", "x.usda", "-o", "x.exr", "--aov", "beauty"]) == 1
+    assert "aovs: beauty" in capsys.readouterr().err
