@@ -138,3 +138,94 @@ def test_bad_aov_names(capsys):
     assert "--aov: 'depth:int8'" in capsys.readouterr().err
     assert main(["render", "x.usda", "-o", "x.exr", "--aov", "beauty"]) == 1
     assert "aovs: beauty" in capsys.readouterr().err
+
+
+PRODUCTS = '''#usda 1.0
+(
+    renderSettingsPrimPath = "/Render/Settings"
+    startTimeCode = 1
+    endTimeCode = 2
+)
+def Sphere "Ball"
+{
+}
+def Camera "Cam"
+{
+    double3 xformOp:translate = (0, 0, 8)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def Camera "Wide"
+{
+    float focalLength = 10
+    double3 xformOp:translate = (0, 0, 8)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def Scope "Render"
+{
+    def RenderSettings "Settings"
+    {
+        rel camera = </Cam>
+        uniform int2 resolution = (32, 24)
+        rel products = [</Render/Beauty>, </Render/Data>]
+    }
+    def RenderProduct "Beauty"
+    {
+        token productName = "beauty.####.exr"
+        rel orderedVars = [</Render/Vars/Ci>]
+    }
+    def RenderProduct "Data"
+    {
+        token productName = "data.####.exr"
+        rel camera = </Wide>
+        uniform int2 resolution = (16, 12)
+        rel orderedVars = [</Render/Vars/Ci>, </Render/Vars/Depth>, </Render/Vars/N>,
+                           </Render/Vars/Foo>]
+    }
+    def Scope "Vars"
+    {
+        def RenderVar "Ci"
+        {
+            string sourceName = "Ci"
+        }
+        def RenderVar "Depth"
+        {
+            string sourceName = "depth"
+            token dataType = "half"
+        }
+        def RenderVar "N"
+        {
+            string sourceName = "normal"
+            token dataType = "color3f"
+        }
+        def RenderVar "Foo"
+        {
+            string sourceName = "cryptomatte"
+        }
+    }
+}
+'''
+
+
+def test_render_products_write_one_exr_each_with_their_vars(tmp_path, monkeypatch, capsys):
+    stage = tmp_path / "products.usda"
+    stage.write_text(PRODUCTS)
+    monkeypatch.chdir(tmp_path)
+    assert main(["render", str(stage)]) == 0
+    err = capsys.readouterr().err
+    assert "cryptomatte" in err and "/Render/Vars/Foo" in err
+    names = sorted(p.name for p in tmp_path.glob("*.exr"))
+    assert names == ["beauty.0001.exr", "beauty.0002.exr", "data.0001.exr", "data.0002.exr"]
+    beauty = read_exr_channels(str(tmp_path / "beauty.0001.exr"))
+    data = read_exr_channels(str(tmp_path / "data.0002.exr"))
+    assert sorted(beauty) == ["A", "B", "G", "R"] and beauty["R"].shape == (24, 32)
+    assert sorted(data) == ["A", "B", "G", "N.x", "N.y", "N.z", "R", "Z"]
+    assert data["Z"].dtype == np.float16 and data["N.x"].dtype == np.float32
+    assert data["R"].shape == (12, 16)
+    # The product's own camera (focal length 10) sees the unit sphere smaller than /Cam does.
+    assert data["A"].mean() < beauty["A"].mean()
+    # Depth of pixel (row 6, col 8): its ray from (0, 0, 8) against the unit sphere.
+    d = np.array([(2 * 8.5 / 16 - 1) * 20.955 / 2 / 10, (1 - 2 * 6.5 / 12) * 15.2908 / 2 / 10, -1])
+    d /= np.linalg.norm(d)
+    b = -8 * d[2]
+    expected = b - np.sqrt(b * b - 63.0)
+    np.testing.assert_allclose(data["Z"][6, 8], expected, rtol=1e-3)  # half precision

@@ -132,6 +132,7 @@ def _render(args) -> int:
     from .api import StageRenderer
     from .frames import frame_path, has_frame_token, parse_framespec
     from .progress import ProgressBar
+    from .usd.diagnostics import Diagnostics, log
 
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
@@ -139,17 +140,32 @@ def _render(args) -> int:
                               purposes=tuple(p.strip() for p in args.purposes.split(",")),
                               **_aovs(args.aov))
     variants = [_variant(text) for text in args.variant]
-    if not args.output and not args.list_cameras:
-        raise SettingsError("-o/--output: an output .exr path is required")
+    if args.frames is not None and args.frame is not None:
+        raise SettingsError("--frame and --frames: give one or the other")
     stage = usd.open_stage(args.stage, args.session_layer, variants)
     if args.list_cameras:
         print("\n".join(usd.list_cameras(stage)))
         return 0
-    tokens = has_frame_token(args.output)
-    if args.frames is not None and args.frame is not None:
-        raise SettingsError("--frame and --frames: give one or the other")
+
+    # What to write: -o with the flags' AOVs, else the stage's RenderProducts.
+    if args.output:
+        jobs = [(args.output, settings)]
+    else:
+        diag = Diagnostics()
+        products = usd.read_products(usd.find_render_settings(stage), settings.time or 0, diag)
+        for line in diag.lines():
+            log.warning(line)
+        if not products:
+            raise SettingsError("-o/--output: an output .exr path is required (the stage's "
+                                "render settings name no RenderProduct)")
+        jobs = [(p.path, settings.replace(camera=args.camera or p.camera,
+                                          resolution=args.res or p.resolution,
+                                          aovs=tuple(dict.fromkeys(settings.aovs + p.aovs)),
+                                          half_aovs=settings.half_aovs + p.half_aovs))
+                for p in products]
+    tokens = any(has_frame_token(output) for output, _ in jobs)
     if args.frames is not None and not tokens:
-        raise SettingsError(f"--frames: the output {args.output!r} needs a frame token "
+        raise SettingsError(f"--frames: the output {jobs[0][0]!r} needs a frame token "
                             "(#### or $F4) to write several frames")
     if args.preview and tokens and not has_frame_token(args.preview):
         raise SettingsError(f"--preview: {args.preview!r} needs a frame token like the output")
@@ -160,24 +176,27 @@ def _render(args) -> int:
         times = parse_framespec(f"{start:g}:{max(start, end):g}")
     else:
         times = [args.frame]
-    renderer = StageRenderer(stage, settings)
+
+    renderers = [StageRenderer(stage, job_settings) for _, job_settings in jobs]
     for k, t in enumerate(times):
-        output = frame_path(args.output, t) if tokens and t is not None else args.output
-        preview = (frame_path(args.preview, t) if args.preview and tokens and t is not None
-                   else args.preview)
-        label = f"frame {t:g} ({k + 1}/{len(times)})" if len(times) > 1 else "rendering"
-        bar = ProgressBar(label) if (sys.stderr.isatty() and not args.quiet) else None
-        try:
-            result = renderer.render(t, exr_path=output, preview_path=preview, progress=bar)
-        finally:
-            if bar is not None:
-                bar.close()
-        if not args.quiet:
-            width, height = result.scene.resolution
-            sec = result.seconds
-            print(f"warpshade: wrote {output} ({width}x{height}, {args.spp} spp, camera "
-                  f"{result.scene.camera.path}; read {sec['read']:.2f}s, {renderer.last_update} "
-                  f"BVH {sec['build']:.2f}s, trace {sec['trace']:.2f}s)", file=sys.stderr)
+        for (template, _), renderer in zip(jobs, renderers):
+            output = frame_path(template, t) if tokens and t is not None else template
+            preview = (frame_path(args.preview, t) if args.preview and tokens and t is not None
+                       else args.preview)
+            label = f"frame {t:g} ({k + 1}/{len(times)})" if len(times) > 1 else "rendering"
+            bar = ProgressBar(label) if (sys.stderr.isatty() and not args.quiet) else None
+            try:
+                result = renderer.render(t, exr_path=output, preview_path=preview, progress=bar)
+            finally:
+                if bar is not None:
+                    bar.close()
+            if not args.quiet:
+                width, height = result.scene.resolution
+                sec = result.seconds
+                print(f"warpshade: wrote {output} ({width}x{height}, {args.spp} spp, camera "
+                      f"{result.scene.camera.path}; read {sec['read']:.2f}s, "
+                      f"{renderer.last_update} BVH {sec['build']:.2f}s, trace "
+                      f"{sec['trace']:.2f}s)", file=sys.stderr)
     return 0
 
 
