@@ -48,7 +48,8 @@ class JobRequest(BaseModel):
                           Field(min_length=2, max_length=2)] | None = Field(
         None, description="[width, height]; default: the stage's render settings")
     spp: StrictInt = Field(1, ge=1, le=MAX_SPP, description="samples per pixel")
-    camera: StrictStr | None = Field(None, max_length=4096, description="camera prim path")
+    camera: StrictStr | None = Field(None, min_length=1, max_length=4096,
+                                     description="camera prim path")
     shadows: StrictBool = Field(False, description="every light casts shadows")
     priority: StrictInt = Field(0, ge=-1000, le=1000,
                                 description="higher first; equal priorities first come first")
