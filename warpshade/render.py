@@ -187,9 +187,10 @@ def all_features() -> list[KernelFeatures]:
     traces = [TraceFeatures(triangles=t, shapes=s, smooth=sm)
               for t in (True, False) for s in (True, False) for sm in (False, True)
               if (t or s) and (t or not sm)]
-    return [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec), shadows=sh, jitter=j)
+    return [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec), shadows=sh, jitter=j,
+                           aovs=aov)
             for trace in traces for spec in (False, True) for sh in (False, True)
-            for j in (False, True)]
+            for j in (False, True) for aov in (False, True)]
 
 
 def warmup(progress=None) -> int:
