@@ -10,7 +10,7 @@ import logging
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, UsdGeom, UsdShade
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
 
 import warpshade
 from stages import (bind, distant_light, dome_light, mesh, new_stage, ortho_camera,
@@ -584,3 +584,32 @@ def test_api_renders_an_open_stage_without_a_file(tmp_path):
     from warpshade.film import read_exr
     np.testing.assert_array_equal(read_exr(str(out)), result.image)
     assert result.image.dtype == np.float32 and result.image.shape == (H, W, 4)
+
+
+def test_material_binding_full_rules_collection_strength_and_full_purpose():
+    stage = new_stage()
+    ortho_camera(stage)
+    root = UsdGeom.Xform.Define(stage, "/Root")
+    left = quad(stage, "/Root/Left", half=0.9)
+    left.AddTranslateOp().Set(Gf.Vec3d(-1.0, 0, 0))
+    right = quad(stage, "/Root/Right", half=0.9)
+    right.AddTranslateOp().Set(Gf.Vec3d(1.0, 0, 0))
+    red = phong_material(stage, "/Red", diffuse=(1, 0, 0))
+    green = phong_material(stage, "/Green", diffuse=(0, 1, 0))
+    blue = phong_material(stage, "/Blue", diffuse=(0, 0, 1))
+    # A direct all-purpose binding on Left, a "full" purpose binding on Right that must win
+    # over its all-purpose one, and a strongerThanDescendants collection binding on /Root that
+    # wins over Left's own binding.
+    UsdShade.MaterialBindingAPI.Apply(left.GetPrim()).Bind(red)
+    right_api = UsdShade.MaterialBindingAPI.Apply(right.GetPrim())
+    right_api.Bind(red)
+    right_api.Bind(blue, materialPurpose=UsdShade.Tokens.full)
+    collection = Usd.CollectionAPI.Apply(root.GetPrim(), "greens")
+    collection.CreateIncludesRel().AddTarget("/Root/Left")
+    UsdShade.MaterialBindingAPI.Apply(root.GetPrim()).Bind(
+        collection, green, bindingName="greens",
+        bindingStrength=UsdShade.Tokens.strongerThanDescendants)
+    distant_light(stage, "/Sun", (0, 0, 1))
+    image = render(stage, (W, H))
+    np.testing.assert_allclose(image[15, 10, :3], [0, 1, 0], atol=1e-6)  # collection, stronger
+    np.testing.assert_allclose(image[15, 30, :3], [0, 0, 1], atol=1e-6)  # full purpose

@@ -74,7 +74,10 @@ class MaterialTable:
 
     def for_prim(self, prim) -> int:
         """Row for a gprim or GeomSubset prim: its bound material, else its display colour."""
-        material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+        # UsdShade's full resolution rules: direct and collection bindings, bindMaterialAs
+        # strength, the "full" (final render) purpose falling back to all-purpose bindings.
+        material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(
+            UsdShade.Tokens.full)
         if material:
             row = self._material_row(material)
             if row is not None:
