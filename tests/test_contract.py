@@ -613,3 +613,17 @@ def test_material_binding_full_rules_collection_strength_and_full_purpose():
     image = render(stage, (W, H))
     np.testing.assert_allclose(image[15, 10, :3], [0, 1, 0], atol=1e-6)  # collection, stronger
     np.testing.assert_allclose(image[15, 30, :3], [0, 0, 1], atol=1e-6)  # full purpose
+
+
+def test_a_stage_without_lights_gets_a_headlight_unless_asked_not_to(caplog):
+    stage = new_stage()
+    eye = rotation_to((0.0, 0.6, 0.8))
+    eye[:3, 3] = (0.0, 6.0, 8.0)
+    perspective_camera(stage, world_from_camera=eye)
+    quad(stage, "/Wall", half=50.0)  # +Z facing: N·L = 0.8 for L = the camera's +Z axis
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        lit = render(stage, (8, 6))
+    np.testing.assert_allclose(lit[..., 0], 0.18 * 0.8, rtol=1e-5)
+    assert any("headlight" in r.message for r in caplog.records)
+    dark = render(stage, (8, 6), default_light=False)
+    assert np.all(dark[..., :3] == 0.0) and np.all(dark[..., 3] == 1.0)

@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                              "(out.####.exr or out.$F4.exr): 101:105, 101:109x2, 1,5,10 "
                              "(default with a token: the stage's start:end time codes)")
     render.add_argument("--shadows", action="store_true", help="every light casts shadows")
+    render.add_argument("--no-default-light", action="store_true",
+                        help="leave a stage without lights unlit (default: a headlight)")
     render.add_argument("--threads", type=int, help="worker threads (default: all cores)")
     render.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
     render.add_argument("--sampler", choices=("stratified", "random"), default="stratified",
@@ -138,7 +140,7 @@ def _render(args) -> int:
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
                               seed=args.seed, sampler=args.sampler, max_rays=args.max_rays,
                               purposes=tuple(p.strip() for p in args.purposes.split(",")),
-                              **_aovs(args.aov))
+                              default_light=not args.no_default_light, **_aovs(args.aov))
     variants = [_variant(text) for text in args.variant]
     if args.frames is not None and args.frame is not None:
         raise SettingsError("--frame and --frames: give one or the other")

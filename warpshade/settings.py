@@ -44,6 +44,7 @@ class RenderSettings:
     purposes: the UsdGeom purposes rendered (of default, render, proxy, guide).
     aovs: outputs beside the colour: depth, normal, albedo, position, primId, instanceId.
     half_aovs: those of `aovs` written as half floats (ids stay float32).
+    default_light: light a stage that has no lights with a headlight.
     """
 
     resolution: tuple[int, int] | None = None
@@ -59,6 +60,7 @@ class RenderSettings:
     purposes: tuple[str, ...] = ("default", "render")
     aovs: tuple[str, ...] = ()
     half_aovs: tuple[str, ...] = ()
+    default_light: bool = True
 
     def __post_init__(self):
         if self.resolution is not None:

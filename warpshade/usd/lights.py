@@ -90,6 +90,16 @@ class LightCollector:
         self.shadowed.append(int(self._shadows_all or self._casts_shadows(prim)))
         self.paths.append(str(prim.GetPath()))
 
+    def add_headlight(self, camera_z_axis) -> None:
+        """A distant light shining along the view (L = the camera's +Z axis), intensity 1,
+        casting shadows only with --shadows."""
+        axis = np.asarray(camera_z_axis, np.float64)
+        self.kind.append(LIGHT_DISTANT)
+        self.vector.append(axis / np.linalg.norm(axis))
+        self.intensity.append(np.ones(3))
+        self.shadowed.append(int(self._shadows_all))
+        self.paths.append("(headlight)")
+
     def _casts_shadows(self, prim) -> bool:
         if not prim.HasAPI(UsdLux.ShadowAPI):
             return False

@@ -149,14 +149,21 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
         raise SceneError("no renderable geometry (Mesh, Sphere or Cube) at time "
                          f"{_time_text(time)}", layer=layer)
 
-    if not walk.lights.kind and not walk.lights.ambient.any():
-        diag.warn("no lights (and no DomeLight ambient): every pixel is black, A marks the hits")
     lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts)
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
     camera = _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
                             (lower, upper), resolution, diag)
+    if not walk.lights.kind and not walk.lights.ambient.any():
+        if settings.default_light:
+            # A stage without lights gets a headlight, as usdview and usdrecord give one.
+            walk.lights.add_headlight(camera.world_from_camera[:3, 2])
+            diag.warn("no lights in the stage: a headlight (a distant light along the view, "
+                      "intensity 1) lights it; --no-default-light turns it off")
+        else:
+            diag.warn("no lights (and no DomeLight ambient): every pixel is black, A marks "
+                      "the hits")
     # Camera-relative space: everything moves by −(camera position) in float64 before it is
     # cast to float32, so a scene far from the world origin keeps its float32 precision.
     if origin is None:
