@@ -77,7 +77,10 @@ def parse_frames(text: str, limit: int) -> tuple[int, ...]:
 def check_render(resolution, spp: int, camera: str | None, shadows: bool, seed: int,
                  settings: ServiceSettings) -> dict:
     """The shared render settings of a job, within the service's limits."""
-    render = {"spp": spp, "shadows": bool(shadows), "seed": seed}
+    # The limit travels with the job: a frame whose resolution comes from the stage is
+    # checked against it by the worker, once the stage is read.
+    render = {"spp": spp, "shadows": bool(shadows), "seed": seed,
+              "max_samples": settings.max_samples_per_frame}
     if resolution is not None:
         if len(resolution) != 2:
             raise InvalidRequest("resolution", f"{resolution!r} is not [width, height]")
@@ -101,6 +104,15 @@ def check_render(resolution, spp: int, camera: str | None, shadows: bool, seed: 
         field, _, message = str(error).partition(": ")
         raise InvalidRequest(field, message) from None
     return render
+
+
+def check_samples(resolution, spp: int, limit: int | None) -> None:
+    """A frame's width · height · spp within the job's limit (SettingsError otherwise)."""
+    width, height = resolution
+    if limit is not None and width * height * spp > limit:
+        raise SettingsError(f"resolution: {width}x{height} (from the stage) at {spp} spp is "
+                            f"{width * height * spp} samples a frame, more than this "
+                            f"service's limit of {limit}")
 
 
 def check_output_template(template: str) -> str:

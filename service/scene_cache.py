@@ -19,7 +19,9 @@ A cached stage is dropped when its file's size or modification time changes.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import os
+import time
 
 import numpy as np
 import warp as wp
@@ -53,9 +55,11 @@ class SceneCache:
         self.capacity = capacity
         self._entries: collections.OrderedDict[str, _Entry] = collections.OrderedDict()
 
-    def prepare(self, path: str, settings: RenderSettings) -> tuple[Renderer, object, str]:
-        """The renderer for `path` at `settings.time`, the stage, and how the renderer was
-        obtained (kept, refit, built, rebuilt). Raises SceneError / SettingsError."""
+    def prepare(self, path: str, settings: RenderSettings) -> "Prepared":
+        """The renderer for `path` at `settings.time`, the stage, how the renderer was
+        obtained (kept, refit, built, rebuilt) and the seconds spent. Raises SceneError /
+        SettingsError."""
+        t0 = time.perf_counter()
         stat = os.stat(path)
         key = (stat.st_size, stat.st_mtime_ns)
         entry = self._entries.get(path)
@@ -66,11 +70,13 @@ class SceneCache:
             while len(self._entries) > self.capacity:
                 self._entries.popitem(last=False)
         self._entries.move_to_end(path)
+        t1 = time.perf_counter()
         scene = usd.load_scene(entry.stage, settings)
         # The checks `warpshade.render_stage` makes before rendering.
         check_resolution(scene.resolution, settings.spp)
         check_ray_budget(scene.resolution, settings.spp, int(scene.lights.shadowed.sum()),
                          settings.max_rays)
+        t2 = time.perf_counter()
         if entry.renderer is None:
             entry.renderer, how = Renderer(scene), BUILT
         elif same_geometry(entry.renderer.scene, scene):
@@ -82,7 +88,17 @@ class SceneCache:
             how = REFIT
         else:
             entry.renderer, how = Renderer(scene), REBUILT
-        return entry.renderer, entry.stage, how
+        t3 = time.perf_counter()
+        return Prepared(entry.renderer, entry.stage, how,
+                        {"open": t1 - t0, "read": t2 - t1, "bvh": t3 - t2})
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    renderer: Renderer
+    stage: object                  # the pxr Usd.Stage
+    geometry: str                  # kept, refit, built, rebuilt
+    seconds: dict[str, float]      # open (0 when the stage was kept), read, bvh
 
 
 _TOPOLOGY = {"triangles": ("indices", "normal_index", "material", "double_sided", "prim"),

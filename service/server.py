@@ -34,8 +34,10 @@ from .store import open_store
 from .worker import remove_partial_outputs
 
 log = logging.getLogger("warpshade.service")
-# A worker that keeps dying is started again no faster than this.
+# A worker that exits is started again after RESTART_DELAY, doubling (up to RESTART_MAX)
+# while workers keep exiting within RESTART_MAX of their start.
 RESTART_DELAY = 1.0
+RESTART_MAX = 30.0
 # How long stopping workers may take to hand their frames back before they are killed.
 STOP_GRACE = 10.0
 
@@ -136,19 +138,22 @@ class Service:
         return command
 
     def _supervise(self) -> None:
+        delay = RESTART_DELAY
+        started = [0.0] * len(self._workers)
         while not self._stop.is_set():
             with self._workers_lock:
                 for i, proc in enumerate(self._workers):
-                    if proc is not None and proc.poll() is None:
+                    if self._stop.is_set() or (proc is not None and proc.poll() is None):
                         continue
                     if proc is not None:
+                        quick = time.monotonic() - started[i] < RESTART_MAX
+                        delay = min(delay * 2, RESTART_MAX) if quick else RESTART_DELAY
                         log.warning("worker process %s exited with %s; starting another",
                                     proc.pid, proc.returncode)
-                    if self._stop.is_set():
-                        break
                     self._workers[i] = subprocess.Popen(self.worker_command(),
                                                         stdin=subprocess.DEVNULL)
-            self._stop.wait(RESTART_DELAY)
+                    started[i] = time.monotonic()
+            self._stop.wait(delay)
 
     def _stop_workers(self) -> None:
         with self._workers_lock:

@@ -145,6 +145,18 @@ class Swept:
     failed: bool
 
 
+def next_frame_query():
+    """The next frame to claim: highest priority, then oldest job, then lowest frame, of jobs
+    neither paused nor canceled. Row-locked ``FOR UPDATE OF frames SKIP LOCKED`` where the
+    database has it (PostgreSQL), so concurrent claimers take different rows."""
+    return (sa.select(frames.c.id, frames.c.attempt)
+            .join(jobs, jobs.c.id == frames.c.job_id)
+            .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
+                   jobs.c.canceled == sa.false())
+            .order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame)
+            .limit(1).with_for_update(of=frames, skip_locked=True))
+
+
 def job_state(job, counts: dict[str, int]) -> str:
     """A job's state from its flags and its frames' states."""
     total = sum(counts.values())
@@ -358,13 +370,7 @@ class JobStore:
             expired = self._sweep(conn, now)
             if swept is not None:
                 swept.extend(expired)
-            candidate = conn.execute(
-                sa.select(frames.c.id, frames.c.attempt)
-                .join(jobs, jobs.c.id == frames.c.job_id)
-                .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
-                       jobs.c.canceled == sa.false())
-                .order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame)
-                .limit(1).with_for_update(of=frames, skip_locked=True)).first()
+            candidate = conn.execute(next_frame_query()).first()
             if candidate is None:
                 return None
             attempt = candidate.attempt + 1

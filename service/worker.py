@@ -37,7 +37,7 @@ from warpshade.api import exr_attributes
 from warpshade.errors import WarpshadeError
 from warpshade.render import RenderCanceled
 
-from .jobs import render_settings
+from .jobs import check_samples, render_settings
 from .scene_cache import SceneCache
 from .settings import ServiceSettings
 from .store import Claim, JobStore, open_store, sha256_file
@@ -211,17 +211,24 @@ class Worker:
         try:
             settings = render_settings(claim.render, claim.frame, self.settings.render_threads)
             with attempt_log.capturing_warnings():
-                renderer, stage, how = self.scenes.prepare(claim.scene_path, settings)
-                attempt_log(f"scene {claim.scene_path} at time {claim.frame}: geometry {how} "
-                            f"({'BVH reused' if how in ('kept', 'refit') else 'BVH built'})")
+                prepared = self.scenes.prepare(claim.scene_path, settings)
+                renderer, how = prepared.renderer, prepared.geometry
+                check_samples(renderer.scene.resolution, settings.spp,
+                              claim.render.get("max_samples"))
+                s = prepared.seconds
+                attempt_log(f"scene {claim.scene_path} at time {claim.frame}: stage "
+                            f"{'opened' if s['open'] > 0 else 'kept'}, geometry {how} "
+                            f"(open {s['open']:.3f}s, read {s['read']:.3f}s, "
+                            f"bvh {s['bvh']:.3f}s)")
+                t = time.perf_counter()
                 image = renderer.render(settings, progress=progress, cancel=current)
             width, height = renderer.scene.resolution
-            rendered = time.perf_counter() - start
             attempt_log(f"rendered {width}x{height} at {settings.spp} spp, camera "
-                        f"{renderer.scene.camera.path}, in {rendered:.2f}s")
+                        f"{renderer.scene.camera.path}, trace {time.perf_counter() - t:.3f}s")
             final.parent.mkdir(parents=True, exist_ok=True)
             # Temporary file beside the final path; write_exr writes it atomically (fsynced).
-            film.write_exr(str(tmp), image, exr_attributes(stage, renderer.scene, settings))
+            film.write_exr(str(tmp), image,
+                           exr_attributes(prepared.stage, renderer.scene, settings))
             check = film.read_exr(str(tmp))
             if check.shape != image.shape or not np.array_equal(check, image, equal_nan=True):
                 raise OSError(f"{tmp}: the EXR read back differs from the rendered image")

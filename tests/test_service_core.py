@@ -450,3 +450,25 @@ def test_a_lost_attempts_partial_files_are_removed_when_its_lease_is_swept(servi
     [outcome] = service.drain()
     assert (claim.attempt, outcome.attempt, outcome.state) == (1, 2, "succeeded")
     assert leftovers(folder) == [unrelated.name]
+
+
+def test_a_stage_resolution_over_the_service_limit_fails_the_frame(tmp_path):
+    service = Service(tmp_path, SCENES, max_samples_per_frame=100_000)
+    job = service.store.create_job(jobs.make_spec(service.settings, scene="cornell_box.usda"))
+    [outcome] = service.drain()
+    assert outcome.state == "failed"
+    assert service.frame(job, 1).error == (
+        "resolution: 640x640 (from the stage) at 1 spp is 409600 samples a frame, more than "
+        "this service's limit of 100000")
+
+
+def test_claims_lock_rows_on_postgresql():
+    """The PostgreSQL store (issue 5) claims with row locks: concurrent claimers skip each
+    other's rows instead of queueing on one lock. SQLite ignores the clause."""
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    from service.store import next_frame_query
+
+    on_postgres = str(next_frame_query().compile(dialect=postgresql.dialect()))
+    assert on_postgres.rstrip().endswith("FOR UPDATE OF frames SKIP LOCKED")
+    assert "FOR UPDATE" not in str(next_frame_query().compile(dialect=sqlite.dialect()))

@@ -418,10 +418,12 @@ def test_command_line_bad_input_and_a_corrupt_upload(serve, tmp_path):
             "cannot be opened as USD" in line, line
     assert server.wait_job(good_id)["state"] == "succeeded"  # the other job went on
 
-    ok = server.cli("submit", "showcase.usda", "--frames", "1-2", "--res", "32x24", "--wait")
-    assert ok.returncode == 0, ok.stderr
+    ok, bar = submit_on_a_terminal(server, "showcase.usda", "--frames", "1-2", "--res", "32x24",
+                                   "--wait")
+    assert ok.returncode == 0, bar
     ok_id = int(ok.stdout.strip())
-    assert f"job {ok_id} succeeded: 2 frames in {server.data / 'outputs' / str(ok_id)}" in ok.stderr
+    assert f"\rjob {ok_id} [" in bar and "100.0%" in bar  # the progress bar, drawn on a tty
+    assert f"job {ok_id} succeeded: 2 frames in {server.data / 'outputs' / str(ok_id)}" in bar
     listing = server.cli("jobs")
     assert listing.returncode == 0
     rows = {line.split()[0]: line.split() for line in listing.stdout.splitlines()[1:]}
@@ -449,6 +451,52 @@ def test_command_line_bad_input_and_a_corrupt_upload(serve, tmp_path):
         assert result.stderr.startswith("warpshade: error: ") and message in result.stderr, \
             result.stderr
         assert "Traceback" not in result.stderr
+
+
+def submit_on_a_terminal(server: Serve, *args):
+    """`warpshade submit` with stderr on a pseudo-terminal; returns (process, stderr text)."""
+    import pty
+
+    controller, terminal = pty.openpty()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "warpshade.cli", "submit", *map(str, args),
+                               "--server", server.url], stdout=subprocess.PIPE, stderr=terminal,
+                              text=True, env=server.env, timeout=120)
+        os.close(terminal)
+        terminal = None
+        chunks = []
+        while True:
+            try:
+                chunk = os.read(controller, 65536)
+            except OSError:  # EIO: the terminal side is closed and drained
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+    finally:
+        if terminal is not None:
+            os.close(terminal)
+        os.close(controller)
+    return proc, b"".join(chunks).decode(errors="replace")
+
+
+def test_stopping_the_service_hands_running_frames_back(serve):
+    from service.store import JobStore
+
+    server = serve(workers=1)
+    job_id = server.client.submit(scene="cornell_box.usda", frames="1", **LONG)["id"]
+    wait_until(lambda: "geometry built" in server.client.log(job_id, 1), 60, "the render")
+    stopping = time.monotonic()
+    server.stop()  # SIGTERM: the API stops, the worker stops before its next tile
+    stopped_in = time.monotonic() - stopping
+    store = JobStore(f"sqlite:///{server.data / 'jobs.sqlite'}")
+    frame = store.frame(job_id, 1)
+    assert (frame.state, frame.lost, frame.failures) == ("queued", 0, 0)
+    [attempt] = store.attempts_of(frame.id)
+    assert attempt.state == "released" and "handed back to the queue" in attempt.log
+    assert [w["state"] for w in store.list_workers(LEASE_TTL, include_stopped=True)] == ["stopped"]
+    store.close()
+    print(f"\nSIGTERM: service and worker stopped in {stopped_in:.2f}s, frame handed back")
 
 
 def test_the_token_and_refusing_an_open_address_without_one(serve, tmp_path):
