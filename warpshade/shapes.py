@@ -27,6 +27,18 @@ def _outward_world_normal(object_from_world: wp.mat44, n_object: wp.vec3) -> wp.
 
 
 @wp.func
+def first_in_range(near: float, far: float, t_min: float, t_max: float) -> float:
+    """The entry `near` if it lies in (t_min, t_max), else the exit `far` if it does (the ray
+    starts inside the shape), else t_max (no hit)."""
+    t_hit = t_max
+    if near > t_min and near < t_max:
+        t_hit = near
+    elif far > t_min and far < t_max:
+        t_hit = far
+    return t_hit
+
+
+@wp.func
 def intersect_sphere(o: wp.vec3, d: wp.vec3, radius: float, t_min: float, t_max: float) -> float:
     """Nearest t in (t_min, t_max) where o + t·d meets the sphere |p| = radius, else t_max."""
     a = wp.dot(d, d)
@@ -43,12 +55,7 @@ def intersect_sphere(o: wp.vec3, d: wp.vec3, radius: float, t_min: float, t_max:
         t1 = t0
         if q != 0.0:
             t1 = c / q
-        near = wp.min(t0, t1)
-        far = wp.max(t0, t1)
-        if near > t_min and near < t_max:
-            t_hit = near
-        elif far > t_min and far < t_max:
-            t_hit = far
+        t_hit = first_in_range(wp.min(t0, t1), wp.max(t0, t1), t_min, t_max)
     return t_hit
 
 
@@ -65,10 +72,7 @@ def intersect_cube(o: wp.vec3, d: wp.vec3, half: float, t_min: float, t_max: flo
         t_far = wp.min(t_far, wp.max(ta, tb))
     t_hit = t_max
     if t_far >= t_near:
-        if t_near > t_min and t_near < t_max:
-            t_hit = t_near
-        elif t_far > t_min and t_far < t_max:
-            t_hit = t_far
+        t_hit = first_in_range(t_near, t_far, t_min, t_max)
     return t_hit
 
 
