@@ -196,7 +196,11 @@ def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resol
 
     scene_path = resolve_scene(scene, settings, uploaded_path)
     stem_of = found["scene"][1] if found.get("scene") else scene_path
+    frame_list = parse_frames(frames, settings.max_frames)
+    render = check_render(resolution, spp, camera, shadows, seed, settings)
+    # Every frame is rendered camera-relative to the camera at the job's first frame, as
+    # `warpshade render --frames` does (see scene_cache.py).
+    render["origin_time"] = frame_list[0]
     return JobSpec(scene=scene, scene_path=scene_path, name=job_name(name, stem_of),
-                   frames=parse_frames(frames, settings.max_frames),
-                   render=check_render(resolution, spp, camera, shadows, seed, settings),
-                   priority=priority, output=check_output_template(output))
+                   frames=frame_list, render=render, priority=priority,
+                   output=check_output_template(output))

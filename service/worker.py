@@ -211,7 +211,9 @@ class Worker:
         try:
             settings = render_settings(claim.render, claim.frame, self.settings.render_threads)
             with attempt_log.capturing_warnings():
-                prepared = self.scenes.prepare(claim.scene_path, settings)
+                prepared = self.scenes.prepare(claim.scene_path, settings,
+                                               float(claim.render.get("origin_time",
+                                                                      claim.frame)))
                 renderer, how = prepared.renderer, prepared.geometry
                 check_samples(renderer.scene.resolution, settings.spp,
                               claim.render.get("max_samples"))

@@ -256,11 +256,11 @@ def test_an_internal_error_is_retried_within_its_budget(service, monkeypatch):
     real_prepare = worker.scenes.prepare
     calls = []
 
-    def flaky(path, settings):
+    def flaky(path, settings, origin_time):
         calls.append(settings.time)
         if settings.time == 1.0 or len(calls) <= 1:
             raise RuntimeError("disk hiccup")
-        return real_prepare(path, settings)
+        return real_prepare(path, settings, origin_time)
 
     monkeypatch.setattr(worker.scenes, "prepare", flaky)
     outcomes = service.drain(worker)
@@ -319,36 +319,46 @@ def Mesh "Quad"
     point3f[] points{points}
     color3f[] primvars:displayColor = [(0.8, 0.5, 0.3)]
 }}
+def Mesh "Tri"
+{{
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    point3f[] points = [(-1.5, 0.5, 0.5), (-0.5, 0.5, 0.5), (-1, 1.2, 0.5)]
+    token visibility{visibility}
+}}
 def Sphere "Ball"
 {{
     double radius = 0.6
     double3 xformOp:translate{ball}
     uniform token[] xformOpOrder = ["xformOp:translate"]
-    token visibility{visibility}
 }}
 """
 STILL_POINTS = " = [(-2, -1, 0), (2, -1, 0), (2, 1, -1), (-2, 1, 0), (0, -2, 0)]"
 MOVING_POINTS = (".timeSamples = { 1: [(-2, -1, 0), (2, -1, 0), (2, 1, -1), (-2, 1, 0), (0, -2, 0)],"
                  " 3: [(-2, -1, 1), (2, -1, 0), (2, 1, -2), (-2, 1.5, 0), (0, -2, 0.5)] }")
-
-
 STILL_CAMERA = " = (0, 0, 6)"
 MOVING_CAMERA = ".timeSamples = { 1: (0, 0, 6), 2: (0.3, 0.1, 6), 3: (-0.2, 0, 5) }"
 STILL_BALL = " = (0.5, 0, 1)"
+MOVING_BALL = ".timeSamples = { 1: (0.5, 0, 1), 3: (-0.5, 0.4, 1) }"
 SHOWN = ' = "inherited"'
+HIDDEN_AT_2 = '.timeSamples = { 1: "inherited", 2: "invisible" }'
 
 
 @pytest.mark.parametrize("camera, points, ball, visibility, expected", [
     (STILL_CAMERA, STILL_POINTS, STILL_BALL, SHOWN, ["built", "kept", "kept"]),
-    (MOVING_CAMERA, STILL_POINTS, STILL_BALL, SHOWN, ["built", "refit", "refit"]),
+    (MOVING_CAMERA, STILL_POINTS, STILL_BALL, SHOWN, ["built", "kept", "kept"]),
     (STILL_CAMERA, MOVING_POINTS, STILL_BALL, SHOWN, ["built", "refit", "refit"]),
-    (STILL_CAMERA, STILL_POINTS, ".timeSamples = { 1: (0.5, 0, 1), 3: (-0.5, 0.4, 1) }", SHOWN,
-     ["built", "refit", "refit"]),
-    (STILL_CAMERA, STILL_POINTS, STILL_BALL, '.timeSamples = { 1: "inherited", 2: "invisible" }',
-     ["built", "rebuilt", "kept"]),
-], ids=["light-moves", "camera-moves", "points-move", "sphere-moves", "sphere-hides"])
-def test_each_frame_equals_a_direct_render_whatever_is_kept(tmp_path, camera, points, ball,
-                                                            visibility, expected):
+    (STILL_CAMERA, STILL_POINTS, MOVING_BALL, SHOWN, ["built", "kept", "kept"]),
+    (STILL_CAMERA, STILL_POINTS, STILL_BALL, HIDDEN_AT_2, ["built", "rebuilt", "kept"]),
+], ids=["light-moves", "camera-moves", "points-move", "sphere-moves", "mesh-hides"])
+def test_frames_equal_warpshade_render_frames_whatever_the_bvh_did(
+        tmp_path, camera, points, ball, visibility, expected):
+    """The triangle BVH is kept while only the camera, lights or analytic shapes move (shapes
+    have their own small BVH, rebuilt every frame), refit when points move, rebuilt when the
+    topology changes; every frame's EXR is byte for byte what `warpshade render --frames`
+    writes, also from a worker that starts in the middle of the job."""
+    from warpshade.cli import main
+
     scenes = tmp_path / "scenes"
     scenes.mkdir()
     stage = scenes / "animated.usda"
@@ -356,18 +366,21 @@ def test_each_frame_equals_a_direct_render_whatever_is_kept(tmp_path, camera, po
                                      visibility=visibility))
     service = Service(tmp_path, scenes)
     job = service.submit("animated.usda", frames="1-3", resolution=[48, 36], spp=4)
-    outcomes = service.drain()
-    assert [o.geometry for o in outcomes] == expected
-    images = []
+    first, second = service.worker(), service.worker()
+    outcomes = [first.run_one(), first.run_one()]
+    outcomes.append(second.run_one())  # starts at frame 3: its origin is still frame 1's
+    assert [o.geometry for o in outcomes] == expected[:2] + ["built"]
+    assert main(["render", str(stage), "--frames", "1:3", "--res", "48x36", "--spp", "4",
+                 "-o", str(tmp_path / "cli.####.exr"), "-q"]) == 0
     for frame in (1, 2, 3):
-        direct = read_exr(str(direct_render(tmp_path, stage, frame, (48, 36), spp=4)))
-        served = read_exr(str(service.output(job, frame)))
-        # A refit BVH is a different tree over the same triangles: only rays through shared
-        # edges may pick the other triangle. Allow that many pixels (none seen so far).
-        differ = np.any(np.abs(served - direct) > 1e-6, axis=-1)
-        assert differ.mean() <= (0.01 if "refit" in expected else 0.0), differ.sum()
-        images.append(served)
-    assert not np.array_equal(images[0], images[2])  # the frames do differ
+        served = service.output(job, frame).read_bytes()
+        assert served == (tmp_path / f"cli.{frame:04d}.exr").read_bytes(), frame
+    assert not np.array_equal(read_exr(str(service.output(job, 1))),
+                              read_exr(str(service.output(job, 3))))  # the frames do differ
+    # One worker through the whole job reports what it did with the BVH at every frame.
+    again = Service(tmp_path / "again", scenes)
+    again.submit("animated.usda", frames="1-3", resolution=[48, 36], spp=4)
+    assert [o.geometry for o in again.drain()] == expected
 
 
 # -- job requests ---------------------------------------------------------------------------
