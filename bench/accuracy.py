@@ -7,11 +7,13 @@ time on a log axis), and prints a summary table. About a minute on a 2-core mach
 
 Series
 ------
-1. **Samples per pixel** on ``scenes/usd/showcase.usda`` at 320x180: warpshade's stratified
-   jitter, ``RenderSettings(spp=N)`` for N = 1, 4, 16, 64, against a 1024-spp stratified
-   reference of the same scene (reference seed = seed + 1000, independent of the measured
-   renders). For comparison, a *regular grid* of N = n x n samples per pixel, emulated exactly
-   through the public API: render at (n*W, n*H) with spp=1 (every ray through a sub-pixel
+1. **Samples per pixel** on ``scenes/usd/showcase.usda`` at 320x180, N = 1, 4, 16, 64, for
+   warpshade's stratified jitter, ``RenderSettings(spp=N)``, and plain random sampling (N
+   independent uniform points in the pixel), ``RenderSettings(spp=N, sampler="random")``,
+   against a 1024-spp stratified reference of the same scene (reference seed = seed + 1000,
+   independent of the measured renders). At N = 1 both samplers take the pixel centre (the
+   renderer's rule), so their first points coincide. Also a *regular grid* of N = n x n
+   samples per pixel, emulated exactly through the public API: render at (n*W, n*H) with spp=1 (every ray through a sub-pixel
    centre) and box-average each n x n block. The reference's own error is estimated by a second
    1024-spp render with another seed: the "reference noise" line is the error between the two,
    i.e. about sqrt(2) times the reference's own error, a floor below which measured errors say
@@ -23,8 +25,8 @@ Series
    ("smooth"), and without normals and ``subdivisionScheme = "none"`` ("flat", N = face normal).
 3. **BVH builders** for the triangle ``wp.Mesh`` (``bvh_constructor`` = "sah", "median",
    "cubql") on the 300k-triangle blob of ``bench/scenes.py`` (six shadowed lights), 640x360,
-   1 spp. The scene is read once; each builder's ``warpshade.accel.Geometry`` is timed (build)
-   and swapped into one ``warpshade.render.Renderer`` whose ``render`` is timed (trace).
+   1 spp. The scene is read once; ``warpshade.render.Renderer(scene, bvh_constructor=b)`` is
+   timed (build), then its ``render`` (trace).
    All builders must give the same image: the script asserts max |difference| <= 1e-5 and
    records it.
 
@@ -33,12 +35,14 @@ Times
 ``time_s = build_s + trace_s`` from ``RenderResult.seconds`` (series 1 and 2) or measured around
 ``Geometry(...)`` / ``Renderer.render`` (series 3): everything after the USD stage is read,
 with ``--threads`` worker threads (default: all cores). Every configuration is run once to
-warm Warp's kernel cache (not counted), then ``--repeats`` times; the CSV holds the medians.
+warm Warp's kernel cache (not counted), then ``--repeats`` rounds run every configuration of
+a series in turn (round-robin, so a burst of load from another process spoils one round of
+many configurations, which the median discards); the CSV holds the medians.
 
 Errors
 ------
 - ``rmse``: root mean square over all pixels and the R, G, B channels of (image - reference).
-  For the stratified series it is the mean over the ``--repeats`` runs, which use seeds
+  For the stratified and random series it is the mean over the ``--repeats`` runs, which use seeds
   seed, seed+1, ... (spp=1 samples pixel centres, so it has no noise).
 - ``edge_frac``: the fraction of *edge pixels* whose value is off by more than 1e-2, i.e.
   max over R, G, B, A of |image - reference| > 1e-2. A pixel is an edge pixel when the
@@ -48,6 +52,11 @@ Errors
 - ``silhouette_frac`` (series 2): fraction of all image pixels whose alpha differs from the
   analytic render's (1 spp, so alpha is 0 or 1).
 - ``rmse`` (series 2): over R, G, B of the pixels both renders cover (alpha = 1 in both).
+- ``pixels_off`` (series 2): how many of those pixels are off by more than 1e-2 in some of R, G, B.
+  A handful of pixels right at the silhouette can be off by ~0.5 with authored normals: where a
+  triangle straddles the silhouette, the interpolated normal can face away from the camera
+  (V.N < 0), and the contract then shades only the ambient term. Those few pixels dominate
+  the RMSE of fine tessellations, which is therefore not monotone in the segment count.
 - ``max_abs_diff`` (series 3): max |image - sah image| over all pixels and channels.
 
 Reproducibility: every sample position comes from warpshade's counter-based RNG seeded by
@@ -75,10 +84,11 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt  # noqa: E402
 
 import warpshade  # noqa: E402
-from warpshade import accel, usd  # noqa: E402
+from warpshade import usd  # noqa: E402
 from warpshade.render import Renderer  # noqa: E402
 
 SHOWCASE = os.path.join(ROOT, "scenes", "usd", "showcase.usda")
@@ -94,9 +104,12 @@ BLOB_RES = (640, 360)
 BUILDERS = ("sah", "median", "cubql")
 BUILDER_TOLERANCE = 1e-5
 
+SECONDS = FuncFormatter(lambda v, _: f"{v:g}")  # 0.02 rather than 2×10⁻²
+SECONDS_MINOR = FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" else "")
+
 COLUMNS = ("series", "variant", "label", "spp", "segments", "triangles", "resolution",
            "repeats", "read_s", "build_s", "trace_s", "time_s", "rmse", "edge_frac",
-           "edge_pixels", "silhouette_frac", "max_abs_diff")
+           "edge_pixels", "silhouette_frac", "pixels_off", "max_abs_diff")
 
 
 # ----------------------------------------------------------------------------- errors
@@ -129,18 +142,27 @@ def edge_fraction(image: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float
 
 # ----------------------------------------------------------------------------- timing
 
-def timed_renders(stage, settings_for_run, repeats: int):
-    """Warm-up render (not counted), then `repeats` renders; settings_for_run(k) for run k.
-    Returns (images, median seconds dict)."""
-    warpshade.render_stage(stage, settings_for_run(0))
-    images, seconds = [], []
+def timed_batch(jobs, repeats: int):
+    """jobs: [(stage, settings_for_run, reduce)]. Every job renders once to warm the kernel
+    cache (not counted), then `repeats` rounds render every job in turn (round-robin, so a
+    burst of load from elsewhere spoils one round of many jobs, which the median discards,
+    rather than every run of one job). settings_for_run(k) gives run k's settings;
+    reduce(image) keeps what the caller needs. Returns [(reduced per run, median seconds)]."""
+    for stage, settings_for_run, _ in jobs:
+        warpshade.render_stage(stage, settings_for_run(0))
+    kept = [[] for _ in jobs]
+    seconds = [[] for _ in jobs]
     for k in range(repeats):
-        result = warpshade.render_stage(stage, settings_for_run(k))
-        images.append(result.image)
-        seconds.append(result.seconds)
-    med = {key: statistics.median(s[key] for s in seconds) for key in seconds[0]}
-    med["time"] = statistics.median(s["build"] + s["trace"] for s in seconds)
-    return images, med
+        for n, (stage, settings_for_run, reduce) in enumerate(jobs):
+            result = warpshade.render_stage(stage, settings_for_run(k))
+            kept[n].append(reduce(result.image))
+            seconds[n].append(result.seconds)
+    out = []
+    for runs, secs in zip(kept, seconds):
+        med = {key: statistics.median(s[key] for s in secs) for key in secs[0]}
+        med["time"] = statistics.median(s["build"] + s["trace"] for s in secs)
+        out.append((runs, med))
+    return out
 
 
 def row(**values) -> dict:
@@ -174,25 +196,31 @@ def sampling_series(args) -> tuple[list[dict], dict]:
                 trace_s=ref_result.seconds["trace"], time_s=floor["ref_time"],
                 rmse=floor["rmse"], edge_frac=floor["edge_frac"], edge_pixels=floor["edge_pixels"])]
 
-    for spp in SAMPLING_SPP:
-        images, sec = timed_renders(
-            stage, lambda k, spp=spp: base.replace(spp=spp, seed=args.seed + k), args.repeats)
-        rows.append(row(series="sampling", variant="stratified", label=f"{spp} spp", spp=spp,
-                        resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
-                        build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
-                        rmse=np.mean([rmse_rgb(im, ref) for im in images]),
-                        edge_frac=np.mean([edge_fraction(im, ref, mask) for im in images]),
-                        edge_pixels=int(mask.sum())))
+    def errors(image):
+        return rmse_rgb(image, ref), edge_fraction(image, ref, mask)
+
+    def grid_errors(n):  # box-average each n x n block of sub-pixel centres
+        return lambda image: errors(
+            image.astype(np.float64).reshape(H, n, W, n, 4).mean(axis=(1, 3)))
+
+    configs, jobs = [], []
+    for sampler in ("stratified", "random"):
+        for spp in SAMPLING_SPP:
+            configs.append((sampler, spp, f"{spp} spp", f"{W}x{H}"))
+            jobs.append((stage, lambda k, spp=spp, sampler=sampler: base.replace(
+                spp=spp, sampler=sampler, seed=args.seed + k), errors))
     for spp in SAMPLING_SPP:
         n = math.isqrt(spp)
-        images, sec = timed_renders(
-            stage, lambda k, n=n: base.replace(resolution=(n * W, n * H), spp=1), args.repeats)
-        image = images[0].astype(np.float64).reshape(H, n, W, n, 4).mean(axis=(1, 3))
-        rows.append(row(series="sampling", variant="grid", label=f"{n}x{n} grid", spp=spp,
-                        resolution=f"{n * W}x{n * H}->{W}x{H}", repeats=args.repeats,
-                        read_s=sec["read"], build_s=sec["build"], trace_s=sec["trace"],
-                        time_s=sec["time"], rmse=rmse_rgb(image, ref),
-                        edge_frac=edge_fraction(image, ref, mask), edge_pixels=int(mask.sum())))
+        configs.append(("grid", spp, f"{n}x{n} grid", f"{n * W}x{n * H}->{W}x{H}"))
+        jobs.append((stage, lambda k, n=n: base.replace(resolution=(n * W, n * H), spp=1),
+                     grid_errors(n)))
+    for (variant, spp, label, res), (errs, sec) in zip(configs, timed_batch(jobs, args.repeats)):
+        rows.append(row(series="sampling", variant=variant, label=label, spp=spp,
+                        resolution=res, repeats=args.repeats, read_s=sec["read"],
+                        build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
+                        rmse=float(np.mean([e[0] for e in errs])),
+                        edge_frac=float(np.mean([e[1] for e in errs])),
+                        edge_pixels=int(mask.sum())))
     return rows, floor
 
 
@@ -270,25 +298,29 @@ def tessellation_series(args) -> list[dict]:
     print(f"[2/3] spheres: analytic vs UV-sphere meshes, {W}x{H} ...", flush=True)
     settings = warpshade.RenderSettings(resolution=SPHERE_RES, camera="/Cam", spp=1,
                                         seed=args.seed, threads=args.threads)
-    images, sec = timed_renders(sphere_stage("analytic"), lambda k: settings, args.repeats)
-    ref = images[0].astype(np.float64)
+    keep = lambda image: image  # noqa: E731  (small: 400x300, deterministic at 1 spp)
+    configs = [("analytic", 0, 0)] + [(kind, segments, rings) for kind in ("smooth", "flat")
+                                      for segments, rings in SEGMENTS]
+    jobs = [(sphere_stage(*config), lambda k: settings, keep) for config in configs]
+    results = timed_batch(jobs, args.repeats)
+    ref = results[0][0][0].astype(np.float64)
+    sec = results[0][1]
     rows = [row(series="spheres", variant="analytic", label="Sphere", triangles=0,
                 resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
                 build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"], rmse=0.0,
-                silhouette_frac=0.0)]
-    for kind in ("smooth", "flat"):
-        for segments, rings in SEGMENTS:
-            stage = sphere_stage(kind, segments, rings)
-            images, sec = timed_renders(stage, lambda k: settings, args.repeats)
-            image = images[0].astype(np.float64)
-            both = (image[..., 3] == 1.0) & (ref[..., 3] == 1.0)
-            rows.append(row(series="spheres", variant=kind, label=f"{segments}x{rings}",
-                            segments=f"{segments}x{rings}",
-                            triangles=len(SPHERES) * 2 * segments * (rings - 1),
-                            resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
-                            build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
-                            rmse=rmse_rgb(image, ref, both),
-                            silhouette_frac=float((image[..., 3] != ref[..., 3]).mean())))
+                silhouette_frac=0.0, pixels_off=0)]
+    for (kind, segments, rings), (images, sec) in zip(configs[1:], results[1:]):
+        image = images[0].astype(np.float64)
+        both = (image[..., 3] == 1.0) & (ref[..., 3] == 1.0)
+        off = np.abs(image - ref)[..., :3].max(axis=-1) > EDGE_TOLERANCE
+        rows.append(row(series="spheres", variant=kind, label=f"{segments}x{rings}",
+                        segments=f"{segments}x{rings}",
+                        triangles=len(SPHERES) * 2 * segments * (rings - 1),
+                        resolution=f"{W}x{H}", repeats=args.repeats, read_s=sec["read"],
+                        build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
+                        rmse=rmse_rgb(image, ref, both),
+                        silhouette_frac=float((image[..., 3] != ref[..., 3]).mean()),
+                        pixels_off=int((off & both).sum())))
     return rows
 
 
@@ -309,18 +341,15 @@ def builder_series(args) -> list[dict]:
     t0 = time.perf_counter()
     scene = usd.load_scene(usd.open_stage(path), settings)
     read_s = time.perf_counter() - t0
-    renderer = Renderer(scene)  # builds the default ("sah") geometry; swapped below
     build, trace, image = {b: [] for b in BUILDERS}, {b: [] for b in BUILDERS}, {}
     for attempt in range(args.repeats + 1):  # attempt 0 warms the kernel cache
         for b in BUILDERS:  # interleaved, so slow drifts hit every builder alike
             t0 = time.perf_counter()
-            geometry = accel.Geometry(scene, bvh_constructor=b)
+            renderer = Renderer(scene, bvh_constructor=b)
             t1 = time.perf_counter()
-            renderer.geometry = geometry
             img = renderer.render(settings)
             t2 = time.perf_counter()
-            renderer.geometry = None
-            del geometry
+            del renderer
             if attempt:
                 build[b].append(t1 - t0)
                 trace[b].append(t2 - t1)
@@ -356,7 +385,7 @@ def write_csv(path: str, rows: list[dict]) -> None:
 
 def print_table(rows: list[dict]) -> None:
     cols = ("series", "variant", "label", "triangles", "build_s", "trace_s", "time_s", "rmse",
-            "edge_frac", "silhouette_frac", "max_abs_diff")
+            "edge_frac", "silhouette_frac", "pixels_off", "max_abs_diff")
     table = [cols] + [tuple(fmt(r[c]) for c in cols) for r in rows]
     widths = [max(len(t[i]) for t in table) for i in range(len(cols))]
     for k, t in enumerate(table):
@@ -369,6 +398,8 @@ def plot(path: str, rows: list[dict], floor: dict, args) -> None:
     W, H = SAMPLING_RES
     styles = {"stratified": dict(marker="o", color="tab:blue",
                                  label="stratified jitter (RenderSettings(spp=N))"),
+              "random": dict(marker="D", color="tab:red", ls="-.",
+                             label='plain random (RenderSettings(spp=N, sampler="random"))'),
               "grid": dict(marker="s", color="tab:orange", ls="--",
                            label="regular n×n grid (n·W×n·H at 1 spp, box-averaged)")}
     for ax, key, ylabel in ((axes[0, 0], "rmse", "RMSE over R, G, B (vs reference)"),
@@ -381,14 +412,19 @@ def plot(path: str, rows: list[dict], floor: dict, args) -> None:
             ax.plot(x, y, **style)
             for r, xi, yi in zip(pts, x, y):
                 ax.annotate(f"{r['spp']}", (xi, yi), textcoords="offset points",
-                            xytext=(6, 4 if variant == "stratified" else -12), fontsize=8,
+                            xytext={"stratified": (6, 4), "random": (6, 4),
+                                    "grid": (6, -12)}[variant], fontsize=8,
                             color=style["color"])
-        ax.axhline(floor[key], color="grey", ls=":", lw=1,
-                   label=f"reference noise ({REFERENCE_SPP} vs {REFERENCE_SPP} spp)")
+        noise = f"reference noise ({REFERENCE_SPP} vs {REFERENCE_SPP} spp, other seed)"
+        if floor[key] > 0:
+            ax.axhline(floor[key], color="grey", ls=":", lw=1, label=f"{noise}: {floor[key]:.2g}")
+        else:  # nothing to draw on a log axis
+            ax.plot([], [], ls="none", label=f"{noise}: 0")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel(f"render time, build + trace (s, {args.threads} threads)")
         ax.set_ylabel(ylabel)
+        ax.xaxis.set_major_formatter(SECONDS)
         ax.grid(True, which="both", alpha=0.25)
         ax.legend(fontsize=8, loc="lower left")
     axes[0, 0].set_title(f"Samples per pixel (labels): showcase.usda {W}×{H}\n"
@@ -419,8 +455,19 @@ def plot(path: str, rows: list[dict], floor: dict, args) -> None:
     ax.set_ylabel("error vs analytic spheres")
     ax.set_title(f"Tessellated vs analytic spheres (3 spheres, {SPHERE_RES[0]}×{SPHERE_RES[1]}, "
                  "1 spp)\nlabels: segments around × pole to pole", fontsize=10)
+    ax.xaxis.set_major_formatter(SECONDS)
+    ax.xaxis.set_minor_formatter(SECONDS_MINOR)
+    ax.tick_params(axis="x", which="minor", labelsize=7)
+    smooth = by("spheres", "smooth")
+    worst = smooth[-1]
+    if worst["rmse"] > smooth[-2]["rmse"]:  # the finest mesh got worse: say why
+        ax.annotate(f"{worst['pixels_off']} silhouette pixels where the\ninterpolated normal faces "
+                    "away\n(ambient only, off by ~0.5)", (worst["time_s"], worst["rmse"]),
+                    textcoords="offset points", xytext=(-150, -42), fontsize=7,
+                    color="tab:green", arrowprops=dict(arrowstyle="->", color="tab:green",
+                                                       lw=0.8))
     ax.grid(True, which="both", alpha=0.25)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="upper right")
 
     ax = axes[1, 1]
     pts = by("bvh", "sah") + by("bvh", "median") + by("bvh", "cubql")
@@ -447,7 +494,8 @@ def plot(path: str, rows: list[dict], floor: dict, args) -> None:
                  f"{BLOB_RES[0]}×{BLOB_RES[1]}\nsame image from every builder (error 0)",
                  fontsize=10)
     ax.grid(True, which="both", axis="x", alpha=0.25)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.xaxis.set_major_formatter(SECONDS)
+    ax.legend(fontsize=8, loc="upper right")
 
     fig.suptitle(f"warpshade speed vs accuracy  (seed {args.seed}, {args.threads} threads, "
                  f"Warp CPU)", fontsize=12)

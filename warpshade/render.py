@@ -16,7 +16,7 @@ import numpy as np
 import warp as wp
 
 from . import runtime
-from .accel import Geometry, GeometryData, TraceFeatures, make_queries
+from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
 from .errors import WarpshadeError
 from .lights import UNBOUNDED, LightData, light_data, sample_light
@@ -222,9 +222,9 @@ class RenderCanceled(WarpshadeError):
 class Renderer:
     """Renders one `Scene` (keep the object to re-render it: the BVHs and arrays stay)."""
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, bvh_constructor: str = BVH_CONSTRUCTOR):
         runtime.init()
-        self.geometry = Geometry(scene)
+        self.geometry = Geometry(scene, bvh_constructor)
         self.update(scene, geometry=False)
 
     def update(self, scene: Scene, geometry: bool = True) -> str:
