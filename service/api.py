@@ -113,6 +113,7 @@ class FrameView(BaseModel):
     sha256: str | None
     error: str | None
     seconds: float | None
+    progress: float | None = Field(description="rows traced / rows at the last heartbeat")
     started_at: float | None
     finished_at: float | None
 
@@ -438,7 +439,7 @@ def _frame_view(row) -> FrameView:
     return FrameView(frame=row.frame, state=row.state, attempt=row.attempt, lost=row.lost,
                      failures=row.failures, worker=row.worker_id, output=row.output,
                      size=row.size, sha256=row.sha256, error=row.error, seconds=row.seconds,
-                     started_at=row.started_at, finished_at=row.finished_at)
+                     progress=row.progress, started_at=row.started_at, finished_at=row.finished_at)
 
 
 # -- workers --------------------------------------------------------------------------------

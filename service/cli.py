@@ -199,10 +199,13 @@ def _submit(args) -> int:
         bar = ProgressBar(f"job {job['id']}") if sys.stderr.isatty() and not args.quiet else None
         try:
             while job["state"] not in FINISHED:
-                if bar is not None:
+                if bar is not None:  # finished frames, plus the traced part of running ones
                     counts = job["frames"]
-                    bar(counts["succeeded"] + counts["failed"] + counts["canceled"],
-                        counts["total"])
+                    done = counts["succeeded"] + counts["failed"] + counts["canceled"]
+                    if counts["running"]:
+                        done += sum(f["progress"] or 0.0 for f in client.frames(job["id"])
+                                    if f["state"] == "running")
+                    bar(done, counts["total"])
                 time.sleep(WAIT_POLL)
                 job = client.job(job["id"])
         finally:

@@ -86,6 +86,7 @@ frames = sa.Table(
     sa.Column("sha256", sa.String(64)),
     sa.Column("error", sa.Text),
     sa.Column("seconds", sa.Float),
+    sa.Column("progress", sa.Float),                                # rows traced / rows, 0..1
     sa.Column("started_at", sa.Float),
     sa.Column("finished_at", sa.Float),
     sa.UniqueConstraint("job_id", "frame"),
@@ -379,7 +380,7 @@ class JobStore:
                 frames.c.id == candidate.id, frames.c.state == QUEUED,
                 frames.c.attempt == candidate.attempt).values(
                 state=RUNNING, attempt=attempt, worker_id=worker_id, lease_expires=expires,
-                started_at=now, finished_at=None)).rowcount
+                progress=0.0, started_at=now, finished_at=None)).rowcount
             if claimed != 1:
                 return None
             conn.execute(attempts.insert().values(frame_id=candidate.id, attempt=attempt,
@@ -395,14 +396,17 @@ class JobStore:
                      attempt=attempt, scene_path=row.scene_path, render=row.render,
                      output=row.output, lease_expires=expires)
 
-    def renew(self, claim: Claim, worker_id: str, lease_ttl: float, log: str | None = None) -> bool:
-        """Extend the lease (a heartbeat). False when the frame is no longer running under
-        this attempt (canceled, swept, re-queued): the worker must stop and publish nothing."""
+    def renew(self, claim: Claim, worker_id: str, lease_ttl: float, log: str | None = None,
+              progress: float | None = None) -> bool:
+        """Extend the lease (a heartbeat), recording the render's progress and the log so far.
+        False when the frame is no longer running under this attempt (canceled, swept,
+        re-queued): the worker must stop and publish nothing."""
         now = self.clock()
         with self._write() as conn:
             ok = conn.execute(frames.update().where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
-                frames.c.state == RUNNING).values(lease_expires=now + lease_ttl)).rowcount == 1
+                frames.c.state == RUNNING).values(lease_expires=now + lease_ttl,
+                                                  progress=progress)).rowcount == 1
             if log is not None:
                 conn.execute(self._attempt(claim).values(log=log))
             conn.execute(workers.update().where(workers.c.id == worker_id)
@@ -418,7 +422,8 @@ class JobStore:
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
                 frames.c.state == RUNNING).values(
                 state=SUCCEEDED, size=size, sha256=sha256, seconds=seconds, error=None,
-                lost=0, worker_id=None, lease_expires=None, finished_at=now)).rowcount == 1
+                lost=0, worker_id=None, lease_expires=None, progress=1.0,
+                finished_at=now)).rowcount == 1
             conn.execute(self._attempt(claim).values(
                 state="succeeded" if ok else self._superseded_state(conn, claim),
                 finished_at=now, log=log))

@@ -103,6 +103,7 @@ class _Current:
 
     def __init__(self, claim: Claim, attempt_log: AttemptLog, stopping: threading.Event):
         self.claim, self.log = claim, attempt_log
+        self.progress = 0.0   # rows traced / rows of the frame
         self.lost = threading.Event()
         self._stopping = stopping
 
@@ -183,7 +184,8 @@ class Worker:
             return False
         claim, attempt_log = current.claim, current.log
         try:
-            ok = self.store.renew(claim, self.id, self.settings.lease_ttl, attempt_log.text())
+            ok = self.store.renew(claim, self.id, self.settings.lease_ttl, attempt_log.text(),
+                                  current.progress)
         except Exception as error:  # noqa: BLE001 - a busy database: try at the next beat
             attempt_log(f"heartbeat failed ({type(error).__name__}: {error}); retrying")
             log.warning("heartbeat failed for job %s frame %s: %s", claim.job_id, claim.frame,
@@ -204,6 +206,7 @@ class Worker:
         start = time.perf_counter()
 
         def progress(done: int, total: int) -> None:
+            current.progress = done / total
             if self.on_progress is not None:
                 self.on_progress(claim, done, total)
 

@@ -485,3 +485,18 @@ def test_claims_lock_rows_on_postgresql():
     on_postgres = str(next_frame_query().compile(dialect=postgresql.dialect()))
     assert on_postgres.rstrip().endswith("FOR UPDATE OF frames SKIP LOCKED")
     assert "FOR UPDATE" not in str(next_frame_query().compile(dialect=sqlite.dialect()))
+
+
+def test_heartbeats_record_the_renders_progress(service):
+    job = service.submit(frames="1", resolution=[32, 48])  # three tiles of 16 rows
+    seen = []
+
+    def beat_after_the_first_tile(claim, done, total):
+        if not seen:
+            assert worker.heartbeat() is True
+            seen.append(service.frame(job, 1).progress)
+
+    worker = service.worker(on_progress=beat_after_the_first_tile)
+    assert worker.run_one().state == "succeeded"
+    assert seen == [pytest.approx(16 / 48)]
+    assert service.frame(job, 1).progress == 1.0

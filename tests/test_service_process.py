@@ -378,9 +378,9 @@ def test_cancel_stops_a_running_render_within_one_heartbeat(serve):
     server = serve(workers=1)
     job_id = server.client.submit(scene="cornell_box.usda", frames="1", **LONG)["id"]
 
-    def rendering():
-        return "geometry built" in server.client.log(job_id, 1)
-    wait_until(rendering, 60, "the render to start")
+    def tracing():  # a heartbeat has reported traced rows (kernels loaded, tiles running)
+        return (server.frame(job_id, 1)["progress"] or 0) > 0
+    wait_until(tracing, 60, "the render to start tracing")
     canceled_at = time.time()
     assert server.client.action(job_id, "cancel")["state"] == "canceled"
 
@@ -485,7 +485,7 @@ def test_stopping_the_service_hands_running_frames_back(serve):
 
     server = serve(workers=1)
     job_id = server.client.submit(scene="cornell_box.usda", frames="1", **LONG)["id"]
-    wait_until(lambda: "geometry built" in server.client.log(job_id, 1), 60, "the render")
+    wait_until(lambda: (server.frame(job_id, 1)["progress"] or 0) > 0, 60, "the render")
     stopping = time.monotonic()
     server.stop()  # SIGTERM: the API stops, the worker stops before its next tile
     stopped_in = time.monotonic() - stopping
