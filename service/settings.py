@@ -25,7 +25,8 @@ class ServiceSettings:
                             "folder for the job database (SQLite, WAL), uploaded scenes and "
                             "outputs (DIR/outputs/<job>/<name>.<frame:04d>.exr)")
     database_url: str | None = _field(None, "SQLAlchemy URL of the job store; default "
-                                            "sqlite:///DIR/jobs.sqlite")
+                                            "sqlite:///DIR/jobs.sqlite (SQLite is the one "
+                                            "tested; PostgreSQL is issue 5)")
     host: str = _field("127.0.0.1", "address the HTTP API binds")
     port: int = _field(DEFAULT_PORT, "TCP port of the HTTP API (0: any free port)",
                        min=0, max=65535)
@@ -37,9 +38,9 @@ class ServiceSettings:
                                      "(WARPSHADE_TOKEN)")
     scene_root: Path | None = _field(None, "folder whose USD files jobs may name by path; "
                                            "none: only uploaded scenes")
-    render_threads: int = _field(1, "threads per render in one worker (a render stops at "
-                                    "the next tile when canceled only with 1 thread)",
-                                 min=1, max=1024)
+    render_threads: int = _field(1, "threads per render in one worker (1: run one worker "
+                                    "per core instead; a canceled render stops when its "
+                                    "tiles in flight finish)", min=1, max=1024)
     max_lost: int = _field(3, "a frame whose worker died or hung this many times is failed",
                            min=1, max=100)
     max_retries: int = _field(1, "re-runs of a frame after an internal error (scene errors "
