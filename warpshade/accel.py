@@ -28,6 +28,8 @@ class GeometryData:
     tri_double_sided: wp.array(dtype=wp.int32)
     tri_prim: wp.array(dtype=wp.int32)
     tri_instance: wp.array(dtype=wp.int32)
+    uvs: wp.array(dtype=wp.vec2)              # texture coordinates
+    uv_index: wp.array(dtype=wp.int32)        # 3 per triangle, into uvs
     shape_bvh: wp.uint64
     shape_kind: wp.array(dtype=wp.int32)
     shape_object_from_world: wp.array(dtype=wp.mat44)
@@ -48,6 +50,9 @@ class Hit:
     double_sided: int
     prim: int          # index into Scene.prim_paths
     instance: int      # PointInstancer instance index, -1 outside instancers
+    face: int          # triangle index, −1 for analytic shapes
+    u: float           # barycentrics (wp.mesh_eval_position's): p = u·p0 + v·p1 + (1−u−v)·p2
+    v: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +106,8 @@ class Geometry:
         data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
         data.tri_material = arr(tris.material, wp.int32)
         data.tri_double_sided = arr(tris.double_sided, wp.int32)
+        data.uvs = arr(tris.uvs, wp.vec2)
+        data.uv_index = arr(tris.uv_index.ravel(), wp.int32)
         data.tri_prim = arr(tris.prim, wp.int32)
         data.tri_instance = arr(tris.instance, wp.int32)
         if shapes.count:  # a BVH over a few boxes: rebuilt every time, it costs microseconds
@@ -129,6 +136,7 @@ def make_queries(features: TraceFeatures):
         hit = Hit()
         hit.found = 0
         hit.t = t_max
+        hit.face = -1
         if wp.static(TRIANGLES):
             q = wp.mesh_query_ray(g.mesh, origin, direction, t_max)
             if q.result:
@@ -147,6 +155,9 @@ def make_queries(features: TraceFeatures):
                 hit.double_sided = g.tri_double_sided[q.face]
                 hit.prim = g.tri_prim[q.face]
                 hit.instance = g.tri_instance[q.face]
+                hit.face = q.face
+                hit.u = q.u
+                hit.v = q.v
         if wp.static(SHAPES):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)
@@ -162,6 +173,7 @@ def make_queries(features: TraceFeatures):
                     hit.double_sided = g.shape_double_sided[index]
                     hit.prim = g.shape_prim[index]
                     hit.instance = g.shape_instance[index]
+                    hit.face = -1
         return hit
 
     @wp.func

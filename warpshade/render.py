@@ -24,6 +24,7 @@ from .runtime import DEVICE
 from .scene import Scene
 from .settings import AOVS, RenderSettings
 from .shading import MaterialData, ShadeFeatures, make_light_term, material_data
+from .textures import TextureData, sample_texture, texture_data
 
 # Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
 # scales with the scene, so the offset holds at any unit scale, and a part that scales with the
@@ -77,19 +78,21 @@ def _make_render_kernel(features: KernelFeatures):
     closest_hit, occluded = make_queries(features.trace)
     light_term = make_light_term(features.shade)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
+    TEXTURES = features.shade.textures
 
     @wp.func
     def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
               offset_position: float, eye: wp.vec3, hit_t: float, ng: wp.vec3, n: wp.vec3,
-              m: int, origin: wp.vec3, direction: wp.vec3) -> wp.vec3:
+              m: int, ma: wp.vec3, md: wp.vec3, origin: wp.vec3,
+              direction: wp.vec3) -> wp.vec3:
         p = origin + hit_t * direction
         v = -direction
-        color = wp.cw_mul(materials.ambient[m], lights.ambient)
+        color = wp.cw_mul(ma, lights.ambient)
         if wp.dot(v, n) < 0.0:
             return color  # seen from behind: diffuse and specular are 0
         for k in range(lights.count):
             ls = sample_light(lights, k, p)
-            term = light_term(materials, m, n, v, ls.direction, lights.intensity[k])
+            term = light_term(materials, m, md, n, v, ls.direction, lights.intensity[k])
             if wp.static(SHADOWS):
                 # Only a light that would add something needs a shadow ray (about half of them
                 # face away, N·L < 0, and add exactly 0 either way).
@@ -119,7 +122,7 @@ def _make_render_kernel(features: KernelFeatures):
                     cam: CameraData, offset_scene: float, offset_position: float, width: int,
                     height: int, row0: int,
                     spp: int, nx: int, ny: int, stratified: int, seed: int,
-                    image: wp.array(dtype=wp.vec4), aov: AovData):
+                    image: wp.array(dtype=wp.vec4), aov: AovData, textures: TextureData):
         tid = wp.tid()
         j = row0 + tid / width
         i = tid - (tid / width) * width
@@ -157,14 +160,25 @@ def _make_render_kernel(features: KernelFeatures):
                 if hit.double_sided != 0 and wp.dot(ray.direction, ng) > 0.0:
                     ng = -ng
                     n = -n
+                m = hit.material
+                ma = materials.ambient[m]
+                md = materials.diffuse[m]
+                if wp.static(TEXTURES):
+                    if materials.texture[m] >= 0 and hit.face >= 0:
+                        # Diffuse texture at the hit's st (barycentric over the corners).
+                        b = hit.face * 3
+                        st = (hit.u * g.uvs[g.uv_index[b]] + hit.v * g.uvs[g.uv_index[b + 1]]
+                              + (1.0 - hit.u - hit.v) * g.uvs[g.uv_index[b + 2]])
+                        ma = sample_texture(textures, materials.texture[m], st)
+                        md = ma * materials.diffuse_scale[m]
                 c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t, ng, n,
-                          hit.material, ray.origin, ray.direction)
+                          m, ma, md, ray.origin, ray.direction)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
                 if wp.static(AOVS):
                     # Continuous AOVs are averaged like the colour; ids come from sample 0.
                     depth += hit.t
                     normal = normal + n
-                    albedo = albedo + materials.diffuse[hit.material]
+                    albedo = albedo + md
                     position = position + ray.origin + hit.t * ray.direction
                     if s == 0:
                         prim = float(hit.prim)
@@ -187,10 +201,15 @@ def all_features() -> list[KernelFeatures]:
     traces = [TraceFeatures(triangles=t, shapes=s, smooth=sm)
               for t in (True, False) for s in (True, False) for sm in (False, True)
               if (t or s) and (t or not sm)]
-    return [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec), shadows=sh, jitter=j,
-                           aovs=aov)
-            for trace in traces for spec in (False, True) for sh in (False, True)
-            for j in (False, True) for aov in (False, True)]
+    plain = [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec), shadows=sh,
+                            jitter=j, aovs=aov)
+             for trace in traces for spec in (False, True) for sh in (False, True)
+             for j in (False, True) for aov in (False, True)]
+    textured = [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec, textures=True),
+                               shadows=sh, jitter=j)
+                for trace in traces if trace.triangles for spec in (False, True)
+                for sh in (False, True) for j in (False, True)]
+    return plain + textured
 
 
 def warmup(progress=None) -> int:
@@ -233,6 +252,7 @@ class Renderer:
         action = self.geometry.update(scene) if geometry else "built"
         self.scene = scene
         self.materials = material_data(scene.materials)
+        self.textures = texture_data(scene.textures)
         self.lights = light_data(scene.lights)
         self.camera = camera_data(scene.camera)
         # The shadow-ray lift (docs/contract.md, "Shadows"); attributes so that the stability
@@ -245,7 +265,10 @@ class Renderer:
         lights = self.scene.lights
         return KernelFeatures(
             trace=self.geometry.features,
-            shade=ShadeFeatures(specular=self.scene.materials.has_specular and lights.count > 0),
+            shade=ShadeFeatures(
+                specular=self.scene.materials.has_specular and lights.count > 0,
+                textures=bool(self.scene.textures is not None and self.scene.textures.count
+                              and (self.scene.materials.texture >= 0).any())),
             shadows=bool(lights.count and lights.shadowed.any()),
             jitter=spp > 1,
         )
@@ -282,7 +305,8 @@ class Renderer:
                       inputs=[self.geometry.data, self.materials, self.lights, self.camera,
                               self.offset_scene, self.offset_position, width, height, row0,
                               settings.spp, nx, ny,
-                              int(settings.sampler == "stratified"), settings.seed, image, aov])
+                              int(settings.sampler == "stratified"), settings.seed, image, aov,
+                              self.textures])
             if progress is not None:
                 with done_lock:
                     done[0] += count

@@ -39,7 +39,15 @@ class Triangles:
     double_sided: np.ndarray
     prim: np.ndarray
     instance: np.ndarray  # (T,) int32 PointInstancer instance index, -1 outside instancers
-    flat: bool  # every face is flat shaded (no normal interpolation needed)
+    flat: bool
+    uvs: np.ndarray = None       # (U, 2) float32 texture coordinates (st)
+    uv_index: np.ndarray = None  # (T, 3) int32 into uvs
+
+    def __post_init__(self):
+        if self.uvs is None:
+            self.uvs = np.zeros((1, 2), np.float32)
+        if self.uv_index is None:
+            self.uv_index = np.zeros((len(self.indices), 3), np.int32)  # every face is flat shaded (no normal interpolation needed)
 
     @property
     def count(self) -> int:
@@ -76,10 +84,38 @@ class Materials:
     diffuse: np.ndarray
     specular: np.ndarray
     shininess: np.ndarray
+    texture: np.ndarray = None        # (M,) int32 diffuse texture index, −1 for none
+    diffuse_scale: np.ndarray = None  # (M,) float32: md = scale · texture (1 − metallic)
+
+    def __post_init__(self):
+        if self.texture is None:
+            self.texture = np.full(len(self.shininess), -1, np.int32)
+        if self.diffuse_scale is None:
+            self.diffuse_scale = np.ones(len(self.shininess), np.float32)
 
     @property
     def has_specular(self) -> bool:
         return bool(np.any(self.specular != 0.0))
+
+
+@dataclasses.dataclass
+class Textures:
+    """Diffuse textures, all texels in one array: texture k is texels[offset[k]:][:w·h], row 0
+    at the top; wrap (K, 2) modes for s and t (0 repeat, 1 clamp, 2 mirror, 3 black); the
+    sample is scale · texel + bias; channel −1 uses RGB, 0/1/2 one channel as grey."""
+
+    texels: np.ndarray
+    offset: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    wrap: np.ndarray
+    scale: np.ndarray
+    bias: np.ndarray
+    channel: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.offset)
 
 
 @dataclasses.dataclass
@@ -127,6 +163,7 @@ class Scene:
     bounds: tuple[np.ndarray, np.ndarray]  # lower, upper of everything rendered
     origin: np.ndarray                     # world position of the camera-relative origin
     time: float
+    textures: Textures = None
     notes: list[str] = dataclasses.field(default_factory=list)  # what was decided for the user
 
     @property

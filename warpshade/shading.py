@@ -20,22 +20,26 @@ class MaterialData:
     diffuse: wp.array(dtype=wp.vec3)    # md
     specular: wp.array(dtype=wp.vec3)   # ms
     shininess: wp.array(dtype=wp.float32)  # mh
+    texture: wp.array(dtype=wp.int32)      # diffuse texture, −1 for none
+    diffuse_scale: wp.array(dtype=wp.float32)  # md = diffuse_scale · texture colour
 
 
 @dataclasses.dataclass(frozen=True)
 class ShadeFeatures:
     specular: bool  # some material has ms ≠ 0
+    textures: bool = False  # some material samples a diffuse texture
 
 
 def make_light_term(features: ShadeFeatures):
     SPECULAR = features.specular
 
     @wp.func
-    def light_term(materials: MaterialData, m: int, n: wp.vec3, v: wp.vec3, l: wp.vec3,
-                   intensity: wp.vec3) -> wp.vec3:
-        """One light's diffuse + specular at a point where V·N ≥ 0 (the caller checks)."""
+    def light_term(materials: MaterialData, m: int, md: wp.vec3, n: wp.vec3, v: wp.vec3,
+                   l: wp.vec3, intensity: wp.vec3) -> wp.vec3:
+        """One light's diffuse + specular at a point where V·N ≥ 0 (the caller checks); md is
+        the diffuse coefficient there (the material's, or its texture's)."""
         n_dot_l = wp.dot(n, l)
-        color = wp.cw_mul(materials.diffuse[m], intensity) * wp.max(0.0, n_dot_l)
+        color = wp.cw_mul(md, intensity) * wp.max(0.0, n_dot_l)
         if wp.static(SPECULAR):
             if n_dot_l >= 0.0:
                 r = 2.0 * n_dot_l * n - l
@@ -53,4 +57,6 @@ def material_data(materials: Materials) -> MaterialData:
     data.diffuse = wp.array(materials.diffuse, dtype=wp.vec3, device=DEVICE)
     data.specular = wp.array(materials.specular, dtype=wp.vec3, device=DEVICE)
     data.shininess = wp.array(materials.shininess, dtype=wp.float32, device=DEVICE)
+    data.texture = wp.array(materials.texture, dtype=wp.int32, device=DEVICE)
+    data.diffuse_scale = wp.array(materials.diffuse_scale, dtype=wp.float32, device=DEVICE)
     return data

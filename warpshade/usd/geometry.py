@@ -33,6 +33,8 @@ class MeshPart:
     double_sided: bool
     flat: bool                # normals are the face normals
     instance: int = -1        # PointInstancer instance index, -1 outside instancers
+    uvs: np.ndarray = None       # (U, 2) float32 st, or None
+    uv_index: np.ndarray = None  # (T, 3) int32 into uvs
 
 
 @dataclasses.dataclass
@@ -65,7 +67,8 @@ def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
-              subset_rows: list[tuple[np.ndarray, int]], diag) -> MeshPart | None:
+              subset_rows: list[tuple[np.ndarray, int]], diag,
+              uv_primvar: str | None = None) -> MeshPart | None:
     """Triangulate a UsdGeom.Mesh. `subset_rows` are (face indices, material row) pairs from
     its materialBind GeomSubsets. Raises SceneError naming the attribute for invalid topology."""
     mesh = UsdGeom.Mesh(prim)
@@ -160,6 +163,8 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     for faces, row in subset_rows:
         faces = faces[(faces >= 0) & (faces < len(counts))]
         face_material[faces] = row
+    uvs, uv_index = _texture_coordinates(prim, time, uv_primvar, counts, fvi, face, corners,
+                                         len(points), diag)
     keep_tris = nondegenerate
     if flat:  # face normals of dropped triangles are not needed either
         normals = normals[keep_tris]
@@ -169,7 +174,43 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     return MeshPart(points=world_points, indices=indices[keep_tris].astype(np.int32),
                     normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32),
                     face_material=face_material[face][keep_tris],
-                    double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat)
+                    double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat,
+                    uvs=uvs, uv_index=None if uv_index is None else uv_index[keep_tris])
+
+
+def _interpolated_index(interpolation, counts, fvi, face, corners, n_points):
+    """Per triangle corner, the index into a primvar's values for its interpolation, and the
+    number of values it needs; None for an unknown interpolation."""
+    if interpolation in ("vertex", "varying"):
+        return fvi[corners], n_points
+    if interpolation == "faceVarying":
+        return corners, len(fvi)
+    if interpolation == "uniform":
+        return np.repeat(face[:, None], 3, axis=1), len(counts)
+    if interpolation == "constant":
+        return np.zeros_like(corners), 1
+    return None, None
+
+
+def _texture_coordinates(prim, time, name, counts, fvi, face, corners, n_points, diag):
+    """The st primvar a texture reads, as (values (U, 2) float32, index (T, 3)), or (None,
+    None) with a warning when it is missing or malformed."""
+    if name is None:
+        return None, None
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+    values = primvar.ComputeFlattened(time) if primvar and primvar.HasValue() else None
+    if values is None:
+        diag.warn(f"textured meshes without their st primvar use the texture's first texel "
+                  f"(primvars:{name})", str(prim.GetPath()))
+        return None, None
+    values = np.asarray(values, np.float32)
+    index, needed = _interpolated_index(primvar.GetInterpolation(), counts, fvi, face, corners,
+                                        n_points)
+    if values.ndim != 2 or values.shape[1] != 2 or index is None or len(values) < needed \
+            or not np.all(np.isfinite(values)):
+        diag.warn(f"malformed primvars:{name} is ignored", str(prim.GetPath()))
+        return None, None
+    return values, index.astype(np.int32)
 
 
 def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
@@ -239,9 +280,10 @@ def transform_part(part, world_from_part: np.ndarray):
     if isinstance(part, ShapePart):
         return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
     normals, _ = _normalize_rows((part.normals @ np.linalg.inv(linear)).astype(np.float32))
-    indices, normal_index = part.indices, part.normal_index
+    indices, normal_index, uv_index = part.indices, part.normal_index, part.uv_index
     if np.linalg.det(linear) < 0:
         indices, normal_index = indices[:, [0, 2, 1]], normal_index[:, [0, 2, 1]]
+        uv_index = None if uv_index is None else uv_index[:, [0, 2, 1]]
     points = part.points @ linear.T + world_from_part[:3, 3]
     return dataclasses.replace(part, points=points, indices=indices, normals=normals,
-                               normal_index=normal_index)
+                               normal_index=normal_index, uv_index=uv_index)

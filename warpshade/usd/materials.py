@@ -14,6 +14,7 @@ from pxr import UsdGeom, UsdShade
 
 from ..errors import SceneError
 from .diagnostics import Diagnostics
+from .textures import TextureTable
 
 PHONG_ID = "WarpshadePhong"
 PREVIEW_ID = "UsdPreviewSurface"
@@ -54,8 +55,13 @@ class MaterialTable:
         self._diag = diagnostics
         self._rows: list[tuple] = []
         self._index: dict = {}
+        self.textures = TextureTable(time, diagnostics)
+        self._texture: list[int] = []        # per row: diffuse texture index, −1 none
+        self._diffuse_scale: list[float] = []
+        self.uv_primvar: dict[int, str] = {}  # row → the st primvar its texture reads
 
-    def _add(self, key, ma, md, ms, mh) -> int:
+    def _add(self, key, ma, md, ms, mh, texture: int = -1, diffuse_scale: float = 1.0,
+             uv_primvar: str | None = None) -> int:
         if key not in self._index:
             path = key[1] if key[0] == "material" else None
             for name, value in (("ambient", ma), ("diffuse", md), ("specular", ms),
@@ -70,6 +76,10 @@ class MaterialTable:
             self._index[key] = len(self._rows)
             self._rows.append((np.asarray(ma, np.float32), np.asarray(md, np.float32),
                                np.asarray(ms, np.float32), np.float32(mh)))
+            self._texture.append(texture)
+            self._diffuse_scale.append(diffuse_scale)
+            if uv_primvar is not None:
+                self.uv_primvar[self._index[key]] = uv_primvar
         return self._index[key]
 
     def for_prim(self, prim) -> int:
@@ -103,20 +113,54 @@ class MaterialTable:
             v = self._inputs(material, shader, PHONG_DEFAULTS)
             return self._add(key, v["ambient"], v["diffuse"], v["specular"], v["shininess"])
         if shader_id == PREVIEW_ID:
-            v = self._inputs(material, shader, PREVIEW_DEFAULTS)
+            texture, uv = self._diffuse_texture(material, shader)
+            v = self._inputs(material, shader, PREVIEW_DEFAULTS,
+                             textured={"diffuseColor"} if texture is not None else set())
             ma, md, ms, mh = phong_from_preview_surface(
                 v["diffuseColor"], v["specularColor"], v["roughness"], v["metallic"],
                 v["useSpecularWorkflow"])
-            return self._add(key, ma, md, ms, mh)
+            if texture is None:
+                return self._add(key, ma, md, ms, mh)
+            # ma = md / (1 − metallic) = the texture; ms keeps the authored diffuseColor.
+            scale = 1.0 if int(v["useSpecularWorkflow"]) == 1 else 1.0 - float(v["metallic"])
+            return self._add(key, ma, md, ms, mh, texture=texture, diffuse_scale=scale,
+                             uv_primvar=uv)
         what = f"surface shader {shader_id!r}" if shader else "no surface shader"
         self._diag.warn(f"material with {what} uses displayColor instead",
                         str(material.GetPath()))
         self._index[key] = None
         return None
 
-    def _inputs(self, material, shader, defaults: dict) -> dict:
+    def _diffuse_texture(self, material, shader):
+        """(texture index, st primvar name) when diffuseColor comes from a UsdUVTexture whose
+        st comes from a UsdPrimvarReader_float2, else (None, None)."""
+        diffuse = shader.GetInput("diffuseColor")
+        if not diffuse:
+            return None, None
+        sources = diffuse.GetValueProducingAttributes()
+        if not sources or UsdShade.Utils.GetBaseNameAndType(sources[0].GetName())[1] \
+                != UsdShade.AttributeType.Output:
+            return None, None
+        texture = UsdShade.Shader(sources[0].GetPrim())
+        if texture.GetShaderId() != "UsdUVTexture":
+            return None, None
+        st = texture.GetInput("st")
+        readers = st.GetValueProducingAttributes() if st else []
+        uv = "st"
+        if readers and UsdShade.Utils.GetBaseNameAndType(readers[0].GetName())[1] \
+                == UsdShade.AttributeType.Output:
+            reader = UsdShade.Shader(readers[0].GetPrim())
+            varname = reader.GetInput("varname")
+            if varname and varname.Get(self._time):
+                uv = str(varname.Get(self._time))
+        output = UsdShade.Utils.GetBaseNameAndType(sources[0].GetName())[0]
+        index = self.textures.add(texture, output, str(material.GetPath()))
+        return (index, uv) if index is not None else (None, None)
+
+    def _inputs(self, material, shader, defaults: dict, textured=frozenset()) -> dict:
         """Resolve each input's value: interface connections are followed; an input driven by
-        another shader (a texture) keeps its own authored value or the default, with a warning."""
+        another shader keeps its own authored value or the default, with a warning (unless it
+        is a texture warpshade samples: `textured`)."""
         values = {}
         for name, default in defaults.items():
             value = None
@@ -126,13 +170,22 @@ class MaterialTable:
                 attr = sources[0] if sources else None
                 if attr is not None and UsdShade.Utils.GetBaseNameAndType(attr.GetName())[1] \
                         == UsdShade.AttributeType.Output:
-                    self._diag.warn(f"inputs driven by shaders (textures) use their authored "
-                                    f"value or default", f"{material.GetPath()} ({name})")
+                    if name not in textured:
+                        self._diag.warn("inputs driven by shaders other than a diffuseColor "
+                                        "texture use their authored value or default",
+                                        f"{material.GetPath()} ({name})")
                     value = shader_input.GetAttr().Get(self._time)
                 elif attr is not None:
                     value = attr.Get(self._time)
             values[name] = default if value is None else value
         return values
+
+    def texture_arrays(self):
+        """(texture (M,) int32, diffuse_scale (M,) float32), at least one row."""
+        if not self._rows:
+            return np.full(1, -1, np.int32), np.ones(1, np.float32)
+        return (np.asarray(self._texture, np.int32),
+                np.asarray(self._diffuse_scale, np.float32))
 
     def arrays(self):
         """(ambient, diffuse, specular, shininess) as float32 arrays, at least one row."""

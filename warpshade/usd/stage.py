@@ -172,9 +172,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     camera.world_from_camera = camera.world_from_camera.copy()
     camera.world_from_camera[:3, 3] -= origin
     ma, md, ms, mh = walk.materials.arrays()
+    texture, diffuse_scale = walk.materials.texture_arrays()
     return Scene(triangles=_concatenate_meshes(walk.mesh_parts, walk.part_prims, origin),
                  shapes=_shape_arrays(walk.shape_parts, origin),
-                 materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh),
+                 materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh,
+                                     texture=texture, diffuse_scale=diffuse_scale),
+                 textures=walk.materials.textures.build(),
                  lights=walk.lights.build(origin), camera=camera, resolution=resolution,
                  prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
                  origin=origin, time=None if time.IsEarliestTime() else time.GetValue(),
@@ -262,8 +265,10 @@ class _Traversal:
                 subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64),
                             self.materials.for_prim(s.GetPrim()))
                            for s in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()]
-                part = read_mesh(prim, self.time, world, self.materials.for_prim(prim), subsets,
-                                 self.diag)
+                row = self.materials.for_prim(prim)
+                uv = next((self.materials.uv_primvar[r] for r in [row] + [r for _, r in subsets]
+                           if r in self.materials.uv_primvar), None)
+                part = read_mesh(prim, self.time, world, row, subsets, self.diag, uv)
                 part = part if part is not None and len(part.indices) else None
             else:
                 part = read_shape(prim, self.time, world, self.materials.for_prim(prim))
@@ -372,7 +377,23 @@ def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
                              for p, i in zip(parts, part_prims)]),
         instance=np.concatenate([np.full(len(p.indices), p.instance, np.int32) for p in parts]),
         flat=all(p.flat for p in parts),
+        **_uv_arrays(parts),
     )
+
+
+def _uv_arrays(parts) -> dict:
+    """Concatenated st and per-corner indices; meshes without st point at a (0, 0) entry."""
+    uvs = [np.zeros((1, 2), np.float32)]
+    indices, offset = [], 1
+    for p in parts:
+        if p.uvs is None:
+            indices.append(np.zeros((len(p.indices), 3), np.int32))
+        else:
+            uvs.append(p.uvs)
+            indices.append(p.uv_index + offset)
+            offset += len(p.uvs)
+    return {"uvs": np.concatenate(uvs).astype(np.float32),
+            "uv_index": np.concatenate(indices).astype(np.int32)}
 
 
 def _shape_arrays(parts, origin) -> Shapes:
