@@ -83,8 +83,7 @@ def in_process(stage: Path, repeat: int = 3) -> dict:
     import dataclasses
 
     from warpshade import RenderSettings, usd
-    from warpshade.accel import TraceFeatures
-    from warpshade.render import KernelFeatures, Renderer
+    from warpshade.render import Renderer
     from warpshade.shading import ShadeFeatures
 
     def trace_seconds(renderer, settings, features=None):
@@ -102,8 +101,8 @@ def in_process(stage: Path, repeat: int = 3) -> dict:
     two, _ = trace_seconds(renderer, RenderSettings(threads=2))
     results = {"trace_1_thread_s": one, "trace_2_threads_s": two, "thread_speedup": one / two}
 
-    everything = KernelFeatures(trace=TraceFeatures(triangles=True, shapes=True, smooth=True),
-                                shade=ShadeFeatures(specular=True), shadows=True, jitter=False)
+    # The general kernel: the scene's own geometry queries (a query for geometry that is not
+    # there would read an empty BVH), with the shadow and specular code compiled in.
     variants = {
         "no_shadows": dataclasses.replace(base, lights=dataclasses.replace(
             base.lights, shadowed=np.zeros_like(base.lights.shadowed))),
@@ -112,6 +111,8 @@ def in_process(stage: Path, repeat: int = 3) -> dict:
     }
     for name, scene in variants.items():
         r = Renderer(scene)
+        everything = dataclasses.replace(r.features(1), shadows=True,
+                                         shade=ShadeFeatures(specular=True))
         special, a = trace_seconds(r, RenderSettings())
         general, b = trace_seconds(r, RenderSettings(), features=everything)
         assert np.array_equal(a, b), f"{name}: specialised and general kernels disagree"

@@ -282,7 +282,11 @@ class Renderer:
         `cancel` (anything with `is_set()`, e.g. a threading.Event) is checked before each
         tile; when set, RenderCanceled is raised once the tiles in flight finish. `features`
         overrides the scene's own kernel feature set (benchmarks use it to measure what
-        specialisation saves); it must include every feature the scene needs."""
+        specialisation saves); it must include every feature the scene needs, and its geometry
+        queries must be the scene's own (a query for absent geometry would read an empty BVH)."""
+        if features is not None and features.trace != self.geometry.features:
+            raise ValueError(f"features.trace {features.trace} is not the scene's "
+                             f"{self.geometry.features}")
         width, height = self.scene.resolution
         features = features or self.features(settings.spp)
         if settings.aovs:
