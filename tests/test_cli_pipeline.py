@@ -117,3 +117,21 @@ def test_purposes_flag(tmp_path, layer, capsys):
     assert main(["render", str(layer), "-o", str(tmp_path / "x.exr"), "--purposes",
                  "beauty"]) == 1
     assert "purposes: beauty" in capsys.readouterr().err
+
+
+def test_render_settings_included_purposes_are_the_default(tmp_path):
+    layer = tmp_path / "purposes.usda"
+    layer.write_text('#usda 1.0\n(\n    renderSettingsPrimPath = "/Render"\n)\n'
+                     'def Sphere "Guide"\n{\n    uniform token purpose = "guide"\n}\n'
+                     'def Camera "Cam"\n{\n    double3 xformOp:translate = (0, 0, 8)\n'
+                     '    uniform token[] xformOpOrder = ["xformOp:translate"]\n}\n'
+                     'def RenderSettings "Render"\n{\n    rel camera = </Cam>\n'
+                     '    uniform int2 resolution = (16, 12)\n'
+                     '    uniform token[] includedPurposes = ["default", "guide"]\n}\n')
+    out = tmp_path / "o.exr"
+    assert main(["render", str(layer), "-o", str(out), "-q"]) == 0
+    assert read_exr(str(out))[..., 3].sum() > 0          # the guide is drawn
+    out.unlink()
+    # The flag wins: without the guide purpose nothing is left to render.
+    assert main(["render", str(layer), "-o", str(out), "-q", "--purposes", "default"]) == 1
+    assert not out.exists()

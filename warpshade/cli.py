@@ -35,9 +35,10 @@ def _parser() -> argparse.ArgumentParser:
                                          "framing)")
     render.add_argument("--list-cameras", action="store_true",
                         help="print the stage's cameras, one path a line, and exit")
-    render.add_argument("--purposes", default="default,render",
-                        help="UsdGeom purposes to render, comma-separated (default "
-                             "default,render; also proxy, guide)")
+    render.add_argument("--purposes",
+                        help="UsdGeom purposes to render, comma-separated: default, render, "
+                             "proxy, guide (default: the render settings' includedPurposes, "
+                             "else default,render)")
     render.add_argument("--variant", action="append", default=[], metavar="PRIM:SET=VALUE",
                         help="select a variant before rendering (repeatable)")
     render.add_argument("--session-layer", metavar="FILE",
@@ -139,7 +140,8 @@ def _render(args) -> int:
     settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
                               spp=args.spp, shadows=args.shadows, threads=args.threads,
                               seed=args.seed, sampler=args.sampler, max_rays=args.max_rays,
-                              purposes=tuple(p.strip() for p in args.purposes.split(",")),
+                              purposes=(tuple(p.strip() for p in args.purposes.split(","))
+                                        if args.purposes else None),
                               default_light=not args.no_default_light, **_aovs(args.aov))
     variants = [_variant(text) for text in args.variant]
     if args.frames is not None and args.frame is not None:

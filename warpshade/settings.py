@@ -41,7 +41,8 @@ class RenderSettings:
         for spp > 1.
     tile_rows: image rows per tile.
     max_rays: refuse a frame whose rays, W·H·spp·(1 + shadowed lights), exceed this.
-    purposes: the UsdGeom purposes rendered (of default, render, proxy, guide).
+    purposes: the UsdGeom purposes rendered (of default, render, proxy, guide); else the
+        render settings' includedPurposes, else default and render.
     aovs: outputs beside the colour: depth, normal, albedo, position, primId, instanceId.
     half_aovs: those of `aovs` written as half floats (ids stay float32).
     default_light: light a stage that has no lights with a headlight.
@@ -57,7 +58,7 @@ class RenderSettings:
     sampler: str = "stratified"
     tile_rows: int = DEFAULT_TILE_ROWS
     max_rays: int = DEFAULT_MAX_RAYS
-    purposes: tuple[str, ...] = ("default", "render")
+    purposes: tuple[str, ...] | None = None
     aovs: tuple[str, ...] = ()
     half_aovs: tuple[str, ...] = ()
     default_light: bool = True
@@ -82,8 +83,8 @@ class RenderSettings:
         unknown = [a for a in self.aovs if a not in AOVS]
         if unknown:
             raise SettingsError(f"aovs: {', '.join(unknown)}: choose from {', '.join(AOVS)}")
-        bad = [p for p in self.purposes if p not in PURPOSES]
-        if bad or not self.purposes:
+        bad = [p for p in (self.purposes or ()) if p not in PURPOSES]
+        if bad or self.purposes == ():
             raise SettingsError(f"purposes: {', '.join(bad) or 'none given'}: choose from "
                                 f"{', '.join(PURPOSES)}")
 

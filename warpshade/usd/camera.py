@@ -36,9 +36,13 @@ def find_render_settings(stage, prims=None):
     return UsdRender.Settings(found[0]) if len(found) == 1 else None
 
 
-def settings_resolution(render_settings, time):
+def settings_resolution(render_settings, time, diag=None):
     if render_settings is None:
         return None
+    aspect = render_settings.GetPixelAspectRatioAttr()
+    if diag is not None and aspect.HasAuthoredValue() and aspect.Get(time) != 1.0:
+        diag.warn(f"pixelAspectRatio {aspect.Get(time):g} is not applied (square pixels)",
+                  str(render_settings.GetPath()))
     attr = render_settings.GetResolutionAttr()
     if not attr.HasAuthoredValue():
         return None

@@ -151,7 +151,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
 
     lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts)
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
-    resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
+    resolution = (settings.resolution or cameras.settings_resolution(render_settings, time, diag)
                   or cameras.DEFAULT_RESOLUTION)
     camera = _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
                             (lower, upper), resolution, diag)
@@ -203,7 +203,8 @@ class _Traversal:
 
     def __init__(self, stage, time, settings: RenderSettings, diag: Diagnostics):
         self.stage, self.time, self.diag = stage, time, diag
-        self.purposes = set(settings.purposes)
+        self.purposes = set(settings.purposes or _included_purposes(stage, time)
+                            or ("default", "render"))
         self.xforms = UsdGeom.XformCache(time)
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
@@ -324,6 +325,16 @@ class _Traversal:
             instance_from_proto = np.array(instance, np.float64).T
             self.visit(proto, instancer_world @ instance_from_proto @ proto_from_world[proto_index],
                        instance=k)
+
+def _included_purposes(stage, time) -> tuple[str, ...]:
+    """The includedPurposes of the stage's render settings named by renderSettingsPrimPath."""
+    path = stage.GetMetadata("renderSettingsPrimPath")
+    prim = stage.GetPrimAtPath(path) if path and Sdf.Path.IsValidPathString(path) else None
+    if not prim or not prim.IsA(UsdRender.Settings):
+        return ()
+    attr = UsdRender.Settings(prim).GetIncludedPurposesAttr()
+    return tuple(str(p) for p in attr.Get(time)) if attr.HasAuthoredValue() else ()
+
 
 def _time_text(time) -> str:
     return "earliest" if time.IsEarliestTime() else f"{time.GetValue():g}"
