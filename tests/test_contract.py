@@ -627,3 +627,35 @@ def test_a_stage_without_lights_gets_a_headlight_unless_asked_not_to(caplog):
     assert any("headlight" in r.message for r in caplog.records)
     dark = render(stage, (8, 6), default_light=False)
     assert np.all(dark[..., :3] == 0.0) and np.all(dark[..., 3] == 1.0)
+
+
+@pytest.mark.parametrize("interpolation", ["constant", "uniform", "vertex", "faceVarying"])
+def test_display_color_interpolations_without_a_material(interpolation):
+    # Two quads side by side (6 points); displayColor per interpolation, lit from the camera.
+    stage = new_stage()
+    ortho_camera(stage)
+    pts = [(-2, -1.5, 0), (0, -1.5, 0), (0, 1.5, 0), (-2, 1.5, 0), (2, -1.5, 0), (2, 1.5, 0)]
+    m = mesh(stage, "/Two", pts, [4, 4], [0, 1, 2, 3, 1, 4, 5, 2])
+    red, green, blue = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
+    values = {"constant": [red], "uniform": [red, blue],
+              "vertex": [red, green, green, red, blue, blue],
+              "faceVarying": [red, green, green, red, green, blue, blue, green]}[interpolation]
+    pv = UsdGeom.PrimvarsAPI(m).CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray,
+                                              interpolation)
+    pv.Set([Gf.Vec3f(*c) for c in values])
+    distant_light(stage, "/Sun", (0, 0, 1))
+    image = render(stage, (W, H))[..., :3]
+    x, _ = ortho_pixel_points(W, H)
+    col = lambda xv: int(np.argmin(np.abs(x[0] - xv)))  # noqa: E731
+    if interpolation == "constant":
+        np.testing.assert_allclose(image[15, col(1.05)], red, atol=1e-6)
+    elif interpolation == "uniform":
+        np.testing.assert_allclose(image[15, col(-1.05)], red, atol=1e-6)
+        np.testing.assert_allclose(image[15, col(1.05)], blue, atol=1e-6)
+    else:
+        # Linear along x: left quad red → green over x in (−2, 0), right green → blue (0, 2).
+        for xv in (-1.55, -0.45, 0.45, 1.55):
+            t = (xv + 2) / 2 if xv < 0 else xv / 2
+            a, b = (np.array(red), np.array(green)) if xv < 0 else (np.array(green),
+                                                                   np.array(blue))
+            np.testing.assert_allclose(image[15, col(xv)], (1 - t) * a + t * b, atol=0.03)

@@ -30,6 +30,8 @@ class GeometryData:
     tri_instance: wp.array(dtype=wp.int32)
     uvs: wp.array(dtype=wp.vec2)              # texture coordinates
     uv_index: wp.array(dtype=wp.int32)        # 3 per triangle, into uvs
+    colors: wp.array(dtype=wp.vec3)           # displayColor values
+    color_index: wp.array(dtype=wp.int32)     # 3 per triangle, into colors
     shape_bvh: wp.uint64
     shape_kind: wp.array(dtype=wp.int32)
     shape_object_from_world: wp.array(dtype=wp.mat44)
@@ -108,6 +110,8 @@ class Geometry:
         data.tri_double_sided = arr(tris.double_sided, wp.int32)
         data.uvs = arr(tris.uvs, wp.vec2)
         data.uv_index = arr(tris.uv_index.ravel(), wp.int32)
+        data.colors = arr(tris.colors, wp.vec3)
+        data.color_index = arr(tris.color_index.ravel(), wp.int32)
         data.tri_prim = arr(tris.prim, wp.int32)
         data.tri_instance = arr(tris.instance, wp.int32)
         if shapes.count:  # a BVH over a few boxes: rebuilt every time, it costs microseconds

@@ -164,13 +164,20 @@ def _make_render_kernel(features: KernelFeatures):
                 ma = materials.ambient[m]
                 md = materials.diffuse[m]
                 if wp.static(TEXTURES):
+                    b = hit.face * 3
+                    w = 1.0 - hit.u - hit.v
                     if materials.texture[m] >= 0 and hit.face >= 0:
                         # Diffuse texture at the hit's st (barycentric over the corners).
-                        b = hit.face * 3
                         st = (hit.u * g.uvs[g.uv_index[b]] + hit.v * g.uvs[g.uv_index[b + 1]]
-                              + (1.0 - hit.u - hit.v) * g.uvs[g.uv_index[b + 2]])
+                              + w * g.uvs[g.uv_index[b + 2]])
                         ma = sample_texture(textures, materials.texture[m], st)
                         md = ma * materials.diffuse_scale[m]
+                    elif materials.vertex_color[m] != 0 and hit.face >= 0:
+                        # Interpolated displayColor (uniform, vertex or faceVarying).
+                        ma = (hit.u * g.colors[g.color_index[b]]
+                              + hit.v * g.colors[g.color_index[b + 1]]
+                              + w * g.colors[g.color_index[b + 2]])
+                        md = ma
                 c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t, ng, n,
                           m, ma, md, ray.origin, ray.direction)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
@@ -267,8 +274,9 @@ class Renderer:
             trace=self.geometry.features,
             shade=ShadeFeatures(
                 specular=self.scene.materials.has_specular and lights.count > 0,
-                textures=bool(self.scene.textures is not None and self.scene.textures.count
-                              and (self.scene.materials.texture >= 0).any())),
+                textures=bool((self.scene.textures is not None and self.scene.textures.count
+                               and (self.scene.materials.texture >= 0).any())
+                              or self.scene.materials.vertex_color.any())),
             shadows=bool(lights.count and lights.shadowed.any()),
             jitter=spp > 1,
         )

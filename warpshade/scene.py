@@ -42,12 +42,18 @@ class Triangles:
     flat: bool
     uvs: np.ndarray = None       # (U, 2) float32 texture coordinates (st)
     uv_index: np.ndarray = None  # (T, 3) int32 into uvs
+    colors: np.ndarray = None       # (C, 3) float32 displayColor values
+    color_index: np.ndarray = None  # (T, 3) int32 into colors
 
     def __post_init__(self):
         if self.uvs is None:
             self.uvs = np.zeros((1, 2), np.float32)
         if self.uv_index is None:
-            self.uv_index = np.zeros((len(self.indices), 3), np.int32)  # every face is flat shaded (no normal interpolation needed)
+            self.uv_index = np.zeros((len(self.indices), 3), np.int32)
+        if self.colors is None:
+            self.colors = np.full((1, 3), 0.18, np.float32)
+        if self.color_index is None:
+            self.color_index = np.zeros((len(self.indices), 3), np.int32)  # every face is flat shaded (no normal interpolation needed)
 
     @property
     def count(self) -> int:
@@ -86,12 +92,15 @@ class Materials:
     shininess: np.ndarray
     texture: np.ndarray = None        # (M,) int32 diffuse texture index, −1 for none
     diffuse_scale: np.ndarray = None  # (M,) float32: md = scale · texture (1 − metallic)
+    vertex_color: np.ndarray = None   # (M,) int32 1: ma = md = the mesh's displayColor there
 
     def __post_init__(self):
         if self.texture is None:
             self.texture = np.full(len(self.shininess), -1, np.int32)
         if self.diffuse_scale is None:
             self.diffuse_scale = np.ones(len(self.shininess), np.float32)
+        if self.vertex_color is None:
+            self.vertex_color = np.zeros(len(self.shininess), np.int32)
 
     @property
     def has_specular(self) -> bool:

@@ -22,12 +22,13 @@ class MaterialData:
     shininess: wp.array(dtype=wp.float32)  # mh
     texture: wp.array(dtype=wp.int32)      # diffuse texture, −1 for none
     diffuse_scale: wp.array(dtype=wp.float32)  # md = diffuse_scale · texture colour
+    vertex_color: wp.array(dtype=wp.int32)     # 1: ma = md = the interpolated displayColor
 
 
 @dataclasses.dataclass(frozen=True)
 class ShadeFeatures:
     specular: bool  # some material has ms ≠ 0
-    textures: bool = False  # some material samples a diffuse texture
+    textures: bool = False  # some material samples a diffuse texture or interpolated colours
 
 
 def make_light_term(features: ShadeFeatures):
@@ -59,4 +60,5 @@ def material_data(materials: Materials) -> MaterialData:
     data.shininess = wp.array(materials.shininess, dtype=wp.float32, device=DEVICE)
     data.texture = wp.array(materials.texture, dtype=wp.int32, device=DEVICE)
     data.diffuse_scale = wp.array(materials.diffuse_scale, dtype=wp.float32, device=DEVICE)
+    data.vertex_color = wp.array(materials.vertex_color, dtype=wp.int32, device=DEVICE)
     return data

@@ -35,6 +35,8 @@ class MeshPart:
     instance: int = -1        # PointInstancer instance index, -1 outside instancers
     uvs: np.ndarray = None       # (U, 2) float32 st, or None
     uv_index: np.ndarray = None  # (T, 3) int32 into uvs
+    colors: np.ndarray = None       # (C, 3) float32 displayColor, or None
+    color_index: np.ndarray = None  # (T, 3) int32 into colors
 
 
 @dataclasses.dataclass
@@ -68,7 +70,7 @@ def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
               subset_rows: list[tuple[np.ndarray, int]], diag,
-              uv_primvar: str | None = None) -> MeshPart | None:
+              uv_primvar: str | None = None, display_colors: bool = False) -> MeshPart | None:
     """Triangulate a UsdGeom.Mesh. `subset_rows` are (face indices, material row) pairs from
     its materialBind GeomSubsets. Raises SceneError naming the attribute for invalid topology."""
     mesh = UsdGeom.Mesh(prim)
@@ -165,6 +167,8 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         face_material[faces] = row
     uvs, uv_index = _texture_coordinates(prim, time, uv_primvar, counts, fvi, face, corners,
                                          len(points), diag)
+    colors, color_index = (_display_colors(prim, time, counts, fvi, face, corners, len(points),
+                                           diag) if display_colors else (None, None))
     keep_tris = nondegenerate
     if flat:  # face normals of dropped triangles are not needed either
         normals = normals[keep_tris]
@@ -175,7 +179,22 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
                     normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32),
                     face_material=face_material[face][keep_tris],
                     double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat,
-                    uvs=uvs, uv_index=None if uv_index is None else uv_index[keep_tris])
+                    uvs=uvs, uv_index=None if uv_index is None else uv_index[keep_tris],
+                    colors=colors,
+                    color_index=None if color_index is None else color_index[keep_tris])
+
+
+def _display_colors(prim, time, counts, fvi, face, corners, n_points, diag):
+    """primvars:displayColor per triangle corner, any interpolation: (values, index)."""
+    primvar = UsdGeom.Gprim(prim).GetDisplayColorPrimvar()
+    values = np.asarray(primvar.ComputeFlattened(time), np.float32).reshape(-1, 3)
+    index, needed = _interpolated_index(primvar.GetInterpolation(), counts, fvi, face, corners,
+                                        n_points)
+    if index is None or len(values) < needed or not np.all(np.isfinite(values)):
+        diag.warn("malformed primvars:displayColor: its first value is used",
+                  str(prim.GetPath()))
+        return values[:1], np.zeros_like(corners, dtype=np.int32)
+    return values, index.astype(np.int32)
 
 
 def _interpolated_index(interpolation, counts, fvi, face, corners, n_points):
@@ -280,10 +299,9 @@ def transform_part(part, world_from_part: np.ndarray):
     if isinstance(part, ShapePart):
         return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
     normals, _ = _normalize_rows((part.normals @ np.linalg.inv(linear)).astype(np.float32))
-    indices, normal_index, uv_index = part.indices, part.normal_index, part.uv_index
+    per_corner = {"indices": part.indices, "normal_index": part.normal_index,
+                  "uv_index": part.uv_index, "color_index": part.color_index}
     if np.linalg.det(linear) < 0:
-        indices, normal_index = indices[:, [0, 2, 1]], normal_index[:, [0, 2, 1]]
-        uv_index = None if uv_index is None else uv_index[:, [0, 2, 1]]
-    points = part.points @ linear.T + world_from_part[:3, 3]
-    return dataclasses.replace(part, points=points, indices=indices, normals=normals,
-                               normal_index=normal_index, uv_index=uv_index)
+        per_corner = {k: None if v is None else v[:, [0, 2, 1]] for k, v in per_corner.items()}
+    return dataclasses.replace(part, points=part.points @ linear.T + world_from_part[:3, 3],
+                               normals=normals, **per_corner)

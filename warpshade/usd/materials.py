@@ -58,10 +58,11 @@ class MaterialTable:
         self.textures = TextureTable(time, diagnostics)
         self._texture: list[int] = []        # per row: diffuse texture index, −1 none
         self._diffuse_scale: list[float] = []
+        self._vertex_color: list[int] = []   # per row: ma = md from the mesh's displayColor
         self.uv_primvar: dict[int, str] = {}  # row → the st primvar its texture reads
 
     def _add(self, key, ma, md, ms, mh, texture: int = -1, diffuse_scale: float = 1.0,
-             uv_primvar: str | None = None) -> int:
+             uv_primvar: str | None = None, vertex_color: bool = False) -> int:
         if key not in self._index:
             path = key[1] if key[0] == "material" else None
             for name, value in (("ambient", ma), ("diffuse", md), ("specular", ms),
@@ -78,11 +79,12 @@ class MaterialTable:
                                np.asarray(ms, np.float32), np.float32(mh)))
             self._texture.append(texture)
             self._diffuse_scale.append(diffuse_scale)
+            self._vertex_color.append(int(vertex_color))
             if uv_primvar is not None:
                 self.uv_primvar[self._index[key]] = uv_primvar
         return self._index[key]
 
-    def for_prim(self, prim) -> int:
+    def for_prim(self, prim, varying_colors: bool = True) -> int:
         """Row for a gprim or GeomSubset prim: its bound material, else its display colour."""
         # UsdShade's full resolution rules: direct and collection bindings, bindMaterialAs
         # strength, the "full" (final render) purpose falling back to all-purpose bindings.
@@ -92,16 +94,30 @@ class MaterialTable:
             row = self._material_row(material)
             if row is not None:
                 return row
-        return self.display_color_row(prim)
+        return self.display_color_row(prim, varying_colors)
 
-    def display_color_row(self, prim) -> int:
+    def display_color_row(self, prim, varying: bool = True) -> int:
+        """The displayColor row: its constant colour, or — for a mesh whose displayColor is
+        uniform, vertex, varying or faceVarying — the shared row whose ma = md come from the
+        mesh's interpolated colours (`vertex_color_row`)."""
         color = GREY
         gprim = UsdGeom.Gprim(prim)
         if gprim:
-            values = gprim.GetDisplayColorPrimvar().ComputeFlattened(self._time)
+            primvar = gprim.GetDisplayColorPrimvar()
+            values = primvar.ComputeFlattened(self._time)
             if values is not None and len(values) > 0:
+                if (varying and len(values) > 1 and prim.IsA(UsdGeom.Mesh)
+                        and primvar.GetInterpolation() != UsdGeom.Tokens.constant):
+                    return self.vertex_color_row
                 color = tuple(float(c) for c in values[0])
         return self._add(("displayColor", color), color, color, (0.0, 0.0, 0.0), 0.0)
+
+    @property
+    def vertex_color_row(self) -> int:
+        key = ("displayColor", "interpolated")
+        if key not in self._index:
+            self._add(key, GREY, GREY, (0.0, 0.0, 0.0), 0.0, vertex_color=True)
+        return self._index[key]
 
     def _material_row(self, material) -> int | None:
         key = ("material", str(material.GetPath()))
@@ -181,11 +197,13 @@ class MaterialTable:
         return values
 
     def texture_arrays(self):
-        """(texture (M,) int32, diffuse_scale (M,) float32), at least one row."""
+        """(texture (M,) int32, diffuse_scale (M,) float32, vertex_color (M,) int32), at least
+        one row."""
         if not self._rows:
-            return np.full(1, -1, np.int32), np.ones(1, np.float32)
+            return np.full(1, -1, np.int32), np.ones(1, np.float32), np.zeros(1, np.int32)
         return (np.asarray(self._texture, np.int32),
-                np.asarray(self._diffuse_scale, np.float32))
+                np.asarray(self._diffuse_scale, np.float32),
+                np.asarray(self._vertex_color, np.int32))
 
     def arrays(self):
         """(ambient, diffuse, specular, shininess) as float32 arrays, at least one row."""

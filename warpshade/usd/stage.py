@@ -172,11 +172,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     camera.world_from_camera = camera.world_from_camera.copy()
     camera.world_from_camera[:3, 3] -= origin
     ma, md, ms, mh = walk.materials.arrays()
-    texture, diffuse_scale = walk.materials.texture_arrays()
+    texture, diffuse_scale, vertex_color = walk.materials.texture_arrays()
     return Scene(triangles=_concatenate_meshes(walk.mesh_parts, walk.part_prims, origin),
                  shapes=_shape_arrays(walk.shape_parts, origin),
                  materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh,
-                                     texture=texture, diffuse_scale=diffuse_scale),
+                                     texture=texture, diffuse_scale=diffuse_scale,
+                                     vertex_color=vertex_color),
                  textures=walk.materials.textures.build(),
                  lights=walk.lights.build(origin), camera=camera, resolution=resolution,
                  prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
@@ -269,10 +270,13 @@ class _Traversal:
                 row = self.materials.for_prim(prim)
                 uv = next((self.materials.uv_primvar[r] for r in [row] + [r for _, r in subsets]
                            if r in self.materials.uv_primvar), None)
-                part = read_mesh(prim, self.time, world, row, subsets, self.diag, uv)
+                colors = self.materials.vertex_color_row in [row] + [r for _, r in subsets] \
+                    if row == self.materials.vertex_color_row or subsets else False
+                part = read_mesh(prim, self.time, world, row, subsets, self.diag, uv, colors)
                 part = part if part is not None and len(part.indices) else None
             else:
-                part = read_shape(prim, self.time, world, self.materials.for_prim(prim))
+                part = read_shape(prim, self.time, world,
+                                  self.materials.for_prim(prim, varying_colors=False))
             self._read_parts[key] = part
         return self._read_parts[key]
 
@@ -393,18 +397,23 @@ def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
 
 
 def _uv_arrays(parts) -> dict:
-    """Concatenated st and per-corner indices; meshes without st point at a (0, 0) entry."""
-    uvs = [np.zeros((1, 2), np.float32)]
-    indices, offset = [], 1
-    for p in parts:
-        if p.uvs is None:
-            indices.append(np.zeros((len(p.indices), 3), np.int32))
-        else:
-            uvs.append(p.uvs)
-            indices.append(p.uv_index + offset)
-            offset += len(p.uvs)
-    return {"uvs": np.concatenate(uvs).astype(np.float32),
-            "uv_index": np.concatenate(indices).astype(np.int32)}
+    """Concatenated st and displayColor values with per-corner indices; meshes without them
+    point at a first placeholder entry."""
+    out = {}
+    for values_name, index_name, placeholder in (("uvs", "uv_index", (0.0, 0.0)),
+                                                 ("colors", "color_index", (0.18,) * 3)):
+        values = [np.asarray([placeholder], np.float32)]
+        indices, offset = [], 1
+        for p in parts:
+            if getattr(p, values_name) is None:
+                indices.append(np.zeros((len(p.indices), 3), np.int32))
+            else:
+                values.append(getattr(p, values_name))
+                indices.append(getattr(p, index_name) + offset)
+                offset += len(getattr(p, values_name))
+        out[values_name] = np.concatenate(values).astype(np.float32)
+        out[index_name] = np.concatenate(indices).astype(np.int32)
+    return out
 
 
 def _shape_arrays(parts, origin) -> Shapes:
