@@ -183,10 +183,12 @@ def _render(args) -> int:
 
     renderers = [StageRenderer(stage, job_settings) for _, job_settings in jobs]
     for k, t in enumerate(times):
-        for (template, _), renderer in zip(jobs, renderers):
+        for j, ((template, _), renderer) in enumerate(zip(jobs, renderers)):
             output = frame_path(template, t) if tokens and t is not None else template
-            preview = (frame_path(args.preview, t) if args.preview and tokens and t is not None
-                       else args.preview)
+            preview = None  # the preview shows the first product
+            if args.preview and j == 0:
+                preview = (frame_path(args.preview, t) if tokens and t is not None
+                           else args.preview)
             label = f"frame {t:g} ({k + 1}/{len(times)})" if len(times) > 1 else "rendering"
             bar = ProgressBar(label) if (sys.stderr.isatty() and not args.quiet) else None
             try:
