@@ -146,3 +146,17 @@ def test_no_temporary_files_left_behind(tmp_path):
     out = tmp_path / "x.exr"
     assert main(["render", str(DEMO), "-o", str(out), "-q", "--res", "16x16"]) == 0
     assert sorted(os.listdir(tmp_path)) == ["x.exr"]
+
+
+def test_framing_fits_the_box_tightly(tmp_path):
+    # A wide, flat box with no camera: its silhouette spans the frame's width (within the 5%
+    # margin and perspective), centred.
+    stage = tmp_path / "wide.usda"
+    stage.write_text('#usda 1.0\ndef Cube "Slab"\n{\n    double size = 1\n'
+                     '    float3 xformOp:scale = (8, 0.5, 1)\n'
+                     '    uniform token[] xformOpOrder = ["xformOp:scale"]\n}\n')
+    out = tmp_path / "wide.exr"
+    assert main(["render", str(stage), "-o", str(out), "--res", "200x100", "-q"]) == 0
+    cols = np.nonzero(read_exr(str(out))[..., 3].max(axis=0))[0]
+    assert cols.min() <= 12 and cols.max() >= 187          # nearly edge to edge
+    assert abs((cols.min() + cols.max()) / 2 - 99.5) <= 1  # centred

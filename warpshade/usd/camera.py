@@ -16,7 +16,7 @@ from ..settings import check_resolution
 
 DEFAULT_RESOLUTION = (640, 480)
 # The framing camera: a 35 mm lens on USD's default 20.955 mm aperture, with a margin so the
-# bounding sphere sits just inside the narrower side of the frame.
+# box's corners sit just inside the frame.
 FRAMING_FOCAL_LENGTH = 35.0
 FRAMING_APERTURE = 20.955
 FRAMING_MARGIN = 1.05
@@ -87,21 +87,29 @@ def read_camera(stage, path: str, time, world_from_camera: np.ndarray, source: s
 
 def framing_camera(lower, upper, resolution, up_axis: str) -> Camera:
     """A perspective camera that frames the world box [lower, upper] from the +Z side (Y-up
-    stages) or the −Y side (Z-up stages), with the apertures matching the image aspect."""
+    stages) or the −Y side (Z-up stages), looking at its centre, with the apertures matching
+    the image aspect: the nearest distance at which all eight corners are in the frame, plus
+    a 5% margin."""
     width, height = resolution
     h_ap = FRAMING_APERTURE
     v_ap = FRAMING_APERTURE * height / width
-    center = 0.5 * (np.asarray(lower, np.float64) + upper)
-    radius = 0.5 * float(np.linalg.norm(np.asarray(upper, np.float64) - lower)) or 1.0
-    half_angle = math.atan(min(h_ap, v_ap) / 2.0 / FRAMING_FOCAL_LENGTH)
-    distance = FRAMING_MARGIN * radius / math.sin(half_angle)
+    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    center = 0.5 * (lower + upper)
     if up_axis == UsdGeom.Tokens.z:
         # Camera axes in world: x = +X, y (up) = +Z, z (backwards) = −Y.
         axes = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float64).T
-        eye = center + np.array([0.0, -distance, 0.0])
     else:
         axes = np.eye(3)
-        eye = center + np.array([0.0, 0.0, distance])
+    corners = np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T - center
+    local = corners @ axes  # corner offsets in camera axes (x right, y up, z backwards)
+    tan_h = h_ap / 2.0 / FRAMING_FOCAL_LENGTH
+    tan_v = v_ap / 2.0 / FRAMING_FOCAL_LENGTH
+    # A corner at depth (distance − z) is in frame when |x| ≤ tan_h·depth and |y| ≤ tan_v·depth.
+    needed = local[:, 2] + np.maximum(np.abs(local[:, 0]) / tan_h, np.abs(local[:, 1]) / tan_v)
+    extent = float(np.linalg.norm(upper - lower)) or 1.0
+    distance = FRAMING_MARGIN * max(float(needed.max()), 1e-3 * extent)
+    distance = max(distance, float(local[:, 2].max()) + 1e-3 * extent)  # in front of the box
+    eye = center + axes[:, 2] * distance
     world_from_camera = np.eye(4)
     world_from_camera[:3, :3] = axes
     world_from_camera[:3, 3] = eye
