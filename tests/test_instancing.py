@@ -57,3 +57,73 @@ def test_native_instances_render_like_their_prototype():
     x, y = ortho_pixel_points(W, H)
     expected = ((x + 1) ** 2 + y**2 < 0.16) | ((x - 1) ** 2 + y**2 < 0.16)
     np.testing.assert_array_equal(alpha > 0, expected)
+
+
+def two_level_stage(as_instancer: bool):
+    """Four copies of a tilted, smooth-shaded pentagonal pyramid mesh, placed by a PointInstancer
+    (two levels) or authored as four separately transformed meshes (the flattened truth);
+    rotations, non-uniform and mirroring scales; a shadowed light and a floor."""
+    from pxr import UsdLux
+    stage = new_stage()
+    ortho_camera(stage)
+    floor = UsdGeom.Mesh.Define(stage, "/Floor")
+    floor.CreatePointsAttr([(-3, -3, -1), (3, -3, -1), (3, 3, -1), (-3, 3, -1)])
+    floor.CreateFaceVertexCountsAttr([4])
+    floor.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    floor.CreateSubdivisionSchemeAttr("none")
+    import math
+    ring = [(0.4 * math.cos(a), 0.4 * math.sin(a), 0.0) for a in
+            [2 * math.pi * k / 5 for k in range(5)]]
+    points = ring + [(0.0, 0.0, 0.5)]
+    counts = [3] * 5 + [5]
+    indices = sum(([k, (k + 1) % 5, 5] for k in range(5)), []) + [4, 3, 2, 1, 0]
+    positions = [(-1.5, -1.0, 0), (1.2, -0.8, 0), (-1.0, 1.2, 0), (1.3, 1.1, 0)]
+    scales = [(1, 1, 1), (1.5, 0.7, 1), (1, 1, 2), (-1, 1, 1)]
+    angles = [0, 40, 90, 200]
+    quats = [Gf.Rotation(Gf.Vec3d(0, 0, 1), a).GetQuat() for a in angles]
+
+    def author(path):
+        m = UsdGeom.Mesh.Define(stage, path)
+        m.CreatePointsAttr(points)
+        m.CreateFaceVertexCountsAttr(counts)
+        m.CreateFaceVertexIndicesAttr(indices)
+        m.CreateSubdivisionSchemeAttr("catmullClark")  # smooth cage normals
+        return m
+
+    if as_instancer:
+        inst = UsdGeom.PointInstancer.Define(stage, "/Inst")
+        author("/Inst/Protos/Pyramid")
+        inst.CreatePrototypesRel().SetTargets([Sdf.Path("/Inst/Protos/Pyramid")])
+        inst.CreateProtoIndicesAttr([0, 0, 0, 0])
+        inst.CreatePositionsAttr(positions)
+        inst.CreateScalesAttr(scales)
+        inst.CreateOrientationsAttr(Vt.QuathArray([Gf.Quath(q) for q in quats]))
+    else:
+        for k, (p, s, a) in enumerate(zip(positions, scales, angles)):
+            m = author(f"/Copies/P{k}")
+            m.AddTranslateOp().Set(Gf.Vec3d(*p))
+            m.AddRotateZOp().Set(float(a))
+            m.AddScaleOp().Set(Gf.Vec3f(*s))
+    light = UsdLux.DistantLight.Define(stage, "/Sun")
+    light.CreateIntensityAttr(1.0)
+    light.AddRotateXYZOp().Set(Gf.Vec3f(35, 20, 0))
+    UsdLux.ShadowAPI.Apply(light.GetPrim()).CreateShadowEnableAttr(True)
+    return stage
+
+
+def test_two_level_instances_render_like_flattened_copies():
+    import warpshade
+    settings = warpshade.RenderSettings(resolution=(W, H), camera="/Cam", aovs=("instanceId",))
+    instanced = warpshade.render_stage(two_level_stage(True), settings)
+    flattened = warpshade.render_stage(two_level_stage(False), settings)
+    assert instanced.scene.instances.count == 4          # two levels were used
+    assert instanced.scene.triangles.count == 2 + 8      # one prototype, not four copies
+    assert flattened.scene.triangles.count == 2 + 4 * 8
+    # The two paths round differently in float32 (prototype space, then the instance matrix):
+    # the renderer's accuracy tolerance applies (2e-3 + 2e-3·|ref|).
+    np.testing.assert_array_equal(instanced.image[..., 3], flattened.image[..., 3])
+    off = np.abs(instanced.image - flattened.image)[..., :3] > 2e-3 + 2e-3 * np.abs(
+        flattened.image[..., :3])
+    assert off.any(axis=-1).mean() <= 0.005
+    ids = instanced.aovs["instanceId"]
+    assert set(np.unique(ids)) == {-1, 0, 1, 2, 3}

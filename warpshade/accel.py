@@ -40,6 +40,11 @@ class GeometryData:
     shape_double_sided: wp.array(dtype=wp.int32)
     shape_prim: wp.array(dtype=wp.int32)
     shape_instance: wp.array(dtype=wp.int32)
+    instance_bvh: wp.uint64                          # over the instances' world bounds
+    instance_mesh: wp.array(dtype=wp.uint64)         # its prototype's wp.Mesh
+    instance_object_from_world: wp.array(dtype=wp.mat44)
+    instance_tri_base: wp.array(dtype=wp.int32)      # first attribute row of its prototype
+    instance_id: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -64,6 +69,7 @@ class TraceFeatures:
     triangles: bool
     shapes: bool
     smooth: bool  # some triangles carry interpolated normals
+    instances: bool = False  # two-level instanced prototype meshes
 
 
 class Geometry:
@@ -81,13 +87,16 @@ class Geometry:
         """Take the geometry of `scene` (the next frame of the same stage, say). The triangle
         BVH is kept when the triangles are the same, refitted when only points moved, and
         rebuilt when the topology changed. Returns "built", "kept", "refit" or "rebuilt"."""
-        tris, shapes = scene.triangles, scene.shapes
-        features = TraceFeatures(triangles=tris.count > 0, shapes=shapes.count > 0,
-                                 smooth=tris.count > 0 and not tris.flat)
+        tris, shapes, instances = scene.triangles, scene.shapes, scene.instances
+        has_instances = instances is not None and instances.count > 0
+        features = TraceFeatures(triangles=tris.mesh_count > 0, shapes=shapes.count > 0,
+                                 smooth=tris.count > 0 and not tris.flat,
+                                 instances=has_instances)
         data = self.data
         arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
-        same_topology = (self.mesh is not None and tris.count > 0
-                         and np.array_equal(self._indices_host, tris.indices))
+        flat_indices = tris.indices[:tris.mesh_count]
+        same_topology = (self.mesh is not None and tris.mesh_count > 0
+                         and np.array_equal(self._indices_host, flat_indices))
         if same_topology and np.array_equal(self._points_host, tris.points):
             action = "kept"
         elif same_topology:
@@ -97,13 +106,13 @@ class Geometry:
         else:
             action = "rebuilt" if self._indices_host is not None else "built"
             self.mesh = None
-            if tris.count:
+            if tris.mesh_count:
                 self._points = arr(tris.points, wp.vec3)
-                self._indices = arr(tris.indices.ravel(), wp.int32)
+                self._indices = arr(flat_indices.ravel(), wp.int32)
                 self.mesh = wp.Mesh(points=self._points, indices=self._indices,
                                     bvh_constructor=self.bvh_constructor)
                 data.mesh = self.mesh.id
-        self._indices_host, self._points_host = tris.indices, tris.points
+        self._indices_host, self._points_host = flat_indices, tris.points
         data.normals = arr(tris.normals, wp.vec3)
         data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
         data.tri_material = arr(tris.material, wp.int32)
@@ -126,13 +135,66 @@ class Geometry:
         data.shape_double_sided = arr(shapes.double_sided, wp.int32)
         data.shape_prim = arr(shapes.prim, wp.int32)
         data.shape_instance = arr(shapes.instance, wp.int32)
+        self._update_instances(instances if has_instances else None)
         self.features = features
         return action
+
+    def _update_instances(self, instances) -> None:
+        """One wp.Mesh per prototype (kept while its triangles stay the same) and a wp.Bvh
+        over the instances' world bounds."""
+        data = self.data
+        arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
+        if instances is None:
+            data.instance_mesh = arr(np.zeros(0, np.uint64), wp.uint64)
+            data.instance_object_from_world = arr(np.zeros((0, 4, 4), np.float32), wp.mat44)
+            data.instance_tri_base = arr(np.zeros(0, np.int32), wp.int32)
+            data.instance_id = arr(np.zeros(0, np.int32), wp.int32)
+            return
+        kept = getattr(self, "_prototypes", {})
+        self._prototypes = {}
+        for k, (points, indices) in enumerate(zip(instances.points, instances.indices)):
+            key = (points.tobytes(), indices.tobytes())
+            self._prototypes[key] = kept.get(key) or _prototype_mesh(points, indices,
+                                                                     self.bvh_constructor)
+        meshes = [self._prototypes[(p.tobytes(), i.tobytes())][0]
+                  for p, i in zip(instances.points, instances.indices)]
+        data.instance_mesh = arr(np.array([meshes[q].id for q in instances.proto], np.uint64),
+                                 wp.uint64)
+        data.instance_object_from_world = arr(instances.object_from_world, wp.mat44)
+        data.instance_tri_base = arr(instances.tri_base[instances.proto], wp.int32)
+        data.instance_id = arr(instances.instance, wp.int32)
+        self._instance_lower = arr(instances.lower, wp.vec3)
+        self._instance_upper = arr(instances.upper, wp.vec3)
+        self.instance_bvh = wp.Bvh(self._instance_lower, self._instance_upper)
+        data.instance_bvh = self.instance_bvh.id
+
+
+def _prototype_mesh(points: np.ndarray, indices: np.ndarray, constructor: str):
+    """(wp.Mesh, its arrays): the arrays must live as long as the mesh."""
+    p = wp.array(points, dtype=wp.vec3, device=DEVICE)
+    i = wp.array(indices.ravel(), dtype=wp.int32, device=DEVICE)
+    return wp.Mesh(points=p, indices=i, bvh_constructor=constructor), p, i
 
 
 def make_queries(features: TraceFeatures):
     """Build (closest_hit, occluded) Warp functions specialised for `features`."""
     TRIANGLES, SHAPES, SMOOTH = features.triangles, features.shapes, features.smooth
+    INSTANCES = features.instances
+
+    @wp.func
+    def corner_normal(g: GeometryData, row: int, u: float, v: float) -> wp.vec3:
+        """The shading normal interpolated over triangle `row` (unnormalized)."""
+        base = row * 3
+        return (u * g.normals[g.normal_index[base]] + v * g.normals[g.normal_index[base + 1]]
+                + (1.0 - u - v) * g.normals[g.normal_index[base + 2]])
+
+    @wp.func
+    def normal_to_world(object_from_world: wp.mat44, n: wp.vec3) -> wp.vec3:
+        """Inverse transpose of world_from_object = transpose of object_from_world's linear part."""
+        m = object_from_world
+        return wp.normalize(wp.vec3(m[0, 0] * n[0] + m[1, 0] * n[1] + m[2, 0] * n[2],
+                                    m[0, 1] * n[0] + m[1, 1] * n[1] + m[2, 1] * n[2],
+                                    m[0, 2] * n[0] + m[1, 2] * n[1] + m[2, 2] * n[2]))
 
     @wp.func
     def closest_hit(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> Hit:
@@ -150,11 +212,7 @@ def make_queries(features: TraceFeatures):
                 hit.n = q.normal
                 if wp.static(SMOOTH):
                     # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
-                    base = q.face * 3
-                    n = (q.u * g.normals[g.normal_index[base]]
-                         + q.v * g.normals[g.normal_index[base + 1]]
-                         + (1.0 - q.u - q.v) * g.normals[g.normal_index[base + 2]])
-                    hit.n = wp.normalize(n)
+                    hit.n = wp.normalize(corner_normal(g, q.face, q.u, q.v))
                 hit.material = g.tri_material[q.face]
                 hit.double_sided = g.tri_double_sided[q.face]
                 hit.prim = g.tri_prim[q.face]
@@ -162,6 +220,37 @@ def make_queries(features: TraceFeatures):
                 hit.face = q.face
                 hit.u = q.u
                 hit.v = q.v
+        if wp.static(INSTANCES):
+            # Two levels: the instances' boxes, then the ray in the prototype's own space (the
+            # direction is not normalized there, so t stays the world distance).
+            iq = wp.bvh_query_ray(g.instance_bvh, origin, direction)
+            inst = int(0)
+            while wp.bvh_query_next(iq, inst, hit.t):
+                m = g.instance_object_from_world[inst]
+                q = wp.mesh_query_ray(g.instance_mesh[inst], wp.transform_point(m, origin),
+                                      wp.transform_vector(m, direction), hit.t)
+                if q.result:
+                    row = g.instance_tri_base[inst] + q.face
+                    hit.found = 1
+                    hit.t = q.t
+                    hit.ng = normal_to_world(m, q.normal)
+                    hit.n = hit.ng
+                    if wp.static(SMOOTH):
+                        # As for world meshes: corners to world and normalized, then
+                        # interpolated (docs/contract.md, "Normals and sides").
+                        b = row * 3
+                        hit.n = wp.normalize(
+                            q.u * normal_to_world(m, g.normals[g.normal_index[b]])
+                            + q.v * normal_to_world(m, g.normals[g.normal_index[b + 1]])
+                            + (1.0 - q.u - q.v)
+                            * normal_to_world(m, g.normals[g.normal_index[b + 2]]))
+                    hit.material = g.tri_material[row]
+                    hit.double_sided = g.tri_double_sided[row]
+                    hit.prim = g.tri_prim[row]
+                    hit.instance = g.instance_id[inst]
+                    hit.face = row
+                    hit.u = q.u
+                    hit.v = q.v
         if wp.static(SHAPES):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)
@@ -186,6 +275,14 @@ def make_queries(features: TraceFeatures):
         if wp.static(TRIANGLES):
             if wp.mesh_query_ray_anyhit(g.mesh, origin, direction, t_max):
                 return True
+        if wp.static(INSTANCES):
+            iq = wp.bvh_query_ray(g.instance_bvh, origin, direction)
+            inst = int(0)
+            while wp.bvh_query_next(iq, inst, t_max):
+                m = g.instance_object_from_world[inst]
+                if wp.mesh_query_ray_anyhit(g.instance_mesh[inst], wp.transform_point(m, origin),
+                                            wp.transform_vector(m, direction), t_max):
+                    return True
         if wp.static(SHAPES):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)

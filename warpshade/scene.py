@@ -44,6 +44,7 @@ class Triangles:
     uv_index: np.ndarray = None  # (T, 3) int32 into uvs
     colors: np.ndarray = None       # (C, 3) float32 displayColor values
     color_index: np.ndarray = None  # (T, 3) int32 into colors
+    mesh_count: int = None  # rows [0, mesh_count) form the flat BVH; the rest are prototypes'
 
     def __post_init__(self):
         if self.uvs is None:
@@ -53,7 +54,9 @@ class Triangles:
         if self.colors is None:
             self.colors = np.full((1, 3), 0.18, np.float32)
         if self.color_index is None:
-            self.color_index = np.zeros((len(self.indices), 3), np.int32)  # every face is flat shaded (no normal interpolation needed)
+            self.color_index = np.zeros((len(self.indices), 3), np.int32)
+        if self.mesh_count is None:
+            self.mesh_count = len(self.indices)  # every face is flat shaded (no normal interpolation needed)
 
     @property
     def count(self) -> int:
@@ -79,6 +82,27 @@ class Shapes:
     @property
     def count(self) -> int:
         return len(self.kind)
+
+
+@dataclasses.dataclass
+class Instances:
+    """Two-level instancing: prototype meshes kept once (points (P_k, 3) and local indices
+    (T_k, 3) per prototype k, their triangle attributes at rows tri_base[k] + face of
+    `Triangles`), placed by instances: proto (I,) int32, object_from_world (I, 4, 4) float32,
+    instance (I,) int32 PointInstancer index, world bounds lower/upper (I, 3)."""
+
+    points: list
+    indices: list
+    tri_base: np.ndarray
+    proto: np.ndarray
+    object_from_world: np.ndarray
+    instance: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.proto)
 
 
 @dataclasses.dataclass
@@ -173,6 +197,7 @@ class Scene:
     origin: np.ndarray                     # world position of the camera-relative origin
     time: float
     textures: Textures = None
+    instances: Instances = None
     notes: list[str] = dataclasses.field(default_factory=list)  # what was decided for the user
 
     @property

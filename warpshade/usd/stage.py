@@ -8,7 +8,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
 
 from ..errors import SceneError
-from ..scene import Camera, Materials, Scene, Shapes, Triangles
+from ..scene import Camera, Instances, Materials, Scene, Shapes, Triangles
 from ..settings import RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
@@ -145,11 +145,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     diag = Diagnostics()
     walk = _Traversal(stage, time, settings, diag)
     walk.visit(stage.GetPseudoRoot())
-    if not walk.mesh_parts and not walk.shape_parts:
+    if not walk.mesh_parts and not walk.shape_parts and not walk.instances:
         raise SceneError("no renderable geometry (Mesh, Sphere or Cube) at time "
                          f"{_time_text(time)}", layer=layer)
 
-    lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts)
+    lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
+                                 walk.instances)
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time, diag)
                   or cameras.DEFAULT_RESOLUTION)
@@ -173,7 +174,11 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     camera.world_from_camera[:3, 3] -= origin
     ma, md, ms, mh = walk.materials.arrays()
     texture, diffuse_scale, vertex_color = walk.materials.texture_arrays()
-    return Scene(triangles=_concatenate_meshes(walk.mesh_parts, walk.part_prims, origin),
+    return Scene(triangles=_concatenate_meshes(walk.mesh_parts + walk.proto_parts,
+                                               walk.part_prims + walk.proto_prims, origin,
+                                               mesh_count=len(walk.mesh_parts)),
+                 instances=_instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
+                                            origin),
                  shapes=_shape_arrays(walk.shape_parts, origin),
                  materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh,
                                      texture=texture, diffuse_scale=diffuse_scale,
@@ -185,9 +190,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                  notes=diag.lines())
 
 
-def _world_bounds(mesh_parts, shape_parts):
+def _world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=()):
     lows = [p.points.min(axis=0) for p in mesh_parts]
     highs = [p.points.max(axis=0) for p in mesh_parts]
+    for low, high in _instance_bounds(proto_parts, instances):
+        lows.append(low)
+        highs.append(high)
     for part, _ in shape_parts:
         low, high = shape_world_bounds(part)
         lows.append(low)
@@ -213,6 +221,11 @@ class _Traversal:
         self.cameras, self.settings_prims = [], []
         self._read_parts: dict = {}
         self._prim_index: dict[str, int] = {}
+        # Two-level instancing: prototype meshes (at their stage placement) and instances
+        # (prototype, world_from_stage 4×4, instance id).
+        self.proto_parts, self.proto_prims, self.instances = [], [], []
+        self._proto_index: dict[str, int] = {}
+        self._proto_meshes: dict = {}
 
     def world(self, prim) -> np.ndarray:
         return np.array(self.xforms.GetLocalToWorldTransform(prim), np.float64).T
@@ -320,15 +333,61 @@ class _Traversal:
         mask = instancer.ComputeMaskAtTime(self.time)
         instancer_world = self.world(prim) if to_world is None else to_world @ self.world(prim)
         proto_from_world = [np.linalg.inv(self.world(p)) if p else None for p in prototypes]
+        # Two levels where a prototype is meshes only and is used more than once: its meshes
+        # are kept once, placed per instance by a matrix (one BVH per prototype mesh, one over
+        # the instances); anything else is flattened.
+        uses = np.bincount(indices, minlength=len(prototypes))
+        shared = [bool(p) and uses[q] > 1 and self._meshes_only(p)
+                  for q, p in enumerate(prototypes)]
         for k, (proto_index, instance) in enumerate(zip(indices, transforms)):
             if len(mask) and not mask[k]:
                 continue  # invisibleIds / inactiveIds
             proto = prototypes[proto_index]
             if not proto:
                 continue
-            instance_from_proto = np.array(instance, np.float64).T
-            self.visit(proto, instancer_world @ instance_from_proto @ proto_from_world[proto_index],
-                       instance=k)
+            world_from_stage = (instancer_world @ np.array(instance, np.float64).T
+                                @ proto_from_world[proto_index])
+            if shared[proto_index]:
+                for mesh_prim in self._meshes_only(proto):
+                    self._instance_mesh(mesh_prim, world_from_stage, k)
+            else:
+                self.visit(proto, world_from_stage, instance=k)
+
+    def _meshes_only(self, root) -> list | None:
+        """The rendered Mesh prims under `root` when it holds nothing else that renders
+        (no shapes, no nested instancers), else None. Cached per prototype."""
+        key = str(root.GetPath())
+        if key not in self._proto_meshes:
+            meshes = []
+            iterator = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
+            for prim in iterator:
+                if prim.IsA(UsdGeom.Imageable):
+                    imageable = UsdGeom.Imageable(prim)
+                    if (imageable.GetVisibilityAttr().Get(self.time) == UsdGeom.Tokens.invisible
+                            or imageable.ComputePurpose() not in self.purposes):
+                        iterator.PruneChildren()
+                        continue
+                if prim.IsA(UsdGeom.Mesh):
+                    meshes.append(prim)
+                elif prim.IsA(UsdGeom.Gprim) or prim.IsA(UsdGeom.PointInstancer):
+                    meshes = None
+                    break
+            self._proto_meshes[key] = meshes or None
+        return self._proto_meshes[key]
+
+    def _instance_mesh(self, prim, world_from_stage: np.ndarray, instance: int) -> None:
+        part = self._read(prim)
+        if part is None:
+            return
+        path = str(prim.GetPath())
+        if path not in self._proto_index:
+            self._proto_index[path] = len(self.proto_parts)
+            self.proto_parts.append(part)
+            if path not in self._prim_index:
+                self._prim_index[path] = len(self.prim_paths)
+                self.prim_paths.append(path)
+            self.proto_prims.append(self._prim_index[path])
+        self.instances.append((self._proto_index[path], world_from_stage, instance))
 
 def _included_purposes(stage, time) -> tuple[str, ...]:
     """The includedPurposes of the stage's render settings named by renderSettingsPrimPath."""
@@ -369,7 +428,41 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
     return cameras.framing_camera(*bounds, resolution, up_axis)
 
 
-def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
+def _instance_bounds(proto_parts, instances):
+    """World AABB of every instance: its prototype's box corners through its matrix."""
+    boxes = [(p.points.min(axis=0), p.points.max(axis=0)) for p in proto_parts]
+    for proto, world_from_stage, _ in instances:
+        low, high = boxes[proto]
+        corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T
+        world = corners @ world_from_stage[:3, :3].T + world_from_stage[:3, 3]
+        yield world.min(axis=0), world.max(axis=0)
+
+
+def _instance_arrays(mesh_parts, proto_parts, instances, origin) -> Instances:
+    moved = np.eye(4)
+    moved[:3, 3] = -origin
+    tri_counts = [len(p.indices) for p in proto_parts]
+    first_row = sum(len(p.indices) for p in mesh_parts)
+    bounds = list(_instance_bounds(proto_parts, instances))
+    n = len(instances)
+    return Instances(
+        points=[p.points.astype(np.float32) for p in proto_parts],
+        indices=[p.indices.astype(np.int32) for p in proto_parts],
+        tri_base=(first_row + np.concatenate([[0], np.cumsum(tri_counts)[:-1]])).astype(np.int32)
+        if proto_parts else np.zeros(0, np.int32),
+        proto=np.array([i[0] for i in instances], np.int32),
+        object_from_world=np.array([np.linalg.inv(moved @ i[1]) for i in instances],
+                                   np.float32).reshape(n, 4, 4),
+        instance=np.array([i[2] for i in instances], np.int32),
+        lower=(np.array([b[0] for b in bounds]).reshape(n, 3) - origin).astype(np.float32),
+        upper=(np.array([b[1] for b in bounds]).reshape(n, 3) - origin).astype(np.float32),
+    )
+
+
+def _concatenate_meshes(parts, part_prims, origin, mesh_count=None) -> Triangles:
+    """All mesh parts' triangle attributes in one table. The first `mesh_count` parts are
+    world-space meshes (their points, moved to camera-relative space, form the one flat BVH);
+    the rest are instanced prototypes, whose points live in `Instances`."""
     if not parts:
         return Triangles(points=np.zeros((0, 3), np.float32), indices=np.zeros((0, 3), np.int32),
                          normals=np.zeros((0, 3), np.float32),
@@ -377,11 +470,17 @@ def _concatenate_meshes(parts, part_prims, origin) -> Triangles:
                          material=np.zeros(0, np.int32), double_sided=np.zeros(0, np.int32),
                          prim=np.zeros(0, np.int32), instance=np.zeros(0, np.int32),
                          flat=True)
-    offsets = np.cumsum([0] + [len(p.points) for p in parts])
+    mesh_count = len(parts) if mesh_count is None else mesh_count
+    world_parts = parts[:mesh_count]
+    offsets = np.cumsum([0] + [len(p.points) for p in world_parts])
     normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
+    points = ((np.concatenate([p.points for p in world_parts]) - origin).astype(np.float32)
+              if world_parts else np.zeros((0, 3), np.float32))
     return Triangles(
-        points=(np.concatenate([p.points for p in parts]) - origin).astype(np.float32),
-        indices=np.concatenate([p.indices + o for p, o in zip(parts, offsets)]).astype(np.int32),
+        points=points,
+        indices=np.concatenate([p.indices + o for p, o in zip(world_parts, offsets)]
+                               + [p.indices for p in parts[mesh_count:]]).astype(np.int32),
+        mesh_count=int(sum(len(p.indices) for p in world_parts)),
         normals=np.concatenate([p.normals for p in parts]).astype(np.float32),
         normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)])
         .astype(np.int32),
