@@ -7,6 +7,9 @@ python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[test]'
 .venv/bin/warpshade warmup
+# The service's tests also run on PostgreSQL (a fresh database per run): start it if needed.
+export WARPSHADE_TEST_DSN="${WARPSHADE_TEST_DSN:-postgresql+psycopg://postgres@127.0.0.1:5432/postgres}"
+bash scripts/postgres.sh || echo "PostgreSQL could not be started: its tests will fail" >&2
 set +e
 .venv/bin/python -m pytest -q -ra "$@"
 status=$?

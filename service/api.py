@@ -164,8 +164,10 @@ class Health(BaseModel):
 
 # -- the app --------------------------------------------------------------------------------
 
-def create_app(settings: ServiceSettings, store: JobStore | None = None) -> FastAPI:
-    """The API over `store` (by default the one in `settings.data_dir`)."""
+def create_app(settings: ServiceSettings, store: JobStore | None = None,
+               on_queued=None) -> FastAPI:
+    """The API over `store` (by default the one in `settings.data_dir`). `on_queued(job_id)`
+    is called after a request queued frames of a job (submit, retry, resume)."""
     settings.scenes_dir.mkdir(parents=True, exist_ok=True)
     settings.outputs_dir.mkdir(parents=True, exist_ok=True)
     store = store or open_store(settings)
@@ -176,7 +178,8 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None) -> Fast
     _install_error_handlers(app)
     auth = [Depends(_token_check(settings.token))]
     app.include_router(_scenes_router(settings, store), prefix="/v1", dependencies=auth)
-    app.include_router(_jobs_router(settings, store), prefix="/v1", dependencies=auth)
+    app.include_router(_jobs_router(settings, store, on_queued or (lambda job_id: None)),
+                       prefix="/v1", dependencies=auth)
     app.include_router(_workers_router(settings, store), prefix="/v1", dependencies=auth)
 
     @app.get("/healthz", response_model=Health, tags=["health"])
@@ -314,7 +317,7 @@ def uploaded_scene(settings: ServiceSettings, store: JobStore, scene_id: str):
 
 # -- jobs -----------------------------------------------------------------------------------
 
-def _jobs_router(settings: ServiceSettings, store: JobStore) -> APIRouter:
+def _jobs_router(settings: ServiceSettings, store: JobStore, on_queued) -> APIRouter:
     router = APIRouter(tags=["jobs"])
 
     def view(job, counts: dict, detail: bool = False) -> JobView:
@@ -342,7 +345,9 @@ def _jobs_router(settings: ServiceSettings, store: JobStore) -> APIRouter:
         """Queue a job: one frame task per frame, rendered by the workers."""
         spec = jobspec.make_spec(settings, **request.model_dump(),
                                  uploaded=lambda i: uploaded_scene(settings, store, i))
-        return job_view(store.create_job(spec))
+        job_id = store.create_job(spec)
+        on_queued(job_id)
+        return job_view(job_id)
 
     @router.get("/jobs", response_model=JobList)
     def list_jobs(state: Annotated[Literal[JOB_STATES] | None, Query()] = None,  # type: ignore
@@ -371,12 +376,14 @@ def _jobs_router(settings: ServiceSettings, store: JobStore) -> APIRouter:
     @router.post("/jobs/{job_id}/resume", response_model=JobView)
     def resume(job_id: int) -> JobView:
         store.set_paused(job_id, False)
+        on_queued(job_id)
         return job_view(job_id)
 
     @router.post("/jobs/{job_id}/retry", response_model=JobView)
     def retry(job_id: int) -> JobView:
         """Queue failed and canceled frames again (fresh retry budgets; lifts a cancel)."""
         store.retry(job_id)
+        on_queued(job_id)
         return job_view(job_id)
 
     @router.get("/jobs/{job_id}/frames", response_model=FrameList)

@@ -1,7 +1,8 @@
 """The service's commands on the `warpshade` command line (registered by warpshade/cli.py):
 
-    warpshade serve --data DIR [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]
-    warpshade worker --data DIR
+    warpshade serve --data DIR [--db postgresql://...] [--host 127.0.0.1] [--port 8470]
+                    [--workers N] [--lease-ttl S]
+    warpshade worker --data DIR [--db postgresql://...]
     warpshade submit STAGE [--frames 1-48] [--res WxH] [--spp N] [--camera PATH]
                      [--priority P] [--server URL] [--wait]
     warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
@@ -22,7 +23,7 @@ from pathlib import Path
 from warpshade.errors import WarpshadeError
 from warpshade.settings import parse_resolution
 
-from .settings import DEFAULT_PORT, ServiceSettings, token_from_env
+from .settings import DEFAULT_PORT, ServiceSettings, database_from_env, token_from_env
 
 # How often `submit --wait` asks for the job's state.
 WAIT_POLL = 0.5
@@ -124,7 +125,9 @@ def _worker_options(parser) -> None:
                         help=defaults["max_retries"].metadata["description"])
     parser.add_argument("--poll", type=float, default=defaults["poll_interval"].default,
                         metavar="S", help=defaults["poll_interval"].metadata["description"])
-    parser.add_argument("--database-url", help=defaults["database_url"].metadata["description"])
+    parser.add_argument("--db", "--database-url", dest="database_url", metavar="URL",
+                        default=database_from_env(),
+                        help=defaults["database_url"].metadata["description"])
 
 
 def _server_option(parser) -> None:

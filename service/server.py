@@ -29,7 +29,7 @@ import uvicorn
 from warpshade.errors import WarpshadeError
 
 from .api import create_app
-from .settings import ServiceSettings
+from .settings import ServiceSettings, redact_url
 from .store import open_store
 from .worker import remove_partial_outputs
 
@@ -79,8 +79,9 @@ class Service:
                                                timeout_graceful_shutdown=5))
         (settings.data_dir / "serve.json").write_text(json.dumps(
             {"url": url, "pid": os.getpid(), "workers": settings.workers}))
-        print(f"warpshade: serving {url} (data {settings.data_dir}, {settings.workers} "
-              f"workers, lease {settings.lease_ttl:g}s)", file=sys.stderr, flush=True)
+        print(f"warpshade: serving {url} (data {settings.data_dir}, database "
+              f"{redact_url(settings.db_url)}, {settings.workers} workers, lease "
+              f"{settings.lease_ttl:g}s)", file=sys.stderr, flush=True)
         try:
             server.run(sockets=[sock])
         finally:
@@ -133,9 +134,15 @@ class Service:
                    "--lease-ttl", repr(s.lease_ttl), "--threads", str(s.render_threads),
                    "--max-lost", str(s.max_lost), "--max-retries", str(s.max_retries),
                    "--poll", repr(s.poll_interval), "--parent-pid", str(os.getpid())]
-        if s.database_url:
-            command += ["--database-url", s.database_url]
         return command
+
+    def worker_env(self) -> dict:
+        """The workers' environment: the database URL travels in WARPSHADE_DB, not on the
+        command line (where `ps` would show its password)."""
+        env = dict(os.environ)
+        if self.settings.database_url:
+            env["WARPSHADE_DB"] = self.settings.database_url
+        return env
 
     def _supervise(self) -> None:
         delay = RESTART_DELAY
@@ -151,7 +158,8 @@ class Service:
                         log.warning("worker process %s exited with %s; starting another",
                                     proc.pid, proc.returncode)
                     self._workers[i] = subprocess.Popen(self.worker_command(),
-                                                        stdin=subprocess.DEVNULL)
+                                                        stdin=subprocess.DEVNULL,
+                                                        env=self.worker_env())
                     started[i] = time.monotonic()
             self._stop.wait(delay)
 

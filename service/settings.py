@@ -13,6 +13,25 @@ from warpshade.errors import SettingsError
 DEFAULT_PORT = 8470
 
 
+def normalize_url(url: str) -> str:
+    """A database URL as SQLAlchemy takes it: ``postgresql://`` and ``postgres://`` mean
+    psycopg 3 (``postgresql+psycopg://``); SQLite and explicit drivers stay as they are."""
+    for prefix in ("postgresql://", "postgres://"):
+        if url.startswith(prefix):
+            return "postgresql+psycopg://" + url[len(prefix):]
+    return url
+
+
+def redact_url(url: str) -> str:
+    """The URL with its password hidden, for logs and messages."""
+    import sqlalchemy as sa
+
+    try:
+        return sa.engine.make_url(url).render_as_string(hide_password=True)
+    except Exception:  # noqa: BLE001 - not a URL: say nothing of it
+        return "<database url>"
+
+
 def _field(default, description: str, **limits):
     return dataclasses.field(default=default, metadata={"description": description, **limits})
 
@@ -24,9 +43,10 @@ class ServiceSettings:
     data_dir: Path = _field(Path("warpshade-data"),
                             "folder for the job database (SQLite, WAL), uploaded scenes and "
                             "outputs (DIR/outputs/<job>/<name>.<frame:04d>.exr)")
-    database_url: str | None = _field(None, "SQLAlchemy URL of the job store; default "
-                                            "sqlite:///DIR/jobs.sqlite (SQLite is the one "
-                                            "tested; PostgreSQL is issue 5)")
+    database_url: str | None = _field(None, "job store: postgresql://USER[:PASSWORD]@HOST"
+                                            "[:PORT]/DATABASE for many machines (or "
+                                            "$WARPSHADE_DB); default sqlite:///DIR/jobs.sqlite "
+                                            "(one machine)")
     host: str = _field("127.0.0.1", "address the HTTP API binds")
     port: int = _field(DEFAULT_PORT, "TCP port of the HTTP API (0: any free port)",
                        min=0, max=65535)
@@ -69,6 +89,12 @@ class ServiceSettings:
                 bounds = f"{low if low is not None else '-inf'}..{high if high is not None else 'inf'}"
                 raise SettingsError(f"{f.name}: {value!r} is outside {bounds}")
         object.__setattr__(self, "data_dir", Path(self.data_dir).absolute())
+        if self.database_url is not None:
+            url = normalize_url(self.database_url)
+            if not url.startswith(("sqlite", "postgresql")):
+                raise SettingsError(f"database_url: {redact_url(url)} is neither SQLite nor "
+                                    "PostgreSQL (postgresql://USER@HOST:PORT/DATABASE)")
+            object.__setattr__(self, "database_url", url)
         if self.scene_root is not None:
             root = Path(self.scene_root)
             if not root.is_dir():
@@ -104,6 +130,11 @@ class ServiceSettings:
     def describe(cls) -> list[tuple[str, object, str]]:
         """(name, default, description) of every setting."""
         return [(f.name, f.default, f.metadata["description"]) for f in dataclasses.fields(cls)]
+
+
+def database_from_env() -> str | None:
+    """WARPSHADE_DB (the job store's URL), or None when unset or empty."""
+    return os.environ.get("WARPSHADE_DB") or None
 
 
 def token_from_env() -> str | None:

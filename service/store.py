@@ -16,8 +16,15 @@ exclusive:
   with ``with_for_update(skip_locked=True)`` already; SQLite ignores the clause.
 The fencing ``WHERE attempt = ...`` makes every update safe on its own in either case.
 
-Times are seconds since the epoch from `clock` (one machine's clock for SQLite; for many
-machines the PostgreSQL store should take ``now()`` from the database instead).
+Times are seconds since the epoch. SQLite (one machine) takes them from this process's
+clock; PostgreSQL (many machines) from the database server's ``clock_timestamp()``, read in
+the same transaction that uses it, so leases, heartbeats and sweeps agree whatever the
+workers' clocks say. Tests pass a fake `clock`, which then serves either database.
+
+Lock order, so concurrent PostgreSQL transactions never deadlock: a job row, then its frame
+rows (in id order), then attempt rows, then worker rows. Whoever decides that a job is
+finished holds its job row (``FOR NO KEY UPDATE``), so two workers publishing a job's last
+two frames at once cannot both miss it.
 """
 from __future__ import annotations
 
@@ -32,6 +39,7 @@ import sqlalchemy as sa
 from sqlalchemy import event
 
 from .errors import Conflict, NotFound
+from .settings import normalize_url, redact_url
 
 # Frame task states. queued → running → succeeded | failed | canceled; running → queued when
 # its lease is swept or its worker hands it back.
@@ -146,15 +154,18 @@ class Swept:
     failed: bool
 
 
-def next_frame_query():
+def next_frame_query(frame_id: int | None = None):
     """The next frame to claim: highest priority, then oldest job, then lowest frame, of jobs
-    neither paused nor canceled. Row-locked ``FOR UPDATE OF frames SKIP LOCKED`` where the
-    database has it (PostgreSQL), so concurrent claimers take different rows."""
-    return (sa.select(frames.c.id, frames.c.attempt)
-            .join(jobs, jobs.c.id == frames.c.job_id)
-            .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
-                   jobs.c.canceled == sa.false())
-            .order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame)
+    neither paused nor canceled (or only frame `frame_id`, if it is such a frame). Row-locked
+    ``FOR UPDATE OF frames SKIP LOCKED`` where the database has it (PostgreSQL), so
+    concurrent claimers take different rows."""
+    query = (sa.select(frames.c.id, frames.c.attempt)
+             .join(jobs, jobs.c.id == frames.c.job_id)
+             .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
+                    jobs.c.canceled == sa.false()))
+    if frame_id is not None:
+        query = query.where(frames.c.id == frame_id)
+    return (query.order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame)
             .limit(1).with_for_update(of=frames, skip_locked=True))
 
 
@@ -188,13 +199,17 @@ class JobStore:
     """The service's state behind one SQLAlchemy engine. Safe to share between threads; every
     process (API, each worker) opens its own."""
 
-    def __init__(self, url: str, *, clock: Callable[[], float] = time.time,
+    def __init__(self, url: str, *, clock: Callable[[], float] | None = None,
                  max_lost: int = 3, max_retries: int = 1):
+        url = normalize_url(url)
         self.url = url
-        self.clock = clock
         self.max_lost = max_lost
         self.max_retries = max_retries
         self.sqlite = url.startswith("sqlite")
+        self.postgresql = url.startswith("postgresql")
+        # The database's clock on PostgreSQL (unless a test gives a fake one); else ours.
+        self.db_clock = clock is None and self.postgresql
+        self.clock = clock or time.time
         if self.sqlite:
             database = sa.engine.make_url(url).database
             if database and database != ":memory:":
@@ -203,9 +218,61 @@ class JobStore:
             self.engine = sa.create_engine(url, connect_args={"timeout": 60,
                                                               "check_same_thread": False})
             self._sqlite_transactions(self.engine)
+            metadata.create_all(self.engine)
+        elif self.postgresql:
+            self.engine = sa.create_engine(url, pool_pre_ping=True, pool_size=4,
+                                           max_overflow=8, pool_recycle=1800)
+            self._postgresql_sessions(self.engine)
+            self._create_postgresql_tables()
         else:
             self.engine = sa.create_engine(url, pool_pre_ping=True)
-        metadata.create_all(self.engine)
+            metadata.create_all(self.engine)
+
+    # A session that sits inside a transaction this long (its process SIGSTOPped, its
+    # machine gone) is ended by the server, so its row locks never hold up the others.
+    IDLE_IN_TRANSACTION = "10s"
+
+    @classmethod
+    def _postgresql_sessions(cls, engine) -> None:
+        @event.listens_for(engine, "connect")
+        def _connect(dbapi_connection, _record):
+            autocommit = dbapi_connection.autocommit
+            dbapi_connection.autocommit = True
+            with dbapi_connection.cursor() as cursor:
+                cursor.execute("SET idle_in_transaction_session_timeout = "
+                               f"'{cls.IDLE_IN_TRANSACTION}'")
+                cursor.execute("SET application_name = 'warpshade'")
+            dbapi_connection.autocommit = autocommit
+
+    # Any number, the same in every process: serializes table creation (serve and its
+    # workers start at once against an empty database).
+    _CREATE_LOCK = 0x77617270  # "warp"
+
+    def _create_postgresql_tables(self) -> None:
+        with self.engine.begin() as conn:
+            schema = conn.execute(sa.text("SELECT current_schema()")).scalar()
+            if schema is None:
+                path = conn.execute(sa.text("SHOW search_path")).scalar()
+                raise ValueError(f"database {redact_url(self.url)}: no schema of search_path "
+                                 f"{path!r} exists (create it, or name another with "
+                                 "?options=-csearch_path%3DNAME)")
+            conn.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"),
+                         {"key": self._CREATE_LOCK})
+            metadata.create_all(conn)
+
+    def _now(self, conn) -> float:
+        """Seconds since the epoch: the database server's clock on PostgreSQL."""
+        if self.db_clock:
+            return conn.execute(sa.text(
+                "SELECT CAST(EXTRACT(EPOCH FROM clock_timestamp()) AS DOUBLE PRECISION)")).scalar()
+        return self.clock()
+
+    def now(self) -> float:
+        """The store's clock (the database's on PostgreSQL)."""
+        if not self.db_clock:
+            return self.clock()
+        with self._read() as conn:
+            return self._now(conn)
 
     @staticmethod
     def _sqlite_transactions(engine) -> None:
@@ -239,11 +306,14 @@ class JobStore:
     # -- scenes -------------------------------------------------------------------------
 
     def add_scene(self, scene_id: str, filename: str, fmt: str, size: int) -> None:
-        with self._write() as conn:
-            if conn.execute(sa.select(scenes.c.id).where(scenes.c.id == scene_id)).first():
-                return  # content-addressed: the same bytes are the same scene
-            conn.execute(scenes.insert().values(id=scene_id, filename=filename, format=fmt,
-                                                size=size, created_at=self.clock()))
+        try:
+            with self._write() as conn:
+                if conn.execute(sa.select(scenes.c.id).where(scenes.c.id == scene_id)).first():
+                    return  # content-addressed: the same bytes are the same scene
+                conn.execute(scenes.insert().values(id=scene_id, filename=filename, format=fmt,
+                                                    size=size, created_at=self._now(conn)))
+        except sa.exc.IntegrityError:
+            pass  # the same upload, committed by another request in between
 
     def scene(self, scene_id: str):
         with self._read() as conn:
@@ -254,20 +324,27 @@ class JobStore:
     def create_job(self, spec) -> int:
         """Insert a job (a `jobs.JobSpec`) and one queued task per frame; returns the job id.
         Raises Conflict when a frame's output path belongs to another job."""
-        now = self.clock()
-        with self._write() as conn:
-            job_id = conn.execute(jobs.insert().values(
-                name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
-                render=spec.render, output=spec.output, priority=spec.priority, paused=False,
-                canceled=False, created_at=now)).inserted_primary_key[0]
-            outputs = [spec.output_path(job_id, f) for f in spec.frames]
-            taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
-                                 .where(frames.c.output.in_(outputs)).limit(1)).first()
-            if taken:
-                raise Conflict(f"output: {taken.output} already belongs to job {taken.job_id}")
-            conn.execute(frames.insert(), [
-                {"job_id": job_id, "frame": f, "state": QUEUED, "attempt": 0, "lost": 0,
-                 "failures": 0, "output": out} for f, out in zip(spec.frames, outputs)])
+        try:
+            with self._write() as conn:
+                now = self._now(conn)
+                job_id = conn.execute(jobs.insert().values(
+                    name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
+                    render=spec.render, output=spec.output, priority=spec.priority,
+                    paused=False, canceled=False, created_at=now)).inserted_primary_key[0]
+                outputs = [spec.output_path(job_id, f) for f in spec.frames]
+                taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
+                                     .where(frames.c.output.in_(outputs)).limit(1)).first()
+                if taken:
+                    raise Conflict(f"output: {taken.output} already belongs to job "
+                                   f"{taken.job_id}")
+                conn.execute(frames.insert(), [
+                    {"job_id": job_id, "frame": f, "state": QUEUED, "attempt": 0, "lost": 0,
+                     "failures": 0, "output": out} for f, out in zip(spec.frames, outputs)])
+        except sa.exc.IntegrityError:
+            # Two jobs naming the same outputs, submitted at the same moment (PostgreSQL:
+            # neither saw the other's uncommitted frames): the unique index refused one.
+            raise Conflict("output: another job submitted at the same time owns these "
+                           "outputs") from None
         return job_id
 
     def job(self, job_id: int):
@@ -321,9 +398,9 @@ class JobStore:
     def cancel(self, job_id: int) -> None:
         """Cancel every queued and running frame; a running render stops at its worker's next
         heartbeat (the renewal finds the frame no longer running under its attempt)."""
-        now = self.clock()
         with self._write() as conn:
             self._locked_job(conn, job_id)
+            now = self._now(conn)
             conn.execute(jobs.update().where(jobs.c.id == job_id)
                          .values(canceled=True, finished_at=now))
             conn.execute(frames.update().where(frames.c.job_id == job_id,
@@ -347,51 +424,55 @@ class JobStore:
             count = conn.execute(frames.update().where(
                 frames.c.job_id == job_id, frames.c.state.in_([FAILED, CANCELED])).values(
                 state=QUEUED, lost=0, failures=0, error=None, finished_at=None)).rowcount
-            conn.execute(jobs.update().where(jobs.c.id == job_id)
-                         .values(canceled=False, finished_at=None))
+            # Still finished when nothing was queued again (every frame had succeeded).
+            conn.execute(jobs.update().where(jobs.c.id == job_id).values(
+                canceled=False, **({"finished_at": None} if count else {})))
         return count
 
     def _locked_job(self, conn, job_id: int):
         row = conn.execute(sa.select(jobs).where(jobs.c.id == job_id)
-                           .with_for_update()).first()
+                           .with_for_update(key_share=True)).first()
         if row is None:
             raise NotFound(f"job {job_id}: no such job")
         return row
 
     # -- leases -------------------------------------------------------------------------
 
-    def claim(self, worker_id: str, lease_ttl: float,
-              swept: list[Swept] | None = None) -> Claim | None:
+    def claim(self, worker_id: str, lease_ttl: float, swept: list[Swept] | None = None,
+              frame_id: int | None = None) -> Claim | None:
         """Lease the next frame to `worker_id`: highest job priority first, then the oldest
-        job, then the lowest frame; skip paused and canceled jobs. Expired leases are swept
-        first, in the same transaction (appended to `swept` when given). Returns None when
-        nothing is queued."""
-        now = self.clock()
+        job, then the lowest frame; skip paused and canceled jobs. With `frame_id`, only that
+        frame, if it is queued and its job runnable ("try to advance frame X"). Expired
+        leases are swept first, in the same transaction (appended to `swept` when given).
+        Returns None when there is nothing to claim."""
         with self._write() as conn:
+            now = self._now(conn)
             expired = self._sweep(conn, now)
-            if swept is not None:
-                swept.extend(expired)
-            candidate = conn.execute(next_frame_query()).first()
-            if candidate is None:
-                return None
-            attempt = candidate.attempt + 1
-            expires = now + lease_ttl
-            claimed = conn.execute(frames.update().where(
-                frames.c.id == candidate.id, frames.c.state == QUEUED,
-                frames.c.attempt == candidate.attempt).values(
-                state=RUNNING, attempt=attempt, worker_id=worker_id, lease_expires=expires,
-                progress=0.0, started_at=now, finished_at=None)).rowcount
-            if claimed != 1:
-                return None
-            conn.execute(attempts.insert().values(frame_id=candidate.id, attempt=attempt,
-                                                  worker_id=worker_id, state="running",
-                                                  started_at=now, log=""))
-            conn.execute(workers.update().where(workers.c.id == worker_id).values(
-                state="rendering", frame_id=candidate.id, last_heartbeat=now))
-            row = conn.execute(
-                sa.select(frames.c.job_id, frames.c.frame, frames.c.output, jobs.c.scene_path,
-                          jobs.c.render).join(jobs, jobs.c.id == frames.c.job_id)
-                .where(frames.c.id == candidate.id)).one()
+            candidate = conn.execute(next_frame_query(frame_id)).first()
+            claimed = 0
+            if candidate is not None:
+                attempt = candidate.attempt + 1
+                expires = now + lease_ttl
+                claimed = conn.execute(frames.update().where(
+                    frames.c.id == candidate.id, frames.c.state == QUEUED,
+                    frames.c.attempt == candidate.attempt).values(
+                    state=RUNNING, attempt=attempt, worker_id=worker_id, lease_expires=expires,
+                    progress=0.0, started_at=now, finished_at=None)).rowcount
+            if claimed == 1:
+                conn.execute(attempts.insert().values(frame_id=candidate.id, attempt=attempt,
+                                                      worker_id=worker_id, state="running",
+                                                      started_at=now, log=""))
+                conn.execute(workers.update().where(workers.c.id == worker_id).values(
+                    state="rendering", frame_id=candidate.id, last_heartbeat=now))
+                row = conn.execute(
+                    sa.select(frames.c.job_id, frames.c.frame, frames.c.output,
+                              jobs.c.scene_path, jobs.c.render)
+                    .join(jobs, jobs.c.id == frames.c.job_id)
+                    .where(frames.c.id == candidate.id)).one()
+        if swept is not None:  # only what committed
+            swept.extend(expired)
+        if claimed != 1:
+            return None
         return Claim(frame_id=candidate.id, job_id=row.job_id, frame=row.frame,
                      attempt=attempt, scene_path=row.scene_path, render=row.render,
                      output=row.output, lease_expires=expires)
@@ -401,8 +482,8 @@ class JobStore:
         """Extend the lease (a heartbeat), recording the render's progress and the log so far.
         False when the frame is no longer running under this attempt (canceled, swept,
         re-queued): the worker must stop and publish nothing."""
-        now = self.clock()
         with self._write() as conn:
+            now = self._now(conn)
             ok = conn.execute(frames.update().where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
                 frames.c.state == RUNNING).values(lease_expires=now + lease_ttl,
@@ -416,8 +497,9 @@ class JobStore:
     def publish(self, claim: Claim, size: int, sha256: str, seconds: float, log: str) -> bool:
         """Commit "succeeded" for this attempt only. True: the caller now renames its file
         into place. False: the attempt was superseded; the caller must discard its file."""
-        now = self.clock()
         with self._write() as conn:
+            self._lock_job(conn, claim.job_id)
+            now = self._now(conn)
             ok = conn.execute(frames.update().where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
                 frames.c.state == RUNNING).values(
@@ -435,11 +517,12 @@ class JobStore:
         """Record an attempt's error. A retryable (internal) error re-queues the frame while
         its retry budget lasts; otherwise the frame fails with `error`. Returns the frame's
         new state, or None when the attempt was superseded."""
-        now = self.clock()
         with self._write() as conn:
+            self._lock_job(conn, claim.job_id)
+            now = self._now(conn)
             row = conn.execute(sa.select(frames.c.failures).where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
-                frames.c.state == RUNNING).with_for_update()).first()
+                frames.c.state == RUNNING).with_for_update(key_share=True)).first()
             if row is None:
                 conn.execute(self._attempt(claim).values(
                     state=self._superseded_state(conn, claim), finished_at=now, error=error,
@@ -458,8 +541,8 @@ class JobStore:
 
     def release(self, claim: Claim, log: str) -> bool:
         """A worker that stops (SIGTERM) hands its frame back; this costs no retry budget."""
-        now = self.clock()
         with self._write() as conn:
+            now = self._now(conn)
             ok = conn.execute(frames.update().where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
                 frames.c.state == RUNNING).values(
@@ -473,11 +556,20 @@ class JobStore:
         """Close the record of an attempt that stopped because its lease was taken away."""
         with self._write() as conn:
             conn.execute(self._attempt(claim).values(
-                state=self._superseded_state(conn, claim), finished_at=self.clock(), log=log))
+                state=self._superseded_state(conn, claim), finished_at=self._now(conn),
+                log=log))
 
     def _attempt(self, claim: Claim):
         return attempts.update().where(attempts.c.frame_id == claim.frame_id,
                                        attempts.c.attempt == claim.attempt)
+
+    @staticmethod
+    def _lock_job(conn, job_id: int) -> None:
+        """Hold the job's row until commit (first, before any of its frames: lock order).
+        ``FOR NO KEY UPDATE``: these locks exclude each other, but not the key-share lock a
+        frame update's foreign-key check may take on the job, which would close a cycle."""
+        conn.execute(sa.select(jobs.c.id).where(jobs.c.id == job_id)
+                     .with_for_update(key_share=True))
 
     @staticmethod
     def _superseded_state(conn, claim: Claim) -> str:
@@ -490,14 +582,19 @@ class JobStore:
         """Send frames whose lease expired back to the queue (or fail them after `max_lost`
         losses in a row). Claims sweep too; `serve` also sweeps on a timer."""
         with self._write() as conn:
-            return self._sweep(conn, self.clock())
+            return self._sweep(conn, self._now(conn))
 
     def _sweep(self, conn, now: float) -> list[Swept]:
+        # Read without locks, then change each row fenced by its attempt, state and lease:
+        # a lease renewed in between (or swept by another sweeper) is left alone. Rows are
+        # taken in id order, after the jobs of frames about to fail (lock order).
         expired = conn.execute(sa.select(frames.c.id, frames.c.attempt, frames.c.lost,
                                          frames.c.worker_id, frames.c.job_id, frames.c.frame,
                                          frames.c.output)
                                .where(frames.c.state == RUNNING, frames.c.lease_expires < now)
-                               .with_for_update(skip_locked=True)).all()
+                               .order_by(frames.c.id)).all()
+        for job_id in sorted({r.job_id for r in expired if r.lost + 1 >= self.max_lost}):
+            self._lock_job(conn, job_id)
         swept = []
         for row in expired:
             lost = row.lost + 1
@@ -507,8 +604,12 @@ class JobStore:
                 values.update(state=FAILED, finished_at=now, error=(
                     f"lost its worker {lost} times in a row (the worker died or stopped "
                     f"heartbeating while rendering this frame; last: {row.worker_id})"))
-            conn.execute(frames.update().where(frames.c.id == row.id,
-                                               frames.c.attempt == row.attempt).values(**values))
+            changed = conn.execute(frames.update().where(
+                frames.c.id == row.id, frames.c.attempt == row.attempt,
+                frames.c.state == RUNNING, frames.c.lease_expires < now).values(
+                **values)).rowcount
+            if not changed:
+                continue
             conn.execute(attempts.update().where(
                 attempts.c.frame_id == row.id, attempts.c.attempt == row.attempt).values(
                 state="lost", finished_at=now,
@@ -520,6 +621,8 @@ class JobStore:
         return swept
 
     def _finish_job_if_done(self, conn, job_id: int, now: float) -> None:
+        """Stamp the job finished when no frame is queued or running (the caller holds the
+        job's row)."""
         active = conn.execute(sa.select(sa.func.count()).where(
             frames.c.job_id == job_id, frames.c.state.in_([QUEUED, RUNNING]))).scalar()
         if active == 0:
@@ -533,13 +636,13 @@ class JobStore:
         differs from the record. Frames published less than `grace` seconds ago are left
         alone (their worker may be between its commit and its rename). Returns (job, frame,
         reason) of each frame re-queued."""
-        now = self.clock()
-        query = sa.select(frames.c.id, frames.c.job_id, frames.c.frame, frames.c.output,
-                          frames.c.size, frames.c.sha256, frames.c.attempt).where(
-            frames.c.state == SUCCEEDED, frames.c.finished_at < now - grace)
-        if job_id is not None:
-            query = query.where(frames.c.job_id == job_id)
         with self._read() as conn:
+            now = self._now(conn)
+            query = sa.select(frames.c.id, frames.c.job_id, frames.c.frame, frames.c.output,
+                              frames.c.size, frames.c.sha256, frames.c.attempt).where(
+                frames.c.state == SUCCEEDED, frames.c.finished_at < now - grace)
+            if job_id is not None:
+                query = query.where(frames.c.job_id == job_id)
             published = conn.execute(query).all()
         bad = []
         for row in published:  # hashing happens outside any transaction
@@ -553,7 +656,8 @@ class JobStore:
                                  f"recorded {row.size}, {row.sha256[:12]})"))
         requeued = []
         with self._write() as conn:
-            for row, reason in bad:
+            for row, reason in sorted(bad, key=lambda b: (b[0].job_id, b[0].id)):
+                self._lock_job(conn, row.job_id)
                 changed = conn.execute(frames.update().where(
                     frames.c.id == row.id, frames.c.state == SUCCEEDED,
                     frames.c.attempt == row.attempt, frames.c.sha256 == row.sha256).values(
@@ -568,30 +672,49 @@ class JobStore:
     # -- workers ------------------------------------------------------------------------
 
     def register_worker(self, worker_id: str, host: str, pid: int) -> None:
-        now = self.clock()
         with self._write() as conn:
+            now = self._now(conn)
             conn.execute(workers.insert().values(id=worker_id, host=host, pid=pid, state="idle",
                                                  started_at=now, last_heartbeat=now))
+
+    def worker_heartbeat(self, worker_id: str) -> None:
+        """The worker is alive (whatever it is doing)."""
+        with self._write() as conn:
+            conn.execute(workers.update().where(workers.c.id == worker_id).values(
+                last_heartbeat=self._now(conn)))
+
+    def runnable_frames(self, job_id: int | None = None) -> list[tuple[int, int]]:
+        """(frame id, job priority) of every queued frame of a job neither paused nor
+        canceled, in claim order."""
+        query = (sa.select(frames.c.id, jobs.c.priority)
+                 .join(jobs, jobs.c.id == frames.c.job_id)
+                 .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
+                        jobs.c.canceled == sa.false())
+                 .order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame))
+        if job_id is not None:
+            query = query.where(frames.c.job_id == job_id)
+        with self._read() as conn:
+            return [(r.id, r.priority) for r in conn.execute(query)]
 
     def worker_idle(self, worker_id: str) -> None:
         with self._write() as conn:
             conn.execute(workers.update().where(workers.c.id == worker_id).values(
-                state="idle", frame_id=None, last_heartbeat=self.clock()))
+                state="idle", frame_id=None, last_heartbeat=self._now(conn)))
 
     def worker_stopped(self, worker_id: str) -> None:
         with self._write() as conn:
             conn.execute(workers.update().where(workers.c.id == worker_id).values(
-                state="stopped", frame_id=None, last_heartbeat=self.clock()))
+                state="stopped", frame_id=None, last_heartbeat=self._now(conn)))
 
     def list_workers(self, lease_ttl: float, include_stopped: bool = False) -> list[dict]:
         """Workers with their current frame; one silent for longer than a lease is "lost"."""
-        now = self.clock()
         query = (sa.select(workers, frames.c.job_id, frames.c.frame)
                  .outerjoin(frames, frames.c.id == workers.c.frame_id)
                  .order_by(workers.c.started_at))
         if not include_stopped:
             query = query.where(workers.c.state != "stopped")
         with self._read() as conn:
+            now = self._now(conn)
             rows = conn.execute(query).all()
         listed = []
         for r in rows:
@@ -606,6 +729,13 @@ class JobStore:
 
 def open_store(settings) -> JobStore:
     """The store a `ServiceSettings` names (creating DIR and the tables when new)."""
+    from warpshade.errors import WarpshadeError
+
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    return JobStore(settings.db_url, max_lost=settings.max_lost,
-                    max_retries=settings.max_retries)
+    try:
+        return JobStore(settings.db_url, max_lost=settings.max_lost,
+                        max_retries=settings.max_retries)
+    except (sa.exc.OperationalError, sa.exc.ProgrammingError, ValueError) as error:
+        reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
+        raise WarpshadeError(f"--db {redact_url(settings.db_url)}: cannot open the job "
+                             f"store: {reason}") from None

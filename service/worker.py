@@ -153,10 +153,11 @@ class Worker:
 
     # -- one frame ----------------------------------------------------------------------
 
-    def run_one(self) -> Outcome | None:
-        """Claim, render and publish one frame. None when no frame is queued."""
+    def run_one(self, frame_id: int | None = None) -> Outcome | None:
+        """Claim, render and publish one frame (the next, or only `frame_id`). None when
+        there is nothing to claim: a frame that is not queued is left as it is."""
         swept: list = []
-        claim = self.store.claim(self.id, self.settings.lease_ttl, swept)
+        claim = self.store.claim(self.id, self.settings.lease_ttl, swept, frame_id=frame_id)
         for lost in swept:
             remove_partial_outputs(self.settings.outputs_dir / lost.output, lost.attempt)
         if claim is None:

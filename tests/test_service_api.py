@@ -15,6 +15,7 @@ import httpx
 import pytest
 import uvicorn
 
+from service import testing
 from service.api import create_app
 from service.settings import ServiceSettings
 from service.store import sha256_file
@@ -53,6 +54,7 @@ class LiveServer:
         self.http.close()
         self.server.should_exit = True
         self.thread.join(timeout=10)
+        self.store.close()
 
     def worker(self) -> Worker:
         return Worker(self.settings, self.store)
@@ -71,10 +73,16 @@ class LiveServer:
         return self.http.post("/v1/jobs", json=job)
 
 
+@pytest.fixture(params=testing.DATABASES)
+def database_url(request):
+    """Every API test runs on SQLite and on PostgreSQL (a fresh schema)."""
+    yield from testing.database_url(request.param)
+
+
 @pytest.fixture
-def live(tmp_path):
+def live(tmp_path, database_url):
     server = LiveServer(ServiceSettings(data_dir=tmp_path / "data", scene_root=SCENES,
-                                        max_upload_bytes=1 << 20,
+                                        max_upload_bytes=1 << 20, database_url=database_url,
                                         max_samples_per_frame=1 << 24, max_frames=500))
     yield server
     server.close()

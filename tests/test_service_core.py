@@ -11,7 +11,7 @@ import pytest
 
 import warpshade
 from warpshade.film import read_exr
-from service import jobs
+from service import jobs, testing
 from service.settings import ServiceSettings
 from service.errors import Conflict
 from service.store import JobStore, job_state, sha256_file
@@ -33,9 +33,17 @@ class Clock:
         self.now += seconds
 
 
+@pytest.fixture(params=testing.DATABASES)
+def database_url(request):
+    """Each test that uses the store runs on SQLite and on PostgreSQL (a fresh schema)."""
+    yield from testing.database_url(request.param)
+
+
 @pytest.fixture
-def service(tmp_path):
-    return Service(tmp_path, SCENES)
+def service(tmp_path, database_url):
+    server = Service(tmp_path, SCENES, database_url=database_url)
+    yield server
+    server.store.close()
 
 
 class Service:
@@ -352,7 +360,7 @@ HIDDEN_AT_2 = '.timeSamples = { 1: "inherited", 2: "invisible" }'
     (STILL_CAMERA, STILL_POINTS, STILL_BALL, HIDDEN_AT_2, ["built", "rebuilt", "kept"]),
 ], ids=["light-moves", "camera-moves", "points-move", "sphere-moves", "mesh-hides"])
 def test_frames_equal_warpshade_render_frames_whatever_the_bvh_did(
-        tmp_path, camera, points, ball, visibility, expected):
+        tmp_path, database_url, camera, points, ball, visibility, expected):
     """The triangle BVH is kept while only the camera, lights or analytic shapes move (shapes
     have their own small BVH, rebuilt every frame), refit when points move, rebuilt when the
     topology changes; every frame's EXR is byte for byte what `warpshade render --frames`
@@ -364,7 +372,7 @@ def test_frames_equal_warpshade_render_frames_whatever_the_bvh_did(
     stage = scenes / "animated.usda"
     stage.write_text(ANIMATED.format(camera=camera, points=points, ball=ball,
                                      visibility=visibility))
-    service = Service(tmp_path, scenes)
+    service = Service(tmp_path, scenes, database_url=database_url)
     job = service.submit("animated.usda", frames="1-3", resolution=[48, 36], spp=4)
     first, second = service.worker(), service.worker()
     outcomes = [first.run_one(), first.run_one()]
@@ -378,9 +386,11 @@ def test_frames_equal_warpshade_render_frames_whatever_the_bvh_did(
     assert not np.array_equal(read_exr(str(service.output(job, 1))),
                               read_exr(str(service.output(job, 3))))  # the frames do differ
     # One worker through the whole job reports what it did with the BVH at every frame.
-    again = Service(tmp_path / "again", scenes)
+    service.store.close()
+    again = Service(tmp_path / "again", scenes, database_url=database_url)
     again.submit("animated.usda", frames="1-3", resolution=[48, 36], spp=4)
     assert [o.geometry for o in again.drain()] == expected
+    again.store.close()
 
 
 # -- job requests ---------------------------------------------------------------------------
@@ -465,14 +475,16 @@ def test_a_lost_attempts_partial_files_are_removed_when_its_lease_is_swept(servi
     assert leftovers(folder) == [unrelated.name]
 
 
-def test_a_stage_resolution_over_the_service_limit_fails_the_frame(tmp_path):
-    service = Service(tmp_path, SCENES, max_samples_per_frame=100_000)
+def test_a_stage_resolution_over_the_service_limit_fails_the_frame(tmp_path, database_url):
+    service = Service(tmp_path, SCENES, max_samples_per_frame=100_000,
+                      database_url=database_url)
     job = service.store.create_job(jobs.make_spec(service.settings, scene="cornell_box.usda"))
     [outcome] = service.drain()
     assert outcome.state == "failed"
     assert service.frame(job, 1).error == (
         "resolution: 640x640 (from the stage) at 1 spp is 409600 samples a frame, more than "
         "this service's limit of 100000")
+    service.store.close()
 
 
 def test_claims_lock_rows_on_postgresql():

@@ -22,6 +22,7 @@ import pytest
 
 import warpshade
 from warpshade.film import read_exr
+from service import testing
 from service.client import Client
 from service.store import sha256_file
 
@@ -54,18 +55,21 @@ class Serve:
     """`warpshade serve --data DIR --port 0 ...` in its own session (process group)."""
 
     def __init__(self, data: Path, *, workers: int = 2, env: dict | None = None,
-                 extra: tuple = ()):
+                 extra: tuple = (), database_url: str | None = None):
         self.data = data
         data.mkdir(parents=True, exist_ok=True)
         info = data / "serve.json"
         if info.exists():
             info.unlink()
         self.log_path = data / f"serve-{time.monotonic_ns()}.log"
-        self.env = {**os.environ, **(env or {})}
+        self.env = {k: v for k, v in {**os.environ, **(env or {})}.items()
+                    if k != "WARPSHADE_DB"}
+        self.db_url = database_url or f"sqlite:///{data / 'jobs.sqlite'}"
+        db = ("--db", database_url) if database_url else ()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "warpshade.cli", "serve", "--data", str(data), "--port", "0",
              "--workers", str(workers), "--lease-ttl", str(LEASE_TTL), "--scene-root",
-             str(SCENES), *extra],
+             str(SCENES), *db, *extra],
             stdout=subprocess.DEVNULL, stderr=open(self.log_path, "w"), stdin=subprocess.DEVNULL,
             env=self.env, start_new_session=True)
         started = wait_until(lambda: self._started(info), START_TIMEOUT, "serve.json")
@@ -169,12 +173,19 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
+@pytest.fixture(params=testing.DATABASES)
+def database_url(request):
+    """Every acceptance test runs on SQLite and on PostgreSQL (a fresh schema), with
+    separate worker processes."""
+    yield from testing.database_url(request.param)
+
+
 @pytest.fixture
-def serve(tmp_path):
+def serve(tmp_path, database_url):
     started = []
 
     def start(**kw) -> Serve:
-        server = Serve(tmp_path / "data", **kw)
+        server = Serve(tmp_path / "data", database_url=database_url, **kw)
         started.append(server)
         return server
 
@@ -489,7 +500,7 @@ def test_stopping_the_service_hands_running_frames_back(serve):
     stopping = time.monotonic()
     server.stop()  # SIGTERM: the API stops, the worker stops before its next tile
     stopped_in = time.monotonic() - stopping
-    store = JobStore(f"sqlite:///{server.data / 'jobs.sqlite'}")
+    store = JobStore(server.db_url)
     frame = store.frame(job_id, 1)
     assert (frame.state, frame.lost, frame.failures) == ("queued", 0, 0)
     [attempt] = store.attempts_of(frame.id)

@@ -1,0 +1,131 @@
+"""PostgreSQL for the service's tests: one fresh database per test run on the server that
+``$WARPSHADE_TEST_DSN`` names (default: the local one `scripts/postgres.sh` starts), and one
+fresh schema in it per test, dropped after the test; the database is dropped when the run
+ends. Every store of a test (in the test process and in the `serve` and `worker` processes it
+starts) reaches its schema through the URL's ``options=-csearch_path=...``.
+
+Where PostgreSQL cannot be reached the PostgreSQL tests are skipped, except in CI
+(``CI=true``), where they fail: CI must never pass on SQLite alone.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import secrets
+import urllib.parse
+
+DSN_ENV = "WARPSHADE_TEST_DSN"
+DEFAULT_DSN = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+CONNECT_TIMEOUT = 5
+
+
+def test_dsn() -> str:
+    from .settings import normalize_url
+
+    return normalize_url(os.environ.get(DSN_ENV) or DEFAULT_DSN)
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+class TestDatabase:
+    """A database of its own for this test run; `new_schema()` gives each test a URL."""
+
+    __test__ = False  # not a pytest test class
+
+    def __init__(self, dsn: str):
+        import sqlalchemy as sa
+        from sqlalchemy.pool import NullPool
+
+        self.dsn = dsn
+        self.name = f"warpshade_test_{os.getpid()}_{secrets.token_hex(4)}"
+        self._admin = sa.create_engine(dsn, isolation_level="AUTOCOMMIT", poolclass=NullPool,
+                                       connect_args={"connect_timeout": CONNECT_TIMEOUT})
+        with self._admin.connect() as conn:
+            conn.execute(sa.text(f'CREATE DATABASE "{self.name}"'))
+        self.url = sa.engine.make_url(dsn).set(database=self.name).render_as_string(
+            hide_password=False)
+        self._engine = sa.create_engine(self.url, isolation_level="AUTOCOMMIT",
+                                        poolclass=NullPool)
+        self._closed = False
+
+    def new_schema(self) -> str:
+        """A URL whose connections see only a new, empty schema."""
+        import sqlalchemy as sa
+
+        schema = f"t_{secrets.token_hex(6)}"
+        with self._engine.connect() as conn:
+            conn.execute(sa.text(f'CREATE SCHEMA "{schema}"'))
+        options = urllib.parse.quote(f"-csearch_path={schema}")
+        return f"{self.url}?options={options}"
+
+    def drop_schema(self, url: str) -> None:
+        import sqlalchemy as sa
+
+        options = urllib.parse.parse_qs(urllib.parse.urlsplit(url).query)["options"][0]
+        schema = options.split("=", 1)[1]
+        with self._engine.connect() as conn:
+            conn.execute(sa.text("SET lock_timeout = '10s'"))
+            try:
+                conn.execute(sa.text(f'DROP SCHEMA "{schema}" CASCADE'))
+            except sa.exc.DBAPIError:
+                pass  # still in use somewhere: the database goes at the end of the run
+
+    def close(self) -> None:
+        import sqlalchemy as sa
+
+        if self._closed:
+            return
+        self._closed = True
+        self._engine.dispose()
+        with self._admin.connect() as conn:
+            conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{self.name}" WITH (FORCE)'))
+        self._admin.dispose()
+
+
+_database: TestDatabase | None = None
+_unreachable: str | None = None
+
+
+def database() -> TestDatabase:
+    """This run's test database, created on first use; skips (fails in CI) the calling test
+    when PostgreSQL cannot be reached."""
+    global _database, _unreachable
+    import pytest
+
+    if _database is None and _unreachable is None:
+        dsn = test_dsn()
+        try:
+            _database = TestDatabase(dsn)
+        except Exception as error:  # noqa: BLE001 - any reason: say it once, for every test
+            from .settings import redact_url
+
+            reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
+            _unreachable = (f"PostgreSQL at {redact_url(dsn)} (${DSN_ENV}) is unreachable: "
+                            f"{reason}")
+        else:
+            atexit.register(_database.close)
+    if _database is None:
+        if in_ci():
+            pytest.fail(f"{_unreachable} (CI=true: the PostgreSQL tests must run; "
+                        "scripts/postgres.sh starts it)", pytrace=False)
+        pytest.skip(_unreachable)
+    return _database
+
+
+DATABASES = ("sqlite", "postgresql")
+
+
+def database_url(kind: str):
+    """For a test parametrized over `DATABASES`: None (the SQLite default in the test's data
+    folder) or a fresh PostgreSQL schema's URL; yields, then drops the schema."""
+    if kind == "sqlite":
+        yield None
+        return
+    db = database()
+    url = db.new_schema()
+    try:
+        yield url
+    finally:
+        db.drop_schema(url)
