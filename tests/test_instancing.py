@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from pxr import Gf, Sdf, UsdGeom, Vt
 
 from stages import distant_light, new_stage, ortho_camera, ortho_pixel_points, render
@@ -127,3 +128,31 @@ def test_two_level_instances_render_like_flattened_copies():
     assert off.any(axis=-1).mean() <= 0.005
     ids = instanced.aovs["instanceId"]
     assert set(np.unique(ids)) == {-1, 0, 1, 2, 3}
+
+
+SHARED = __import__("pathlib").Path(__import__("os").environ.get(
+    "WARPSHADE_SHARED_SCENES",
+    __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "scenes"))
+
+
+@pytest.mark.parametrize("root", [
+    "openusd_instancing_purpose/testUsdImagingGLInstancingWithMaterials/"
+    "ni_ni_material_binding_resolution.usda",
+    "openusd_instancing_purpose/testUsdImagingGLInstancing/instancedCubes.usda",
+    "openusd_instancing_purpose/testUsdImagingGLPointInstancer/pi_ni.usda",
+    "intent_vfx_teapots/scenes/teapotScene.usd"])
+def test_shared_instanced_scenes_render_the_same_with_two_levels(root, monkeypatch):
+    import warpshade
+    from warpshade.usd import stage as stage_module
+    path = SHARED / root
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    settings = warpshade.RenderSettings(resolution=(64, 48))
+    two = warpshade.render_file(str(path), settings)
+    monkeypatch.setattr(stage_module, "TWO_LEVEL_MIN_USES", 10**9)  # flatten everything
+    flat = warpshade.render_file(str(path), settings)
+    assert flat.scene.instances.count == 0
+    np.testing.assert_array_equal(two.image[..., 3], flat.image[..., 3])
+    off = np.abs(two.image - flat.image)[..., :3] > 2e-3 + 2e-3 * np.abs(flat.image[..., :3])
+    assert off.any(axis=-1).mean() <= 0.005
+

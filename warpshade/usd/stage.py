@@ -17,6 +17,9 @@ from .lights import LightCollector, is_light
 from .materials import MaterialTable
 
 SHAPE_TYPES = (UsdGeom.Sphere, UsdGeom.Cube)
+# A prototype used at least this often is kept once and placed per instance (two levels);
+# below it, instances are flattened into the one world-space BVH.
+TWO_LEVEL_MIN_USES = 2
 
 
 def open_stage(path: str, session_layer: str | None = None,
@@ -250,7 +253,9 @@ class _Traversal:
             if imageable.ComputePurpose() not in self.purposes:
                 iterator.PruneChildren()  # so is a guide or proxy purpose
                 return
-        if prim.IsA(UsdGeom.PointInstancer):
+        if prim.IsInstance() and to_world is None and self._native_instance(prim):
+            iterator.PruneChildren()  # drawn by two levels
+        elif prim.IsA(UsdGeom.PointInstancer):
             self._instancer(prim, to_world)
             iterator.PruneChildren()  # prototypes render only through the instancer
         elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
@@ -267,20 +272,23 @@ class _Traversal:
         elif prim.IsA(UsdRender.Settings):
             self.settings_prims.append(prim)
 
-    def _read(self, prim):
-        """The gprim read at its own world placement (cached for instancing)."""
-        key = str(prim.GetPath())
+    def _read(self, prim, binding_prim=None):
+        """The gprim read at its own world placement (cached for instancing). Materials are
+        resolved on `binding_prim` (an instance proxy of this prototype prim) when given."""
+        binding_prim = binding_prim or prim
+        rows = self._material_rows(prim, binding_prim)
+        key = (str(prim.GetPath()), rows)
         if key not in self._read_parts:
             world = self.world(prim)
             if abs(np.linalg.det(world[:3, :3])) < np.finfo(np.float64).tiny:
                 self.diag.warn("gprims with a non-invertible (zero-scale) transform are skipped",
-                               key)
+                               key[0])
                 part = None
             elif prim.IsA(UsdGeom.Mesh):
-                subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64),
-                            self.materials.for_prim(s.GetPrim()))
-                           for s in UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()]
-                row = self.materials.for_prim(prim)
+                row, subset_rows = rows[0], rows[1:]
+                subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64), r)
+                           for s, r in zip(UsdShade.MaterialBindingAPI(prim)
+                                           .GetMaterialBindSubsets(), subset_rows)]
                 uv = next((self.materials.uv_primvar[r] for r in [row] + [r for _, r in subsets]
                            if r in self.materials.uv_primvar), None)
                 colors = self.materials.vertex_color_row in [row] + [r for _, r in subsets] \
@@ -288,10 +296,18 @@ class _Traversal:
                 part = read_mesh(prim, self.time, world, row, subsets, self.diag, uv, colors)
                 part = part if part is not None and len(part.indices) else None
             else:
-                part = read_shape(prim, self.time, world,
-                                  self.materials.for_prim(prim, varying_colors=False))
+                part = read_shape(prim, self.time, world, rows[0])
             self._read_parts[key] = part
         return self._read_parts[key]
+
+    def _material_rows(self, prim, binding_prim) -> tuple[int, ...]:
+        """The material rows of a gprim and of its materialBind subsets, resolved on
+        `binding_prim` (the same prim, or an instance proxy that may carry its own bindings)."""
+        if not prim.IsA(UsdGeom.Mesh):
+            return (self.materials.for_prim(binding_prim, varying_colors=False),)
+        subsets = UsdShade.MaterialBindingAPI(binding_prim).GetMaterialBindSubsets()
+        return (self.materials.for_prim(binding_prim),
+                *(self.materials.for_prim(s.GetPrim()) for s in subsets))
 
     def _gprim(self, prim, to_world, instance: int) -> None:
         part = self._read(prim)
@@ -337,7 +353,7 @@ class _Traversal:
         # are kept once, placed per instance by a matrix (one BVH per prototype mesh, one over
         # the instances); anything else is flattened.
         uses = np.bincount(indices, minlength=len(prototypes))
-        shared = [bool(p) and uses[q] > 1 and self._meshes_only(p)
+        shared = [bool(p) and uses[q] >= TWO_LEVEL_MIN_USES and self._meshes_only(p)
                   for q, p in enumerate(prototypes)]
         for k, (proto_index, instance) in enumerate(zip(indices, transforms)):
             if len(mask) and not mask[k]:
@@ -375,19 +391,38 @@ class _Traversal:
             self._proto_meshes[key] = meshes or None
         return self._proto_meshes[key]
 
-    def _instance_mesh(self, prim, world_from_stage: np.ndarray, instance: int) -> None:
-        part = self._read(prim)
+    def _instance_mesh(self, prim, world_from_stage: np.ndarray, instance: int,
+                       binding_prim=None) -> None:
+        part = self._read(prim, binding_prim)
         if part is None:
             return
         path = str(prim.GetPath())
-        if path not in self._proto_index:
-            self._proto_index[path] = len(self.proto_parts)
+        key = (path, self._material_rows(prim, binding_prim or prim))
+        if key not in self._proto_index:  # one prototype per mesh and material assignment
+            self._proto_index[key] = len(self.proto_parts)
             self.proto_parts.append(part)
             if path not in self._prim_index:
                 self._prim_index[path] = len(self.prim_paths)
                 self.prim_paths.append(path)
             self.proto_prims.append(self._prim_index[path])
-        self.instances.append((self._proto_index[path], world_from_stage, instance))
+        self.instances.append((self._proto_index[key], world_from_stage, instance))
+
+    def _native_instance(self, prim) -> bool:
+        """Two levels for an instanceable prim whose prototype is meshes only and is shared by
+        several instances: its meshes are placed by the instance's transform. False when the
+        instance should be flattened instead."""
+        proto = prim.GetPrototype()
+        if not proto or len(proto.GetInstances()) < TWO_LEVEL_MIN_USES:
+            return False
+        meshes = self._meshes_only(proto)
+        if not meshes:
+            return False
+        world = self.world(prim)  # prototype prims are placed relative to the prototype root
+        for mesh_prim in meshes:
+            proxy = self.stage.GetPrimAtPath(prim.GetPath().AppendPath(
+                mesh_prim.GetPath().MakeRelativePath(proto.GetPath())))
+            self._instance_mesh(mesh_prim, world, -1, binding_prim=proxy)
+        return True
 
 def _included_purposes(stage, time) -> tuple[str, ...]:
     """The includedPurposes of the stage's render settings named by renderSettingsPrimPath."""
