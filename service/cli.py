@@ -1,8 +1,8 @@
 """The service's commands on the `warpshade` command line (registered by warpshade/cli.py):
 
-    warpshade serve --data DIR [--db postgresql://...] [--host 127.0.0.1] [--port 8470]
-                    [--workers N] [--lease-ttl S]
-    warpshade worker --data DIR [--db postgresql://...]
+    warpshade serve --data DIR [--db postgresql://...] [--queue poll|procrastinate]
+                    [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]
+    warpshade worker --data DIR [--db postgresql://...] [--queue poll|procrastinate]
     warpshade submit STAGE [--frames 1-48] [--res WxH] [--spp N] [--camera PATH]
                      [--priority P] [--server URL] [--wait]
     warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
@@ -125,6 +125,9 @@ def _worker_options(parser) -> None:
                         help=defaults["max_retries"].metadata["description"])
     parser.add_argument("--poll", type=float, default=defaults["poll_interval"].default,
                         metavar="S", help=defaults["poll_interval"].metadata["description"])
+    parser.add_argument("--queue", choices=["poll", "procrastinate"],
+                        default=defaults["queue"].default,
+                        help=defaults["queue"].metadata["description"] + " (default poll)")
     parser.add_argument("--db", "--database-url", dest="database_url", metavar="URL",
                         default=database_from_env(),
                         help=defaults["database_url"].metadata["description"])
@@ -146,7 +149,8 @@ def _settings(args, **extra) -> ServiceSettings:
     return ServiceSettings(data_dir=Path(args.data), lease_ttl=args.lease_ttl,
                            render_threads=args.threads, max_lost=args.max_lost,
                            max_retries=args.max_retries, poll_interval=args.poll,
-                           database_url=args.database_url, token=token_from_env(), **extra)
+                           database_url=args.database_url, queue=args.queue,
+                           token=token_from_env(), **extra)
 
 
 # -- serve and worker -----------------------------------------------------------------------
@@ -170,7 +174,12 @@ def _worker(args) -> int:
         signal.signal(sig, lambda *_: worker.stop())
     if args.parent_pid:
         exit_with_parent(args.parent_pid, worker.stop)
-    worker.run()
+    if worker.settings.queue == "procrastinate":
+        from .queue import run_worker
+
+        run_worker(worker)
+    else:
+        worker.run()
     return 0
 
 

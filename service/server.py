@@ -58,6 +58,11 @@ class Service:
                                  "address without a token (set WARPSHADE_TOKEN)")
         self.settings = settings
         self.store = open_store(settings)
+        self.dispatcher = None
+        if settings.queue == "procrastinate":
+            from .queue import Dispatcher
+
+            self.dispatcher = Dispatcher(settings.db_url, stalled_after=settings.lease_ttl)
         self._stop = threading.Event()
         self._workers: list[subprocess.Popen | None] = [None] * settings.workers
         self._workers_lock = threading.Lock()
@@ -74,7 +79,7 @@ class Service:
                    threading.Thread(target=self._supervise, name="supervisor", daemon=True)]
         for t in threads:
             t.start()
-        app = create_app(settings, self.store)
+        app = create_app(settings, self.store, on_queued=self._queued)
         server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False,
                                                timeout_graceful_shutdown=5))
         (settings.data_dir / "serve.json").write_text(json.dumps(
@@ -89,7 +94,19 @@ class Service:
             for t in threads:
                 t.join(timeout=STOP_GRACE)
             self._stop_workers()
+            if self.dispatcher is not None:
+                self.dispatcher.close()
         return 0
+
+    def _queued(self, job_id: int) -> None:
+        """Frames of a job were queued (submit, retry, resume): with procrastinate, defer
+        their tasks now (the sweeper would within `sweep_interval` anyway)."""
+        if self.dispatcher is not None:
+            try:
+                self.dispatcher.reconcile(self.store, job_id)
+            except Exception as error:  # noqa: BLE001 - the sweeper's reconcile catches up
+                log.warning("job %s: could not defer its frames: %s: %s", job_id,
+                            type(error).__name__, error)
 
     def _bind(self) -> socket.socket:
         host, port = self.settings.host, self.settings.port
@@ -118,6 +135,11 @@ class Service:
                                 swept.job_id, swept.frame, swept.attempt, swept.worker_id,
                                 "failed" if swept.failed else "re-queued")
                     remove_partial_outputs(settings.outputs_dir / swept.output, swept.attempt)
+                if self.dispatcher is not None:
+                    for job in self.dispatcher.retry_stalled():
+                        log.warning("procrastinate job %s: its worker stopped heartbeating; "
+                                    "retried", job)
+                    self.dispatcher.reconcile(self.store)
                 if time.monotonic() - last_check >= settings.check_interval:
                     last_check = time.monotonic()
                     for job_id, frame, reason in self.store.check_outputs(
@@ -133,7 +155,8 @@ class Service:
         command = [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(s.data_dir),
                    "--lease-ttl", repr(s.lease_ttl), "--threads", str(s.render_threads),
                    "--max-lost", str(s.max_lost), "--max-retries", str(s.max_retries),
-                   "--poll", repr(s.poll_interval), "--parent-pid", str(os.getpid())]
+                   "--poll", repr(s.poll_interval), "--queue", s.queue,
+                   "--parent-pid", str(os.getpid())]
         return command
 
     def worker_env(self) -> dict:

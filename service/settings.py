@@ -11,6 +11,7 @@ from pathlib import Path
 from warpshade.errors import SettingsError
 
 DEFAULT_PORT = 8470
+QUEUES = ("poll", "procrastinate")
 
 
 def normalize_url(url: str) -> str:
@@ -47,6 +48,9 @@ class ServiceSettings:
                                             "[:PORT]/DATABASE for many machines (or "
                                             "$WARPSHADE_DB); default sqlite:///DIR/jobs.sqlite "
                                             "(one machine)")
+    queue: str = _field("poll", "how workers find frames: poll (they claim from the job "
+                                "store) or procrastinate (PostgreSQL only: tasks \"advance "
+                                "frame X\" carried by procrastinate, stalled ones swept)")
     host: str = _field("127.0.0.1", "address the HTTP API binds")
     port: int = _field(DEFAULT_PORT, "TCP port of the HTTP API (0: any free port)",
                        min=0, max=65535)
@@ -95,6 +99,11 @@ class ServiceSettings:
                 raise SettingsError(f"database_url: {redact_url(url)} is neither SQLite nor "
                                     "PostgreSQL (postgresql://USER@HOST:PORT/DATABASE)")
             object.__setattr__(self, "database_url", url)
+        if self.queue not in QUEUES:
+            raise SettingsError(f"queue: {self.queue!r} is not one of {', '.join(QUEUES)}")
+        if self.queue == "procrastinate" and not self.db_url.startswith("postgresql"):
+            raise SettingsError("queue: procrastinate needs a PostgreSQL job store "
+                                "(--db postgresql://...)")
         if self.scene_root is not None:
             root = Path(self.scene_root)
             if not root.is_dir():
