@@ -2,8 +2,9 @@
 workers), typed request models that reject unknown fields, and errors as one line naming the
 field: ``{"detail": "resolution: 100000x100000 is outside 1..16384 pixels a side"}``.
 
-OpenAPI is served at /openapi.json (and /docs). When the settings carry a token, every /v1
-route requires ``Authorization: Bearer <token>``; /healthz never does.
+OpenAPI is served at /openapi.json (and /docs), Prometheus metrics at /metrics. When the
+settings carry a token, every /v1 route and /metrics require ``Authorization: Bearer
+<token>``; /healthz never does.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from warpshade import __version__, film
 from warpshade.settings import MAX_SIDE, MAX_SPP
 
 from . import jobs as jobspec
+from . import metrics
 from .errors import Conflict, InvalidRequest, NotFound
 from .settings import ServiceSettings
 from .store import ATTEMPT_STATES, FRAME_STATES, JOB_STATES, SUCCEEDED, JobStore, job_state, open_store
@@ -181,6 +183,14 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
     app.include_router(_jobs_router(settings, store, on_queued or (lambda job_id: None)),
                        prefix="/v1", dependencies=auth)
     app.include_router(_workers_router(settings, store), prefix="/v1", dependencies=auth)
+
+    @app.get("/metrics", response_class=PlainTextResponse, tags=["health"],
+             dependencies=auth, responses={200: {"content": {"text/plain": {}}}})
+    def metrics_route():
+        """Prometheus metrics (text format 0.0.4): queue depth, frames by state, render
+        seconds histogram, rays per second, workers alive. Needs the token when one is set."""
+        return PlainTextResponse(metrics.render(store, settings.lease_ttl),
+                                 media_type="text/plain; version=0.0.4; charset=utf-8")
 
     @app.get("/healthz", response_model=Health, tags=["health"])
     def healthz() -> Health:

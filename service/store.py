@@ -115,6 +115,20 @@ attempts = sa.Table(
     sa.UniqueConstraint("frame_id", "attempt"),
 )
 
+# One row per published frame: what its render did (for GET /metrics).
+renders = sa.Table(
+    "renders", metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("frame_id", sa.Integer, sa.ForeignKey("frames.id"), nullable=False),
+    sa.Column("attempt", sa.Integer, nullable=False),
+    sa.Column("worker_id", sa.String(100)),
+    sa.Column("rays", sa.BigInteger, nullable=False),
+    sa.Column("trace_seconds", sa.Float, nullable=False),
+    sa.Column("seconds", sa.Float, nullable=False),
+    sa.Column("finished_at", sa.Float, nullable=False),
+    sa.Index("renders_by_time", "finished_at"),
+)
+
 workers = sa.Table(
     "workers", metadata,
     sa.Column("id", sa.String(100), primary_key=True),
@@ -494,9 +508,11 @@ class JobStore:
                          .values(last_heartbeat=now))
         return ok
 
-    def publish(self, claim: Claim, size: int, sha256: str, seconds: float, log: str) -> bool:
+    def publish(self, claim: Claim, size: int, sha256: str, seconds: float, log: str,
+                rays: int | None = None, trace_seconds: float | None = None) -> bool:
         """Commit "succeeded" for this attempt only. True: the caller now renames its file
-        into place. False: the attempt was superseded; the caller must discard its file."""
+        into place. False: the attempt was superseded; the caller must discard its file.
+        `rays` traced in `trace_seconds` are recorded for the metrics."""
         with self._write() as conn:
             self._lock_job(conn, claim.job_id)
             now = self._now(conn)
@@ -511,7 +527,17 @@ class JobStore:
                 finished_at=now, log=log))
             if ok:
                 self._finish_job_if_done(conn, claim.job_id, now)
+                if rays is not None and trace_seconds is not None:
+                    conn.execute(renders.insert().values(
+                        frame_id=claim.frame_id, attempt=claim.attempt,
+                        worker_id=self._attempt_worker(conn, claim), rays=rays,
+                        trace_seconds=trace_seconds, seconds=seconds, finished_at=now))
         return ok
+
+    @staticmethod
+    def _attempt_worker(conn, claim: Claim):
+        return conn.execute(sa.select(attempts.c.worker_id).where(
+            attempts.c.frame_id == claim.frame_id, attempts.c.attempt == claim.attempt)).scalar()
 
     def fail(self, claim: Claim, error: str, log: str, retryable: bool) -> str | None:
         """Record an attempt's error. A retryable (internal) error re-queues the frame while
@@ -705,6 +731,39 @@ class JobStore:
         with self._write() as conn:
             conn.execute(workers.update().where(workers.c.id == worker_id).values(
                 state="stopped", frame_id=None, last_heartbeat=self._now(conn)))
+
+    def metrics(self, buckets, window: float) -> dict:
+        """What GET /metrics serves: queue depth, frames by state, a histogram (cumulative
+        counts at each bucket bound, then +Inf) of published frames' seconds, rays traced
+        in all and per trace second over the last `window` seconds."""
+        runnable = (sa.select(sa.func.count()).select_from(frames.join(
+            jobs, jobs.c.id == frames.c.job_id)).where(
+            frames.c.state == QUEUED, jobs.c.paused == sa.false(),
+            jobs.c.canceled == sa.false()))
+        done = frames.c.state == SUCCEEDED
+        histogram = sa.select(
+            *[sa.func.coalesce(sa.func.sum(sa.case((frames.c.seconds <= le, 1), else_=0)), 0)
+              for le in buckets],
+            sa.func.count(), sa.func.coalesce(sa.func.sum(frames.c.seconds), 0.0)).where(
+            done, frames.c.seconds.is_not(None))
+        with self._read() as conn:
+            now = self._now(conn)
+            depth = conn.execute(runnable).scalar()
+            by_state = dict(conn.execute(sa.select(frames.c.state, sa.func.count())
+                                         .group_by(frames.c.state)).all())
+            *counts, total, seconds_sum = conn.execute(histogram).one()
+            rays_total = conn.execute(sa.select(
+                sa.func.coalesce(sa.func.sum(renders.c.rays), 0))).scalar()
+            recent_rays, recent_seconds = conn.execute(sa.select(
+                sa.func.coalesce(sa.func.sum(renders.c.rays), 0),
+                sa.func.coalesce(sa.func.sum(renders.c.trace_seconds), 0.0)).where(
+                renders.c.finished_at >= now - window)).one()
+        return {"queue_depth": int(depth), "frames": {k: int(v) for k, v in by_state.items()},
+                "render_seconds": {"buckets": [int(c) for c in counts] + [int(total)],
+                                   "count": int(total), "sum": float(seconds_sum)},
+                "rays_total": int(rays_total),
+                "rays_per_second": (float(recent_rays) / float(recent_seconds)
+                                    if recent_seconds else 0.0)}
 
     def list_workers(self, lease_ttl: float, include_stopped: bool = False) -> list[dict]:
         """Workers with their current frame; one silent for longer than a lease is "lost"."""

@@ -228,9 +228,13 @@ class Worker:
                             f"bvh {s['bvh']:.3f}s)")
                 t = time.perf_counter()
                 image = renderer.render(settings, progress=progress, cancel=current)
+                trace_seconds = time.perf_counter() - t
             width, height = renderer.scene.resolution
+            # Camera rays and shadow rays, as warpshade's ray budget counts them.
+            rays = width * height * settings.spp * (
+                1 + int(renderer.scene.lights.shadowed.sum()))
             attempt_log(f"rendered {width}x{height} at {settings.spp} spp, camera "
-                        f"{renderer.scene.camera.path}, trace {time.perf_counter() - t:.3f}s")
+                        f"{renderer.scene.camera.path}, trace {trace_seconds:.3f}s")
             final.parent.mkdir(parents=True, exist_ok=True)
             # Temporary file beside the final path; write_exr writes it atomically (fsynced).
             film.write_exr(str(tmp), image,
@@ -266,7 +270,8 @@ class Worker:
         attempt_log(f"wrote {tmp.name} ({size} bytes, sha256 {digest})")
         attempt_log(f"publishing {final} if attempt {claim.attempt} still holds the frame")
         try:
-            committed = self.store.publish(claim, size, digest, seconds, attempt_log.text())
+            committed = self.store.publish(claim, size, digest, seconds, attempt_log.text(),
+                                           rays=rays, trace_seconds=trace_seconds)
         except BaseException:
             _remove(tmp)
             raise

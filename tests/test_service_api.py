@@ -333,3 +333,64 @@ def test_openapi_is_served_and_requests_reject_unknown_fields(live):
                                           "shadows", "priority", "seed", "name", "output"}
     assert live.http.get("/docs").status_code == 200
     assert json.loads(live.http.get("/healthz").text)["ok"] is True
+
+
+# -- Prometheus metrics ---------------------------------------------------------------------
+
+def scrape(live) -> dict[str, float]:
+    """GET /metrics parsed: {"name{labels}": value}, every sample line checked."""
+    response = live.http.get("/metrics")
+    assert response.status_code == 200
+    assert response.headers["content-type"].startswith("text/plain; version=0.0.4")
+    samples = {}
+    for line in response.text.splitlines():
+        if line.startswith("# "):
+            assert line.split()[1] in ("HELP", "TYPE"), line
+            continue
+        name, value = line.rsplit(" ", 1)
+        samples[name] = float(value)
+    return samples
+
+
+def test_metrics_queue_frames_render_seconds_rays_and_workers(live):
+    worker = live.worker()
+    job = live.submit(scene="cornell_box.usda", frames="1-3").json()["id"]
+    paused = live.submit(scene="showcase.usda", frames="1").json()["id"]
+    live.http.post(f"/v1/jobs/{paused}/pause")
+    before = scrape(live)
+    assert before["warpshade_queue_depth"] == 3  # the paused job's frame does not count
+    assert before['warpshade_frames{state="queued"}'] == 4
+    assert before["warpshade_render_seconds_count"] == 0
+    assert before["warpshade_rays_per_second"] == 0
+    assert before["warpshade_workers_alive"] == 1
+    assert before['warpshade_workers{state="idle"}'] == 1
+    while worker.run_one() is not None:
+        pass
+    after = scrape(live)
+    assert after["warpshade_queue_depth"] == 0
+    assert after['warpshade_frames{state="succeeded"}'] == 3
+    assert after['warpshade_frames{state="queued"}'] == 1
+    seconds = [f.seconds for f in live.store.frames_of(job)]
+    assert after["warpshade_render_seconds_count"] == 3
+    assert after["warpshade_render_seconds_sum"] == pytest.approx(sum(seconds))
+    assert after['warpshade_render_seconds_bucket{le="+Inf"}'] == 3
+    bounds = [k for k in after if k.startswith("warpshade_render_seconds_bucket")]
+    counts = [after[k] for k in bounds]
+    assert counts == sorted(counts)  # cumulative
+    for key in bounds[:-1]:
+        le = float(key.split('"')[1])
+        assert after[key] == sum(s <= le for s in seconds)
+    # Camera rays and one shadow ray each: the box's one light casts shadows (ShadowAPI).
+    assert after["warpshade_rays_total"] == 3 * 32 * 24 * 2
+    assert after["warpshade_rays_per_second"] > 0
+    assert after["warpshade_workers_alive"] == 1
+
+
+def test_metrics_need_the_token_when_one_is_set(tmp_path):
+    server = LiveServer(ServiceSettings(data_dir=tmp_path / "d", scene_root=SCENES,
+                                        token="s3cret"))
+    try:
+        assert httpx.get(f"{server.url}/metrics").status_code == 401
+        assert server.http.get("/metrics").status_code == 200
+    finally:
+        server.close()
