@@ -15,8 +15,9 @@ import pytest
 
 from service import testing
 from service.queue import QUEUE, TASK, Dispatcher, conninfo
-from test_service_process import (LEASE_TTL, MARGIN, SLOW, STOPPED, SWEEP, DirectRenders,
-                                  Serve, check_outputs, running_frame, wait_until)
+from test_service_process import (LEASE_TTL, MARGIN, SLOW, SWEEP, DirectRenders, Serve,
+                                  check_a_woken_stale_worker_publishes_nothing, check_outputs,
+                                  running_frame, wait_until)
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
 
@@ -114,28 +115,7 @@ def test_a_procrastinate_worker_killed_mid_frame_is_swept_and_its_frame_rerun(
 
 
 def test_a_stopped_procrastinate_worker_that_wakes_late_publishes_nothing(serve, tmp_path):
-    server = serve(workers=2)
-    job_id = server.client.submit(scene="cornell_box.usda", frames="1", **STOPPED)["id"]
-    frame, sleeper = wait_until(lambda: running_frame(server, job_id), 60, "a running frame")
-    pid = server.worker_pid(sleeper)
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        job = server.wait_job(job_id)  # re-run by the other worker while this one sleeps
-    finally:
-        os.kill(pid, signal.SIGCONT)
-    first, second = server.frame(job_id, frame)["attempts"]
-    assert (first["worker"], first["state"]) == (sleeper, "lost")
-    assert second["worker"] != sleeper and second["state"] == "succeeded"
-
-    def sleeper_gave_up():
-        log = server.client.log(job_id, frame)
-        part = log.split("attempt 2:")[0]
-        return ("nothing published" in part or "publish refused" in part) and log
-    wait_until(sleeper_gave_up, 30, "the woken worker to notice its lease is gone")
-    record = server.frame(job_id, frame)
-    assert (record["attempt"], record["state"]) == (2, "succeeded")
-    check_outputs(server, server.client.job(job_id), DirectRenders(tmp_path / "direct"),
-                  "cornell_box.usda", [1], same_bytes=True, **STOPPED)
+    check_a_woken_stale_worker_publishes_nothing(serve(workers=2), tmp_path)
 
 
 def test_procrastinate_needs_postgresql(tmp_path):

@@ -131,7 +131,11 @@ class Serve:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait()
         self.client.close()
-        # Workers end with their parent (SIGTERM via PR_SET_PDEATHSIG, or their watch thread).
+        # Workers end with their parent (SIGTERM via PR_SET_PDEATHSIG, or their watch thread);
+        # the signal reaches them as the parent exits, so give them a moment to finish.
+        deadline = time.monotonic() + 10
+        while _group_alive(self.proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
         with_group = _group_alive(self.proc.pid)
         if with_group:
             os.killpg(self.proc.pid, signal.SIGKILL)
@@ -316,13 +320,18 @@ STOPPED = {"resolution": [480, 480], "spp": 32}  # about 3 s a frame on one core
 
 
 def test_a_stopped_worker_that_wakes_late_never_overwrites_the_current_attempt(serve, tmp_path):
-    server = serve(workers=2)
+    check_a_woken_stale_worker_publishes_nothing(serve(workers=2), tmp_path)
+
+
+def check_a_woken_stale_worker_publishes_nothing(server, tmp_path):
+    """SIGSTOP a worker mid-frame past its lease; the other worker re-runs the frame; after
+    SIGCONT the woken one publishes nothing and the record's checksum is the file's."""
     job_id = server.client.submit(scene="cornell_box.usda", frames="1", **STOPPED)["id"]
     frame, sleeper = wait_until(lambda: running_frame(server, job_id), 60, "a running frame")
     pid = server.worker_pid(sleeper)
     os.kill(pid, signal.SIGSTOP)
     try:
-        job = server.wait_job(job_id)  # re-run by the other worker while this one sleeps
+        server.wait_job(job_id)  # re-run by the other worker while this one sleeps
     finally:
         os.kill(pid, signal.SIGCONT)
     first, second = server.frame(job_id, frame)["attempts"]
