@@ -56,10 +56,11 @@ def test_frames_run_as_procrastinate_tasks_and_a_task_for_a_done_frame_is_a_no_o
         serve, pg_url, tmp_path):
     server = serve(workers=2)
     settings = {"resolution": [32, 24]}
-    paused = server.client.submit(scene="showcase.usda", frames="1-2", **settings)["id"]
-    server.client.action(paused, "pause")
     jobs = [server.client.submit(scene="cornell_box.usda", frames="1-3", **settings)["id"]
             for _ in range(3)]
+    # Queued behind those 9 frames (FIFO), so the pause lands before a worker reaches it.
+    paused = server.client.submit(scene="showcase.usda", frames="1-2", **settings)["id"]
+    server.client.action(paused, "pause")
     direct = DirectRenders(tmp_path / "direct")
     for job_id in jobs:
         check_outputs(server, server.wait_job(job_id), direct, "cornell_box.usda", range(1, 4),
