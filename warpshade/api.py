@@ -19,7 +19,7 @@ from .settings import RenderSettings, check_ray_budget, check_resolution
 class RenderResult:
     image: np.ndarray          # float32 (H, W, 4) RGBA, row 0 at the top
     scene: Scene
-    seconds: dict[str, float]  # "read", "build", "trace"
+    seconds: dict[str, float]  # "read", "build", "trace", "write"
     aovs: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # settings.aovs
 
     @property
@@ -96,8 +96,10 @@ class StageRenderer:
                            film.aov_channels(aovs, set(settings.half_aovs)))
         if preview_path:
             film.write_png(preview_path, image)
+        t4 = time_module.perf_counter()
         return RenderResult(image=image, scene=scene, aovs=aovs,
-                            seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2})
+                            seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2,
+                                     "write": t4 - t3})
 
 
 def render_file(path: str, settings: RenderSettings | None = None, **outputs) -> RenderResult:

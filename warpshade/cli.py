@@ -202,7 +202,7 @@ def _render(args) -> int:
                 print(f"warpshade: wrote {output} ({width}x{height}, {args.spp} spp, camera "
                       f"{result.scene.camera.path}; read {sec['read']:.2f}s, "
                       f"{renderer.last_update} BVH {sec['build']:.2f}s, trace "
-                      f"{sec['trace']:.2f}s)", file=sys.stderr)
+                      f"{sec['trace']:.2f}s, write {sec['write']:.2f}s)", file=sys.stderr)
     return 0
 
 

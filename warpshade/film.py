@@ -70,6 +70,8 @@ def write_exr(path: str, rgba: np.ndarray, attributes: dict | None = None,
     """Write (H, W, 4) RGBA as a float32 scanline EXR (ZIP), row 0 at the top, with any
     `extra_channels` (name → (H, W) array; float16 arrays are written as half)."""
     rgba = np.ascontiguousarray(rgba, dtype=np.float32)
+    if OpenEXR.global_thread_count() == 0:  # compress scanline blocks on every core
+        OpenEXR.set_global_thread_count(len(os.sched_getaffinity(0)))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update(attributes or {})
     channels = {name: np.ascontiguousarray(rgba[..., c]) for c, name in enumerate("RGBA")}

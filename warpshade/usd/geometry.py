@@ -14,6 +14,7 @@ from pxr import UsdGeom
 
 from ..errors import SceneError
 from ..scene import SHAPE_CUBE, SHAPE_SPHERE
+from ..triangles import face_normals
 
 SMOOTH_SCHEMES = {"catmullClark", "loop"}
 
@@ -96,7 +97,6 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
 
     # Fan triangulation in face-vertex ("corner") index space: (s, s+k, s+k+1), k = 1..n-2.
     # Index arithmetic in int32: half the memory of NumPy's default on million-face meshes.
-    face_start = np.concatenate([[0], np.cumsum(counts, dtype=np.int32)[:-1]]).astype(np.int32)
     keep = counts >= 3
     if np.any(~keep):
         diag.warn("faces with fewer than 3 vertices are skipped", str(prim.GetPath()))
@@ -104,18 +104,30 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     if holes is not None and len(holes):
         holes = np.asarray(holes, np.int64)
         keep[holes[(holes >= 0) & (holes < len(counts))]] = False
-    tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
-    face = np.repeat(np.arange(len(counts), dtype=np.int32), tris_per_face)
-    first_tri = np.concatenate([[0], np.cumsum(tris_per_face, dtype=np.int32)[:-1]])
-    k = (np.arange(len(face), dtype=np.int32) - first_tri[face].astype(np.int32) + 1)
-    c0 = face_start[face]
-    c1 = c0 + k
-    c2 = c1 + 1
     left_handed = mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded
-    if left_handed:
-        c1, c2 = c2, c1
-    corners = np.stack([c0, c1, c2], axis=1)  # (T, 3) face-vertex indices
-    indices = fvi[corners]                      # (T, 3) point indices
+    if np.all(counts == 3) and keep.all():
+        # All triangles (the common case for dense meshes): corner c of face f is 3f + c.
+        face = np.arange(len(counts), dtype=np.int32)
+        corners = np.arange(len(fvi), dtype=np.int32).reshape(-1, 3)
+        c0, c1, c2 = corners[:, 0], corners[:, 1], corners[:, 2]
+        tris_per_face = np.ones(len(counts), np.int32)
+        indices = fvi.reshape(-1, 3)
+        if left_handed:
+            c1, c2 = c2, c1
+            corners, indices = corners[:, [0, 2, 1]], indices[:, [0, 2, 1]]
+    else:
+        face_start = np.concatenate([[0], np.cumsum(counts, dtype=np.int32)[:-1]]).astype(np.int32)
+        tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
+        face = np.repeat(np.arange(len(counts), dtype=np.int32), tris_per_face)
+        first_tri = np.concatenate([[0], np.cumsum(tris_per_face, dtype=np.int32)[:-1]])
+        k = (np.arange(len(face), dtype=np.int32) - first_tri[face].astype(np.int32) + 1)
+        c0 = face_start[face]
+        c1 = c0 + k
+        c2 = c1 + 1
+        if left_handed:
+            c1, c2 = c2, c1
+        corners = np.stack([c0, c1, c2], axis=1)  # (T, 3) face-vertex indices
+        indices = fvi[corners]                      # (T, 3) point indices
 
     m = world_from_object
     if np.linalg.det(m[:3, :3]) < 0:
@@ -123,9 +135,11 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         # is front in object space stays front (the front normal maps by the inverse transpose).
         corners = corners[:, [0, 2, 1]]
         indices = indices[:, [0, 2, 1]]
-    world_points = points @ m[:3, :3].T + m[:3, 3]
-    p0, p1, p2 = (world_points[indices[:, i]] for i in range(3))
-    ng, nondegenerate = _normalize_rows(np.cross(p1 - p0, p2 - p0).astype(np.float32))
+    if np.array_equal(m, np.eye(4)):
+        world_points = points
+    else:
+        world_points = np.einsum("ij,nj->ni", m[:3, :3], points) + m[:3, 3]
+    ng, nondegenerate = face_normals(world_points, indices)
     if not np.all(nondegenerate):
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
 
@@ -169,14 +183,14 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
                                          len(points), diag)
     colors, color_index = (_display_colors(prim, time, counts, fvi, face, corners, len(points),
                                            diag) if display_colors else (None, None))
-    keep_tris = nondegenerate
+    keep_tris = slice(None) if nondegenerate.all() else nondegenerate
     if flat:  # face normals of dropped triangles are not needed either
         normals = normals[keep_tris]
         normal_index = np.repeat(np.arange(len(normals))[:, None], 3, axis=1)
     else:
         normal_index = normal_index[keep_tris]
-    return MeshPart(points=world_points, indices=indices[keep_tris].astype(np.int32),
-                    normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32),
+    return MeshPart(points=world_points, indices=indices[keep_tris].astype(np.int32, copy=False),
+                    normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32, copy=False),
                     face_material=face_material[face][keep_tris],
                     double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat,
                     uvs=uvs, uv_index=None if uv_index is None else uv_index[keep_tris],
