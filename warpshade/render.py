@@ -15,7 +15,7 @@ import threading
 import numpy as np
 import warp as wp
 
-from . import runtime
+from . import runtime, triangles
 from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
 from .errors import WarpshadeError
@@ -222,6 +222,7 @@ def all_features() -> list[KernelFeatures]:
 def warmup(progress=None) -> int:
     """Compile (or load from Warp's kernel cache) every tile kernel; returns how many."""
     runtime.init()
+    triangles.warmup()
     features = all_features()
     for done, f in enumerate(features, 1):
         wp.load_module(render_kernel(f).module, device=DEVICE)
