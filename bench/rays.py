@@ -18,7 +18,7 @@ import numpy as np
 import warp as wp
 
 from warpshade import RenderSettings, runtime, usd
-from warpshade.accel import Geometry
+from warpshade.accel import BVH_CONSTRUCTOR
 from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
 from warpshade.scene import LIGHT_POINT
 
@@ -115,8 +115,10 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
 
     runtime.init()
     scene = usd.load_scene(usd.open_stage(stage_path), RenderSettings())
-    geometry = Geometry(scene)
-    mesh = geometry.mesh
+    tris = scene.triangles  # one wp.Mesh over every triangle: Warp's own traversal, measured
+    mesh = wp.Mesh(points=wp.array(tris.points, dtype=wp.vec3),
+                   indices=wp.array(tris.indices[:tris.mesh_count].ravel(), dtype=wp.int32),
+                   bvh_constructor=BVH_CONSTRUCTOR)
     o, d = camera_rays(scene)
     n = len(o)
     arrays = {k: wp.array(v, dtype=wp.vec3) for k, v in (("o", o), ("d", d))}

@@ -7,6 +7,7 @@ feature set, so a scene without triangles or without shapes never tests them.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 
 import numpy as np
@@ -17,11 +18,19 @@ from .scene import Scene
 from .shapes import intersect_shape
 
 BVH_CONSTRUCTOR = "sah"
+# From this many world triangles on, they are split in two halves (by centroid, along the
+# longest axis) whose BVHs are built on two threads; the split depends on the mesh alone, so
+# the image does not depend on the machine.
+SPLIT_MIN_TRIANGLES = 1 << 18
 
 
 @wp.struct
 class GeometryData:
-    mesh: wp.uint64
+    meshes: wp.array(dtype=wp.uint64)         # 1 or 2 parts of the world triangles
+    mesh_rows: wp.array(dtype=wp.int32)       # per part, its faces' triangle rows, concatenated
+    mesh_row_base: wp.array(dtype=wp.int32)   # where each part's rows start
+    split_axis: int                           # 2 parts: part 0 holds the lower centroids
+    split_value: float
     normals: wp.array(dtype=wp.vec3)          # shading normals
     normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
     tri_material: wp.array(dtype=wp.int32)
@@ -78,7 +87,7 @@ class Geometry:
     def __init__(self, scene: Scene, bvh_constructor: str = BVH_CONSTRUCTOR):
         self.bvh_constructor = bvh_constructor
         self.data = GeometryData()
-        self.mesh = None
+        self.meshes: list[wp.Mesh] = []
         self._indices_host = None
         self._points_host = None
         self.update(scene)
@@ -95,23 +104,16 @@ class Geometry:
         data = self.data
         arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
         flat_indices = tris.indices[:tris.mesh_count]
-        same_topology = (self.mesh is not None and tris.mesh_count > 0
-                         and np.array_equal(self._indices_host, flat_indices))
+        same_topology = bool(self.meshes) and np.array_equal(self._indices_host, flat_indices)
         if same_topology and np.array_equal(self._points_host, tris.points):
             action = "kept"
         elif same_topology:
             self._points.assign(tris.points)
-            self.mesh.refit()
+            _in_parallel([mesh.refit for mesh in self.meshes])
             action = "refit"
         else:
             action = "rebuilt" if self._indices_host is not None else "built"
-            self.mesh = None
-            if tris.mesh_count:
-                self._points = arr(tris.points, wp.vec3)
-                self._indices = arr(flat_indices.ravel(), wp.int32)
-                self.mesh = wp.Mesh(points=self._points, indices=self._indices,
-                                    bvh_constructor=self.bvh_constructor)
-                data.mesh = self.mesh.id
+            self._build_meshes(tris.points, flat_indices)
         self._indices_host, self._points_host = flat_indices, tris.points
         data.normals = arr(tris.normals, wp.vec3)
         data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
@@ -138,6 +140,28 @@ class Geometry:
         self._update_instances(instances if has_instances else None)
         self.features = features
         return action
+
+    def _build_meshes(self, points: np.ndarray, indices: np.ndarray) -> None:
+        """The world triangles' BVHs: one, or two halves built at once on two threads."""
+        data = self.data
+        self.meshes = []
+        self._points = wp.array(points, dtype=wp.vec3, device=DEVICE)
+        rows = [np.arange(len(indices), dtype=np.int32)]
+        data.split_axis, data.split_value = 0, 0.0
+        if len(indices) >= SPLIT_MIN_TRIANGLES:
+            rows, data.split_axis, data.split_value = _halves(points, indices)
+        parts = [wp.array(indices[r].ravel(), dtype=wp.int32, device=DEVICE) for r in rows]
+        self._part_indices = parts  # the meshes point into these arrays
+        if len(indices):
+            self.meshes = _in_parallel([
+                lambda part=part: wp.Mesh(points=self._points, indices=part,
+                                          bvh_constructor=self.bvh_constructor)
+                for part in parts])
+        data.meshes = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64,
+                               device=DEVICE)
+        data.mesh_rows = wp.array(np.concatenate(rows), dtype=wp.int32, device=DEVICE)
+        data.mesh_row_base = wp.array(np.cumsum([0] + [len(r) for r in rows[:-1]],
+                                                dtype=np.int32), dtype=wp.int32, device=DEVICE)
 
     def _update_instances(self, instances) -> None:
         """One wp.Mesh per prototype (kept while its triangles stay the same) and a wp.Bvh
@@ -167,6 +191,30 @@ class Geometry:
         self._instance_upper = arr(instances.upper, wp.vec3)
         self.instance_bvh = wp.Bvh(self._instance_lower, self._instance_upper)
         data.instance_bvh = self.instance_bvh.id
+
+
+def _halves(points: np.ndarray, indices: np.ndarray):
+    """Triangle rows split at the median centroid along the centroids' longest extent:
+    ([rows below, rows above], axis, split value)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    axis = int(np.argmax(hi - lo))
+    column = points[:, axis]
+    centroid = column[indices[:, 0]] + column[indices[:, 1]] + column[indices[:, 2]]
+    half = len(centroid) // 2
+    split = np.partition(centroid, half)[half]
+    below = centroid < split
+    if not below.any() or below.all():  # all centroids equal along the axis
+        below = np.arange(len(centroid)) < half
+    return ([np.flatnonzero(below).astype(np.int32), np.flatnonzero(~below).astype(np.int32)],
+            axis, float(split) / 3.0)
+
+
+def _in_parallel(calls: list) -> list:
+    """Run native Warp builds (they release the GIL) on one thread each; results in order."""
+    if len(calls) == 1:
+        return [calls[0]()]
+    with concurrent.futures.ThreadPoolExecutor(len(calls)) as pool:
+        return list(pool.map(lambda call: call(), calls))
 
 
 def _prototype_mesh(points: np.ndarray, indices: np.ndarray, constructor: str):
@@ -204,22 +252,29 @@ def make_queries(features: TraceFeatures):
         hit.t = t_max
         hit.face = -1
         if wp.static(TRIANGLES):
-            q = wp.mesh_query_ray(g.mesh, origin, direction, t_max)
-            if q.result:
-                hit.found = 1
-                hit.t = q.t
-                hit.ng = q.normal
-                hit.n = q.normal
-                if wp.static(SMOOTH):
-                    # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
-                    hit.n = wp.normalize(corner_normal(g, q.face, q.u, q.v))
-                hit.material = g.tri_material[q.face]
-                hit.double_sided = g.tri_double_sided[q.face]
-                hit.prim = g.tri_prim[q.face]
-                hit.instance = g.tri_instance[q.face]
-                hit.face = q.face
-                hit.u = q.u
-                hit.v = q.v
+            parts = g.meshes.shape[0]
+            first = int(0)
+            if parts == 2 and origin[g.split_axis] > g.split_value:
+                first = 1  # the half on the origin's side first: the other then culls early
+            for k in range(parts):
+                part = (first + k) % parts
+                q = wp.mesh_query_ray(g.meshes[part], origin, direction, hit.t)
+                if q.result:
+                    row = g.mesh_rows[g.mesh_row_base[part] + q.face]
+                    hit.found = 1
+                    hit.t = q.t
+                    hit.ng = q.normal
+                    hit.n = q.normal
+                    if wp.static(SMOOTH):
+                        # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
+                        hit.n = wp.normalize(corner_normal(g, row, q.u, q.v))
+                    hit.material = g.tri_material[row]
+                    hit.double_sided = g.tri_double_sided[row]
+                    hit.prim = g.tri_prim[row]
+                    hit.instance = g.tri_instance[row]
+                    hit.face = row
+                    hit.u = q.u
+                    hit.v = q.v
         if wp.static(INSTANCES):
             # Two levels: the instances' boxes, then the ray in the prototype's own space (the
             # direction is not normalized there, so t stays the world distance).
@@ -273,8 +328,9 @@ def make_queries(features: TraceFeatures):
     def occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
         """Whether any surface lies along the ray in (0, t_max)."""
         if wp.static(TRIANGLES):
-            if wp.mesh_query_ray_anyhit(g.mesh, origin, direction, t_max):
-                return True
+            for part in range(g.meshes.shape[0]):
+                if wp.mesh_query_ray_anyhit(g.meshes[part], origin, direction, t_max):
+                    return True
         if wp.static(INSTANCES):
             iq = wp.bvh_query_ray(g.instance_bvh, origin, direction)
             inst = int(0)
