@@ -10,6 +10,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -24,8 +25,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 PYTHON = sys.executable
 
 
-def run_process(argv, env=None) -> tuple[float, float]:
-    """Run a whole process; (wall seconds, peak RSS MiB). Fails loudly on a non-zero exit."""
+PHASES = re.compile(r"read (?P<read>[\d.]+)s, \w+ BVH (?P<build>[\d.]+)s, trace (?P<trace>[\d.]+)s, "
+                    r"write (?P<write>[\d.]+)s")
+
+
+def run_process(argv, env=None, phases=None) -> tuple[float, float]:
+    """Run a whole process; (wall seconds, peak RSS MiB). Fails loudly on a non-zero exit.
+    With `phases` (a list), the phase seconds `warpshade render` reports are appended to it."""
     start = time.perf_counter()
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -34,6 +40,9 @@ def run_process(argv, env=None) -> tuple[float, float]:
     proc.stderr.close()
     if status != 0:
         raise SystemExit(f"{' '.join(map(str, argv))} failed:\n{stderr}")
+    if phases is not None:
+        found = PHASES.search(stderr)
+        phases.append({k: float(v) for k, v in found.groupdict().items()} | {"whole": wall})
     return wall, usage.ru_maxrss / 1024.0
 
 
@@ -47,16 +56,17 @@ def images_agree(a_path, b_path) -> dict:
 
 def peer_comparison(stage: Path, runs: int, out: Path) -> dict:
     """Whole-process time of `warpshade render` and of the peer, alternated A B A B …"""
-    ours = [PYTHON, "-m", "warpshade.cli", "render", str(stage), "-o", str(out / "ws.exr"), "-q"]
+    ours = [PYTHON, "-m", "warpshade.cli", "render", str(stage), "-o", str(out / "ws.exr")]
     peer = [PYTHON, str(ROOT / "bench" / "peer_embree.py"), str(stage), "-o",
             str(out / "peer.exr")]
     run_process(ours)  # kernel cache warm, files in the page cache, for both
     run_process(peer)
     times = {"warpshade": [], "peer": []}
     rss = {"warpshade": [], "peer": []}
+    phases = []
     for _ in range(runs):
         for name, argv in (("warpshade", ours), ("peer", peer)):
-            wall, peak = run_process(argv)
+            wall, peak = run_process(argv, phases=phases if name == "warpshade" else None)
             times[name].append(wall)
             rss[name].append(peak)
     median = {k: statistics.median(v) for k, v in times.items()}
@@ -64,7 +74,16 @@ def peer_comparison(stage: Path, runs: int, out: Path) -> dict:
             "ratio": median["warpshade"] / median["peer"],
             "warpshade_runs_s": times["warpshade"], "peer_runs_s": times["peer"],
             "warpshade_peak_rss_mib": max(rss["warpshade"]), "peer_peak_rss_mib": max(rss["peer"]),
+            # Median seconds of each phase; "other" is start-up (interpreter, imports, Warp).
+            "warpshade_phases_s": _phase_medians(phases),
             **images_agree(out / "peer.exr", out / "ws.exr")}
+
+
+def _phase_medians(phases: list[dict]) -> dict:
+    medians = {k: statistics.median(p[k] for p in phases) for k in phases[0]}
+    medians["other"] = statistics.median(
+        p["whole"] - p["read"] - p["build"] - p["trace"] - p["write"] for p in phases)
+    return medians
 
 
 def cold_start(stage: Path, out: Path) -> dict:
@@ -120,7 +139,39 @@ def in_process(stage: Path, repeat: int = 3) -> dict:
         results[f"{name}_general_s"] = general
         results[f"{name}_saving"] = 1.0 - special / general
     results["triangles"] = int(base.triangles.count)
+    results.update(build_split(base, repeat))
     return results
+
+
+def build_split(scene, repeat: int) -> dict:
+    """BVH build wall time: one BVH over every triangle against two halves built at once on
+    two threads (what the renderer does from accel.SPLIT_MIN_TRIANGLES on), and the trace time
+    of each (2 threads), with the images compared."""
+    from warpshade import RenderSettings, accel
+    from warpshade.render import Renderer
+
+    saved = accel.SPLIT_MIN_TRIANGLES
+    figures, images = {}, {}
+    try:
+        for name, threshold in (("one_bvh", 1 << 62), ("two_halves", saved)):
+            accel.SPLIT_MIN_TRIANGLES = threshold
+            builds, traces = [], []
+            for _ in range(repeat):
+                start = time.perf_counter()
+                renderer = Renderer(scene)
+                builds.append(time.perf_counter() - start)
+                renderer.render(RenderSettings(threads=2))
+                start = time.perf_counter()
+                images[name] = renderer.render(RenderSettings(threads=2))
+                traces.append(time.perf_counter() - start)
+                del renderer
+            figures[f"build_{name}_s"] = statistics.median(builds)
+            figures[f"trace_{name}_s"] = statistics.median(traces)
+    finally:
+        accel.SPLIT_MIN_TRIANGLES = saved
+    differ = np.any(images["one_bvh"] != images["two_halves"], axis=-1).mean()
+    figures["split_pixels_differing"] = float(differ)
+    return figures
 
 
 def main(argv=None) -> int:
