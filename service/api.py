@@ -153,6 +153,12 @@ class WorkerView(BaseModel):
     frame: int | None
     started_at: float
     last_heartbeat: float
+    capabilities: dict = Field(description=(
+        "what the worker renders with: device, threads (per render), cores, memory_bytes, "
+        "warpshade, warp, usd and python versions"))
+    blocked_jobs: list[int] = Field(description=(
+        "jobs whose frames this worker no longer claims: its renders of them failed "
+        "--block-after times"))
 
 
 class WorkerList(BaseModel):
@@ -449,6 +455,13 @@ def format_log(frame_row, attempt_rows) -> str:
     if not attempt_rows:
         parts.append(f"== job {frame_row.job_id} frame {frame_row.frame}: {frame_row.state}, "
                      "no attempt yet ==\n")
+    error = frame_row.error
+    if error and not any(error == a.error or error in (a.log or "") for a in attempt_rows):
+        # Decided outside any attempt (e.g. every live worker blocked from the job).
+        if attempt_rows:
+            parts.append(f"== job {frame_row.job_id} frame {frame_row.frame}: "
+                         f"{frame_row.state} ==\n")
+        parts.append(f"{error}\n")
     return "".join(parts)
 
 

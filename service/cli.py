@@ -6,6 +6,7 @@
     warpshade submit STAGE [--frames 1-48] [--res WxH] [--spp N] [--camera PATH]
                      [--priority P] [--server URL] [--wait]
     warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
+    warpshade workers
 
 Client commands talk to `--server` (default $WARPSHADE_SERVER, else http://127.0.0.1:8470)
 with the bearer token in $WARPSHADE_TOKEN. Each prints one line and exits 1 on error.
@@ -31,7 +32,8 @@ FINISHED = ("succeeded", "failed", "canceled")
 
 
 def add_commands(commands) -> None:
-    """Register serve, worker, submit, jobs, status, cancel, pause, resume, retry, logs."""
+    """Register serve, worker, submit, jobs, status, cancel, pause, resume, retry, logs,
+    workers."""
     defaults = ServiceSettings.__dataclass_fields__
 
     def help_of(name):
@@ -111,6 +113,12 @@ def add_commands(commands) -> None:
     _server_option(logs)
     logs.set_defaults(run=_logs)
 
+    workers = commands.add_parser("workers", help="live workers: state, host, pid, "
+                                                  "capabilities, current frame, blocked jobs")
+    workers.add_argument("--json", action="store_true", help="print the server's JSON")
+    _server_option(workers)
+    workers.set_defaults(run=_workers)
+
 
 def _worker_options(parser) -> None:
     defaults = ServiceSettings.__dataclass_fields__
@@ -123,6 +131,9 @@ def _worker_options(parser) -> None:
                         help=defaults["max_lost"].metadata["description"])
     parser.add_argument("--max-retries", type=int, default=defaults["max_retries"].default,
                         help=defaults["max_retries"].metadata["description"])
+    parser.add_argument("--block-after", type=int, default=defaults["block_after"].default,
+                        metavar="N", help=defaults["block_after"].metadata["description"] +
+                        f" (default {defaults['block_after'].default})")
     parser.add_argument("--poll", type=float, default=defaults["poll_interval"].default,
                         metavar="S", help=defaults["poll_interval"].metadata["description"])
     parser.add_argument("--queue", choices=["poll", "procrastinate"],
@@ -148,7 +159,8 @@ def _resolution(text: str):
 def _settings(args, **extra) -> ServiceSettings:
     return ServiceSettings(data_dir=Path(args.data), lease_ttl=args.lease_ttl,
                            render_threads=args.threads, max_lost=args.max_lost,
-                           max_retries=args.max_retries, poll_interval=args.poll,
+                           max_retries=args.max_retries, block_after=args.block_after,
+                           poll_interval=args.poll,
                            database_url=args.database_url, queue=args.queue,
                            token=token_from_env(), **extra)
 
@@ -281,6 +293,24 @@ def _action(args) -> int:
     with _client(args) as client:
         job = client.action(args.id, args.verb)
     print(f"job {job['id']}: {job['state']}")
+    return 0
+
+
+def _workers(args) -> int:
+    with _client(args) as client:
+        workers = client.workers()
+    if args.json:
+        print(json.dumps(workers, indent=2))
+        return 0
+    print(f"{'ID':<32} {'STATE':<9} {'HOST':<20} {'PID':>7}  {'DEVICE':<6} "
+          f"{'THREADS':>7} {'CORES':>5}  {'WARP':<8} {'FRAME':<12} BLOCKED")
+    for w in workers:
+        caps = w["capabilities"]
+        frame = f"{w['job']}/{w['frame']}" if w["job"] is not None else "-"
+        blocked = ",".join(str(j) for j in w["blocked_jobs"]) or "-"
+        print(f"{w['id']:<32} {w['state']:<9} {w['host']:<20} {w['pid']:>7}  "
+              f"{caps.get('device', '?'):<6} {caps.get('threads', '?'):>7} "
+              f"{caps.get('cores', '?'):>5}  {caps.get('warp', '?'):<8} {frame:<12} {blocked}")
     return 0
 
 

@@ -3,7 +3,8 @@
 - The API runs in this process (uvicorn on a socket bound here, so `--port 0` works and the
   address is known before the first request).
 - The sweeper sends expired leases back to the queue every `lease_ttl / 2` (workers also sweep
-  before each claim), and checks published outputs once at start and every `check_interval`.
+  before each claim), fails the queued frames of jobs every live worker is blocked from, and
+  checks published outputs once at start and every `check_interval`.
 - Each worker is its own process (`warpshade worker --parent-pid ...`): a crash of one render
   costs one lease, never the service. A worker that exits is started again. Workers get
   SIGTERM when this process ends, even when it is SIGKILLed (Linux: PR_SET_PDEATHSIG; else
@@ -135,6 +136,9 @@ class Service:
                                 swept.job_id, swept.frame, swept.attempt, swept.worker_id,
                                 "failed" if swept.failed else "re-queued")
                     remove_partial_outputs(settings.outputs_dir / swept.output, swept.attempt)
+                # Frames every live worker is blocked from fail (the store logs each), so no
+                # frame waits for nobody and no task is deferred for it again.
+                self.store.fail_unclaimable(settings.lease_ttl)
                 if self.dispatcher is not None:
                     for job in self.dispatcher.retry_stalled():
                         log.warning("procrastinate job %s: its worker stopped heartbeating; "
@@ -155,6 +159,7 @@ class Service:
         command = [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(s.data_dir),
                    "--lease-ttl", repr(s.lease_ttl), "--threads", str(s.render_threads),
                    "--max-lost", str(s.max_lost), "--max-retries", str(s.max_retries),
+                   "--block-after", str(s.block_after),
                    "--poll", repr(s.poll_interval), "--queue", s.queue,
                    "--parent-pid", str(os.getpid())]
         return command

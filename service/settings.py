@@ -70,6 +70,9 @@ class ServiceSettings:
     max_retries: int = _field(1, "re-runs of a frame after an internal error (scene errors "
                                  "fail at once: they would fail the same way again)",
                               min=0, max=100)
+    block_after: int = _field(3, "a worker whose renders of one job raise this many internal "
+                                 "errors claims no more of that job's frames (other workers "
+                                 "take them); 0: never block", min=0, max=1000)
     max_upload_bytes: int = _field(256 << 20, "largest scene upload", min=1)
     max_frames: int = _field(10000, "most frames in one job", min=1)
     max_samples_per_frame: int = _field(1 << 28, "largest width · height · spp of one frame "

@@ -22,14 +22,25 @@ the same transaction that uses it, so leases, heartbeats and sweeps agree whatev
 workers' clocks say. Tests pass a fake `clock`, which then serves either database.
 
 Lock order, so concurrent PostgreSQL transactions never deadlock: a job row, then its frame
-rows (in id order), then attempt rows, then worker rows. Whoever decides that a job is
-finished holds its job row (``FOR NO KEY UPDATE``), so two workers publishing a job's last
-two frames at once cannot both miss it.
+rows (in id order), then attempt rows, then worker rows, then worker-failure rows. Whoever
+decides that a job is finished holds its job row (``FOR NO KEY UPDATE``), so two workers
+publishing a job's last two frames at once cannot both miss it.
+
+Blocking a bad worker (issue 5): every internal error a worker's render of a job raises is
+counted per (worker, job) in ``worker_failures``; when the count reaches the worker's
+`block_after`, the row is stamped ``blocked_at`` in the same transaction, and from then on
+that worker's claims skip the job's frames (``NOT EXISTS`` in the claim query; the row locks,
+lease and attempt fencing are unchanged). Other workers still take them. Scene errors do not
+count: they fail their frame at once, and would fail the same way on any worker. A block
+lasts as long as the worker (its id is one process's): a fixed machine restarts its worker.
+When every live worker is blocked from a job, `fail_unclaimable` fails the job's queued
+frames with an error naming the blocked workers, instead of leaving them queued for nobody.
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import logging
 import os
 import time
 from pathlib import Path
@@ -40,6 +51,8 @@ from sqlalchemy import event
 
 from .errors import Conflict, NotFound
 from .settings import normalize_url, redact_url
+
+log = logging.getLogger("warpshade.service")
 
 # Frame task states. queued → running → succeeded | failed | canceled; running → queued when
 # its lease is swept or its worker hands it back.
@@ -138,7 +151,36 @@ workers = sa.Table(
     sa.Column("frame_id", sa.Integer),
     sa.Column("started_at", sa.Float, nullable=False),
     sa.Column("last_heartbeat", sa.Float, nullable=False),
+    # What the worker renders with (worker.capabilities()): device, threads, cores, memory,
+    # versions. Shown by GET /v1/workers; NULL for rows written before the column existed.
+    sa.Column("capabilities", sa.JSON),
 )
+
+# Internal errors of one worker's renders of one job; blocked_at is set when they reach the
+# worker's block_after, and the worker's claims then skip the job.
+worker_failures = sa.Table(
+    "worker_failures", metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("worker_id", sa.String(100), nullable=False),
+    sa.Column("job_id", sa.Integer, sa.ForeignKey("jobs.id"), nullable=False),
+    sa.Column("failures", sa.Integer, nullable=False),
+    sa.Column("last_error", sa.Text, nullable=False),
+    sa.Column("blocked_at", sa.Float),
+    sa.UniqueConstraint("worker_id", "job_id"),
+    sa.Index("worker_failures_by_job", "job_id"),
+)
+
+# Columns added to a table after its first release. `create_all` creates missing tables but
+# never alters existing ones, so a store opened on an older database adds these (NULL).
+ADDED_COLUMNS = (("workers", "capabilities"),)
+# How much of a worker's last error a block's message quotes.
+QUOTED_ERROR = 200
+
+
+def log_stamp(seconds: float) -> str:
+    """The time stamp of an attempt-log line: local HH:MM:SS.mmm."""
+    return (time.strftime("%H:%M:%S", time.localtime(seconds))
+            + f".{int(seconds * 1000) % 1000:03d}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,17 +210,23 @@ class Swept:
     failed: bool
 
 
-def next_frame_query(frame_id: int | None = None):
+def next_frame_query(frame_id: int | None = None, worker_id: str | None = None):
     """The next frame to claim: highest priority, then oldest job, then lowest frame, of jobs
-    neither paused nor canceled (or only frame `frame_id`, if it is such a frame). Row-locked
-    ``FOR UPDATE OF frames SKIP LOCKED`` where the database has it (PostgreSQL), so
-    concurrent claimers take different rows."""
+    neither paused nor canceled (or only frame `frame_id`, if it is such a frame), and, for
+    `worker_id`, not of a job that worker is blocked from. Row-locked ``FOR UPDATE OF frames
+    SKIP LOCKED`` where the database has it (PostgreSQL), so concurrent claimers take
+    different rows."""
     query = (sa.select(frames.c.id, frames.c.attempt)
              .join(jobs, jobs.c.id == frames.c.job_id)
              .where(frames.c.state == QUEUED, jobs.c.paused == sa.false(),
                     jobs.c.canceled == sa.false()))
     if frame_id is not None:
         query = query.where(frames.c.id == frame_id)
+    if worker_id is not None:
+        query = query.where(~sa.exists().where(
+            worker_failures.c.worker_id == worker_id,
+            worker_failures.c.job_id == frames.c.job_id,
+            worker_failures.c.blocked_at.is_not(None)))
     return (query.order_by(jobs.c.priority.desc(), jobs.c.id, frames.c.frame)
             .limit(1).with_for_update(of=frames, skip_locked=True))
 
@@ -214,11 +262,12 @@ class JobStore:
     process (API, each worker) opens its own."""
 
     def __init__(self, url: str, *, clock: Callable[[], float] | None = None,
-                 max_lost: int = 3, max_retries: int = 1):
+                 max_lost: int = 3, max_retries: int = 1, block_after: int = 3):
         url = normalize_url(url)
         self.url = url
         self.max_lost = max_lost
         self.max_retries = max_retries
+        self.block_after = block_after  # 0: never block a worker
         self.sqlite = url.startswith("sqlite")
         self.postgresql = url.startswith("postgresql")
         # The database's clock on PostgreSQL (unless a test gives a fake one); else ours.
@@ -233,6 +282,8 @@ class JobStore:
                                                               "check_same_thread": False})
             self._sqlite_transactions(self.engine)
             metadata.create_all(self.engine)
+            with self._write() as conn:
+                self._add_missing_columns(conn)
         elif self.postgresql:
             self.engine = sa.create_engine(url, pool_pre_ping=True, pool_size=4,
                                            max_overflow=8, pool_recycle=1800)
@@ -241,6 +292,8 @@ class JobStore:
         else:
             self.engine = sa.create_engine(url, pool_pre_ping=True)
             metadata.create_all(self.engine)
+            with self._write() as conn:
+                self._add_missing_columns(conn)
 
     # A session that sits inside a transaction this long (its process SIGSTOPped, its
     # machine gone) is ended by the server, so its row locks never hold up the others.
@@ -273,6 +326,19 @@ class JobStore:
             conn.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"),
                          {"key": self._CREATE_LOCK})
             metadata.create_all(conn)
+            self._add_missing_columns(conn)
+
+    @staticmethod
+    def _add_missing_columns(conn) -> None:
+        """Add `ADDED_COLUMNS` to tables an older warpshade created without them."""
+        inspector = sa.inspect(conn)
+        for table_name, column_name in ADDED_COLUMNS:
+            present = {c["name"] for c in inspector.get_columns(table_name)}
+            if column_name in present:
+                continue
+            column = metadata.tables[table_name].c[column_name]
+            kind = column.type.compile(dialect=conn.dialect)
+            conn.execute(sa.text(f"ALTER TABLE {table_name} ADD COLUMN {column_name} {kind}"))
 
     def _now(self, conn) -> float:
         """Seconds since the epoch: the database server's clock on PostgreSQL."""
@@ -432,7 +498,8 @@ class JobStore:
 
     def retry(self, job_id: int) -> int:
         """Queue the job's failed and canceled frames again, with fresh retry budgets, and
-        lift a cancel. Returns how many frames were queued."""
+        lift a cancel. Blocked workers stay blocked (restart a fixed worker to lift its
+        blocks). Returns how many frames were queued."""
         with self._write() as conn:
             self._locked_job(conn, job_id)
             count = conn.execute(frames.update().where(
@@ -455,14 +522,15 @@ class JobStore:
     def claim(self, worker_id: str, lease_ttl: float, swept: list[Swept] | None = None,
               frame_id: int | None = None) -> Claim | None:
         """Lease the next frame to `worker_id`: highest job priority first, then the oldest
-        job, then the lowest frame; skip paused and canceled jobs. With `frame_id`, only that
-        frame, if it is queued and its job runnable ("try to advance frame X"). Expired
+        job, then the lowest frame; skip paused and canceled jobs, and jobs `worker_id` is
+        blocked from. With `frame_id`, only that frame, if it is queued and its job runnable
+        and not blocked for this worker ("try to advance frame X"). Expired
         leases are swept first, in the same transaction (appended to `swept` when given).
         Returns None when there is nothing to claim."""
         with self._write() as conn:
             now = self._now(conn)
             expired = self._sweep(conn, now)
-            candidate = conn.execute(next_frame_query(frame_id)).first()
+            candidate = conn.execute(next_frame_query(frame_id, worker_id)).first()
             claimed = 0
             if candidate is not None:
                 attempt = candidate.attempt + 1
@@ -541,8 +609,10 @@ class JobStore:
 
     def fail(self, claim: Claim, error: str, log: str, retryable: bool) -> str | None:
         """Record an attempt's error. A retryable (internal) error re-queues the frame while
-        its retry budget lasts; otherwise the frame fails with `error`. Returns the frame's
-        new state, or None when the attempt was superseded."""
+        its retry budget lasts; otherwise the frame fails with `error`. A retryable error
+        also counts against the attempt's worker for this job: at `block_after` of them the
+        worker is blocked from the job (a line saying so ends the attempt's log). Returns
+        the frame's new state, or None when the attempt was superseded."""
         with self._write() as conn:
             self._lock_job(conn, claim.job_id)
             now = self._now(conn)
@@ -559,11 +629,45 @@ class JobStore:
             conn.execute(frames.update().where(frames.c.id == claim.frame_id).values(
                 state=state, failures=row.failures + 1, error=error, worker_id=None,
                 lease_expires=None, finished_at=None if again else now))
+            if retryable:
+                blocked = self._count_failure(conn, self._attempt_worker(conn, claim),
+                                              claim.job_id, error, now)
+                if blocked:
+                    log += f"{log_stamp(now)} {blocked}\n"
             conn.execute(self._attempt(claim).values(state="failed", finished_at=now,
                                                      error=error, log=log))
             if not again:
                 self._finish_job_if_done(conn, claim.job_id, now)
         return state
+
+    def _count_failure(self, conn, worker_id: str, job_id: int, error: str,
+                       now: float) -> str | None:
+        """Count one internal error of `worker_id` on `job_id` (the caller holds the job's
+        row, so no other transaction changes this row meanwhile). Returns the log line when
+        this failure blocks the worker from the job."""
+        row = conn.execute(sa.select(worker_failures.c.failures, worker_failures.c.blocked_at)
+                           .where(worker_failures.c.worker_id == worker_id,
+                                  worker_failures.c.job_id == job_id)).first()
+        count = (row.failures if row else 0) + 1
+        blocks = (self.block_after > 0 and count >= self.block_after
+                  and (row is None or row.blocked_at is None))
+        values = dict(failures=count, last_error=error)
+        if blocks:
+            values["blocked_at"] = now
+        if row is None:
+            conn.execute(worker_failures.insert().values(worker_id=worker_id, job_id=job_id,
+                                                         **values))
+        else:
+            conn.execute(worker_failures.update().where(
+                worker_failures.c.worker_id == worker_id,
+                worker_failures.c.job_id == job_id).values(**values))
+        if not blocks:
+            return None
+        message = (f"worker {worker_id} is now blocked from job {job_id}: {count} of its "
+                   f"attempts failed (block after {self.block_after}); other workers take "
+                   "the job's frames")
+        log.warning("%s", message)
+        return message
 
     def release(self, claim: Claim, log: str) -> bool:
         """A worker that stops (SIGTERM) hands its frame back; this costs no retry budget."""
@@ -655,6 +759,51 @@ class JobStore:
             conn.execute(jobs.update().where(jobs.c.id == job_id, jobs.c.finished_at.is_(None))
                          .values(finished_at=now))
 
+    def fail_unclaimable(self, lease_ttl: float) -> list[tuple[int, int, str]]:
+        """Fail the queued frames of every runnable job that every live worker (heartbeat
+        within `lease_ttl`, not stopped) is blocked from: nobody would ever claim them.
+        With no live worker at all nothing fails (frames wait for workers). Returns (job,
+        frame, error) of each frame failed. `serve`'s sweeper calls this every sweep."""
+        with self._write() as conn:
+            now = self._now(conn)
+            live = set(conn.execute(sa.select(workers.c.id).where(
+                workers.c.state != "stopped",
+                workers.c.last_heartbeat >= now - lease_ttl)).scalars())
+            if not live:
+                return []
+            waiting = sorted(set(conn.execute(
+                sa.select(frames.c.job_id).join(jobs, jobs.c.id == frames.c.job_id).where(
+                    frames.c.state == QUEUED, jobs.c.paused == sa.false(),
+                    jobs.c.canceled == sa.false())).scalars()))
+            blocks: dict[int, list] = {}
+            if waiting:
+                for row in conn.execute(sa.select(worker_failures).where(
+                        worker_failures.c.job_id.in_(waiting),
+                        worker_failures.c.blocked_at.is_not(None),
+                        worker_failures.c.worker_id.in_(sorted(live)))
+                        .order_by(worker_failures.c.worker_id)):
+                    blocks.setdefault(row.job_id, []).append(row)
+            failed = []
+            for job_id in waiting:
+                blocked = blocks.get(job_id, [])
+                if {b.worker_id for b in blocked} != live:
+                    continue
+                who = "; ".join(f"{b.worker_id} ({b.failures} failed attempts, last: "
+                                f"{b.last_error[:QUOTED_ERROR]})" for b in blocked)
+                error = (f"not rendered: every live worker is blocked from job {job_id}: "
+                         f"{who}; start a worker that can render it, then retry the job")
+                self._lock_job(conn, job_id)
+                numbers = conn.execute(
+                    frames.update().where(frames.c.job_id == job_id,
+                                          frames.c.state == QUEUED)
+                    .values(state=FAILED, error=error, finished_at=now)
+                    .returning(frames.c.frame)).scalars().all()
+                self._finish_job_if_done(conn, job_id, now)
+                failed.extend((job_id, n, error) for n in sorted(numbers))
+        for job_id, frame, error in failed:
+            log.warning("job %s frame %s: %s", job_id, frame, error)
+        return failed
+
     # -- published outputs --------------------------------------------------------------
 
     def check_outputs(self, outputs_dir: Path, grace: float, job_id: int | None = None) -> list[tuple[int, int, str]]:
@@ -697,11 +846,14 @@ class JobStore:
 
     # -- workers ------------------------------------------------------------------------
 
-    def register_worker(self, worker_id: str, host: str, pid: int) -> None:
+    def register_worker(self, worker_id: str, host: str, pid: int,
+                        capabilities: dict | None = None) -> None:
+        """A worker starts: its host, pid and what it renders with (`worker.capabilities`)."""
         with self._write() as conn:
             now = self._now(conn)
             conn.execute(workers.insert().values(id=worker_id, host=host, pid=pid, state="idle",
-                                                 started_at=now, last_heartbeat=now))
+                                                 started_at=now, last_heartbeat=now,
+                                                 capabilities=capabilities))
 
     def worker_heartbeat(self, worker_id: str) -> None:
         """The worker is alive (whatever it is doing)."""
@@ -766,15 +918,22 @@ class JobStore:
                                     if recent_seconds else 0.0)}
 
     def list_workers(self, lease_ttl: float, include_stopped: bool = False) -> list[dict]:
-        """Workers with their current frame; one silent for longer than a lease is "lost"."""
+        """Workers with their current frame, capabilities and the jobs they are blocked
+        from; one silent for longer than a lease is "lost"."""
         query = (sa.select(workers, frames.c.job_id, frames.c.frame)
                  .outerjoin(frames, frames.c.id == workers.c.frame_id)
-                 .order_by(workers.c.started_at))
+                 .order_by(workers.c.started_at, workers.c.id))
         if not include_stopped:
             query = query.where(workers.c.state != "stopped")
         with self._read() as conn:
             now = self._now(conn)
             rows = conn.execute(query).all()
+            blocked: dict[str, list[int]] = {}
+            for worker_id, job_id in conn.execute(
+                    sa.select(worker_failures.c.worker_id, worker_failures.c.job_id)
+                    .where(worker_failures.c.blocked_at.is_not(None))
+                    .order_by(worker_failures.c.job_id)):
+                blocked.setdefault(worker_id, []).append(job_id)
         listed = []
         for r in rows:
             state = r.state
@@ -782,7 +941,9 @@ class JobStore:
                 state = "lost"
             listed.append({"id": r.id, "host": r.host, "pid": r.pid, "state": state,
                            "job": r.job_id, "frame": r.frame, "started_at": r.started_at,
-                           "last_heartbeat": r.last_heartbeat})
+                           "last_heartbeat": r.last_heartbeat,
+                           "capabilities": r.capabilities or {},
+                           "blocked_jobs": blocked.get(r.id, [])})
         return listed
 
 
@@ -793,7 +954,7 @@ def open_store(settings) -> JobStore:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     try:
         return JobStore(settings.db_url, max_lost=settings.max_lost,
-                        max_retries=settings.max_retries)
+                        max_retries=settings.max_retries, block_after=settings.block_after)
     except (sa.exc.OperationalError, sa.exc.ProgrammingError, ValueError) as error:
         reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
         raise WarpshadeError(f"--db {redact_url(settings.db_url)}: cannot open the job "

@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import logging
 import os
+import platform
 import secrets
 import socket
 import threading
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from warpshade import film
+from warpshade import __version__, film, runtime
 from warpshade.api import exr_attributes
 from warpshade.errors import WarpshadeError
 from warpshade.render import RenderCanceled
@@ -40,7 +41,7 @@ from warpshade.render import RenderCanceled
 from .jobs import check_samples, render_settings
 from .scene_cache import SceneCache
 from .settings import ServiceSettings
-from .store import Claim, JobStore, open_store, sha256_file
+from .store import Claim, JobStore, log_stamp, open_store, sha256_file
 
 log = logging.getLogger("warpshade.service")
 
@@ -68,7 +69,7 @@ class AttemptLog:
         self._lock = threading.Lock()
 
     def __call__(self, message: str) -> None:
-        stamp = time.strftime("%H:%M:%S", time.localtime()) + f".{int(time.time() * 1000) % 1000:03d}"
+        stamp = log_stamp(time.time())
         with self._lock:
             self.lines.append(f"{stamp} {message}")
 
@@ -149,7 +150,8 @@ class Worker:
         self._stopping = threading.Event()
         self._current: _Current | None = None
         self._last_beat = 0.0
-        self.store.register_worker(self.id, self.host, self.pid)
+        self.capabilities = capabilities(settings)
+        self.store.register_worker(self.id, self.host, self.pid, self.capabilities)
 
     # -- one frame ----------------------------------------------------------------------
 
@@ -327,6 +329,27 @@ class Worker:
         self._stopping.set()
 
 
+def capabilities(settings: ServiceSettings) -> dict:
+    """What this worker renders with, registered with it and shown by GET /v1/workers:
+    `device` (warpshade's kernels run on Warp's CPU device), `threads` per render, `cores`
+    this process may run on (its CPU affinity), `memory_bytes` of the machine (None where the
+    OS does not say), and the versions that decide a frame's bytes (warpshade, Warp, USD)
+    plus Python's."""
+    import warp
+    from pxr import Usd
+
+    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+             else os.cpu_count())
+    try:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        memory = None
+    return {"device": runtime.DEVICE, "threads": settings.render_threads, "cores": cores,
+            "memory_bytes": memory, "warpshade": __version__, "warp": warp.__version__,
+            "usd": ".".join(str(v) for v in Usd.GetVersion()),
+            "python": platform.python_version()}
+
+
 def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
     """Delete what a lost attempt may have left beside its final path: its temporary EXR
     and the EXR writer's own temporary file, both named after the attempt."""
@@ -340,7 +363,8 @@ def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
 
 
 def _remove(path: Path) -> None:
-    with contextlib.suppress(FileNotFoundError):
+    """Delete a file if it is there (a path through a missing or non-folder parent is not)."""
+    with contextlib.suppress(FileNotFoundError, NotADirectoryError):
         os.unlink(path)
 
 

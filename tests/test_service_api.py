@@ -178,6 +178,28 @@ def test_workers_are_listed_with_their_frame(live):
     assert (listed["state"], listed["job"], listed["frame"]) == ("rendering", job, 4)
     [after] = [w for w in live.http.get("/v1/workers").json()["workers"] if w["id"] == worker.id]
     assert (after["state"], after["job"], after["pid"]) == ("idle", None, worker.pid)
+    assert after["blocked_jobs"] == []
+
+
+def test_workers_register_their_capabilities(live):
+    import os
+    import platform
+
+    import warp
+    from pxr import Usd
+
+    worker = live.worker()
+    [listed] = [w for w in live.http.get("/v1/workers").json()["workers"] if w["id"] == worker.id]
+    assert listed["host"] == socket.gethostname()
+    assert listed["capabilities"] == {
+        "device": "cpu", "threads": 1, "cores": len(os.sched_getaffinity(0)),
+        "memory_bytes": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"),
+        "warpshade": "0.1.0", "warp": warp.__version__,
+        "usd": ".".join(map(str, Usd.GetVersion())), "python": platform.python_version()}
+    threaded = Worker(live.settings.replace(render_threads=2), live.store)
+    [listed] = [w for w in live.http.get("/v1/workers").json()["workers"]
+                if w["id"] == threaded.id]
+    assert listed["capabilities"]["threads"] == 2
 
 
 def test_a_corrupt_upload_fails_its_frames_clearly_while_other_jobs_go_on(live):

@@ -55,7 +55,8 @@ class Service:
                                         lease_ttl=TTL, **overrides)
         self.store = JobStore(self.settings.db_url, clock=self.clock,
                               max_lost=self.settings.max_lost,
-                              max_retries=self.settings.max_retries)
+                              max_retries=self.settings.max_retries,
+                              block_after=self.settings.block_after)
         self.tmp_path = tmp_path
 
     def submit(self, scene="cornell_box.usda", **request) -> int:
@@ -497,6 +498,10 @@ def test_claims_lock_rows_on_postgresql():
     on_postgres = str(next_frame_query().compile(dialect=postgresql.dialect()))
     assert on_postgres.rstrip().endswith("FOR UPDATE OF frames SKIP LOCKED")
     assert "FOR UPDATE" not in str(next_frame_query().compile(dialect=sqlite.dialect()))
+    # A worker's claim also skips the jobs it is blocked from, under the same row locks.
+    for_worker = str(next_frame_query(worker_id="w").compile(dialect=postgresql.dialect()))
+    assert "NOT (EXISTS (SELECT * \nFROM worker_failures" in for_worker
+    assert for_worker.rstrip().endswith("FOR UPDATE OF frames SKIP LOCKED")
 
 
 def test_heartbeats_record_the_renders_progress(service):
@@ -512,3 +517,144 @@ def test_heartbeats_record_the_renders_progress(service):
     assert worker.run_one().state == "succeeded"
     assert seen == [pytest.approx(16 / 48)]
     assert service.frame(job, 1).progress == 1.0
+
+
+# -- a worker that keeps failing a job is blocked from it ------------------------------------
+
+def broken_worker(service: Service, worker_id: str) -> Worker:
+    """A worker on the same store whose output folder is unusable (its `outputs` is a file,
+    as when a machine's shared mount is missing): each frame it renders fails to be
+    written, an internal error, wherever the scene is fine."""
+    data = service.tmp_path / f"data-{worker_id}"
+    data.mkdir(parents=True)
+    (data / "outputs").write_text("not a folder")
+    return Worker(service.settings.replace(data_dir=data), service.store, worker_id=worker_id)
+
+
+NOT_A_FOLDER = "internal error: NotADirectoryError: [Errno 20] Not a directory: "
+
+
+def test_a_worker_that_keeps_failing_a_job_is_blocked_and_another_does_its_frames(
+        tmp_path, database_url):
+    service = Service(tmp_path, SCENES, database_url=database_url, max_retries=3,
+                      block_after=2)
+    job = service.submit(frames="1-2")
+    other = service.submit(frames="1")
+    a = broken_worker(service, "worker-a")
+    first, second = a.run_one(), a.run_one()
+    assert [(o.job_id, o.frame, o.attempt, o.state) for o in (first, second)] == [
+        (job, 1, 1, "queued"), (job, 1, 2, "queued")]  # retried: its budget is 3
+    assert first.error.startswith(NOT_A_FOLDER)
+    blocked_log = service.attempts(job, 1)[1].log
+    assert blocked_log.rstrip().endswith(
+        f"worker worker-a is now blocked from job {job}: 2 of its attempts failed (block "
+        "after 2); other workers take the job's frames")
+    assert "worker-a is now blocked" not in service.attempts(job, 1)[0].log
+    # Blocked from that job only: its next claim skips both of its frames for the other job.
+    third = a.run_one()
+    assert (third.job_id, third.frame, third.state) == (other, 1, "queued")
+    b = service.worker(worker_id="worker-b")
+    done = service.drain(b)
+    assert sorted((o.job_id, o.frame, o.state) for o in done) == [
+        (job, 1, "succeeded"), (job, 2, "succeeded"), (other, 1, "succeeded")]
+    assert [(x.worker_id, x.state) for x in service.attempts(job, 1)] == [
+        ("worker-a", "failed"), ("worker-a", "failed"), ("worker-b", "succeeded")]
+    assert [x.worker_id for x in service.attempts(job, 2)] == ["worker-b"]
+    assert service.output(job, 1).read_bytes() == direct_render(
+        tmp_path, SCENES / "cornell_box.usda", 1).read_bytes()
+    assert service.job_state(job) == "succeeded"
+    listed = {w["id"]: w["blocked_jobs"] for w in service.store.list_workers(TTL)}
+    assert listed == {"worker-a": [job], "worker-b": []}
+
+
+def test_frames_every_live_worker_is_blocked_from_fail_naming_the_workers(
+        tmp_path, database_url):
+    service = Service(tmp_path, SCENES, database_url=database_url, max_retries=5,
+                      block_after=2)
+    job = service.submit(frames="1-2")
+    a = broken_worker(service, "worker-a")
+    b = service.worker(worker_id="worker-b")  # healthy, registered, but not claiming yet
+    assert [o.state for o in (a.run_one(), a.run_one())] == ["queued", "queued"]
+    assert a.run_one() is None  # blocked: nothing else to claim
+    assert service.store.fail_unclaimable(TTL) == []  # worker-b is live and not blocked
+    assert service.frame(job, 1).state == "queued"
+    # worker-b goes silent for longer than a lease; worker-a keeps heartbeating.
+    service.clock.advance(TTL + 1)
+    service.store.worker_heartbeat("worker-a")
+    failed = service.store.fail_unclaimable(TTL)
+    assert [(j, f) for j, f, _ in failed] == [(job, 1), (job, 2)]
+    error = failed[0][2]
+    assert error.startswith(f"not rendered: every live worker is blocked from job {job}: "
+                            f"worker-a (2 failed attempts, last: {NOT_A_FOLDER}")
+    assert error.endswith("; start a worker that can render it, then retry the job")
+    assert service.job_state(job) == "failed"
+    assert service.frame(job, 2).error == error
+    from service.api import format_log
+
+    frame = service.frame(job, 2)
+    assert format_log(frame, service.attempts(job, 2)) == (
+        f"== job {job} frame 2: failed, no attempt yet ==\n{error}\n")
+    assert service.store.fail_unclaimable(TTL) == []  # nothing left queued
+    # Retry keeps the block (restart a fixed worker to lift it); a healthy worker does it.
+    assert service.store.retry(job) == 2
+    assert a.run_one() is None
+    assert [(o.frame, o.state) for o in service.drain(b)] == [(1, "succeeded"),
+                                                              (2, "succeeded")]
+
+
+def test_block_after_zero_never_blocks_and_scene_errors_do_not_count(tmp_path, database_url):
+    never = Service(tmp_path / "never", SCENES, database_url=database_url, max_retries=3,
+                    block_after=0)
+    job = never.submit(frames="1")
+    a = broken_worker(never, "worker-a")
+    assert [o.state for o in never.drain(a)] == ["queued", "queued", "queued", "failed"]
+    assert never.frame(job, 1).failures == 4
+    assert [w["blocked_jobs"] for w in never.store.list_workers(TTL)] == [[]]
+    assert never.store.fail_unclaimable(TTL) == []
+    never.store.close()
+    # A scene error fails its frame at once, on any worker: it says nothing of the worker.
+    scene = Service(tmp_path / "scene", SCENES, database_url=database_url, block_after=2)
+    bad = scene.submit(frames="1-3", camera="/World/NoSuchCamera")
+    worker = scene.worker(worker_id="worker-c")
+    assert [(o.frame, o.state) for o in scene.drain(worker)] == [
+        (1, "failed"), (2, "failed"), (3, "failed")]
+    [listed] = [w for w in scene.store.list_workers(TTL) if w["id"] == "worker-c"]
+    assert listed["blocked_jobs"] == []
+    assert scene.job_state(bad) == "failed"
+    scene.store.close()
+
+
+def test_block_after_is_checked(tmp_path):
+    from warpshade.errors import SettingsError
+
+    with pytest.raises(SettingsError, match=r"^block_after: -1 is outside 0\.\.1000$"):
+        ServiceSettings(data_dir=tmp_path, block_after=-1)
+
+
+def test_a_store_opened_on_an_older_database_adds_the_capabilities_column(
+        tmp_path, database_url):
+    """Databases created before workers had capabilities get the column (NULL) when a store
+    opens them; old rows list with no capabilities."""
+    import sqlalchemy as sa
+
+    url = database_url or f"sqlite:///{tmp_path / 'old.sqlite'}"
+    old = sa.MetaData()
+    sa.Table("workers", old, sa.Column("id", sa.String(100), primary_key=True),
+             sa.Column("host", sa.String(255), nullable=False),
+             sa.Column("pid", sa.Integer, nullable=False),
+             sa.Column("state", sa.String(16), nullable=False), sa.Column("frame_id", sa.Integer),
+             sa.Column("started_at", sa.Float, nullable=False),
+             sa.Column("last_heartbeat", sa.Float, nullable=False))
+    engine = sa.create_engine(url)
+    old.create_all(engine)
+    with engine.begin() as conn:
+        conn.execute(old.tables["workers"].insert().values(
+            id="old-worker", host="h", pid=1, state="idle", started_at=0.0, last_heartbeat=0.0))
+    engine.dispose()
+    clock = Clock()
+    store = JobStore(url, clock=clock)
+    store.register_worker("new-worker", "h", 2, {"device": "cpu", "threads": 1})
+    listed = {w["id"]: w["capabilities"] for w in store.list_workers(lease_ttl=10 ** 7)}
+    assert listed == {"old-worker": {}, "new-worker": {"device": "cpu", "threads": 1}}
+    store.close()
+    JobStore(url, clock=clock).close()  # a second open finds the column there
