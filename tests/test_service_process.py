@@ -232,7 +232,9 @@ def check_outputs(server: Serve, job: dict, direct: DirectRenders, scene: str, f
         assert (output["size"], output["sha256"]) == sha256_file(path)
         reference = direct(scene, frame, **settings)
         if same_bytes:
-            assert path.read_bytes() == reference.read_bytes(), (job["id"], frame)
+            # Compared as digests: pytest's diff of two differing EXRs' bytes takes minutes.
+            assert sha256_file(path) == sha256_file(reference), (
+                f"job {job['id']} frame {frame}: {path} differs from the direct render")
         else:  # uploaded: the header names the stored scene file; the pixels are the same
             np.testing.assert_array_equal(read_exr(str(path)), read_exr(str(reference)))
 
