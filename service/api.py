@@ -2,9 +2,10 @@
 workers), typed request models that reject unknown fields, and errors as one line naming the
 field: ``{"detail": "resolution: 100000x100000 is outside 1..16384 pixels a side"}``.
 
-OpenAPI is served at /openapi.json (and /docs), Prometheus metrics at /metrics. When the
+OpenAPI is served at /openapi.json (and /docs), Prometheus metrics at /metrics, the web
+dashboard at / (static files from service/dashboard/ that use only the /v1 API). When the
 settings carry a token, every /v1 route and /metrics require ``Authorization: Bearer
-<token>``; /healthz never does.
+<token>``; /healthz and the dashboard's static files never do.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr
 from starlette.concurrency import run_in_threadpool
 
@@ -32,6 +34,11 @@ from .settings import ServiceSettings
 from .store import ATTEMPT_STATES, FRAME_STATES, JOB_STATES, SUCCEEDED, JobStore, job_state, open_store
 
 UPLOAD_CHUNK = 1 << 20
+DASHBOARD = Path(__file__).with_name("dashboard")
+# The dashboard runs only its own script and styles, talks only to this server, and shows
+# previews from object URLs (fetched with the token); nothing may frame it.
+DASHBOARD_POLICY = ("default-src 'self'; img-src 'self' blob:; object-src 'none'; "
+                    "base-uri 'none'; frame-ancestors 'none'")
 
 
 # -- request and response models ------------------------------------------------------------
@@ -203,6 +210,13 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
         store.frame_counts([])  # the store answers
         return Health(ok=True, version=__version__)
 
+    @app.get("/", response_class=FileResponse, include_in_schema=False)
+    def dashboard():
+        """The web dashboard (service/dashboard/index.html)."""
+        return FileResponse(DASHBOARD / "index.html", media_type="text/html", headers={
+            "Content-Security-Policy": DASHBOARD_POLICY, "Cache-Control": "no-cache"})
+
+    app.mount("/dashboard", StaticFiles(directory=DASHBOARD), name="dashboard")
     return app
 
 
