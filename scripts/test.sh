@@ -10,6 +10,8 @@ python3 -m venv .venv
 # The service's tests also run on PostgreSQL (a fresh database per run): start it if needed.
 export WARPSHADE_TEST_DSN="${WARPSHADE_TEST_DSN:-postgresql+psycopg://postgres@127.0.0.1:5432/postgres}"
 bash scripts/postgres.sh || echo "PostgreSQL could not be started: its tests will fail" >&2
+# The dashboard's test drives Debian's chromium headless: install it if needed.
+bash scripts/chromium.sh || echo "chromium could not be installed: the dashboard test will fail" >&2
 set +e
 .venv/bin/python -m pytest -q -ra "$@"
 status=$?

@@ -6,6 +6,8 @@ starts) reaches its schema through the URL's ``options=-csearch_path=...``.
 
 Where PostgreSQL cannot be reached the PostgreSQL tests are skipped, except in CI
 (``CI=true``), where they fail: CI must never pass on SQLite alone.
+
+`launch_chromium` starts the headless browser of the dashboard's test and screenshot.
 """
 from __future__ import annotations
 
@@ -129,3 +131,18 @@ def database_url(kind: str):
         yield url
     finally:
         db.drop_schema(url)
+
+
+# -- a headless browser, for the dashboard ---------------------------------------------------
+
+CHROMIUM = "/usr/bin/chromium"  # Debian's package (scripts/chromium.sh installs it)
+CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync")
+
+
+def launch_chromium(playwright):
+    """Debian's chromium, headless, driven by Playwright (`playwright.sync_api`), in a fresh
+    temporary profile that Playwright removes at close. Playwright's own browser download is
+    never used. Raises playwright's Error when the browser cannot start."""
+    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                      args=list(CHROMIUM_ARGS))
