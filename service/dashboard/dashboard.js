@@ -97,7 +97,7 @@ async function refresh() {
   view.drawn = seq;
   drawJobs(listed.jobs);
   drawWorkers(workers.workers);
-  if (job !== null) {
+  if (job !== null && job.id === view.selected) {  // not one clicked away from meanwhile
     drawDetail(job, frames.frames);
     await Promise.all([drawPreview(job, frames.frames), drawLog(job, frames.frames)]);
   }
