@@ -78,7 +78,7 @@ class StageRenderer:
                 self._warned.add(line)
                 log.warning(line)
         check_resolution(scene.resolution, settings.spp)
-        check_ray_budget(scene.resolution, settings.spp, int(scene.lights.shadowed.sum()),
+        check_ray_budget(scene.resolution, settings.spp, scene.lights.shadow_rays,
                          settings.max_rays)
         t1 = time_module.perf_counter()
         if self._renderer is None:
@@ -135,6 +135,10 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
     """Header attributes. Nothing that varies between runs (no timings), so the same command
     writes the same bytes."""
     world_to_camera, world_to_ndc = camera_matrices(scene)
+    units = {}
+    if scene.lights.physical:  # classic headers stay as they were
+        units = {"warpshade:lightUnits": "physical",
+                 "warpshade:lightSamples": str(scene.lights.light_samples)}
     return {
         "worldToCamera": world_to_camera,
         "worldToNDC": world_to_ndc,
@@ -146,4 +150,5 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
         "warpshade:sampler": settings.sampler,
         "warpshade:seed": str(settings.seed),
         "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
+        **units,
     }

@@ -9,7 +9,7 @@ import traceback
 
 from . import __version__
 from .errors import SettingsError, WarpshadeError
-from .settings import RenderSettings, parse_resolution
+from .settings import DEFAULT_LIGHT_SAMPLES, LIGHT_UNITS, RenderSettings, parse_resolution
 
 EXIT_USER_ERROR = 1
 EXIT_USAGE = 2
@@ -58,13 +58,22 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
     render.add_argument("--sampler", choices=("stratified", "random"), default="stratified",
                         help="sample placement for --spp > 1 (default stratified)")
+    render.add_argument("--light-units", choices=LIGHT_UNITS,
+                        help="classic: the contract's Is, no falloff; physical: the irradiance "
+                             "UsdLux lights deliver, with soft shadows (default: the render "
+                             "settings' warpshade:lightUnits, else classic)")
+    render.add_argument("--light-samples", type=int, metavar="N",
+                        help="physical units: stratified samples (and shadow rays) per area "
+                             "light and shaded point (default: the render settings' "
+                             f"warpshade:lightSamples, else {DEFAULT_LIGHT_SAMPLES})")
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
     render.add_argument("--aov", action="append", default=[], metavar="NAME[:half]",
                         help="add an AOV to the EXR: depth, normal, albedo, position, primId, "
                              "instanceId; ':half' writes it as half floats; comma lists work")
     render.add_argument("--max-rays", type=int, default=RenderSettings.max_rays,
-                        help="refuse frames tracing more rays, W*H*spp*(1+shadowed lights) "
-                             "(default %(default).3g)")
+                        help="refuse frames tracing more rays, W*H*spp*(1+shadow rays), "
+                             "one shadow ray per shadowed light (per light sample in physical "
+                             "units) (default %(default).3g)")
     render.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bar and no summary")
     warm = commands.add_parser("warmup", help="compile every render kernel into Warp's cache")
@@ -142,7 +151,9 @@ def _render(args) -> int:
                               seed=args.seed, sampler=args.sampler, max_rays=args.max_rays,
                               purposes=(tuple(p.strip() for p in args.purposes.split(","))
                                         if args.purposes else None),
-                              default_light=not args.no_default_light, **_aovs(args.aov))
+                              default_light=not args.no_default_light,
+                              light_units=args.light_units, light_samples=args.light_samples,
+                              **_aovs(args.aov))
     variants = [_variant(text) for text in args.variant]
     if args.frames is not None and args.frame is not None:
         raise SettingsError("--frame and --frames: give one or the other")

@@ -3,13 +3,12 @@ launched from a thread pool (one Warp CPU launch runs on one core; launches from
 Python threads run in parallel).
 
 Kernels are generated per feature set (triangles, shapes, smooth normals, shadows, specular,
-jittered samples) so that a scene pays only for what it uses.
+jittered samples, physical light units) so that a scene pays only for what it uses.
 """
 from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import math
 import threading
 
 import numpy as np
@@ -19,11 +18,13 @@ from . import runtime, triangles
 from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
 from .errors import WarpshadeError
-from .lights import UNBOUNDED, LightData, light_data, sample_light
+from .lights import (UNBOUNDED, LightData, light_data, sample_irradiance, sample_light,
+                     stratification)
 from .runtime import DEVICE
 from .scene import Scene
 from .settings import AOVS, RenderSettings
-from .shading import MaterialData, ShadeFeatures, make_light_term, material_data
+from .shading import (MaterialData, ShadeFeatures, make_irradiance_term, make_light_term,
+                      material_data)
 from .textures import TextureData, sample_texture, texture_data
 
 # Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
@@ -31,6 +32,9 @@ from .textures import TextureData, sample_texture, texture_data
 # hit point's magnitude, to stay above float32 rounding of positions far from the origin.
 OFFSET_SCENE_FRACTION = 1.0e-4
 OFFSET_POSITION_FRACTION = 1.0e-5
+# Physical mode: the light samples' random numbers come from a stream of their own, keyed by
+# (seed, pixel, pixel sample, light), apart from the pixel jitter's.
+LIGHT_STREAM = 0x5EED
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +44,7 @@ class KernelFeatures:
     shadows: bool   # some light casts shadows
     jitter: bool    # more than one sample per pixel
     aovs: bool = False  # write depth, normal, albedo, position, primId, instanceId
+    physical: bool = False  # physical light units (docs/contract.md, "Physical light units")
 
 
 # Arbitrary output variables beside the colour (docs/contract.md, "AOVs").
@@ -54,12 +59,6 @@ class AovData:
     position: wp.array(dtype=wp.vec3)     # hit point, camera-relative (the host adds origin)
     prim: wp.array(dtype=wp.float32)      # index into Scene.prim_paths, −1 where missed
     instance: wp.array(dtype=wp.float32)  # PointInstancer instance, −1 where none
-
-
-def stratification(spp: int) -> tuple[int, int]:
-    """Grid (nx, ny), nx·ny = spp, nx the largest divisor of spp not above √spp."""
-    nx = max(d for d in range(1, math.isqrt(spp) + 1) if spp % d == 0)
-    return nx, spp // nx
 
 
 _kernels: dict[KernelFeatures, object] = {}
@@ -77,7 +76,9 @@ def render_kernel(features: KernelFeatures):
 def _make_render_kernel(features: KernelFeatures):
     closest_hit, occluded = make_queries(features.trace)
     light_term = make_light_term(features.shade)
+    irradiance_term = make_irradiance_term(features.shade)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
+    PHYSICAL = features.physical
     TEXTURES = features.shade.textures
 
     @wp.func
@@ -117,6 +118,52 @@ def _make_render_kernel(features: KernelFeatures):
             color = color + term
         return color
 
+    @wp.func
+    def shade_physical(g: GeometryData, materials: MaterialData, lights: LightData,
+                       offset_scene: float, offset_position: float, eye: wp.vec3, hit_t: float,
+                       ng: wp.vec3, n: wp.vec3, m: int, ma: wp.vec3, md: wp.vec3,
+                       origin: wp.vec3, direction: wp.vec3, light_key: int) -> wp.vec3:
+        """The sum in physical light units: each light's irradiance averaged over its
+        stratified samples, each sample with its own shadow ray."""
+        p = origin + hit_t * direction
+        v = -direction
+        color = wp.cw_mul(ma, lights.ambient)
+        if wp.dot(v, n) < 0.0:
+            return color  # seen from behind: diffuse and specular are 0
+        # Shadow-ray lift off the surface (as in classic mode).
+        e = p - eye
+        lift = offset_scene + offset_position * wp.max(wp.abs(e[0]),
+                                                       wp.max(wp.abs(e[1]), wp.abs(e[2])))
+        for k in range(lights.count):
+            count = lights.samples[k]
+            nx = lights.strata[k]
+            ny = count / nx
+            weight = 1.0 / float(count)
+            rng = wp.rand_init(light_key, k)
+            for i in range(count):
+                # Stratified jitter: one uniform point in cell (i mod nx, i div nx).
+                u1 = (float(i % nx) + wp.randf(rng)) / float(nx)
+                u2 = (float(i / nx) + wp.randf(rng)) / float(ny)
+                ls = sample_irradiance(lights, k, p, n, u1, u2)
+                term = irradiance_term(materials, m, md, n, v, ls.direction,
+                                       ls.irradiance * weight)
+                if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
+                                                or term[2] != 0.0):
+                    side = 1.0
+                    if wp.dot(ng, ls.direction) < 0.0:
+                        side = -1.0
+                    start = p + (side * lift) * ng
+                    to_light = ls.direction
+                    t_max = float(UNBOUNDED)
+                    if ls.bounded != 0:
+                        delta = ls.position - start
+                        t_max = wp.length(delta)
+                        to_light = delta / t_max
+                    if occluded(g, start, to_light, t_max):
+                        continue
+                color = color + term
+        return color
+
     @wp.kernel(module="unique")
     def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
                     cam: CameraData, offset_scene: float, offset_position: float, width: int,
@@ -139,6 +186,9 @@ def _make_render_kernel(features: KernelFeatures):
         prim = float(-1.0)
         instance = float(-1.0)
         state = wp.rand_init(seed, pixel)
+        pixel_key = int(0)
+        if wp.static(PHYSICAL):
+            pixel_key = int(wp.rand_init(seed + LIGHT_STREAM, pixel))
         for s in range(spp):
             sx = 0.5
             sy = 0.5
@@ -178,8 +228,13 @@ def _make_render_kernel(features: KernelFeatures):
                               + hit.v * g.colors[g.color_index[b + 1]]
                               + w * g.colors[g.color_index[b + 2]])
                         md = ma
-                c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t, ng, n,
-                          m, ma, md, ray.origin, ray.direction)
+                if wp.static(PHYSICAL):
+                    c = shade_physical(g, materials, lights, offset_scene, offset_position, eye,
+                                       hit.t, ng, n, m, ma, md, ray.origin, ray.direction,
+                                       int(wp.rand_init(pixel_key, s)))
+                else:
+                    c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t,
+                              ng, n, m, ma, md, ray.origin, ray.direction)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
                 if wp.static(AOVS):
                     # Continuous AOVs are averaged like the colour; ids come from sample 0.
@@ -216,7 +271,14 @@ def all_features() -> list[KernelFeatures]:
                                shadows=sh, jitter=j)
                 for trace in traces if trace.triangles for spec in (False, True)
                 for sh in (False, True) for j in (False, True)]
-    return plain + textured
+    # Physical light units: specular and shadows are always compiled in (a runtime branch per
+    # light), so only geometry, jitter and textures make variants; with AOVs they compile on
+    # first use.
+    physical = [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=True, textures=tex),
+                               shadows=True, jitter=j, physical=True)
+                for trace in traces for tex in (False, True) if trace.triangles or not tex
+                for j in (False, True)]
+    return plain + textured + physical
 
 
 def warmup(progress=None) -> int:
@@ -271,16 +333,25 @@ class Renderer:
 
     def features(self, spp: int) -> KernelFeatures:
         lights = self.scene.lights
+        if lights.physical:
+            # One variant per geometry, jitter and textures (see `all_features`).
+            return KernelFeatures(
+                trace=self.geometry.features,
+                shade=ShadeFeatures(specular=True, textures=self._textured()),
+                shadows=True, jitter=spp > 1, physical=True)
         return KernelFeatures(
             trace=self.geometry.features,
             shade=ShadeFeatures(
                 specular=self.scene.materials.has_specular and lights.count > 0,
-                textures=bool((self.scene.textures is not None and self.scene.textures.count
-                               and (self.scene.materials.texture >= 0).any())
-                              or self.scene.materials.vertex_color.any())),
+                textures=self._textured()),
             shadows=bool(lights.count and lights.shadowed.any()),
             jitter=spp > 1,
         )
+
+    def _textured(self) -> bool:
+        return bool((self.scene.textures is not None and self.scene.textures.count
+                     and (self.scene.materials.texture >= 0).any())
+                    or self.scene.materials.vertex_color.any())
 
     def render(self, settings: RenderSettings, progress=None,
                features: KernelFeatures | None = None, cancel=None) -> np.ndarray:

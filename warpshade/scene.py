@@ -15,9 +15,13 @@ import numpy as np
 SHAPE_SPHERE = 0
 SHAPE_CUBE = 1
 
-# Light kinds (see `lights`).
+# Light kinds (see `lights`). Classic mode uses the first two only; physical mode (docs/contract.md,
+# "Physical light units") all five.
 LIGHT_POINT = 0
 LIGHT_DISTANT = 1
+LIGHT_SPHERE = 2
+LIGHT_RECT = 3
+LIGHT_DISK = 4
 
 
 @dataclasses.dataclass
@@ -153,10 +157,24 @@ class Textures:
 
 @dataclasses.dataclass
 class Lights:
-    """kind (K,) int32 (LIGHT_POINT / LIGHT_DISTANT); vector (K, 3) float32: a point light's
-    world position or a distant light's unit direction *towards* the light; intensity (K, 3)
-    float32 = color · intensity · 2^exposure; shadowed (K,) int32 0/1; ambient (3,) float32
-    (the dome lights' sum, Ia)."""
+    """kind (K,) int32 (LIGHT_POINT / LIGHT_DISTANT, and in physical mode LIGHT_SPHERE /
+    LIGHT_RECT / LIGHT_DISK); vector (K, 3) float32: a positional light's world position
+    (centre) or a distant light's unit direction *towards* the light; shadowed (K,) int32 0/1;
+    ambient (3,) float32 (the dome lights' sum, Ia).
+
+    intensity (K, 3) float32: classic mode, Is = color · intensity · 2^exposure. Physical mode
+    (`physical`): a point light's radiant intensity I (irradiance I·cosθ/d²); a distant light
+    of angle 0 its irradiance E⊥ on a surface facing it; otherwise the emitted radiance L
+    (after normalize). The physical arrays, zero in classic mode:
+    axis_u, axis_v (K, 3): a rect's world edge vectors (width, height); a disk's world
+        semi-axes (radius along local X, Y); a distant light's unit tangents (L, u, v
+        orthonormal);
+    normal (K, 3): the unit direction a rect or disk emits along (its world −Z side);
+    size (K,): a sphere's world radius; a distant light's cos(angle/2); a rect's or disk's world
+        area;
+    samples (K,) int32: light samples per shaded point (1 for point and angle-0 distant
+        lights; `light_samples`, the setting in effect, for the others).
+    """
 
     kind: np.ndarray
     vector: np.ndarray
@@ -164,10 +182,32 @@ class Lights:
     shadowed: np.ndarray
     ambient: np.ndarray
     prim_paths: list[str]
+    physical: bool = False
+    axis_u: np.ndarray = None
+    axis_v: np.ndarray = None
+    normal: np.ndarray = None
+    size: np.ndarray = None
+    samples: np.ndarray = None
+    light_samples: int = 1
+
+    def __post_init__(self):
+        count = len(self.kind)
+        for name in ("axis_u", "axis_v", "normal"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros((count, 3), np.float32))
+        if self.size is None:
+            self.size = np.zeros(count, np.float32)
+        if self.samples is None:
+            self.samples = np.ones(count, np.int32)
 
     @property
     def count(self) -> int:
         return len(self.kind)
+
+    @property
+    def shadow_rays(self) -> int:
+        """Shadow rays per camera ray at most: the light samples of every shadowed light."""
+        return int((self.shadowed.astype(np.int64) * self.samples).sum())
 
 
 @dataclasses.dataclass

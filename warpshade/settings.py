@@ -23,6 +23,15 @@ DEFAULT_TILE_ROWS = 16
 SAMPLERS = ("stratified", "random")
 PURPOSES = ("default", "render", "proxy", "guide")
 AOVS = ("depth", "normal", "albedo", "position", "primId", "instanceId")
+# Light units (docs/contract.md): "classic" is the contract's Is with no falloff; "physical" is
+# the irradiance UsdLux lights deliver ("Physical light units").
+LIGHT_UNITS = ("classic", "physical")
+DEFAULT_LIGHT_UNITS = "classic"
+# Samples per area light and shaded point in physical mode (an nx × ny stratified grid, as for
+# spp). 16 leaves 2-6% noise per pixel (1 spp) under a light about as large as its distance
+# (docs/contract.md); the error falls about as 1/N, and pixel samples average it further.
+DEFAULT_LIGHT_SAMPLES = 16
+MAX_LIGHT_SAMPLES = 4096
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +55,10 @@ class RenderSettings:
     aovs: outputs beside the colour: depth, normal, albedo, position, primId, instanceId.
     half_aovs: those of `aovs` written as half floats (ids stay float32).
     default_light: light a stage that has no lights with a headlight.
+    light_units: "classic" (the contract's Is, no falloff) or "physical" (the irradiance a
+        UsdLux light delivers); else the render settings' warpshade:lightUnits, else classic.
+    light_samples: stratified samples per area light and shaded point in physical mode (each
+        with its own shadow ray); else the render settings' warpshade:lightSamples, else 16.
     """
 
     resolution: tuple[int, int] | None = None
@@ -62,6 +75,8 @@ class RenderSettings:
     aovs: tuple[str, ...] = ()
     half_aovs: tuple[str, ...] = ()
     default_light: bool = True
+    light_units: str | None = None
+    light_samples: int | None = None
 
     def __post_init__(self):
         if self.resolution is not None:
@@ -78,6 +93,11 @@ class RenderSettings:
             raise SettingsError(f"max_rays: {self.max_rays!r} is not a whole number >= 1")
         if self.sampler not in SAMPLERS:
             raise SettingsError(f"sampler: {self.sampler!r} is not one of {', '.join(SAMPLERS)}")
+        if self.light_units is not None and self.light_units not in LIGHT_UNITS:
+            raise SettingsError(f"light_units: {self.light_units!r} is not one of "
+                                f"{', '.join(LIGHT_UNITS)}")
+        if self.light_samples is not None:
+            check_light_samples(self.light_samples, "light_samples")
         if self.camera is not None and not self.camera.strip():
             raise SettingsError("camera: empty; give a camera prim path or name")
         unknown = [a for a in self.aovs if a not in AOVS]
@@ -112,13 +132,24 @@ def check_resolution(resolution, spp: int = 1, source: str = "resolution") -> tu
     return width, height
 
 
-def check_ray_budget(resolution, spp: int, shadowed_lights: int, max_rays: int) -> int:
-    """Rays a frame traces at most; raise SettingsError naming the budget when over it."""
+def check_light_samples(value, source: str) -> int:
+    """`value` as light samples (1..MAX_LIGHT_SAMPLES), or SettingsError naming `source`."""
+    if isinstance(value, bool) or not isinstance(value, int) \
+            or not 1 <= value <= MAX_LIGHT_SAMPLES:
+        raise SettingsError(f"{source}: {value!r} is not a whole number from 1 to "
+                            f"{MAX_LIGHT_SAMPLES}")
+    return value
+
+
+def check_ray_budget(resolution, spp: int, shadow_rays: int, max_rays: int) -> int:
+    """Rays a frame traces at most, W·H·spp·(1 + shadow_rays), `shadow_rays` being the shadow
+    rays per camera ray at most (`Lights.shadow_rays`: one per shadowed light in classic mode,
+    one per light sample in physical mode); raise SettingsError naming the budget when over."""
     width, height = resolution
-    rays = width * height * spp * (1 + shadowed_lights)
+    rays = width * height * spp * (1 + shadow_rays)
     if rays > max_rays:
-        raise SettingsError(f"{width}x{height} at {spp} spp with {shadowed_lights} shadowed "
-                            f"lights is {rays:.3g} rays, over the budget of {max_rays:.3g} "
+        raise SettingsError(f"{width}x{height} at {spp} spp with {shadow_rays} shadow rays per "
+                            f"camera ray is {rays:.3g} rays, over the budget of {max_rays:.3g} "
                             "(max_rays)")
     return rays
 

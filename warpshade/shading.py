@@ -3,10 +3,16 @@
     I = ma·Ia + Σ_lights [ md·Is·max(0, N·L) + ms·Is·max(0, R·V)^mh ],  R = 2(N·L)N − L
 
 diffuse and specular are 0 where V·N < 0; specular is also 0 where L·N < 0.
+
+In physical light units (docs/contract.md, "Physical light units") each light sample i brings
+the irradiance E_i (the receiver's cosine included) from direction ω_i, and the sum becomes
+
+    I = ma·Ia + Σ_lights Σ_i (E_i/π) [ md + ms·max(0, R_i·V)^mh ],  R_i = 2(N·ω_i)N − ω_i
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import warp as wp
 
@@ -50,6 +56,29 @@ def make_light_term(features: ShadeFeatures):
         return color
 
     return light_term
+
+
+def make_irradiance_term(features: ShadeFeatures):
+    SPECULAR = features.specular
+
+    @wp.func
+    def irradiance_term(materials: MaterialData, m: int, md: wp.vec3, n: wp.vec3, v: wp.vec3,
+                        l: wp.vec3, irradiance: wp.vec3) -> wp.vec3:
+        """One light sample's (E/π)·(md + ms·max(0, R·V)^mh) at a point where V·N ≥ 0 (the
+        caller checks): Lambertian diffuse md·E/π, and the classic Phong lobe weighted by the
+        same E/π. `irradiance` E already holds max(0, N·L), so it is 0 where L·N < 0."""
+        radiance = irradiance * float(1.0 / math.pi)
+        color = wp.cw_mul(md, radiance)
+        if wp.static(SPECULAR):
+            n_dot_l = wp.dot(n, l)
+            if n_dot_l >= 0.0:
+                r = 2.0 * n_dot_l * n - l
+                # max(0, R·V)^mh, with 0^0 = 1 as in C.
+                lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), materials.shininess[m])
+                color = color + wp.cw_mul(materials.specular[m], radiance) * lobe
+        return color
+
+    return irradiance_term
 
 
 def material_data(materials: Materials) -> MaterialData:

@@ -10,9 +10,9 @@ import math
 import numpy as np
 from pxr import Sdf, UsdGeom, UsdRender
 
-from ..errors import SceneError
+from ..errors import SceneError, SettingsError
 from ..scene import Camera
-from ..settings import check_resolution
+from ..settings import LIGHT_UNITS, check_light_samples, check_resolution
 
 DEFAULT_RESOLUTION = (640, 480)
 # The framing camera: a 35 mm lens on USD's default 20.955 mm aperture, with a margin so the
@@ -48,6 +48,46 @@ def settings_resolution(render_settings, time, diag=None):
         return None
     value = attr.Get(time)
     return check_resolution(tuple(value), source=f"{render_settings.GetPath()}.resolution")
+
+
+# warpshade's own attributes on a UsdRender.Settings prim (custom, namespaced).
+LIGHT_UNITS_ATTR = "warpshade:lightUnits"
+LIGHT_SAMPLES_ATTR = "warpshade:lightSamples"
+
+
+def settings_light_units(render_settings, time) -> str | None:
+    """The render settings' ``warpshade:lightUnits`` ("classic" or "physical"; a token or a
+    string), or None when not authored. Raises SceneError naming the prim and attribute."""
+    value = _authored(render_settings, LIGHT_UNITS_ATTR, time)
+    if value is None:
+        return None
+    if str(value) not in LIGHT_UNITS:
+        raise SceneError(f"{value!r} is not one of {', '.join(LIGHT_UNITS)}",
+                         prim=str(render_settings.GetPath()), attribute=LIGHT_UNITS_ATTR)
+    return str(value)
+
+
+def settings_light_samples(render_settings, time) -> int | None:
+    """The render settings' ``warpshade:lightSamples`` (an int), or None when not authored.
+    Raises SceneError naming the prim and attribute when it is not 1..MAX_LIGHT_SAMPLES."""
+    value = _authored(render_settings, LIGHT_SAMPLES_ATTR, time)
+    if value is None:
+        return None
+    try:
+        return check_light_samples(value, "light samples")
+    except SettingsError as error:
+        raise SceneError(str(error).removeprefix("light samples: "),
+                         prim=str(render_settings.GetPath()),
+                         attribute=LIGHT_SAMPLES_ATTR) from None
+
+
+def _authored(render_settings, name: str, time):
+    if render_settings is None:
+        return None
+    attr = render_settings.GetPrim().GetAttribute(name)
+    if not attr or not attr.HasAuthoredValue():
+        return None
+    return attr.Get(time)
 
 
 def settings_camera_path(render_settings) -> str | None:

@@ -9,7 +9,7 @@ from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
 
 from ..errors import SceneError
 from ..scene import Camera, Instances, Materials, Scene, Shapes, Triangles
-from ..settings import RenderSettings
+from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
 from .geometry import MeshPart, read_mesh, read_shape, shape_world_bounds, transform_part
@@ -159,6 +159,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                   or cameras.DEFAULT_RESOLUTION)
     camera = _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
                             (lower, upper), resolution, diag)
+    # Light units and samples: flags over the render settings' warpshade: attributes.
+    walk.lights.resolve(
+        settings.light_units or cameras.settings_light_units(render_settings, time)
+        or DEFAULT_LIGHT_UNITS,
+        settings.light_samples or cameras.settings_light_samples(render_settings, time)
+        or DEFAULT_LIGHT_SAMPLES)
     if not walk.lights.kind and not walk.lights.ambient.any():
         if settings.default_light:
             # A stage without lights gets a headlight, as usdview and usdrecord give one.
