@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Strict
 from starlette.concurrency import run_in_threadpool
 
 from warpshade import __version__, film
-from warpshade.settings import MAX_SIDE, MAX_SPP
+from warpshade.settings import LIGHT_UNITS, MAX_LIGHT_SAMPLES, MAX_SIDE, MAX_SPP
 
 from . import jobs as jobspec
 from . import metrics
@@ -63,6 +63,13 @@ class JobRequest(BaseModel):
     priority: StrictInt = Field(0, ge=-1000, le=1000,
                                 description="higher first; equal priorities first come first")
     seed: StrictInt = Field(0, ge=0, lt=2**31, description="sampling seed (spp > 1)")
+    light_units: Literal[LIGHT_UNITS] | None = Field(  # type: ignore[valid-type]
+        None, description="classic (Is, no falloff) or physical (the irradiance UsdLux lights "
+                          "deliver); default: the stage's render settings, else classic")
+    light_samples: StrictInt | None = Field(
+        None, ge=1, le=MAX_LIGHT_SAMPLES, description=(
+            "physical units: samples and shadow rays per area light; default: the stage's "
+            "render settings, else 16"))
     name: StrictStr | None = Field(None, max_length=200,
                                    description="output file name; default: the scene's stem")
     output: StrictStr = Field(jobspec.DEFAULT_OUTPUT, max_length=1000, description=(

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from warpshade.errors import WarpshadeError
-from warpshade.settings import parse_resolution
+from warpshade.settings import LIGHT_UNITS, parse_resolution
 
 from .settings import DEFAULT_PORT, ServiceSettings, database_from_env, token_from_env
 
@@ -75,6 +75,11 @@ def add_commands(commands) -> None:
     submit.add_argument("--camera", help="camera prim path")
     submit.add_argument("--shadows", action="store_true", help="every light casts shadows")
     submit.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
+    submit.add_argument("--light-units", choices=LIGHT_UNITS,
+                        help="classic or physical (default: the stage's, else classic)")
+    submit.add_argument("--light-samples", type=int, metavar="N",
+                        help="physical units: samples per area light (default: the stage's, "
+                             "else 16)")
     submit.add_argument("--priority", type=int, default=0, help="higher runs first (default 0)")
     submit.add_argument("--name", help="output file name (default: the stage's stem)")
     submit.add_argument("--output", help="frame path template under DIR/outputs (default "
@@ -213,7 +218,8 @@ def _submit(args) -> int:
         job = client.submit(scene=scene, frames=args.frames,
                             resolution=list(args.res) if args.res else None, spp=args.spp,
                             camera=args.camera, shadows=args.shadows, seed=args.seed,
-                            priority=args.priority, name=args.name, output=args.output)
+                            priority=args.priority, name=args.name, output=args.output,
+                            light_units=args.light_units, light_samples=args.light_samples)
         print(job["id"], flush=True)
         if not args.quiet:
             print(f"warpshade: job {job['id']} {job['state']}: {job['frames']['total']} frames "

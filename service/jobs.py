@@ -35,7 +35,8 @@ class JobSpec:
     scene_path: str
     name: str
     frames: tuple[int, ...]
-    render: dict               # RenderSettings fields: resolution, camera, spp, shadows, seed
+    render: dict               # RenderSettings fields: resolution, camera, spp, shadows, seed,
+                               # light_units, light_samples
     priority: int
     output: str                # template relative to DIR/outputs
 
@@ -50,7 +51,9 @@ def render_settings(render: dict, frame: int, threads: int = 1) -> RenderSetting
     return RenderSettings(resolution=tuple(resolution) if resolution else None,
                           camera=render.get("camera"), time=float(frame),
                           spp=render.get("spp", 1), shadows=render.get("shadows", False),
-                          seed=render.get("seed", 0), threads=threads)
+                          seed=render.get("seed", 0), threads=threads,
+                          light_units=render.get("light_units"),
+                          light_samples=render.get("light_samples"))
 
 
 def parse_frames(text: str, limit: int) -> tuple[int, ...]:
@@ -75,7 +78,8 @@ def parse_frames(text: str, limit: int) -> tuple[int, ...]:
 
 
 def check_render(resolution, spp: int, camera: str | None, shadows: bool, seed: int,
-                 settings: ServiceSettings) -> dict:
+                 settings: ServiceSettings, light_units: str | None = None,
+                 light_samples: int | None = None) -> dict:
     """The shared render settings of a job, within the service's limits."""
     # The limit travels with the job: a frame whose resolution comes from the stage is
     # checked against it by the worker, once the stage is read.
@@ -98,6 +102,10 @@ def check_render(resolution, spp: int, camera: str | None, shadows: bool, seed: 
         raise InvalidRequest("spp", f"{spp} is not from 1 to {MAX_SPP}")
     if camera is not None:
         render["camera"] = camera
+    if light_units is not None:  # else the stage's render settings, else classic
+        render["light_units"] = light_units
+    if light_samples is not None:
+        render["light_samples"] = light_samples
     try:  # the renderer's own checks (camera path form, seed range), at submission time
         render_settings(render, 0)
     except SettingsError as error:
@@ -185,6 +193,7 @@ def resolve_scene(ref: str, settings: ServiceSettings, uploaded) -> str:
 def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resolution=None,
               spp: int = 1, camera: str | None = None, shadows: bool = False, priority: int = 0,
               seed: int = 0, name: str | None = None, output: str = DEFAULT_OUTPUT,
+              light_units: str | None = None, light_samples: int | None = None,
               uploaded=lambda scene_id: None) -> JobSpec:
     """Check a job request. `uploaded(id)` returns (path, file name) of an uploaded scene,
     or None. Raises InvalidRequest naming the first field at fault."""
@@ -197,7 +206,8 @@ def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resol
     scene_path = resolve_scene(scene, settings, uploaded_path)
     stem_of = found["scene"][1] if found.get("scene") else scene_path
     frame_list = parse_frames(frames, settings.max_frames)
-    render = check_render(resolution, spp, camera, shadows, seed, settings)
+    render = check_render(resolution, spp, camera, shadows, seed, settings, light_units,
+                          light_samples)
     # Every frame is rendered camera-relative to the camera at the job's first frame, as
     # `warpshade render --frames` does (see scene_cache.py).
     render["origin_time"] = frame_list[0]

@@ -80,7 +80,7 @@ class SceneCache:
         entry.origins.setdefault(origin_time, scene.origin)
         # The checks `warpshade.render_stage` makes before rendering.
         check_resolution(scene.resolution, settings.spp)
-        check_ray_budget(scene.resolution, settings.spp, int(scene.lights.shadowed.sum()),
+        check_ray_budget(scene.resolution, settings.spp, scene.lights.shadow_rays,
                          settings.max_rays)
         t2 = time.perf_counter()
         if entry.renderer is None:

@@ -233,8 +233,7 @@ class Worker:
                 trace_seconds = time.perf_counter() - t
             width, height = renderer.scene.resolution
             # Camera rays and shadow rays, as warpshade's ray budget counts them.
-            rays = width * height * settings.spp * (
-                1 + int(renderer.scene.lights.shadowed.sum()))
+            rays = width * height * settings.spp * (1 + renderer.scene.lights.shadow_rays)
             attempt_log(f"rendered {width}x{height} at {settings.spp} spp, camera "
                         f"{renderer.scene.camera.path}, trace {trace_seconds:.3f}s")
             final.parent.mkdir(parents=True, exist_ok=True)

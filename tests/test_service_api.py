@@ -352,7 +352,8 @@ def test_openapi_is_served_and_requests_reject_unknown_fields(live):
     request = schema["components"]["schemas"]["JobRequest"]
     assert request["additionalProperties"] is False
     assert set(request["properties"]) == {"scene", "frames", "resolution", "spp", "camera",
-                                          "shadows", "priority", "seed", "name", "output"}
+                                          "shadows", "priority", "seed", "name", "output",
+                                          "light_units", "light_samples"}
     assert live.http.get("/docs").status_code == 200
     assert json.loads(live.http.get("/healthz").text)["ok"] is True
 
