@@ -63,6 +63,15 @@ PREVIEW_SURFACE_DEFAULTS = {
     "useSpecularWorkflow": 0,
 }
 
+#: Physical light units: each light is integrated by the midpoint rule on a
+#: PHYSICAL_QUADRATURE x PHYSICAL_QUADRATURE grid over its (u, v) parametrisation.
+PHYSICAL_QUADRATURE = 32
+#: ... and its visibility (shadowed lights) traced on a coarser PHYSICAL_VISIBILITY^2 grid of the
+#: same cells, each fine cell taking its coarse cell's visibility.
+PHYSICAL_VISIBILITY = 8
+#: Physical light units: shaded points per vectorised step (points x quadrature cells in memory).
+_POINTS_PER_STEP = 256
+
 #: How many (triangle, ray) pairs one vectorised intersection step holds in memory.
 _PAIRS_PER_CHUNK = 1 << 16
 
@@ -138,6 +147,32 @@ class _Light:
     direction: np.ndarray | None = None
 
 
+@dataclasses.dataclass(frozen=True)
+class _PhysicalLight:
+    """A light in physical units (docs/contract.md, "Physical light units").
+
+    ``kind``: "point" (``value`` = radiant intensity I), "delta" (distant of angle 0, ``value``
+    = irradiance on a facing surface), "cone" (distant, ``value`` = radiance L), "sphere",
+    "rect", "disk" (``value`` = radiance L, after normalize). World quantities: ``position``
+    (centre), ``direction`` (unit, towards a distant light), ``radius`` (sphere),
+    ``axis_u``/``axis_v`` (rect edges, disk semi-axes), ``normal`` (the side a rect or disk
+    emits to), ``area``, ``half_angle`` (cone, radians).
+    """
+
+    path: str
+    kind: str
+    value: np.ndarray
+    shadowed: bool
+    position: np.ndarray | None = None
+    direction: np.ndarray | None = None
+    radius: float = 0.0
+    axis_u: np.ndarray | None = None
+    axis_v: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    area: float = 0.0
+    half_angle: float = 0.0
+
+
 @dataclasses.dataclass
 class _Scene:
     triangles: _Triangles
@@ -146,6 +181,7 @@ class _Scene:
     lights: list[_Light]
     ambient: np.ndarray  # Ia, the sum over dome lights
     scene_diagonal: float  # world bounding-box diagonal of all rendered geometry
+    physical: bool = False  # lights are _PhysicalLight (docs/contract.md, "Physical light units")
     camera_position: np.ndarray | None = None  # world origin of the camera (contract: |P| is
     # measured from it in the shadow offset)
 
@@ -527,7 +563,75 @@ def _is_dome(prim: Usd.Prim) -> bool:
     return prim.IsA(UsdLux.DomeLight) or (dome_1 is not None and prim.IsA(dome_1))
 
 
-def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog) -> _Scene:
+def _physical_light(prim: Usd.Prim, time, shadows_all: bool, log: _WarningLog):
+    """The contract's physical reading of one SphereLight, RectLight, DiskLight or
+    DistantLight prim, or None (with a warning) for a light that delivers nothing."""
+    path = str(prim.GetPath())
+    light_api = UsdLux.LightAPI(prim)
+    radiance = _light_radiance(light_api, time)
+    if light_api.GetEnableColorTemperatureAttr().Get(time):
+        temperature = float(light_api.GetColorTemperatureAttr().Get(time))
+        radiance = radiance * _vec3(UsdLux.BlackbodyTemperatureAsRgb(temperature))
+    normalize = bool(light_api.GetNormalizeAttr().Get(time))
+    shadowed = _casts_shadows(prim, time, shadows_all)
+    # Row-vector matrix: rows 0-2 are the images of the local axes, row 3 the origin.
+    world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), np.float64)
+    x_axis, y_axis, z_axis, origin = (world_from_light[k, :3] for k in range(4))
+
+    def nonnegative(name: str) -> float:
+        value = float(prim.GetAttribute(name).Get(time))
+        if not (np.isfinite(value) and value >= 0):
+            raise ReferenceSceneError(f"{path}.{name}: {value} is not a non-negative number")
+        return value
+
+    if prim.IsA(UsdLux.SphereLight):
+        radius = nonnegative("inputs:radius") * abs(np.linalg.det(world_from_light[:3, :3])) ** (1.0 / 3.0)
+        if UsdLux.SphereLight(prim).GetTreatAsPointAttr().Get(time) or radius == 0:
+            # The sphere's far field: I = pi r^2 L, or L / 4 when normalized.
+            intensity = radiance / 4.0 if normalize else radiance * np.pi * radius**2
+            return _PhysicalLight(path, "point", intensity, shadowed, position=origin)
+        if normalize:
+            radiance = radiance / (4.0 * np.pi * radius**2)
+        return _PhysicalLight(path, "sphere", radiance, shadowed, position=origin, radius=radius)
+    if prim.IsA(UsdLux.RectLight) or prim.IsA(UsdLux.DiskLight):
+        if prim.IsA(UsdLux.RectLight):
+            axis_u = nonnegative("inputs:width") * x_axis
+            axis_v = nonnegative("inputs:height") * y_axis
+            area = np.linalg.norm(np.cross(axis_u, axis_v))
+            kind = "rect"
+        else:
+            radius = nonnegative("inputs:radius")
+            axis_u, axis_v = radius * x_axis, radius * y_axis
+            area = np.pi * np.linalg.norm(np.cross(axis_u, axis_v))
+            kind = "disk"
+        if area == 0:
+            log.add("rect and disk lights of zero area ignored", path)
+            return None
+        normal = _normalize(np.cross(axis_u, axis_v))
+        if np.dot(normal, -z_axis) < 0:  # it emits towards its local -Z
+            normal = -normal
+        if normalize:
+            radiance = radiance / area
+        return _PhysicalLight(path, kind, radiance, shadowed, position=origin, axis_u=axis_u,
+                              axis_v=axis_v, normal=normal, area=area)
+    # DistantLight: a cone of half-angle angle/2 around its world +Z axis.
+    angle = nonnegative("inputs:angle")
+    if angle >= 360:
+        raise ReferenceSceneError(f"{path}.inputs:angle: {angle} is not below 360")
+    half_angle = np.radians(angle) / 2.0
+    direction = _normalize(z_axis)
+    if angle == 0:
+        if not normalize:
+            log.add("distant lights of angle 0 without normalize deliver nothing", path)
+            return None
+        return _PhysicalLight(path, "delta", radiance, shadowed, direction=direction)
+    if normalize:
+        radiance = radiance / (np.pi * np.sin(min(half_angle, np.pi / 2)) ** 2)
+    return _PhysicalLight(path, "cone", radiance, shadowed, direction=direction, half_angle=half_angle)
+
+
+def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog,
+                physical: bool = False) -> _Scene:
     surfaces = _SurfaceTable(time, log)
     triangle_parts: list[dict] = []
     quadrics: list[_Quadric] = []
@@ -546,7 +650,20 @@ def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog) -> 
             continue
         path = str(prim.GetPath())
 
-        if is_light:
+        if is_light and physical:
+            light_api = UsdLux.LightAPI(prim)
+            if _is_dome(prim):
+                ambient = ambient + _light_radiance(light_api, time) * (
+                    _vec3(UsdLux.BlackbodyTemperatureAsRgb(float(light_api.GetColorTemperatureAttr().Get(time))))
+                    if light_api.GetEnableColorTemperatureAttr().Get(time) else 1.0)
+            elif any(prim.IsA(t) for t in (UsdLux.SphereLight, UsdLux.RectLight, UsdLux.DiskLight,
+                                           UsdLux.DistantLight)):
+                light = _physical_light(prim, time, shadows_all, log)
+                if light is not None:
+                    lights.append(light)
+            else:
+                log.add(f"lights of unsupported type {prim.GetTypeName() or 'with LightAPI'} ignored", path)
+        elif is_light:
             light_api = UsdLux.LightAPI(prim)
             if prim.IsA(UsdLux.SphereLight):
                 world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
@@ -593,7 +710,7 @@ def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog) -> 
     bound_points = np.concatenate(bound_points)
     diagonal = float(np.linalg.norm(bound_points.max(axis=0) - bound_points.min(axis=0))) if len(bound_points) else 0.0
 
-    return _Scene(triangles, quadrics, surfaces.surfaces, lights, ambient, diagonal)
+    return _Scene(triangles, quadrics, surfaces.surfaces, lights, ambient, diagonal, physical=physical)
 
 
 # --- Camera rays -------------------------------------------------------------------------------
@@ -849,6 +966,10 @@ def _shade(scene: _Scene, origins, directions, hit: _Hit) -> np.ndarray:
         + SHADOW_OFFSET_PER_POSITION * np.abs(points - scene.camera_position).max(axis=1)
     )
 
+    if scene.physical:
+        lit = _shade_physical(scene, points, ng, n, view, md, ms, mh, offset)
+        return color + np.where(facing_viewer[:, None], lit, 0.0)
+
     for light in scene.lights:
         if light.position is not None:
             light_vector = _normalize(light.position - points)
@@ -880,10 +1001,129 @@ def _shade(scene: _Scene, origins, directions, hit: _Hit) -> np.ndarray:
     return color
 
 
+def _basis(axis: np.ndarray):
+    """Two unit vectors completing each unit row of ``axis`` (..., 3) to an orthonormal basis."""
+    helper = np.where(np.abs(axis[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    u = _normalize(np.cross(helper, axis))
+    return u, np.cross(axis, u)
+
+
+def _light_quadrature(light: _PhysicalLight, points: np.ndarray, n: np.ndarray, cells: int):
+    """The midpoint rule over ``cells`` x ``cells`` cells of the light's (u, v), from each point.
+
+    Returns ``omega`` (P, S, 3) unit directions towards the cell's point of the light, ``g``
+    (P, S) with the cell's irradiance ``E_s = value * g`` (receiver's cosine and the cell's
+    weight included) and ``t`` (P, S), the distance to that point (inf for distant lights).
+    """
+    a = (np.arange(cells) + 0.5) / cells
+    u, v = (c.ravel() for c in np.meshgrid(a, a, indexing="ij"))
+    weight = 1.0 / cells**2
+    count = len(points)
+    if light.kind in ("point", "delta"):
+        if light.kind == "point":
+            to_light = light.position - points
+            d = np.linalg.norm(to_light, axis=1)
+            omega = to_light / d[:, None]
+            g = np.maximum(0.0, _dot(n, omega)) / d**2
+        else:
+            omega = np.broadcast_to(light.direction, points.shape)
+            d = np.full(count, np.inf)
+            g = np.maximum(0.0, _dot(n, omega))
+        return omega[:, None, :], g[:, None], d[:, None]
+    if light.kind in ("cone", "sphere"):
+        # Uniform in solid angle over a cone: cos(theta) = 1 - u (1 - cos(theta_max)), phi = 2 pi v.
+        if light.kind == "cone":
+            axis = np.broadcast_to(light.direction, points.shape)
+            one_minus_cos = np.full(count, 1.0 - np.cos(light.half_angle))
+            inside = np.zeros(count, dtype=bool)
+        else:
+            to_centre = light.position - points
+            d = np.linalg.norm(to_centre, axis=1)
+            inside = d <= light.radius
+            axis = to_centre / d[:, None]
+            sin_max = np.minimum(light.radius / d, 1.0)
+            one_minus_cos = 1.0 - np.sqrt(1.0 - sin_max**2)
+        cos_theta = 1.0 - u[None, :] * one_minus_cos[:, None]
+        sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
+        phi = 2.0 * np.pi * v[None, :]
+        e1, e2 = _basis(axis)
+        omega = (cos_theta[..., None] * axis[:, None, :]
+                 + (sin_theta * np.cos(phi))[..., None] * e1[:, None, :]
+                 + (sin_theta * np.sin(phi))[..., None] * e2[:, None, :])
+        solid_angle = 2.0 * np.pi * one_minus_cos
+        g = np.maximum(0.0, np.einsum("pk,psk->ps", n, omega)) * (solid_angle * weight)[:, None]
+        g[inside] = 0.0  # one-sided: nothing inside a sphere light
+        if light.kind == "cone":
+            t = np.full(g.shape, np.inf)
+        else:
+            b = np.einsum("psk,pk->ps", omega, to_centre)
+            t = b - np.sqrt(np.maximum(0.0, light.radius**2 - (d[:, None] ** 2 - b**2)))
+        return omega, g, t
+    # Rect and disk: uniform in area.
+    if light.kind == "rect":
+        q = light.position + (u - 0.5)[:, None] * light.axis_u + (v - 0.5)[:, None] * light.axis_v
+    else:
+        rho, phi = np.sqrt(u), 2.0 * np.pi * v
+        q = (light.position + (rho * np.cos(phi))[:, None] * light.axis_u
+             + (rho * np.sin(phi))[:, None] * light.axis_v)
+    w = q[None, :, :] - points[:, None, :]
+    t = np.linalg.norm(w, axis=2)
+    omega = w / t[..., None]
+    cos_light = np.maximum(0.0, -(omega @ light.normal))
+    g = (np.maximum(0.0, np.einsum("pk,psk->ps", n, omega)) * cos_light * light.area * weight) / t**2
+    return omega, g, t
+
+
+def _physical_visibility(scene: _Scene, light: _PhysicalLight, points, n, ng, offset):
+    """(P, Sv) visibility of the light's PHYSICAL_VISIBILITY^2 coarse cells, shadow rays lifted
+    as in the contract's Shadows section and ending at the cell's point of the light."""
+    omega, _g, t = _light_quadrature(light, points, n, PHYSICAL_VISIBILITY)
+    count, cells = t.shape
+    side = np.where(np.einsum("pk,psk->ps", ng, omega) >= 0, 1.0, -1.0)
+    origins = points[:, None, :] + (side * offset[:, None])[..., None] * ng[:, None, :]
+    if np.isfinite(t).all():
+        to_light = points[:, None, :] + omega * t[..., None] - origins
+        distance = np.linalg.norm(to_light, axis=2)
+        directions = to_light / distance[..., None]
+    else:
+        distance = np.full(t.shape, np.inf)
+        directions = omega
+    occluded = _any_hit(scene, origins.reshape(-1, 3), np.ascontiguousarray(directions.reshape(-1, 3)),
+                        (0.0, distance.reshape(-1)))
+    return ~occluded.reshape(count, cells)
+
+
+def _shade_physical(scene: _Scene, points, ng, n, view, md, ms, mh, offset) -> np.ndarray:
+    """Diffuse and specular of the physical sum (ambient and the V.N test are the caller's)."""
+    color = np.zeros_like(points)
+    fine, coarse = PHYSICAL_QUADRATURE, PHYSICAL_VISIBILITY
+    # Which coarse visibility cell each fine cell lies in (both grids indexed u-major).
+    a = np.arange(fine) * coarse // fine
+    coarse_cell = (a[:, None] * coarse + a[None, :]).ravel()
+    for light in scene.lights:
+        cells = 1 if light.kind in ("point", "delta") else fine
+        for start in range(0, len(points), _POINTS_PER_STEP):
+            rows = slice(start, start + _POINTS_PER_STEP)
+            omega, g, _t = _light_quadrature(light, points[rows], n[rows], cells)
+            if light.shadowed:
+                visible = _physical_visibility(scene, light, points[rows], n[rows], ng[rows], offset[rows])
+                g = g * (visible if cells == 1 else visible[:, coarse_cell])
+            # Specular lobe per cell: max(0, R.V)^mh, R = 2 (N.w) N - w, 0 where N.w < 0.
+            n_dot_w = np.einsum("pk,psk->ps", n[rows], omega)
+            reflected = 2.0 * n_dot_w[..., None] * n[rows][:, None, :] - omega
+            r_dot_v = np.maximum(0.0, np.einsum("psk,pk->ps", reflected, view[rows]))
+            lobe = np.where(n_dot_w >= 0, np.power(r_dot_v, mh[rows][:, None]), 0.0)
+            irradiance = g.sum(axis=1)[:, None] * light.value
+            specular = (g * lobe).sum(axis=1)[:, None] * light.value
+            color[rows] += (md[rows] * irradiance + ms[rows] * specular) / np.pi
+    return color
+
+
 # --- Entry point -------------------------------------------------------------------------------
 
 
-def render_reference(stage, width, height, camera_path, time=None, shadows_all=False, samples=None) -> np.ndarray:
+def render_reference(stage, width, height, camera_path, time=None, shadows_all=False, samples=None,
+                     light_units="classic") -> np.ndarray:
     """Render a USD stage by the warpshade contract, brute force in NumPy float64.
 
     Args:
@@ -893,6 +1133,9 @@ def render_reference(stage, width, height, camera_path, time=None, shadows_all=F
         time: a time code (float or ``Usd.TimeCode``); ``None`` means ``Usd.TimeCode.EarliestTime()``.
         shadows_all: every light casts shadows (``--shadows``), not only those with an enabled
             ``UsdLux.ShadowAPI``.
+        light_units: "classic" (the contract's Is) or "physical" (its "Physical light units":
+            each light integrated by the midpoint rule on PHYSICAL_QUADRATURE^2 cells, visibility
+            on PHYSICAL_VISIBILITY^2 of them).
         samples: ``None`` for one ray through each pixel centre, or an array of shape
             ``(height, width, S, 2)`` of sub-pixel offsets in [0, 1)^2 (``[..., 0]`` to the right,
             ``[..., 1]`` downwards from the pixel's top-left corner) whose S results are averaged.
@@ -923,7 +1166,9 @@ def render_reference(stage, width, height, camera_path, time=None, shadows_all=F
 
     time_code = _time_code(time)
     log = _WarningLog()
-    scene = _load_scene(stage, time_code, shadows_all, log)
+    if light_units not in ("classic", "physical"):
+        raise ValueError(f"light_units must be classic or physical, got {light_units!r}")
+    scene = _load_scene(stage, time_code, shadows_all, log, physical=light_units == "physical")
     origins, directions = _camera_rays(stage, camera_path, width, height, offsets, time_code)
     camera_world = np.array(UsdGeom.Camera(stage.GetPrimAtPath(camera_path))
                             .ComputeLocalToWorldTransform(time_code), dtype=np.float64)
