@@ -405,6 +405,21 @@ def test_bad_light_attributes_name_the_prim_and_attribute(kind, attrs, message):
         render(stage, (W, H), light_units="physical")
 
 
+def test_what_physical_units_do_not_model_is_warned_once_per_kind():
+    stage = light_over_floor("disk", **{"inputs:radius": 0.5, "inputs:diffuse": 0.5})
+    prim = stage.GetPrimAtPath("/Light")
+    UsdLux.ShapingAPI.Apply(prim).CreateShapingConeAngleAttr(30.0)
+    UsdLux.LightAPI(prim).GetFiltersRel().AddTarget("/Filter")
+    UsdLux.CylinderLight.Define(stage, "/Tube")
+    notes = usd.load_scene(stage, warpshade.RenderSettings(camera="/Cam",
+                                                           light_units="physical")).notes
+    assert set(notes) == {
+        "light shaping (ShapingAPI cone, focus, IES) is ignored: /Light",
+        "light diffuse and specular multipliers are ignored: /Light",
+        "light filters are ignored: /Light",
+        "light type CylinderLight is not in the model, ignored: /Tube"}
+
+
 def test_cli_flags_and_header(tmp_path, capsys):
     stage_path = str(tmp_path / "disk.usda")
     stage = light_over_floor("disk", **{"inputs:radius": 0.5})

@@ -306,6 +306,8 @@ class LightCollector:
             value = attr.Get(self._time)
             if value is not None and value != 1.0:
                 self._diag.warn("light diffuse and specular multipliers are ignored", path)
+        if light.GetFiltersRel().GetTargets():
+            self._diag.warn("light filters are ignored", path)
 
     def _clamp(self, prim, value: np.ndarray) -> np.ndarray:
         if np.any(np.abs(value) > FLOAT32_MAX):
