@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import os
 import threading
 
 import numpy as np
@@ -281,15 +282,21 @@ def all_features() -> list[KernelFeatures]:
     return plain + textured + physical
 
 
-def warmup(progress=None) -> int:
-    """Compile (or load from Warp's kernel cache) every tile kernel; returns how many."""
+def warmup(progress=None, threads: int | None = None) -> int:
+    """Compile (or load from Warp's kernel cache) every tile kernel, on `threads` threads (default:
+    one per core); returns how many."""
     runtime.init()
     triangles.warmup()
     features = all_features()
-    for done, f in enumerate(features, 1):
-        wp.load_module(render_kernel(f).module, device=DEVICE)
-        if progress is not None:
-            progress(done, len(features))
+    modules = [render_kernel(f).module for f in features]  # code generation: one thread
+    # Compiling is native (Warp's clang, without the GIL): one module per core at a time.
+    workers = len(os.sched_getaffinity(0)) if threads is None else threads
+    with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:
+        loads = [pool.submit(wp.load_module, module, device=DEVICE) for module in modules]
+        for done, load in enumerate(concurrent.futures.as_completed(loads), 1):
+            load.result()
+            if progress is not None:
+                progress(done, len(features))
     return len(features)
 
 
