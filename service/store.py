@@ -629,13 +629,14 @@ class JobStore:
             conn.execute(frames.update().where(frames.c.id == claim.frame_id).values(
                 state=state, failures=row.failures + 1, error=error, worker_id=None,
                 lease_expires=None, finished_at=None if again else now))
-            if retryable:
+            conn.execute(self._attempt(claim).values(state="failed", finished_at=now,
+                                                     error=error, log=log))
+            if retryable:  # worker-failure rows come last (lock order)
                 blocked = self._count_failure(conn, self._attempt_worker(conn, claim),
                                               claim.job_id, error, now)
                 if blocked:
-                    log += f"{log_stamp(now)} {blocked}\n"
-            conn.execute(self._attempt(claim).values(state="failed", finished_at=now,
-                                                     error=error, log=log))
+                    conn.execute(self._attempt(claim).values(
+                        log=f"{log}{log_stamp(now)} {blocked}\n"))
             if not again:
                 self._finish_job_if_done(conn, claim.job_id, now)
         return state
