@@ -21,11 +21,12 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin warpshade \
 
 USER warpshade
 WORKDIR /opt/warpshade
-# Warp keeps compiled kernels under $WARP_CACHE_PATH/<warp version>; set explicitly so the
-# cache the build warms is the one `serve` and its workers read, whatever $HOME or
-# $XDG_CACHE_HOME say at run time.
+# Warp keeps compiled kernels under $WARP_CACHE_PATH/<warp version>. It is set explicitly so
+# that the cache the build warms is the one `serve` and its workers read, whatever $HOME or
+# $XDG_CACHE_HOME say at run time. pip keeps no download cache in the image.
 ENV WARP_CACHE_PATH=/home/warpshade/.cache/warp \
     PATH=/opt/warpshade/.venv/bin:$PATH \
+    PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1
 
 COPY --chown=warpshade:warpshade pyproject.toml README.md ./
