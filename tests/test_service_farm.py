@@ -6,19 +6,16 @@ each is busy most of the time (bench/service_throughput.py measures the same on 
 frames). Every test runs on SQLite and PostgreSQL."""
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from service import testing
 from service.store import JobStore
-from test_service_process import (LEASE_TTL, SCENES, DirectRenders, Serve, check_outputs,
-                                  wait_until)
+from test_service_process import LEASE_TTL, DirectRenders, Serve, check_outputs, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
