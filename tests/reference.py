@@ -28,7 +28,7 @@ import warnings
 from collections import defaultdict
 
 import numpy as np
-from pxr import Usd, UsdGeom, UsdLux, UsdShade
+from pxr import Usd, UsdGeom, UsdLux, UsdRender, UsdShade
 
 # --- Named constants of the model (docs/contract.md) -------------------------------------------
 
@@ -716,6 +716,35 @@ def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog,
 # --- Camera rays -------------------------------------------------------------------------------
 
 
+def _conformed_apertures(stage, h_aperture, v_aperture, width, height, time):
+    """UsdRender's aspectRatioConformPolicy: fit the apertures to the image aspect
+    width * pixelAspectRatio / height. Settings from the stage's render settings prim (its
+    renderSettingsPrimPath, else its only UsdRender.Settings), else the schema fallbacks."""
+    path = stage.GetMetadata("renderSettingsPrimPath")
+    if path:
+        settings = UsdRender.Settings(stage.GetPrimAtPath(path))
+    else:
+        found = [p for p in stage.Traverse() if p.IsA(UsdRender.Settings)]
+        settings = UsdRender.Settings(found[0]) if len(found) == 1 else None
+    pixel_aspect, policy = 1.0, "expandAperture"
+    if settings:
+        pixel_aspect = float(settings.GetPixelAspectRatioAttr().Get(time) or 1.0)
+        policy = settings.GetAspectRatioConformPolicyAttr().Get(time) or "expandAperture"
+    image_aspect = width * pixel_aspect / height
+    aperture_aspect = h_aperture / v_aperture
+    if policy == "adjustPixelAspectRatio" or abs(image_aspect - aperture_aspect) <= 1e-9 * image_aspect:
+        return h_aperture, v_aperture
+    grow_width = {
+        "adjustApertureWidth": True,
+        "adjustApertureHeight": False,
+        "expandAperture": image_aspect > aperture_aspect,  # widen the narrower side
+        "cropAperture": image_aspect < aperture_aspect,  # narrow the wider side
+    }[policy]
+    if grow_width:
+        return v_aperture * image_aspect, v_aperture
+    return h_aperture, h_aperture / image_aspect
+
+
 def _camera_rays(stage: Usd.Stage, camera_path: str, width: int, height: int, offsets: np.ndarray, time):
     """World-space ray origins and unit directions, shape ``(height, width, S, 3)``.
 
@@ -731,6 +760,8 @@ def _camera_rays(stage: Usd.Stage, camera_path: str, width: int, height: int, of
     focal_length = float(camera.GetFocalLengthAttr().Get(time))
     projection = camera.GetProjectionAttr().Get(time)
     world_from_camera = np.array(camera.ComputeLocalToWorldTransform(time), dtype=np.float64)
+
+    h_aperture, v_aperture = _conformed_apertures(stage, h_aperture, v_aperture, width, height, time)
 
     columns = np.arange(width, dtype=np.float64)[None, :, None]
     rows = np.arange(height, dtype=np.float64)[:, None, None]

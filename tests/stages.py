@@ -55,9 +55,12 @@ def perspective_camera(stage, path="/Cam", world_from_camera=None, focal=35.0,
 
 
 def ortho_pixel_points(width, height, center=(0.0, 0.0, 10.0), size=(4.0, 3.0)):
-    """World (x, y) of each pixel centre's ray for `ortho_camera` (row 0 at the top)."""
+    """World (x, y) of each pixel centre's ray for `ortho_camera` (row 0 at the top), with the
+    view conformed to the image by expandAperture (UsdRender's fallback policy)."""
     i = np.arange(width) + 0.5
     j = np.arange(height) + 0.5
+    image, view = width / height, size[0] / size[1]
+    size = (size[1] * image, size[1]) if image > view else (size[0], size[0] / image)
     x = center[0] + (2.0 * i / width - 1.0) * size[0] / 2.0
     y = center[1] + (1.0 - 2.0 * j / height) * size[1] / 2.0
     return np.meshgrid(x, y)

@@ -223,8 +223,11 @@ def test_render_products_write_one_exr_each_with_their_vars(tmp_path, monkeypatc
     assert data["R"].shape == (12, 16)
     # The product's own camera (focal length 10) sees the unit sphere smaller than /Cam does.
     assert data["A"].mean() < beauty["A"].mean()
-    # Depth of pixel (row 6, col 8): its ray from (0, 0, 8) against the unit sphere.
-    d = np.array([(2 * 8.5 / 16 - 1) * 20.955 / 2 / 10, (1 - 2 * 6.5 / 12) * 15.2908 / 2 / 10, -1])
+    # Depth of pixel (row 6, col 8): its ray from (0, 0, 8) against the unit sphere. The
+    # 20.955 × 15.2908 aperture is conformed to the 16 × 12 image (expandAperture): the
+    # vertical aperture grows to 20.955 · 12/16.
+    v_aperture = 20.955 * 12 / 16
+    d = np.array([(2 * 8.5 / 16 - 1) * 20.955 / 2 / 10, (1 - 2 * 6.5 / 12) * v_aperture / 2 / 10, -1])
     d /= np.linalg.norm(d)
     b = -8 * d[2]
     expected = b - np.sqrt(b * b - 63.0)

@@ -218,7 +218,8 @@ def test_perspective_centre_pixel_hand_computed():
 def test_perspective_rays_on_plane_lit_by_point_light_without_falloff():
     # A plane z = 0 seen by a perspective camera at height 4: pixel (i, j) sees
     # P = 4 * (x*hAp/2/f, y*vAp/2/f, 0). The apertures' aspect (24:14) differs from the image's
-    # (9:7) on purpose: the image is stretched, not conformed.
+    # (9:7) on purpose: expandAperture (UsdRender's fallback) grows the vertical aperture to
+    # 24 * 7/9, so the image shows more of the plane than the authored 14.
     stage = Usd.Stage.CreateInMemory()
     h_ap, v_ap, focal, height_above = 24.0, 14.0, 10.0, 4.0
     _perspective_camera(stage, (0.0, 0.0, height_above), h_ap, v_ap, focal)
@@ -232,6 +233,7 @@ def test_perspective_rays_on_plane_lit_by_point_light_without_falloff():
 
     x = 2.0 * (np.arange(9) + 0.5) / 9 - 1.0
     y = 1.0 - 2.0 * (np.arange(7) + 0.5) / 7
+    v_ap = h_ap * 7 / 9
     px, py = np.meshgrid(x * h_ap / 2 / focal * height_above, y * v_ap / 2 / focal * height_above)
     p = np.stack([px, py, np.zeros_like(px)], axis=-1)
     l = light_position - p
@@ -756,8 +758,8 @@ def test_holes_and_short_faces_are_not_rendered():
     # Face 0: left quad; face 1: a 2-vertex face (skipped, warned); face 2: right quad (a hole).
     _mesh(stage, "/Holey", points, [4, 2, 4], [0, 1, 2, 3, 0, 1, 1, 4, 5, 2], holeIndices=[2])
     with pytest.warns(UserWarning, match="fewer than 3"):
-        image = render_reference(stage, 8, 2, CAMERA)
-    expected_alpha = np.zeros((2, 8))
+        image = render_reference(stage, 8, 4, CAMERA)
+    expected_alpha = np.zeros((4, 8))
     expected_alpha[:, :4] = 1.0
     np.testing.assert_array_equal(image[..., 3], expected_alpha)
 

@@ -18,7 +18,7 @@ TO_LIGHT = (0.0, 0.6, 0.8)  # N·L = 0.8 and R·V = 0.8 on a +Z quad seen from +
 def quad_value(shininess=10.0, intensity=1.0, exposure=0.0, specular=0.5, resolution=(8, 6)):
     stage = new_stage()
     ortho_camera(stage)
-    q = quad(stage, "/Quad", half=3.0)
+    q = quad(stage, "/Quad", half=300.0)  # fills even a 50:1 view of the 4 × 3 camera
     bind(q, phong_material(stage, "/M", ambient=(0.1, 0.1, 0.1), diffuse=(0.5, 0.5, 0.5),
                            specular=(specular,) * 3, shininess=shininess))
     distant_light(stage, "/Sun", TO_LIGHT, intensity=intensity, exposure=exposure)

@@ -5,6 +5,7 @@ Precedence: flags (RenderSettings) over the stage's UsdRender.Settings (the laye
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -36,18 +37,56 @@ def find_render_settings(stage, prims=None):
     return UsdRender.Settings(found[0]) if len(found) == 1 else None
 
 
-def settings_resolution(render_settings, time, diag=None):
+def settings_resolution(render_settings, time):
     if render_settings is None:
         return None
-    aspect = render_settings.GetPixelAspectRatioAttr()
-    if diag is not None and aspect.HasAuthoredValue() and aspect.Get(time) != 1.0:
-        diag.warn(f"pixelAspectRatio {aspect.Get(time):g} is not applied (square pixels)",
-                  str(render_settings.GetPath()))
     attr = render_settings.GetResolutionAttr()
     if not attr.HasAuthoredValue():
         return None
     value = attr.Get(time)
     return check_resolution(tuple(value), source=f"{render_settings.GetPath()}.resolution")
+
+
+# UsdRender.SettingsBase's aspectRatioConformPolicy tokens; the first is the schema's fallback.
+CONFORM_POLICIES = ("expandAperture", "cropAperture", "adjustApertureWidth",
+                    "adjustApertureHeight", "adjustPixelAspectRatio")
+
+
+def settings_conform(render_settings, time) -> tuple[float, str]:
+    """(pixelAspectRatio, aspectRatioConformPolicy) of the render settings, or the schema's
+    fallbacks (1, expandAperture) without a settings prim. Raises SceneError naming the
+    attribute for a pixel aspect that is not a positive finite number or an unknown policy."""
+    if render_settings is None:
+        return 1.0, CONFORM_POLICIES[0]
+    aspect = render_settings.GetPixelAspectRatioAttr().Get(time)
+    aspect = 1.0 if aspect is None else float(aspect)
+    if not math.isfinite(aspect) or aspect <= 0:
+        raise SceneError(f"{aspect!r} is not a positive finite number",
+                         prim=str(render_settings.GetPath()), attribute="pixelAspectRatio")
+    policy = render_settings.GetAspectRatioConformPolicyAttr().Get(time) or CONFORM_POLICIES[0]
+    if policy not in CONFORM_POLICIES:
+        raise SceneError(f"{policy!r} is not one of {', '.join(CONFORM_POLICIES)}",
+                         prim=str(render_settings.GetPath()),
+                         attribute="aspectRatioConformPolicy")
+    return aspect, str(policy)
+
+
+def conform(camera: Camera, resolution, pixel_aspect: float, policy: str) -> Camera:
+    """The camera with its apertures fitted to the image, as UsdRender's
+    aspectRatioConformPolicy says: the image's aspect is width · pixelAspectRatio / height, and
+    the apertures then span the whole image (docs/contract.md, "Pixels and camera rays")."""
+    width, height = resolution
+    image = width * pixel_aspect / height
+    h, v = camera.horizontal_aperture, camera.vertical_aperture
+    if policy == "adjustPixelAspectRatio" or math.isclose(h / v, image, rel_tol=1e-9):
+        return camera
+    wider = image > h / v
+    if policy == "adjustApertureWidth" or (policy == "expandAperture" and wider) \
+            or (policy == "cropAperture" and not wider):
+        h = v * image
+    else:
+        v = h / image
+    return dataclasses.replace(camera, horizontal_aperture=h, vertical_aperture=v)
 
 
 # warpshade's own attributes on a UsdRender.Settings prim (custom, namespaced).

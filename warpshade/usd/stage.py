@@ -155,10 +155,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
                                  walk.instances)
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
-    resolution = (settings.resolution or cameras.settings_resolution(render_settings, time, diag)
+    resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
-    camera = _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
-                            (lower, upper), resolution, diag)
+    camera = cameras.conform(
+        _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
+                       (lower, upper), resolution, diag),
+        resolution, *cameras.settings_conform(render_settings, time))
     # Light units and samples: flags over the render settings' warpshade: attributes.
     walk.lights.resolve(
         settings.light_units or cameras.settings_light_units(render_settings, time)
@@ -450,7 +452,12 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
         prim = stage.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) else None
         world = (np.array(xforms.GetLocalToWorldTransform(prim), np.float64).T
                  if prim and prim.IsA(UsdGeom.Xformable) else np.eye(4))
-        return cameras.read_camera(stage, path, time, world, source)
+        camera = cameras.read_camera(stage, path, time, world, source)
+        usd_camera = UsdGeom.Camera(prim)
+        if usd_camera.GetHorizontalApertureOffsetAttr().Get(time) \
+                or usd_camera.GetVerticalApertureOffsetAttr().Get(time):
+            diag.warn("camera aperture offsets are not applied (the image stays centred)", path)
+        return camera
 
     if settings.camera:
         return read(resolve_camera(stage, settings.camera), "--camera")
