@@ -97,27 +97,33 @@ def cold_start(stage: Path, out: Path) -> dict:
     return {"cold_s": cold, "warm_s": warm, "compile_s": cold - warm}
 
 
-def in_process(stage: Path, repeat: int = 3) -> dict:
-    """Trace-time figures from one loaded scene: threads, and specialisation savings."""
+def alternated(a, b, repeat: int) -> tuple[float, float]:
+    """Median seconds of calls a and b, run A B A B … (after one warm-up call of each), so that
+    a noisy machine slows both sides alike."""
+    a()
+    b()
+    times = ([], [])
+    for _ in range(repeat):
+        for side, call in zip(times, (a, b)):
+            start = time.perf_counter()
+            call()
+            side.append(time.perf_counter() - start)
+    return statistics.median(times[0]), statistics.median(times[1])
+
+
+def in_process(stage: Path, repeat: int = 5) -> dict:
+    """Trace-time figures from one loaded scene: threads, and specialisation savings (each pair
+    alternated)."""
     import dataclasses
 
     from warpshade import RenderSettings, usd
     from warpshade.render import Renderer
     from warpshade.shading import ShadeFeatures
 
-    def trace_seconds(renderer, settings, features=None):
-        renderer.render(settings, features=features)  # load the kernel
-        times = []
-        for _ in range(repeat):
-            start = time.perf_counter()
-            image = renderer.render(settings, features=features)
-            times.append(time.perf_counter() - start)
-        return statistics.median(times), image
-
     base = usd.load_scene(usd.open_stage(str(stage)), RenderSettings())
     renderer = Renderer(base)
-    one, _ = trace_seconds(renderer, RenderSettings(threads=1))
-    two, _ = trace_seconds(renderer, RenderSettings(threads=2))
+    one, two = alternated(lambda: renderer.render(RenderSettings(threads=1)),
+                          lambda: renderer.render(RenderSettings(threads=2)), repeat)
     results = {"trace_1_thread_s": one, "trace_2_threads_s": two, "thread_speedup": one / two}
 
     # The general kernel: the scene's own geometry queries (a query for geometry that is not
@@ -132,9 +138,12 @@ def in_process(stage: Path, repeat: int = 3) -> dict:
         r = Renderer(scene)
         everything = dataclasses.replace(r.features(1), shadows=True,
                                          shade=ShadeFeatures(specular=True))
-        special, a = trace_seconds(r, RenderSettings())
-        general, b = trace_seconds(r, RenderSettings(), features=everything)
+        a = r.render(RenderSettings())
+        b = r.render(RenderSettings(), features=everything)
         assert np.array_equal(a, b), f"{name}: specialised and general kernels disagree"
+        special, general = alternated(lambda: r.render(RenderSettings()),
+                                      lambda: r.render(RenderSettings(), features=everything),
+                                      repeat)
         results[f"{name}_specialised_s"] = special
         results[f"{name}_general_s"] = general
         results[f"{name}_saving"] = 1.0 - special / general
@@ -146,29 +155,31 @@ def in_process(stage: Path, repeat: int = 3) -> dict:
 def build_split(scene, repeat: int) -> dict:
     """BVH build wall time: one BVH over every triangle against two halves built at once on
     two threads (what the renderer does from accel.SPLIT_MIN_TRIANGLES on), and the trace time
-    of each (2 threads), with the images compared."""
+    of each (2 threads), alternated, with the images compared."""
     from warpshade import RenderSettings, accel
     from warpshade.render import Renderer
 
     saved = accel.SPLIT_MIN_TRIANGLES
-    figures, images = {}, {}
+    sides = {"one_bvh": 1 << 62, "two_halves": saved}
+    builds, traces, images = {k: [] for k in sides}, {k: [] for k in sides}, {}
     try:
-        for name, threshold in (("one_bvh", 1 << 62), ("two_halves", saved)):
-            accel.SPLIT_MIN_TRIANGLES = threshold
-            builds, traces = [], []
-            for _ in range(repeat):
+        for _ in range(repeat):
+            for name, threshold in sides.items():
+                accel.SPLIT_MIN_TRIANGLES = threshold
                 start = time.perf_counter()
                 renderer = Renderer(scene)
-                builds.append(time.perf_counter() - start)
+                builds[name].append(time.perf_counter() - start)
                 renderer.render(RenderSettings(threads=2))
                 start = time.perf_counter()
                 images[name] = renderer.render(RenderSettings(threads=2))
-                traces.append(time.perf_counter() - start)
+                traces[name].append(time.perf_counter() - start)
                 del renderer
-            figures[f"build_{name}_s"] = statistics.median(builds)
-            figures[f"trace_{name}_s"] = statistics.median(traces)
     finally:
         accel.SPLIT_MIN_TRIANGLES = saved
+    figures = {}
+    for name in sides:
+        figures[f"build_{name}_s"] = statistics.median(builds[name])
+        figures[f"trace_{name}_s"] = statistics.median(traces[name])
     differ = np.any(images["one_bvh"] != images["two_halves"], axis=-1).mean()
     figures["split_pixels_differing"] = float(differ)
     return figures
