@@ -46,11 +46,10 @@ def blob(triangles: int, seed: int = 0):
     return points, counts.astype(np.int32), indices.astype(np.int32), normals.astype(np.float32)
 
 
-def write_stage(path: str, triangles: int = 1_300_000) -> str:
-    stage = Usd.Stage.CreateNew(path)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    points, counts, indices, normals = blob(triangles)
+def define_blob(stage, triangles: int, seed: int = 0):
+    """/World/Blob: `blob(triangles, seed)` with its vertex normals and a clay
+    UsdPreviewSurface. Returns the UsdGeom.Mesh."""
+    points, counts, indices, normals = blob(triangles, seed)
     mesh = UsdGeom.Mesh.Define(stage, "/World/Blob")
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
@@ -65,13 +64,27 @@ def write_stage(path: str, triangles: int = 1_300_000) -> str:
     shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.35)
     material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    return mesh
 
+
+def define_ground(stage, half: float, y: float):
+    """/World/Ground: a grey square of side 2·half at height y, front face up."""
     ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
-    ground.CreatePointsAttr([(-12, -1.15, -12), (12, -1.15, -12), (12, -1.15, 12), (-12, -1.15, 12)])
+    ground.CreatePointsAttr([(-half, y, -half), (half, y, -half), (half, y, half),
+                             (-half, y, half)])
     ground.CreateFaceVertexCountsAttr([4])
     ground.CreateFaceVertexIndicesAttr([0, 3, 2, 1])  # counter-clockwise seen from above
     ground.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
     ground.CreateDisplayColorAttr([Gf.Vec3f(0.6, 0.6, 0.62)])
+    return ground
+
+
+def write_stage(path: str, triangles: int = 1_300_000) -> str:
+    stage = Usd.Stage.CreateNew(path)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    define_blob(stage, triangles)
+    define_ground(stage, half=12.0, y=-1.15)
 
     def shadowed(light, color, intensity):
         light.CreateColorAttr(Gf.Vec3f(*color))

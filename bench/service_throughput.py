@@ -37,13 +37,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
+from pxr import Gf, Usd, UsdGeom, UsdLux, UsdRender
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from scenes import blob  # noqa: E402  (bench/scenes.py)
+from scenes import define_blob, define_ground  # noqa: E402  (bench/scenes.py)
 
 RESULTS = ROOT / "bench" / "results" / "service_throughput.json"
 START_TIMEOUT = 120.0
@@ -64,24 +64,10 @@ def write_stage(path: str | os.PathLike, frames: int, resolution=(320, 180),
     stage.SetEndTimeCode(frames)
     keys = np.linspace(1, frames, 9)
 
-    points, counts, indices, normals = blob(triangles, seed=3)
-    mesh = UsdGeom.Mesh.Define(stage, "/World/Blob")
-    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
-    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(indices))
-    mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(normals))
-    mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh = define_blob(stage, triangles, seed=3)
     turn = mesh.AddRotateYOp()
     for t in keys:
         turn.Set(float(360.0 * (t - 1) / max(frames - 1, 1)), Usd.TimeCode(float(t)))
-    material = UsdShade.Material.Define(stage, "/World/Looks/Clay")
-    shader = UsdShade.Shader.Define(stage, "/World/Looks/Clay/Surface")
-    shader.CreateIdAttr("UsdPreviewSurface")
-    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.7, 0.45, 0.3))
-    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.35)
-    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
-    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
 
     for k, color in enumerate(((0.9, 0.2, 0.2), (0.2, 0.8, 0.3), (0.2, 0.4, 0.9))):
         ball = UsdGeom.Sphere.Define(stage, f"/World/Ball{k}")
@@ -93,12 +79,7 @@ def write_stage(path: str | os.PathLike, frames: int, resolution=(320, 180),
             move.Set(Gf.Vec3d(1.8 * math.cos(angle), -0.4 + 0.3 * k, 1.8 * math.sin(angle)),
                      Usd.TimeCode(float(t)))
 
-    ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
-    ground.CreatePointsAttr([(-8, -1.1, -8), (8, -1.1, -8), (8, -1.1, 8), (-8, -1.1, 8)])
-    ground.CreateFaceVertexCountsAttr([4])
-    ground.CreateFaceVertexIndicesAttr([0, 3, 2, 1])  # counter-clockwise seen from above
-    ground.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-    ground.CreateDisplayColorAttr([Gf.Vec3f(0.6, 0.6, 0.62)])
+    define_ground(stage, half=8.0, y=-1.1)
 
     sun = UsdLux.DistantLight.Define(stage, "/World/Lights/Sun")
     sun.AddRotateXYZOp().Set(Gf.Vec3f(-50, 30, 0))

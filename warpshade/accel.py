@@ -245,6 +245,24 @@ def make_queries(features: TraceFeatures):
                                     m[0, 2] * n[0] + m[1, 2] * n[1] + m[2, 2] * n[2]))
 
     @wp.func
+    def triangle_hit(g: GeometryData, row: int, instance: int, t: float, ng: wp.vec3,
+                     n: wp.vec3, u: float, v: float) -> Hit:
+        """A hit on triangle `row`, with its attributes."""
+        hit = Hit()
+        hit.found = 1
+        hit.t = t
+        hit.ng = ng
+        hit.n = n
+        hit.material = g.tri_material[row]
+        hit.double_sided = g.tri_double_sided[row]
+        hit.prim = g.tri_prim[row]
+        hit.instance = instance
+        hit.face = row
+        hit.u = u
+        hit.v = v
+        return hit
+
+    @wp.func
     def closest_hit(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> Hit:
         """Closest surface along the ray in (0, t_max); hit.found = 0 if none."""
         hit = Hit()
@@ -261,20 +279,11 @@ def make_queries(features: TraceFeatures):
                 q = wp.mesh_query_ray(g.meshes[part], origin, direction, hit.t)
                 if q.result:
                     row = g.mesh_rows[g.mesh_row_base[part] + q.face]
-                    hit.found = 1
-                    hit.t = q.t
-                    hit.ng = q.normal
-                    hit.n = q.normal
+                    n = q.normal
                     if wp.static(SMOOTH):
                         # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
-                        hit.n = wp.normalize(corner_normal(g, row, q.u, q.v))
-                    hit.material = g.tri_material[row]
-                    hit.double_sided = g.tri_double_sided[row]
-                    hit.prim = g.tri_prim[row]
-                    hit.instance = g.tri_instance[row]
-                    hit.face = row
-                    hit.u = q.u
-                    hit.v = q.v
+                        n = wp.normalize(corner_normal(g, row, q.u, q.v))
+                    hit = triangle_hit(g, row, g.tri_instance[row], q.t, q.normal, n, q.u, q.v)
         if wp.static(INSTANCES):
             # Two levels: the instances' boxes, then the ray in the prototype's own space (the
             # direction is not normalized there, so t stays the world distance).
@@ -286,26 +295,18 @@ def make_queries(features: TraceFeatures):
                                       wp.transform_vector(m, direction), hit.t)
                 if q.result:
                     row = g.instance_tri_base[inst] + q.face
-                    hit.found = 1
-                    hit.t = q.t
-                    hit.ng = normal_to_world(m, q.normal)
-                    hit.n = hit.ng
+                    ng = normal_to_world(m, q.normal)
+                    n = ng
                     if wp.static(SMOOTH):
                         # As for world meshes: corners to world and normalized, then
                         # interpolated (docs/contract.md, "Normals and sides").
                         b = row * 3
-                        hit.n = wp.normalize(
+                        n = wp.normalize(
                             q.u * normal_to_world(m, g.normals[g.normal_index[b]])
                             + q.v * normal_to_world(m, g.normals[g.normal_index[b + 1]])
                             + (1.0 - q.u - q.v)
                             * normal_to_world(m, g.normals[g.normal_index[b + 2]]))
-                    hit.material = g.tri_material[row]
-                    hit.double_sided = g.tri_double_sided[row]
-                    hit.prim = g.tri_prim[row]
-                    hit.instance = g.instance_id[inst]
-                    hit.face = row
-                    hit.u = q.u
-                    hit.v = q.v
+                    hit = triangle_hit(g, row, g.instance_id[inst], q.t, ng, n, q.u, q.v)
         if wp.static(SHAPES):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)

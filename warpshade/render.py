@@ -83,6 +83,33 @@ def _make_render_kernel(features: KernelFeatures):
     TEXTURES = features.shade.textures
 
     @wp.func
+    def shadow_lift(offset_scene: float, offset_position: float, p: wp.vec3,
+                    eye: wp.vec3) -> float:
+        """How far a shadow ray starts off the surface (docs/contract.md, "Shadows"): |P − C|
+        counts because float32 rounding grows with the distance from the camera."""
+        e = p - eye
+        return offset_scene + offset_position * wp.max(wp.abs(e[0]),
+                                                       wp.max(wp.abs(e[1]), wp.abs(e[2])))
+
+    @wp.func
+    def shadowed(g: GeometryData, p: wp.vec3, ng: wp.vec3, lift: float, direction: wp.vec3,
+                 bounded: bool, position: wp.vec3) -> bool:
+        """Whether something lies between p and the light along `direction` (up to `position`
+        when the light is bounded): a shadow ray from p lifted to the light's side of the
+        surface."""
+        side = 1.0
+        if wp.dot(ng, direction) < 0.0:
+            side = -1.0
+        start = p + (side * lift) * ng
+        to_light = direction
+        t_max = float(UNBOUNDED)
+        if bounded:
+            delta = position - start
+            t_max = wp.length(delta)
+            to_light = delta / t_max
+        return occluded(g, start, to_light, t_max)
+
+    @wp.func
     def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
               offset_position: float, eye: wp.vec3, hit_t: float, ng: wp.vec3, n: wp.vec3,
               m: int, ma: wp.vec3, md: wp.vec3, origin: wp.vec3,
@@ -100,21 +127,8 @@ def _make_render_kernel(features: KernelFeatures):
                 # face away, N·L < 0, and add exactly 0 either way).
                 if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
                                                 or term[2] != 0.0):
-                    # Shadow ray from p, lifted off the surface towards the light's side.
-                    e = p - eye  # |P − C|: float32 rounding grows with distance from the camera
-                    scale = wp.max(wp.abs(e[0]), wp.max(wp.abs(e[1]), wp.abs(e[2])))
-                    lift = offset_scene + offset_position * scale
-                    side = 1.0
-                    if wp.dot(ng, ls.direction) < 0.0:
-                        side = -1.0
-                    start = p + (side * lift) * ng
-                    to_light = ls.direction
-                    t_max = float(UNBOUNDED)
-                    if ls.distance < UNBOUNDED:
-                        delta = lights.vector[k] - start
-                        t_max = wp.length(delta)
-                        to_light = delta / t_max
-                    if occluded(g, start, to_light, t_max):
+                    if shadowed(g, p, ng, shadow_lift(offset_scene, offset_position, p, eye),
+                                ls.direction, ls.distance < UNBOUNDED, lights.vector[k]):
                         continue
             color = color + term
         return color
@@ -131,10 +145,7 @@ def _make_render_kernel(features: KernelFeatures):
         color = wp.cw_mul(ma, lights.ambient)
         if wp.dot(v, n) < 0.0:
             return color  # seen from behind: diffuse and specular are 0
-        # Shadow-ray lift off the surface (as in classic mode).
-        e = p - eye
-        lift = offset_scene + offset_position * wp.max(wp.abs(e[0]),
-                                                       wp.max(wp.abs(e[1]), wp.abs(e[2])))
+        lift = shadow_lift(offset_scene, offset_position, p, eye)
         for k in range(lights.count):
             count = lights.samples[k]
             nx = lights.strata[k]
@@ -150,17 +161,7 @@ def _make_render_kernel(features: KernelFeatures):
                                        ls.irradiance * weight)
                 if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
                                                 or term[2] != 0.0):
-                    side = 1.0
-                    if wp.dot(ng, ls.direction) < 0.0:
-                        side = -1.0
-                    start = p + (side * lift) * ng
-                    to_light = ls.direction
-                    t_max = float(UNBOUNDED)
-                    if ls.bounded != 0:
-                        delta = ls.position - start
-                        t_max = wp.length(delta)
-                        to_light = delta / t_max
-                    if occluded(g, start, to_light, t_max):
+                    if shadowed(g, p, ng, lift, ls.direction, ls.bounded != 0, ls.position):
                         continue
                 color = color + term
         return color

@@ -37,6 +37,16 @@ class ShadeFeatures:
     textures: bool = False  # some material samples a diffuse texture or interpolated colours
 
 
+@wp.func
+def specular_lobe(materials: MaterialData, m: int, n: wp.vec3, v: wp.vec3, l: wp.vec3,
+                  n_dot_l: float, weight: wp.vec3) -> wp.vec3:
+    """ms·weight·max(0, R·V)^mh with R = 2(N·L)N − L, for N·L ≥ 0 (the caller checks); 0^0 = 1
+    as in C."""
+    r = 2.0 * n_dot_l * n - l
+    lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), materials.shininess[m])
+    return wp.cw_mul(materials.specular[m], weight) * lobe
+
+
 def make_light_term(features: ShadeFeatures):
     SPECULAR = features.specular
 
@@ -49,10 +59,7 @@ def make_light_term(features: ShadeFeatures):
         color = wp.cw_mul(md, intensity) * wp.max(0.0, n_dot_l)
         if wp.static(SPECULAR):
             if n_dot_l >= 0.0:
-                r = 2.0 * n_dot_l * n - l
-                # max(0, R·V)^mh, with 0^0 = 1 as in C.
-                lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), materials.shininess[m])
-                color = color + wp.cw_mul(materials.specular[m], intensity) * lobe
+                color = color + specular_lobe(materials, m, n, v, l, n_dot_l, intensity)
         return color
 
     return light_term
@@ -72,10 +79,7 @@ def make_irradiance_term(features: ShadeFeatures):
         if wp.static(SPECULAR):
             n_dot_l = wp.dot(n, l)
             if n_dot_l >= 0.0:
-                r = 2.0 * n_dot_l * n - l
-                # max(0, R·V)^mh, with 0^0 = 1 as in C.
-                lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), materials.shininess[m])
-                color = color + wp.cw_mul(materials.specular[m], radiance) * lobe
+                color = color + specular_lobe(materials, m, n, v, l, n_dot_l, radiance)
         return color
 
     return irradiance_term
