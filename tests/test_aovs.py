@@ -2,6 +2,8 @@
 forms; header camera matrices."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, UsdGeom
@@ -232,3 +234,24 @@ def test_render_products_write_one_exr_each_with_their_vars(tmp_path, monkeypatc
     b = -8 * d[2]
     expected = b - np.sqrt(b * b - 63.0)
     np.testing.assert_allclose(data["Z"][6, 8], expected, rtol=1e-3)  # half precision
+
+
+def test_header_times_are_written_only_when_asked(tmp_path):
+    stage = new_stage()
+    ortho_camera(stage)
+    quad(stage, "/Quad")
+    distant_light(stage, "/Sun", (0, 0, 1))
+    path = tmp_path / "q.usda"
+    stage.GetRootLayer().Export(str(path))
+    plain, timed = tmp_path / "plain.exr", tmp_path / "timed.exr"
+    assert main(["render", str(path), "-o", str(plain), "--res", "8x6", "-q"]) == 0
+    start = time.perf_counter()
+    assert main(["render", str(path), "-o", str(timed), "--res", "8x6", "-q",
+                 "--header-times"]) == 0
+    elapsed = time.perf_counter() - start
+    assert not any(key.endswith("Seconds") for key in read_exr_header(str(plain)))
+    header = read_exr_header(str(timed))
+    parts = [float(header[f"warpshade:{k}Seconds"]) for k in ("read", "bvh", "trace")]
+    total = float(header["warpshade:renderSeconds"])
+    assert all(p >= 0 for p in parts) and 0 < total <= elapsed
+    assert abs(sum(parts) - total) <= 0.0015  # each rounded to the millisecond

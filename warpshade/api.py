@@ -66,8 +66,11 @@ class StageRenderer:
         self.last_update = None  # "built", "kept", "refit" or "rebuilt"
 
     def render(self, time: float | None = None, *, exr_path: str | None = None,
-               preview_path: str | None = None, progress=None, cancel=None) -> RenderResult:
-        """Render at `time` (default: the settings' time); see `render_stage`."""
+               preview_path: str | None = None, progress=None, cancel=None,
+               header_times: bool = False) -> RenderResult:
+        """Render at `time` (default: the settings' time); see `render_stage`. With
+        `header_times`, the EXR header also carries the frame's seconds (read, BVH, trace and
+        their sum): the file then differs between runs of the same command."""
         settings = self.settings if time is None else self.settings.replace(time=time)
         check_output_path(exr_path, ".exr", "output")
         check_output_path(preview_path, ".png", "--preview")
@@ -92,7 +95,13 @@ class StageRenderer:
         aovs = {name: self._renderer.aovs[name] for name in settings.aovs}
         t3 = time_module.perf_counter()
         if exr_path:
-            film.write_exr(exr_path, image, exr_attributes(self.stage, scene, settings),
+            attributes = exr_attributes(self.stage, scene, settings)
+            if header_times:
+                attributes.update({"warpshade:readSeconds": f"{t1 - t0:.3f}",
+                                   "warpshade:bvhSeconds": f"{t2 - t1:.3f}",
+                                   "warpshade:traceSeconds": f"{t3 - t2:.3f}",
+                                   "warpshade:renderSeconds": f"{t3 - t0:.3f}"})
+            film.write_exr(exr_path, image, attributes,
                            film.aov_channels(aovs, set(settings.half_aovs)))
         if preview_path:
             film.write_png(preview_path, image)

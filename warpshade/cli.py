@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
                              "light and shaded point (default: the render settings' "
                              f"warpshade:lightSamples, else {DEFAULT_LIGHT_SAMPLES})")
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
+    render.add_argument("--header-times", action="store_true",
+                        help="write the frame's render seconds (read, BVH, trace, total) in "
+                             "the EXR header; without it the same command writes the same bytes")
     render.add_argument("--aov", action="append", default=[], metavar="NAME[:half]",
                         help="add an AOV to the EXR: depth, normal, albedo, position, primId, "
                              "instanceId; ':half' writes it as half floats; comma lists work")
@@ -203,7 +206,8 @@ def _render(args) -> int:
             label = f"frame {t:g} ({k + 1}/{len(times)})" if len(times) > 1 else "rendering"
             bar = ProgressBar(label) if (sys.stderr.isatty() and not args.quiet) else None
             try:
-                result = renderer.render(t, exr_path=output, preview_path=preview, progress=bar)
+                result = renderer.render(t, exr_path=output, preview_path=preview, progress=bar,
+                                         header_times=args.header_times)
             finally:
                 if bar is not None:
                     bar.close()
