@@ -6,7 +6,6 @@ procrastinate job, left in ``doing``, is swept by get_stalled_jobs + retry; a SI
 worker that wakes late publishes nothing."""
 from __future__ import annotations
 
-import os
 import signal
 import time
 
@@ -15,9 +14,10 @@ import pytest
 
 from service import testing
 from service.queue import QUEUE, TASK, Dispatcher, conninfo
-from test_service_process import (LEASE_TTL, MARGIN, SLOW, SWEEP, DirectRenders, Serve,
+from test_service_process import (LEASE_TTL, DirectRenders, Serve,
+                                  check_a_killed_worker_loses_nothing,
                                   check_a_woken_stale_worker_publishes_nothing, check_outputs,
-                                  running_frame, wait_until)
+                                  wait_until)
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
 
@@ -94,20 +94,7 @@ def test_frames_run_as_procrastinate_tasks_and_a_task_for_a_done_frame_is_a_no_o
 def test_a_procrastinate_worker_killed_mid_frame_is_swept_and_its_frame_rerun(
         serve, pg_url, tmp_path):
     server = serve(workers=2)
-    job_id = server.client.submit(scene="cornell_box.usda", frames="1-3", **SLOW)["id"]
-    frame, victim = wait_until(lambda: running_frame(server, job_id), 60, "a running frame")
-    os.kill(server.worker_pid(victim), signal.SIGKILL)
-    killed_at = time.time()
-    job = server.wait_job(job_id)
-    attempts = server.frame(job_id, frame)["attempts"]
-    assert [(a["attempt"], a["state"]) for a in attempts] == [(1, "lost"), (2, "succeeded")]
-    assert attempts[0]["worker"] == victim and attempts[1]["worker"] != victim
-    rerun_after = attempts[1]["started_at"] - killed_at
-    print(f"\nprocrastinate: SIGKILLed worker's frame re-claimed {rerun_after:.2f}s after the "
-          f"kill (lease {LEASE_TTL}s + sweep {SWEEP}s)")
-    assert rerun_after <= LEASE_TTL + SWEEP + MARGIN
-    check_outputs(server, job, DirectRenders(tmp_path / "direct"), "cornell_box.usda",
-                  range(1, 4), same_bytes=True, **SLOW)
+    check_a_killed_worker_loses_nothing(server, tmp_path, label="procrastinate: ")
     # The dead worker's procrastinate job did not stay in `doing`: the sweep retried it.
     wait_until(lambda: "its worker stopped heartbeating; retried" in server.log(), 30,
                "the stalled-jobs sweep")

@@ -296,6 +296,16 @@ def running_frame(server: Serve, job_id: int):
 
 def test_a_worker_killed_mid_frame_loses_nothing(serve, tmp_path):
     server = serve(workers=2)
+    check_a_killed_worker_loses_nothing(server, tmp_path)
+    # The supervisor replaced the dead worker.
+    wait_until(lambda: len(server.live_workers()) == 2, 60, "a replacement worker")
+    assert "exited with -9; starting another" in server.log()
+
+
+def check_a_killed_worker_loses_nothing(server, tmp_path, label="") -> None:
+    """SIGKILL a worker mid-frame: its attempt is lost to the lease sweep, another worker
+    re-runs the frame within lease TTL + sweep, and every published frame equals a direct
+    render."""
     job_id = server.client.submit(scene="cornell_box.usda", frames="1-3", **SLOW)["id"]
     frame, victim = wait_until(lambda: running_frame(server, job_id), 60, "a running frame")
     os.kill(server.worker_pid(victim), signal.SIGKILL)
@@ -306,14 +316,11 @@ def test_a_worker_killed_mid_frame_loses_nothing(serve, tmp_path):
     assert attempts[0]["worker"] == victim and attempts[1]["worker"] != victim
     assert "no heartbeat" in attempts[0]["error"]
     rerun_after = attempts[1]["started_at"] - killed_at
-    print(f"\nSIGKILLed worker's frame re-claimed {rerun_after:.2f}s after the kill "
+    print(f"\n{label}SIGKILLed worker's frame re-claimed {rerun_after:.2f}s after the kill "
           f"(lease {LEASE_TTL}s + sweep {SWEEP}s)")
     assert rerun_after <= LEASE_TTL + SWEEP + MARGIN
     check_outputs(server, job, DirectRenders(tmp_path / "direct"), "cornell_box.usda",
                   range(1, 4), same_bytes=True, **SLOW)
-    # The supervisor replaced the dead worker.
-    wait_until(lambda: len(server.live_workers()) == 2, 60, "a replacement worker")
-    assert "exited with -9; starting another" in server.log()
 
 
 # -- a worker SIGSTOPped past its lease, then SIGCONTed -------------------------------------

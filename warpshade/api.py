@@ -41,15 +41,18 @@ def check_output_path(path: str | None, extension: str, flag: str) -> None:
 
 
 def render_stage(stage, settings: RenderSettings | None = None, *, exr_path: str | None = None,
-                 preview_path: str | None = None, progress=None, cancel=None) -> RenderResult:
+                 preview_path: str | None = None, progress=None, cancel=None,
+                 header_times: bool = False) -> RenderResult:
     """Render `stage` (a `pxr.Usd.Stage`, already open) with `settings`, at `settings.time`.
 
     Returns the image as float32 (H, W, 4) RGBA (row 0 at the top, A = 1 where a camera ray hit
     geometry) and writes it to `exr_path` (float32 R, G, B, A) and a tone-mapped PNG to
-    `preview_path` when given. Raises SceneError / SettingsError / WarpshadeError with a
-    message naming the file, prim or setting at fault; RenderCanceled when `cancel` is set."""
+    `preview_path` when given; `header_times` adds the render seconds to its header. Raises
+    SceneError / SettingsError / WarpshadeError with a message naming the file, prim or
+    setting at fault; RenderCanceled when `cancel` is set."""
     return StageRenderer(stage, settings).render(exr_path=exr_path, preview_path=preview_path,
-                                                 progress=progress, cancel=cancel)
+                                                 progress=progress, cancel=cancel,
+                                                 header_times=header_times)
 
 
 class StageRenderer:
