@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -183,12 +182,11 @@ def _serve(args) -> int:
 
 
 def _worker(args) -> int:
-    from .server import exit_with_parent
+    from .server import exit_with_parent, stop_on_signals
     from .worker import Worker
 
     worker = Worker(_settings(args))
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: worker.stop())
+    stop_on_signals(worker.stop)
     if args.parent_pid:
         exit_with_parent(args.parent_pid, worker.stop)
     if worker.settings.queue == "procrastinate":

@@ -32,7 +32,7 @@ from warpshade.errors import WarpshadeError
 from .api import create_app
 from .settings import ServiceSettings, redact_url
 from .store import open_store
-from .worker import remove_partial_outputs
+from .outputs import remove_partial_outputs
 
 log = logging.getLogger("warpshade.service")
 # A worker that exits is started again after RESTART_DELAY, doubling (up to RESTART_MAX)
@@ -88,6 +88,11 @@ class Service:
         print(f"warpshade: serving {url} (data {settings.data_dir}, database "
               f"{redact_url(settings.db_url)}, {settings.workers} workers, lease "
               f"{settings.lease_ttl:g}s)", file=sys.stderr, flush=True)
+        # uvicorn handles SIGTERM/SIGINT while it serves, then raises the signal again for the
+        # handler it found: that handler must let `finally` stop the workers (their default
+        # would end this process first). Before uvicorn starts, a signal still ends it.
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: setattr(server, "should_exit", True))
         try:
             server.run(sockets=[sock])
         finally:
@@ -204,6 +209,29 @@ class Service:
                     log.warning("worker process %s did not stop; killing it", proc.pid)
                     proc.kill()
                     proc.wait()
+
+
+def stop_on_signals(stop, signals=(signal.SIGTERM, signal.SIGINT)) -> None:
+    """Call `stop()` on a thread of its own when one of `signals` arrives. A Python signal
+    handler runs on the main thread between two bytecodes, possibly while that thread holds
+    the lock `stop()` needs (`threading.Event.set` inside the main loop's `Event.wait`), so
+    the handler only writes a byte to a pipe (the self-pipe trick)."""
+    readable, writable = os.pipe()
+    os.set_blocking(writable, False)
+
+    def handler(signum, frame):
+        try:
+            os.write(writable, b"s")
+        except BlockingIOError:  # the pipe is full: a stop is on its way already
+            pass
+
+    def watch():
+        os.read(readable, 1)
+        stop()
+
+    threading.Thread(target=watch, name="signal-watch", daemon=True).start()
+    for sig in signals:
+        signal.signal(sig, handler)
 
 
 def exit_with_parent(parent_pid: int, on_exit) -> None:

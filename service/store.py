@@ -39,9 +39,7 @@ frames with an error naming the blocked workers, instead of leaving them queued 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -50,6 +48,7 @@ import sqlalchemy as sa
 from sqlalchemy import event
 
 from .errors import Conflict, NotFound
+from .outputs import finish_rename, remove_partial_outputs, sha256_file
 from .settings import normalize_url, redact_url
 
 log = logging.getLogger("warpshade.service")
@@ -244,17 +243,6 @@ def job_state(job, counts: dict[str, int]) -> str:
     if job.paused:
         return "paused"
     return "running" if counts.get(RUNNING, 0) else "queued"
-
-
-def sha256_file(path: str | os.PathLike) -> tuple[int, str]:
-    """(size, hex sha256) of a file."""
-    digest = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            digest.update(chunk)
-            size += len(chunk)
-    return size, digest.hexdigest()
 
 
 class JobStore:
@@ -810,8 +798,10 @@ class JobStore:
     def check_outputs(self, outputs_dir: Path, grace: float, job_id: int | None = None) -> list[tuple[int, int, str]]:
         """Re-queue every succeeded frame whose file is missing or whose size or sha256
         differs from the record. Frames published less than `grace` seconds ago are left
-        alone (their worker may be between its commit and its rename). Returns (job, frame,
-        reason) of each frame re-queued."""
+        alone (their worker may be between its commit and its rename); after that, a missing
+        file whose published bytes wait under the attempt's temporary name (its worker died
+        between the two) is renamed instead, and other temporary files of the attempt are
+        removed. Returns (job, frame, reason) of each frame re-queued."""
         with self._read() as conn:
             now = self._now(conn)
             query = sa.select(frames.c.id, frames.c.job_id, frames.c.frame, frames.c.output,
@@ -824,6 +814,11 @@ class JobStore:
         for row in published:  # hashing happens outside any transaction
             path = Path(outputs_dir) / row.output
             if not path.is_file():
+                if finish_rename(path, row.attempt, row.size, row.sha256) is not None:
+                    log.warning("job %s frame %s: its worker died before renaming the "
+                                "published file; renamed", row.job_id, row.frame)
+                    continue
+                remove_partial_outputs(path, row.attempt)
                 bad.append((row, "output missing"))
                 continue
             size, digest = sha256_file(path)

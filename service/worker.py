@@ -41,7 +41,8 @@ from warpshade.render import RenderCanceled
 from .jobs import check_samples, render_settings
 from .scene_cache import SceneCache
 from .settings import ServiceSettings
-from .store import Claim, JobStore, log_stamp, open_store, sha256_file
+from .outputs import attempt_temp, fsync_dir, remove_partial_outputs, sha256_file
+from .store import Claim, JobStore, log_stamp, open_store
 
 log = logging.getLogger("warpshade.service")
 
@@ -205,7 +206,7 @@ class Worker:
         outcome = lambda state, **kw: Outcome(claim.job_id, claim.frame, claim.attempt,  # noqa
                                               state, **kw)
         final = self.settings.outputs_dir / claim.output
-        tmp = final.parent / f".{final.name}.attempt{claim.attempt}.{self.id}.tmp.exr"
+        tmp = attempt_temp(final, claim.attempt, self.id)
         start = time.perf_counter()
 
         def progress(done: int, total: int) -> None:
@@ -283,7 +284,7 @@ class Worker:
             self.store.end_superseded(claim, attempt_log.text())
             return outcome("superseded", geometry=how)
         os.replace(tmp, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
         return outcome("succeeded", output=final, geometry=how)
 
     # -- the loop -----------------------------------------------------------------------
@@ -349,27 +350,7 @@ def capabilities(settings: ServiceSettings) -> dict:
             "python": platform.python_version()}
 
 
-def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
-    """Delete what a lost attempt may have left beside its final path: its temporary EXR
-    and the EXR writer's own temporary file, both named after the attempt."""
-    removed = []
-    pattern = f".{final.name}.attempt{attempt}.*"
-    for path in [*final.parent.glob(pattern), *final.parent.glob("." + pattern)]:
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
-            removed.append(path)
-    return removed
-
-
 def _remove(path: Path) -> None:
     """Delete a file if it is there (a path through a missing or non-folder parent is not)."""
     with contextlib.suppress(FileNotFoundError, NotADirectoryError):
         os.unlink(path)
-
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

@@ -299,6 +299,33 @@ def test_missing_or_changed_outputs_are_requeued_and_rendered_again(service):
     assert service.job_state(job) == "succeeded"
 
 
+def test_a_worker_dead_between_publish_and_rename_leaves_a_file_the_check_renames(service):
+    from service.outputs import attempt_temp
+
+    job = service.submit(frames="1-2")
+    service.drain()
+    originals = {f: service.output(job, f).read_bytes() for f in (1, 2)}
+    # Frame 1's worker died after its publish committed, before its rename; frame 2's left
+    # bytes that are not the published ones (and the EXR writer's own temporary file).
+    kept = attempt_temp(service.output(job, 1), 1, "w-dead")
+    service.output(job, 1).rename(kept)
+    stray = attempt_temp(service.output(job, 2), 1, "w-dead")
+    service.output(job, 2).rename(stray)
+    stray.write_bytes(b"half a frame")
+    writer_tmp = stray.parent / f".{stray.name}.tmp"
+    writer_tmp.write_bytes(b"")
+    service.clock.advance(11)
+    requeued = service.store.check_outputs(service.settings.outputs_dir, grace=10)
+    assert [(j, f) for j, f, _ in requeued] == [(job, 2)]
+    assert service.output(job, 1).read_bytes() == originals[1] and not kept.exists()
+    assert not stray.exists() and not writer_tmp.exists()
+    assert [(o.frame, o.attempt) for o in service.drain()] == [(2, 2)]
+    assert {f: service.output(job, f).read_bytes() for f in (1, 2)} == originals
+    folder = service.output(job, 1).parent
+    assert sorted(p.name for p in folder.iterdir()) == sorted(
+        service.output(job, f).name for f in (1, 2))
+
+
 # -- geometry kept, refit or rebuilt between frames -----------------------------------------
 
 ANIMATED = """#usda 1.0

@@ -123,7 +123,10 @@ class Serve:
         self.client.close()
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
+        """SIGTERM: `serve` stops its API, then its workers (each hands its frame back), and
+        exits 0; none of its processes outlives it."""
+        signalled = self.proc.poll() is None
+        if signalled:
             self.proc.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout=30)
@@ -131,15 +134,18 @@ class Serve:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait()
         self.client.close()
-        # Workers end with their parent (SIGTERM via PR_SET_PDEATHSIG, or their watch thread);
-        # the signal reaches them as the parent exits, so give them a moment to finish.
+        # Workers still running after `serve` (it was killed) end with it: SIGTERM via
+        # PR_SET_PDEATHSIG, or their watch thread; give them a moment to finish.
         deadline = time.monotonic() + 10
         while _group_alive(self.proc.pid) and time.monotonic() < deadline:
             time.sleep(0.05)
-        with_group = _group_alive(self.proc.pid)
-        if with_group:
+        survivors = _group_members(self.proc.pid) if _group_alive(self.proc.pid) else []
+        if survivors:
             os.killpg(self.proc.pid, signal.SIGKILL)
-        assert not with_group, "worker processes outlived `serve`"
+        assert not survivors, (f"worker processes outlived `serve` (exit {self.proc.returncode}):"
+                               f" {survivors}\n{self.log()}")
+        if signalled:
+            assert self.proc.returncode == 0, f"serve exited {self.proc.returncode}: {self.log()}"
 
 
 def _alive(pid: int) -> bool:
@@ -154,6 +160,26 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _group_members(pgid: int) -> list[str]:
+    """The live (not zombie) processes of group `pgid`: pid, state, parent, kernel wait
+    channel, command line."""
+    members = []
+    for pid in (int(p) for p in os.listdir("/proc") if p.isdigit()):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().split(") ")[-1].split()
+            if int(fields[2]) != pgid or fields[0] == "Z":
+                continue
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                command = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            with open(f"/proc/{pid}/wchan") as f:
+                wchan = f.read()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        members.append(f"pid {pid} state {fields[0]} ppid {fields[1]} wchan {wchan}: {command}")
+    return members
+
+
 def _group_alive(pgid: int) -> bool:
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline:
@@ -161,17 +187,7 @@ def _group_alive(pgid: int) -> bool:
             os.killpg(pgid, 0)
         except ProcessLookupError:
             return False
-        pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
-        members = []
-        for pid in pids:
-            try:
-                with open(f"/proc/{pid}/stat") as f:
-                    fields = f.read().split(") ")[-1].split()
-            except (FileNotFoundError, ProcessLookupError):
-                continue
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                members.append(pid)
-        if not members:
+        if not _group_members(pgid):
             return False
         time.sleep(0.1)
     return True
@@ -524,6 +540,7 @@ def test_stopping_the_service_hands_running_frames_back(serve):
     [attempt] = store.attempts_of(frame.id)
     assert attempt.state == "released" and "handed back to the queue" in attempt.log
     assert [w["state"] for w in store.list_workers(LEASE_TTL, include_stopped=True)] == ["stopped"]
+    assert "did not stop" not in server.log()
     store.close()
     print(f"\nSIGTERM: service and worker stopped in {stopped_in:.2f}s, frame handed back")
 
