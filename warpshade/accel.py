@@ -102,7 +102,7 @@ class Geometry:
                                  smooth=tris.count > 0 and not tris.flat,
                                  instances=has_instances)
         data = self.data
-        arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
+        arr = _device_array
         flat_indices = tris.indices[:tris.mesh_count]
         same_topology = bool(self.meshes) and np.array_equal(self._indices_host, flat_indices)
         if same_topology and np.array_equal(self._points_host, tris.points):
@@ -116,13 +116,13 @@ class Geometry:
             self._build_meshes(tris.points, flat_indices)
         self._indices_host, self._points_host = flat_indices, tris.points
         data.normals = arr(tris.normals, wp.vec3)
-        data.normal_index = arr(tris.normal_index.ravel(), wp.int32)
+        data.normal_index = arr(tris.normal_index, wp.int32)
         data.tri_material = arr(tris.material, wp.int32)
         data.tri_double_sided = arr(tris.double_sided, wp.int32)
         data.uvs = arr(tris.uvs, wp.vec2)
-        data.uv_index = arr(tris.uv_index.ravel(), wp.int32)
+        data.uv_index = arr(tris.uv_index, wp.int32)
         data.colors = arr(tris.colors, wp.vec3)
-        data.color_index = arr(tris.color_index.ravel(), wp.int32)
+        data.color_index = arr(tris.color_index, wp.int32)
         data.tri_prim = arr(tris.prim, wp.int32)
         data.tri_instance = arr(tris.instance, wp.int32)
         if shapes.count:  # a BVH over a few boxes: rebuilt every time, it costs microseconds
@@ -150,7 +150,7 @@ class Geometry:
         data.split_axis, data.split_value = 0, 0.0
         if len(indices) >= SPLIT_MIN_TRIANGLES:
             rows, data.split_axis, data.split_value = _halves(points, indices)
-        parts = [wp.array(indices[r].ravel(), dtype=wp.int32, device=DEVICE) for r in rows]
+        parts = [_device_array(indices[r], wp.int32) for r in rows]
         self._part_indices = parts  # the meshes point into these arrays
         if len(indices):
             self.meshes = _in_parallel([
@@ -191,6 +191,18 @@ class Geometry:
         self._instance_upper = arr(instances.upper, wp.vec3)
         self.instance_bvh = wp.Bvh(self._instance_lower, self._instance_upper)
         data.instance_bvh = self.instance_bvh.id
+
+
+def _device_array(a: np.ndarray, dtype) -> wp.array:
+    """`a` as a Warp array of `dtype` (multi-column arrays flattened for scalar dtypes). On
+    the CPU device a contiguous array is shared, not copied; an index array broadcast from
+    one row (every corner at entry 0, no mesh has the attribute) becomes zeros."""
+    if dtype == wp.int32 and a.ndim > 1 and a.size and a.strides[0] == 0 and not a[0].any():
+        return wp.zeros(a.size, dtype=dtype, device=DEVICE)
+    if dtype == wp.int32 or dtype == wp.float32:
+        a = a.reshape(-1)
+    return wp.array(np.ascontiguousarray(a), dtype=dtype, device=DEVICE,
+                    copy=DEVICE != "cpu")
 
 
 def _halves(points: np.ndarray, indices: np.ndarray):

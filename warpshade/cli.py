@@ -247,5 +247,17 @@ def main(argv: list[str] | None = None) -> int:
         log.removeHandler(handler)
 
 
+def run() -> None:
+    """The `warpshade` command: `main()`, then exit at once. By then every file a command
+    wrote is closed and in place (EXRs are written to a temporary name, fsynced, renamed);
+    what is left is freeing the scene, its BVHs and Warp's runtime, about 0.2 s for a
+    1.3 M-triangle stage, which the operating system does at once when the process ends."""
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

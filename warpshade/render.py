@@ -36,6 +36,8 @@ OFFSET_POSITION_FRACTION = 1.0e-5
 # Physical mode: the light samples' random numbers come from a stream of their own, keyed by
 # (seed, pixel, pixel sample, light), apart from the pixel jitter's.
 LIGHT_STREAM = 0x5EED
+# Columns per block of pixels a tile visits in turn (render_tile).
+PIXEL_BLOCK = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,12 +171,29 @@ def _make_render_kernel(features: KernelFeatures):
     @wp.kernel(module="unique")
     def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
                     cam: CameraData, offset_scene: float, offset_position: float, width: int,
-                    height: int, row0: int,
+                    height: int, row0: int, rows: int,
                     spp: int, nx: int, ny: int, stratified: int, seed: int,
                     image: wp.array(dtype=wp.vec4), aov: AovData, textures: TextureData):
+        # The tile's pixels in blocks of PIXEL_BLOCK columns × its rows, one block after the
+        # other (the last one narrower): neighbouring rays visit the same BVH nodes while they
+        # are still in the cache. Each pixel's value does not depend on the order.
         tid = wp.tid()
-        j = row0 + tid / width
-        i = tid - (tid / width) * width
+        full_blocks = width / PIXEL_BLOCK
+        in_full = full_blocks * PIXEL_BLOCK * rows
+        block_width = int(PIXEL_BLOCK)
+        first_column = int(0)
+        local = tid
+        if tid < in_full:
+            block = tid / (PIXEL_BLOCK * rows)
+            first_column = block * PIXEL_BLOCK
+            local = tid - block * PIXEL_BLOCK * rows
+        else:
+            block_width = width - full_blocks * PIXEL_BLOCK
+            first_column = full_blocks * PIXEL_BLOCK
+            local = tid - in_full
+        r = local / block_width
+        i = first_column + local - r * block_width
+        j = row0 + r
         if j >= height:
             return
         pixel = j * width + i
@@ -396,7 +415,7 @@ class Renderer:
             wp.launch(kernel, dim=count * width, device=DEVICE,
                       inputs=[self.geometry.data, self.materials, self.lights, self.camera,
                               self.offset_scene, self.offset_position, width, height, row0,
-                              settings.spp, nx, ny,
+                              count, settings.spp, nx, ny,
                               int(settings.sampler == "stratified"), settings.seed, image, aov,
                               self.textures])
             if progress is not None:

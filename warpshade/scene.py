@@ -24,6 +24,12 @@ LIGHT_RECT = 3
 LIGHT_DISK = 4
 
 
+def corners_at_first_entry(count: int) -> np.ndarray:
+    """A (count, 3) index with every corner at entry 0, as a read-only broadcast view (no
+    memory for a million triangles that have no such attribute)."""
+    return np.broadcast_to(np.zeros((1, 3), np.int32), (count, 3))
+
+
 @dataclasses.dataclass
 class Triangles:
     """Every rendered mesh face, fan-triangulated, world space, counter-clockwise front.
@@ -54,11 +60,11 @@ class Triangles:
         if self.uvs is None:
             self.uvs = np.zeros((1, 2), np.float32)
         if self.uv_index is None:
-            self.uv_index = np.zeros((len(self.indices), 3), np.int32)
+            self.uv_index = corners_at_first_entry(len(self.indices))
         if self.colors is None:
             self.colors = np.full((1, 3), 0.18, np.float32)
         if self.color_index is None:
-            self.color_index = np.zeros((len(self.indices), 3), np.int32)
+            self.color_index = corners_at_first_entry(len(self.indices))
         if self.mesh_count is None:
             self.mesh_count = len(self.indices)  # every face is flat shaded (no normal interpolation needed)
 

@@ -8,7 +8,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
 
 from ..errors import SceneError
-from ..scene import Camera, Instances, Materials, Scene, Shapes, Triangles
+from ..scene import Camera, Instances, Materials, Scene, Shapes, Triangles, corners_at_first_entry
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
@@ -527,12 +527,12 @@ def _concatenate_meshes(parts, part_prims, origin, mesh_count=None) -> Triangles
     return Triangles(
         points=points,
         indices=np.concatenate([p.indices + o for p, o in zip(world_parts, offsets)]
-                               + [p.indices for p in parts[mesh_count:]]).astype(np.int32),
+                               + [p.indices for p in parts[mesh_count:]], dtype=np.int32),
         mesh_count=int(sum(len(p.indices) for p in world_parts)),
-        normals=np.concatenate([p.normals for p in parts]).astype(np.float32),
-        normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)])
-        .astype(np.int32),
-        material=np.concatenate([p.face_material for p in parts]).astype(np.int32),
+        normals=np.concatenate([p.normals for p in parts], dtype=np.float32),
+        normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)],
+                                    dtype=np.int32),
+        material=np.concatenate([p.face_material for p in parts], dtype=np.int32),
         double_sided=np.concatenate([np.full(len(p.indices), int(p.double_sided), np.int32)
                                      for p in parts]),
         prim=np.concatenate([np.full(len(p.indices), i, np.int32)
@@ -549,6 +549,10 @@ def _uv_arrays(parts) -> dict:
     out = {}
     for values_name, index_name, placeholder in (("uvs", "uv_index", (0.0, 0.0)),
                                                  ("colors", "color_index", (0.18,) * 3)):
+        if all(getattr(p, values_name) is None for p in parts):
+            out[values_name] = np.asarray([placeholder], np.float32)
+            out[index_name] = corners_at_first_entry(sum(len(p.indices) for p in parts))
+            continue
         values = [np.asarray([placeholder], np.float32)]
         indices, offset = [], 1
         for p in parts:
