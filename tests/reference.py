@@ -758,6 +758,9 @@ def _camera_rays(stage: Usd.Stage, camera_path: str, width: int, height: int, of
     h_aperture = float(camera.GetHorizontalApertureAttr().Get(time))
     v_aperture = float(camera.GetVerticalApertureAttr().Get(time))
     focal_length = float(camera.GetFocalLengthAttr().Get(time))
+    # The window's centre on the aperture plane, in aperture units (conforming keeps it).
+    h_offset = float(camera.GetHorizontalApertureOffsetAttr().Get(time) or 0.0)
+    v_offset = float(camera.GetVerticalApertureOffsetAttr().Get(time) or 0.0)
     projection = camera.GetProjectionAttr().Get(time)
     world_from_camera = np.array(camera.ComputeLocalToWorldTransform(time), dtype=np.float64)
 
@@ -774,12 +777,14 @@ def _camera_rays(stage: Usd.Stage, camera_path: str, width: int, height: int, of
             raise ReferenceSceneError(f"{camera_path}.focalLength: must be positive, got {focal_length}")
         origins_camera = np.zeros(x.shape + (3,))
         directions_camera = np.stack(
-            [x * h_aperture / 2.0 / focal_length, y * v_aperture / 2.0 / focal_length, zeros - 1.0], axis=-1
+            [(x * h_aperture / 2.0 + h_offset) / focal_length, (y * v_aperture / 2.0 + v_offset) / focal_length,
+             zeros - 1.0], axis=-1
         )
     elif projection == UsdGeom.Tokens.orthographic:
         half_width = h_aperture / 2.0 / ORTHOGRAPHIC_APERTURE_PER_UNIT
         half_height = v_aperture / 2.0 / ORTHOGRAPHIC_APERTURE_PER_UNIT
-        origins_camera = np.stack([x * half_width, y * half_height, zeros], axis=-1)
+        origins_camera = np.stack([x * half_width + h_offset / ORTHOGRAPHIC_APERTURE_PER_UNIT,
+                                   y * half_height + v_offset / ORTHOGRAPHIC_APERTURE_PER_UNIT, zeros], axis=-1)
         directions_camera = np.stack([zeros, zeros, zeros - 1.0], axis=-1)
     else:
         raise ReferenceSceneError(f"{camera_path}.projection: unsupported projection {projection!r}")

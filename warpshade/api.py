@@ -128,14 +128,21 @@ def camera_matrices(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     world_from_camera = cam.world_from_camera.copy()
     world_from_camera[:3, 3] += scene.origin
     camera_from_world = np.linalg.inv(world_from_camera)
+    # x_ndc = (x − cx) / (hAperture/2) on the window plane (z = −1 for perspective, the
+    # camera's xy plane for orthographic), cx the horizontal aperture offset; y likewise.
+    h, v = cam.horizontal_aperture, cam.vertical_aperture
+    cx, cy = cam.horizontal_aperture_offset, cam.vertical_aperture_offset
     if cam.orthographic:
-        projection = np.diag([20.0 / cam.horizontal_aperture, 20.0 / cam.vertical_aperture,
-                              0.0, 1.0])
+        projection = np.diag([20.0 / h, 20.0 / v, 0.0, 1.0])
+        projection[0, 3] = -2.0 * cx / h
+        projection[1, 3] = -2.0 * cy / v
         projection[2, 3] = 1.0
     else:
         projection = np.zeros((4, 4))
-        projection[0, 0] = 2.0 * cam.focal_length / cam.horizontal_aperture
-        projection[1, 1] = 2.0 * cam.focal_length / cam.vertical_aperture
+        projection[0, 0] = 2.0 * cam.focal_length / h
+        projection[1, 1] = 2.0 * cam.focal_length / v
+        projection[0, 2] = 2.0 * cx / h
+        projection[1, 2] = 2.0 * cy / v
         projection[2, 3] = 1.0
         projection[3, 2] = -1.0
     # C order: OpenEXR reads the array's memory as rows.

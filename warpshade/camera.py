@@ -21,6 +21,8 @@ class CameraData:
     world_from_camera: wp.mat44
     half_width: float   # camera-space x extent at ndc x = 1 (per unit depth, or in units)
     half_height: float
+    center_x: float     # the window's centre (the aperture offsets), in the same measure
+    center_y: float
     orthographic: int
 
 
@@ -34,11 +36,13 @@ class Ray:
 def camera_ray(cam: CameraData, x_ndc: float, y_ndc: float) -> Ray:
     ray = Ray()
     if cam.orthographic != 0:
-        origin = wp.vec3(x_ndc * cam.half_width, y_ndc * cam.half_height, 0.0)
+        origin = wp.vec3(x_ndc * cam.half_width + cam.center_x,
+                         y_ndc * cam.half_height + cam.center_y, 0.0)
         direction = wp.vec3(0.0, 0.0, -1.0)
     else:
         origin = wp.vec3(0.0, 0.0, 0.0)
-        direction = wp.vec3(x_ndc * cam.half_width, y_ndc * cam.half_height, -1.0)
+        direction = wp.vec3(x_ndc * cam.half_width + cam.center_x,
+                            y_ndc * cam.half_height + cam.center_y, -1.0)
     ray.origin = wp.transform_point(cam.world_from_camera, origin)
     ray.direction = wp.normalize(wp.transform_vector(cam.world_from_camera, direction))
     return ray
@@ -47,11 +51,10 @@ def camera_ray(cam: CameraData, x_ndc: float, y_ndc: float) -> Ray:
 def camera_data(camera: Camera) -> CameraData:
     data = CameraData()
     data.world_from_camera = wp.mat44(*np.asarray(camera.world_from_camera, np.float32).ravel())
-    if camera.orthographic:
-        data.half_width = camera.horizontal_aperture * ORTHO_APERTURE_UNIT / 2.0
-        data.half_height = camera.vertical_aperture * ORTHO_APERTURE_UNIT / 2.0
-    else:
-        data.half_width = camera.horizontal_aperture / 2.0 / camera.focal_length
-        data.half_height = camera.vertical_aperture / 2.0 / camera.focal_length
+    scale = ORTHO_APERTURE_UNIT if camera.orthographic else 1.0 / camera.focal_length
+    data.half_width = camera.horizontal_aperture * scale / 2.0
+    data.half_height = camera.vertical_aperture * scale / 2.0
+    data.center_x = camera.horizontal_aperture_offset * scale
+    data.center_y = camera.vertical_aperture_offset * scale
     data.orthographic = int(camera.orthographic)
     return data

@@ -219,8 +219,9 @@ class Lights:
 @dataclasses.dataclass
 class Camera:
     """A pinhole or orthographic camera. world_from_camera (4, 4) float64 column convention;
-    apertures and focal length in the same unit (only their ratios matter for perspective;
-    orthographic apertures are tenths of a scene unit, as in USD)."""
+    apertures, their offsets (the window's centre) and focal length in the same unit (only
+    their ratios matter for perspective; orthographic apertures are tenths of a scene unit, as
+    in USD)."""
 
     path: str
     world_from_camera: np.ndarray
@@ -228,6 +229,8 @@ class Camera:
     vertical_aperture: float
     focal_length: float
     orthographic: bool = False
+    horizontal_aperture_offset: float = 0.0
+    vertical_aperture_offset: float = 0.0
 
 
 @dataclasses.dataclass

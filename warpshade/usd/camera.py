@@ -74,7 +74,8 @@ def settings_conform(render_settings, time) -> tuple[float, str]:
 def conform(camera: Camera, resolution, pixel_aspect: float, policy: str) -> Camera:
     """The camera with its apertures fitted to the image, as UsdRender's
     aspectRatioConformPolicy says: the image's aspect is width · pixelAspectRatio / height, and
-    the apertures then span the whole image (docs/contract.md, "Pixels and camera rays")."""
+    the apertures then span the whole image (docs/contract.md, "Pixels and camera rays"). The
+    aperture offsets stay: the window keeps its centre, as CameraUtilConformWindow keeps it."""
     width, height = resolution
     image = width * pixel_aspect / height
     h, v = camera.horizontal_aperture, camera.vertical_aperture
@@ -157,11 +158,20 @@ def read_camera(stage, path: str, time, world_from_camera: np.ndarray, source: s
             raise SceneError(f"{value!r} is not a positive finite number", layer=layer,
                              prim=path, attribute=name)
         values[name] = float(value)
+    for name, attr in (("horizontalApertureOffset", cam.GetHorizontalApertureOffsetAttr()),
+                       ("verticalApertureOffset", cam.GetVerticalApertureOffsetAttr())):
+        value = attr.Get(time)
+        if value is None or not math.isfinite(value):
+            raise SceneError(f"{value!r} is not a finite number", layer=layer, prim=path,
+                             attribute=name)
+        values[name] = float(value)
     return Camera(path=path, world_from_camera=world_from_camera,
                   horizontal_aperture=values["horizontalAperture"],
                   vertical_aperture=values["verticalAperture"],
                   focal_length=values["focalLength"],
-                  orthographic=cam.GetProjectionAttr().Get(time) == UsdGeom.Tokens.orthographic)
+                  orthographic=cam.GetProjectionAttr().Get(time) == UsdGeom.Tokens.orthographic,
+                  horizontal_aperture_offset=values["horizontalApertureOffset"],
+                  vertical_aperture_offset=values["verticalApertureOffset"])
 
 
 def framing_camera(lower, upper, resolution, up_axis: str) -> Camera:

@@ -452,12 +452,7 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
         prim = stage.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) else None
         world = (np.array(xforms.GetLocalToWorldTransform(prim), np.float64).T
                  if prim and prim.IsA(UsdGeom.Xformable) else np.eye(4))
-        camera = cameras.read_camera(stage, path, time, world, source)
-        usd_camera = UsdGeom.Camera(prim)
-        if usd_camera.GetHorizontalApertureOffsetAttr().Get(time) \
-                or usd_camera.GetVerticalApertureOffsetAttr().Get(time):
-            diag.warn("camera aperture offsets are not applied (the image stays centred)", path)
-        return camera
+        return cameras.read_camera(stage, path, time, world, source)
 
     if settings.camera:
         return read(resolve_camera(stage, settings.camera), "--camera")
