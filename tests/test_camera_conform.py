@@ -93,3 +93,59 @@ def test_bad_conform_settings_are_named(tmp_path, capsys, attribute, value, expe
     err = capsys.readouterr().err
     assert expect in err and "/Render/Settings" in err
     assert not (tmp_path / "out.exr").exists()
+
+
+def with_products(stage, tmp_path):
+    """Two RenderProducts of the stage's settings: /Render/Plain inherits the settings'
+    conform attributes, /Render/Own authors pixelAspectRatio 0.5 and cropAperture."""
+    settings = UsdRender.Settings(stage.GetPrimAtPath("/Render/Settings"))
+    plain = UsdRender.Product.Define(stage, "/Render/Plain")
+    plain.CreateProductNameAttr(str(tmp_path / "plain.exr"))
+    own = UsdRender.Product.Define(stage, "/Render/Own")
+    own.CreateProductNameAttr(str(tmp_path / "own.exr"))
+    own.CreatePixelAspectRatioAttr(0.5)
+    own.CreateAspectRatioConformPolicyAttr("cropAperture")
+    settings.CreateProductsRel().SetTargets(["/Render/Plain", "/Render/Own"])
+    path = tmp_path / "products.usda"
+    stage.GetRootLayer().Export(str(path))
+    return path
+
+
+def test_a_render_product_conforms_with_its_own_attributes(tmp_path):
+    """UsdRender.Product is a SettingsBase: what it authors overrides the Settings' for its
+    own output, and the other products keep the Settings'."""
+    path = with_products(stage_with(), tmp_path)
+    assert main(["render", str(path), "-q"]) == 0
+    from warpshade.film import read_exr
+    plain, own = (read_exr(str(tmp_path / name)).astype(np.float64)
+                  for name in ("plain.exr", "own.exr"))
+    stage = stage_with()
+    np.testing.assert_array_equal(plain, warpshade.render_stage(stage).image)
+    # cropAperture with pixel aspect 0.5: the apertures (18·0.9, 18), as in CASES.
+    settings = warpshade.RenderSettings(pixel_aspect=0.5, conform_policy="cropAperture")
+    np.testing.assert_array_equal(own, warpshade.render_stage(stage, settings).image)
+    camera = usd.load_scene(stage, settings).camera
+    assert (camera.horizontal_aperture, camera.vertical_aperture) == pytest.approx((16.2, 18.0))
+    assert not np.allclose(plain, own)
+    stage.GetPrimAtPath("/Render/Settings").GetAttribute("pixelAspectRatio").Set(0.5)
+    stage.GetPrimAtPath("/Render/Settings").GetAttribute("aspectRatioConformPolicy").Set(
+        "cropAperture")
+    np.testing.assert_array_equal(own, warpshade.render_stage(stage).image)
+
+
+def test_a_bad_product_conform_attribute_is_named(tmp_path, capsys):
+    stage = stage_with()
+    path = with_products(stage, tmp_path)
+    stage.GetPrimAtPath("/Render/Own").GetAttribute("pixelAspectRatio").Set(-1.0)
+    stage.GetRootLayer().Export(str(path))
+    assert main(["render", str(path), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "/Render/Own" in err and "pixelAspectRatio" in err
+    assert not (tmp_path / "plain.exr").exists() and not (tmp_path / "own.exr").exists()
+
+
+@pytest.mark.parametrize("field,value", [("pixel_aspect", 0.0), ("pixel_aspect", float("nan")),
+                                         ("conform_policy", "squash")])
+def test_bad_conform_settings_in_the_api_are_named(field, value):
+    with pytest.raises(warpshade.SettingsError, match=field):
+        warpshade.RenderSettings(**{field: value})

@@ -178,6 +178,8 @@ def _render(args) -> int:
                                 "render settings name no RenderProduct)")
         jobs = [(p.path, settings.replace(camera=args.camera or p.camera,
                                           resolution=args.res or p.resolution,
+                                          pixel_aspect=p.pixel_aspect,
+                                          conform_policy=p.conform_policy,
                                           aovs=tuple(dict.fromkeys(settings.aovs + p.aovs)),
                                           half_aovs=settings.half_aovs + p.half_aovs))
                 for p in products]

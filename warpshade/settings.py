@@ -6,6 +6,7 @@ value is checked here, so a bad value fails before any USD is read.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 
@@ -26,6 +27,9 @@ AOVS = ("depth", "normal", "albedo", "position", "primId", "instanceId")
 # Light units (docs/contract.md): "classic" is the contract's Is with no falloff; "physical" is
 # the irradiance UsdLux lights deliver ("Physical light units").
 LIGHT_UNITS = ("classic", "physical")
+# UsdRender.SettingsBase's aspectRatioConformPolicy tokens; the first is the schema's fallback.
+CONFORM_POLICIES = ("expandAperture", "cropAperture", "adjustApertureWidth",
+                    "adjustApertureHeight", "adjustPixelAspectRatio")
 DEFAULT_LIGHT_UNITS = "classic"
 # Samples per area light and shaded point in physical mode (an nx × ny stratified grid, as for
 # spp). 16 leaves 2-6% noise per pixel (1 spp) under a light about as large as its distance
@@ -59,6 +63,11 @@ class RenderSettings:
         UsdLux light delivers); else the render settings' warpshade:lightUnits, else classic.
     light_samples: stratified samples per area light and shaded point in physical mode (each
         with its own shadow ray); else the render settings' warpshade:lightSamples, else 16.
+    pixel_aspect: the pixels' width over their height; else the render settings'
+        pixelAspectRatio (a RenderProduct's own, for its product), else 1.
+    conform_policy: how the camera's apertures fit the image (one of CONFORM_POLICIES, as
+        UsdRender's aspectRatioConformPolicy); else the render settings' (a RenderProduct's
+        own, for its product), else expandAperture.
     """
 
     resolution: tuple[int, int] | None = None
@@ -77,6 +86,8 @@ class RenderSettings:
     default_light: bool = True
     light_units: str | None = None
     light_samples: int | None = None
+    pixel_aspect: float | None = None
+    conform_policy: str | None = None
 
     def __post_init__(self):
         if self.resolution is not None:
@@ -98,6 +109,14 @@ class RenderSettings:
                                 f"{', '.join(LIGHT_UNITS)}")
         if self.light_samples is not None:
             check_light_samples(self.light_samples, "light_samples")
+        if self.pixel_aspect is not None and not (
+                isinstance(self.pixel_aspect, (int, float)) and math.isfinite(self.pixel_aspect)
+                and self.pixel_aspect > 0):
+            raise SettingsError(f"pixel_aspect: {self.pixel_aspect!r} is not a positive finite "
+                                "number")
+        if self.conform_policy is not None and self.conform_policy not in CONFORM_POLICIES:
+            raise SettingsError(f"conform_policy: {self.conform_policy!r} is not one of "
+                                f"{', '.join(CONFORM_POLICIES)}")
         if self.camera is not None and not self.camera.strip():
             raise SettingsError("camera: empty; give a camera prim path or name")
         unknown = [a for a in self.aovs if a not in AOVS]

@@ -13,7 +13,7 @@ from pxr import Sdf, UsdGeom, UsdRender
 
 from ..errors import SceneError, SettingsError
 from ..scene import Camera
-from ..settings import LIGHT_UNITS, check_light_samples, check_resolution
+from ..settings import CONFORM_POLICIES, LIGHT_UNITS, check_light_samples, check_resolution
 
 DEFAULT_RESOLUTION = (640, 480)
 # The framing camera: a 35 mm lens on USD's default 20.955 mm aperture, with a margin so the
@@ -47,28 +47,35 @@ def settings_resolution(render_settings, time):
     return check_resolution(tuple(value), source=f"{render_settings.GetPath()}.resolution")
 
 
-# UsdRender.SettingsBase's aspectRatioConformPolicy tokens; the first is the schema's fallback.
-CONFORM_POLICIES = ("expandAperture", "cropAperture", "adjustApertureWidth",
-                    "adjustApertureHeight", "adjustPixelAspectRatio")
-
-
 def settings_conform(render_settings, time) -> tuple[float, str]:
     """(pixelAspectRatio, aspectRatioConformPolicy) of the render settings, or the schema's
     fallbacks (1, expandAperture) without a settings prim. Raises SceneError naming the
     attribute for a pixel aspect that is not a positive finite number or an unknown policy."""
     if render_settings is None:
         return 1.0, CONFORM_POLICIES[0]
-    aspect = render_settings.GetPixelAspectRatioAttr().Get(time)
-    aspect = 1.0 if aspect is None else float(aspect)
-    if not math.isfinite(aspect) or aspect <= 0:
-        raise SceneError(f"{aspect!r} is not a positive finite number",
-                         prim=str(render_settings.GetPath()), attribute="pixelAspectRatio")
-    policy = render_settings.GetAspectRatioConformPolicyAttr().Get(time) or CONFORM_POLICIES[0]
-    if policy not in CONFORM_POLICIES:
+    aspect, policy = conform_attributes(render_settings, time, authored_only=False)
+    return (1.0 if aspect is None else aspect), (policy or CONFORM_POLICIES[0])
+
+
+def conform_attributes(prim, time, authored_only: bool = True):
+    """(pixelAspectRatio, aspectRatioConformPolicy) of a UsdRender.SettingsBase prim (the
+    Settings, or a Product, whose authored values override the Settings' for its output);
+    None for those not authored when `authored_only`. Raises SceneError naming the attribute
+    for a pixel aspect that is not a positive finite number or an unknown policy."""
+    base = UsdRender.SettingsBase(prim)
+    values = []
+    for attr in (base.GetPixelAspectRatioAttr(), base.GetAspectRatioConformPolicyAttr()):
+        values.append(attr.Get(time) if attr.HasAuthoredValue() or not authored_only else None)
+    aspect, policy = values
+    if aspect is not None:
+        aspect = float(aspect)
+        if not math.isfinite(aspect) or aspect <= 0:
+            raise SceneError(f"{aspect!r} is not a positive finite number",
+                             prim=str(prim.GetPath()), attribute="pixelAspectRatio")
+    if policy is not None and policy not in CONFORM_POLICIES:
         raise SceneError(f"{policy!r} is not one of {', '.join(CONFORM_POLICIES)}",
-                         prim=str(render_settings.GetPath()),
-                         attribute="aspectRatioConformPolicy")
-    return aspect, str(policy)
+                         prim=str(prim.GetPath()), attribute="aspectRatioConformPolicy")
+    return aspect, (None if policy is None else str(policy))
 
 
 def conform(camera: Camera, resolution, pixel_aspect: float, policy: str) -> Camera:

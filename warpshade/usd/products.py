@@ -1,5 +1,6 @@
 """UsdRender products: each RenderProduct is one EXR (its productName) holding the colour and the
-AOVs its orderedVars name, with the product's own camera and resolution when it has them."""
+AOVs its orderedVars name, with the product's own camera, resolution, pixelAspectRatio and
+aspectRatioConformPolicy when it has them."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,6 +9,7 @@ from pxr import UsdRender
 
 from ..errors import SceneError
 from ..settings import check_resolution
+from .camera import conform_attributes
 
 # RenderVar sourceName → warpshade output. "color" is always written (R, G, B, A).
 SOURCE_NAMES = {
@@ -26,6 +28,8 @@ class Product:
     path: str                  # the productName (may hold a frame token)
     camera: str | None         # its own camera, else the settings'
     resolution: tuple[int, int] | None
+    pixel_aspect: float | None     # its own pixelAspectRatio, else the settings'
+    conform_policy: str | None     # its own aspectRatioConformPolicy, else the settings'
     aovs: tuple[str, ...]
     half_aovs: tuple[str, ...]
 
@@ -50,6 +54,7 @@ def read_products(render_settings, time, diag) -> list[Product]:
         if product.GetResolutionAttr().HasAuthoredValue():
             resolution = check_resolution(tuple(product.GetResolutionAttr().Get(time)),
                                           source=f"{path}.resolution")
+        pixel_aspect, policy = conform_attributes(prim, time)
         aovs, half = [], []
         for var_path in product.GetOrderedVarsRel().GetForwardedTargets():
             var = UsdRender.Var(stage.GetPrimAtPath(var_path))
@@ -64,5 +69,7 @@ def read_products(render_settings, time, diag) -> list[Product]:
                 if str(var.GetDataTypeAttr().Get(time)) in HALF_TYPES:
                     half.append(output)
         products.append(Product(path=str(name), camera=str(cameras[0]) if cameras else None,
-                                resolution=resolution, aovs=tuple(aovs), half_aovs=tuple(half)))
+                                resolution=resolution, pixel_aspect=pixel_aspect,
+                                conform_policy=policy, aovs=tuple(aovs),
+                                half_aovs=tuple(half)))
     return products

@@ -157,10 +157,11 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
+    pixel_aspect, policy = cameras.settings_conform(render_settings, time)
     camera = cameras.conform(
         _choose_camera(stage, settings, render_settings, walk.cameras, time, walk.xforms,
                        (lower, upper), resolution, diag),
-        resolution, *cameras.settings_conform(render_settings, time))
+        resolution, settings.pixel_aspect or pixel_aspect, settings.conform_policy or policy)
     # Light units and samples: flags over the render settings' warpshade: attributes.
     walk.lights.resolve(
         settings.light_units or cameras.settings_light_units(render_settings, time)
