@@ -106,19 +106,26 @@ def write_stage(path: str, triangles: int = 1_300_000) -> str:
     dome = UsdLux.DomeLight.Define(stage, "/World/Lights/Sky")
     dome.CreateIntensityAttr(0.15)
 
+    camera = define_camera_and_settings(stage, RESOLUTION)
+    camera.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.6, 4.2))
+    camera.AddRotateXOp().Set(-10.0)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def define_camera_and_settings(stage, resolution):
+    """/World/Camera (35 mm lens, 36 mm aperture of the image's aspect; the caller places it)
+    and /Render/Settings rendering it at `resolution`; /World becomes the default prim."""
     camera = UsdGeom.Camera.Define(stage, "/World/Camera")
     camera.CreateFocalLengthAttr(35.0)
     camera.CreateHorizontalApertureAttr(36.0)
-    camera.CreateVerticalApertureAttr(36.0 * RESOLUTION[1] / RESOLUTION[0])
-    camera.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.6, 4.2))
-    camera.AddRotateXOp().Set(-10.0)
+    camera.CreateVerticalApertureAttr(36.0 * resolution[1] / resolution[0])
     settings = UsdRender.Settings.Define(stage, "/Render/Settings")
-    settings.CreateResolutionAttr(Gf.Vec2i(*RESOLUTION))
+    settings.CreateResolutionAttr(Gf.Vec2i(*resolution))
     settings.CreateCameraRel().SetTargets([camera.GetPath()])
     stage.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
     stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
-    stage.GetRootLayer().Save()
-    return path
+    return camera
 
 
 if __name__ == "__main__":

@@ -37,13 +37,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Usd, UsdGeom, UsdLux, UsdRender
+from pxr import Gf, Usd, UsdGeom, UsdLux
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from scenes import define_blob, define_ground  # noqa: E402  (bench/scenes.py)
+from scenes import define_blob, define_camera_and_settings, define_ground  # noqa: E402  (bench/scenes.py)
 
 RESULTS = ROOT / "bench" / "results" / "service_throughput.json"
 START_TIMEOUT = 120.0
@@ -90,19 +90,11 @@ def write_stage(path: str | os.PathLike, frames: int, resolution=(320, 180),
     lamp.CreateIntensityAttr(0.4)
     UsdLux.DomeLight.Define(stage, "/World/Lights/Sky").CreateIntensityAttr(0.15)
 
-    camera = UsdGeom.Camera.Define(stage, "/World/Camera")
-    camera.CreateFocalLengthAttr(35.0)
-    camera.CreateHorizontalApertureAttr(36.0)
-    camera.CreateVerticalApertureAttr(36.0 * resolution[1] / resolution[0])
+    camera = define_camera_and_settings(stage, resolution)
     dolly = camera.AddTranslateOp()
     dolly.Set(Gf.Vec3d(0.0, 0.8, 6.0), Usd.TimeCode(1.0))
     dolly.Set(Gf.Vec3d(0.0, 0.6, 4.5), Usd.TimeCode(float(frames)))
     camera.AddRotateXOp().Set(-10.0)
-    settings = UsdRender.Settings.Define(stage, "/Render/Settings")
-    settings.CreateResolutionAttr(Gf.Vec2i(*resolution))
-    settings.CreateCameraRel().SetTargets([camera.GetPath()])
-    stage.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
-    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
     stage.GetRootLayer().Save()
     return str(path)
 

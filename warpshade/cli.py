@@ -256,8 +256,11 @@ def run() -> None:
     1.3 M-triangle stage, which the operating system does at once when the process ends."""
     code = main()
     logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a reader that went away (`| head`), or a closed stream
+            pass
     os._exit(code)
 
 
