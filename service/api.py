@@ -74,6 +74,8 @@ class JobRequest(BaseModel):
                                    description="output file name; default: the scene's stem")
     output: StrictStr = Field(jobspec.DEFAULT_OUTPUT, max_length=1000, description=(
         "frame path template under DIR/outputs; fields {job}, {name}, {frame}"))
+    paused: StrictBool = Field(False, description=(
+        "submit on hold: no frame runs until POST /v1/jobs/{id}/resume"))
 
 
 class FrameCounts(BaseModel):

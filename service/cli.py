@@ -4,7 +4,7 @@
                     [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]
     warpshade worker --data DIR [--db postgresql://...] [--queue poll|procrastinate]
     warpshade submit STAGE [--frames 1-48] [--res WxH] [--spp N] [--camera PATH]
-                     [--priority P] [--server URL] [--wait]
+                     [--priority P] [--paused] [--server URL] [--wait]
     warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
     warpshade workers
 
@@ -80,6 +80,8 @@ def add_commands(commands) -> None:
                         help="physical units: samples per area light (default: the stage's, "
                              "else 16)")
     submit.add_argument("--priority", type=int, default=0, help="higher runs first (default 0)")
+    submit.add_argument("--paused", action="store_true",
+                        help="submit on hold: nothing renders until `warpshade resume ID`")
     submit.add_argument("--name", help="output file name (default: the stage's stem)")
     submit.add_argument("--output", help="frame path template under DIR/outputs (default "
                                          "{job}/{name}.{frame:04d}.exr)")
@@ -217,7 +219,8 @@ def _submit(args) -> int:
                             resolution=list(args.res) if args.res else None, spp=args.spp,
                             camera=args.camera, shadows=args.shadows, seed=args.seed,
                             priority=args.priority, name=args.name, output=args.output,
-                            light_units=args.light_units, light_samples=args.light_samples)
+                            light_units=args.light_units, light_samples=args.light_samples,
+                            paused=args.paused or None)
         print(job["id"], flush=True)
         if not args.quiet:
             print(f"warpshade: job {job['id']} {job['state']}: {job['frames']['total']} frames "

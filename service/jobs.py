@@ -39,6 +39,7 @@ class JobSpec:
                                # light_units, light_samples
     priority: int
     output: str                # template relative to DIR/outputs
+    paused: bool = False       # submitted on hold: no frame runs until the job is resumed
 
     def output_path(self, job_id: int, frame: int) -> str:
         """The frame's output, relative to DIR/outputs (POSIX separators)."""
@@ -194,7 +195,7 @@ def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resol
               spp: int = 1, camera: str | None = None, shadows: bool = False, priority: int = 0,
               seed: int = 0, name: str | None = None, output: str = DEFAULT_OUTPUT,
               light_units: str | None = None, light_samples: int | None = None,
-              uploaded=lambda scene_id: None) -> JobSpec:
+              paused: bool = False, uploaded=lambda scene_id: None) -> JobSpec:
     """Check a job request. `uploaded(id)` returns (path, file name) of an uploaded scene,
     or None. Raises InvalidRequest naming the first field at fault."""
     found = {}
@@ -213,4 +214,4 @@ def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resol
     render["origin_time"] = frame_list[0]
     return JobSpec(scene=scene, scene_path=scene_path, name=job_name(name, stem_of),
                    frames=frame_list, render=render, priority=priority,
-                   output=check_output_template(output))
+                   output=check_output_template(output), paused=paused)

@@ -398,7 +398,8 @@ class JobStore:
                 job_id = conn.execute(jobs.insert().values(
                     name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
                     render=spec.render, output=spec.output, priority=spec.priority,
-                    paused=False, canceled=False, created_at=now)).inserted_primary_key[0]
+                    paused=spec.paused, canceled=False,
+                    created_at=now)).inserted_primary_key[0]
                 outputs = [spec.output_path(job_id, f) for f in spec.frames]
                 taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
                                      .where(frames.c.output.in_(outputs)).limit(1)).first()

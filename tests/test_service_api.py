@@ -167,6 +167,17 @@ def test_pause_resume_cancel_retry(live):
     assert live.http.get(f"/v1/jobs/{job}").json()["state"] == "succeeded"
 
 
+def test_a_job_submitted_on_hold_runs_nothing_until_resumed(live):
+    held = live.submit(scene="cornell_box.usda", frames="1-2", paused=True).json()
+    assert (held["state"], held["paused"], held["frames"]["queued"]) == ("paused", True, 2)
+    assert live.submit(scene="cornell_box.usda", frames="1", paused="yes",
+                       name="other").status_code == 422
+    assert live.drain() == []
+    assert live.http.post(f"/v1/jobs/{held['id']}/resume").json()["state"] == "queued"
+    assert [o.frame for o in live.drain()] == [1, 2]
+    assert live.http.get(f"/v1/jobs/{held['id']}").json()["state"] == "succeeded"
+
+
 def test_workers_are_listed_with_their_frame(live):
     worker = live.worker()
     seen = []

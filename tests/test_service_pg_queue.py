@@ -52,37 +52,45 @@ def tasks(url: str, *statuses: str) -> list[tuple]:
             (TASK, list(statuses))).fetchall()
 
 
-def test_frames_run_as_procrastinate_tasks_and_a_task_for_a_done_frame_is_a_no_op(
+def test_frames_run_as_procrastinate_tasks_and_a_task_for_a_held_or_done_frame_is_a_no_op(
         serve, pg_url, tmp_path):
+    from service.store import JobStore
+
     server = serve(workers=2)
     settings = {"resolution": [32, 24]}
     jobs = [server.client.submit(scene="cornell_box.usda", frames="1-3", **settings)["id"]
             for _ in range(3)]
-    # Queued behind those 9 frames (FIFO), so the pause lands before a worker reaches it.
-    paused = server.client.submit(scene="showcase.usda", frames="1-2", **settings)["id"]
-    server.client.action(paused, "pause")
-    direct = DirectRenders(tmp_path / "direct")
-    for job_id in jobs:
-        check_outputs(server, server.wait_job(job_id), direct, "cornell_box.usda", range(1, 4),
-                      same_bytes=True, **settings)
-    assert server.client.job(paused)["state"] == "paused"  # its tasks were no-ops
-    assert server.client.action(paused, "resume")["state"] in ("queued", "running")
-    check_outputs(server, server.wait_job(paused), direct, "showcase.usda", range(1, 3),
-                  same_bytes=True, **settings)
-    wait_until(lambda: tasks(pg_url, "todo", "doing") == [], 30, "every task finished")
-    # A late or duplicate task for a published frame changes nothing.
-    frame = server.frame(jobs[0], 2)
+    held = server.client.submit(scene="showcase.usda", frames="1-2", paused=True, **settings)
+    assert (held["state"], held["paused"]) == ("paused", True)
+    held = held["id"]
+    store = JobStore(pg_url)
     dispatcher = Dispatcher(pg_url, stalled_after=LEASE_TTL)
     try:
-        from service.store import JobStore
-
-        store = JobStore(pg_url)
-        [(frame_id, _)] = [(f.id, f.frame) for f in store.frames_of(jobs[0]) if f.frame == 2]
+        # Submitting on hold deferred no task; tasks for its frames (late, or from elsewhere)
+        # run and change nothing.
+        assert {frame for _, frame, _ in tasks(pg_url, "todo", "doing", "succeeded")}.isdisjoint(
+            f.id for f in store.frames_of(held))
+        dispatcher.defer([(f.id, 0) for f in store.frames_of(held)])
+        direct = DirectRenders(tmp_path / "direct")
+        for job_id in jobs:
+            check_outputs(server, server.wait_job(job_id), direct, "cornell_box.usda",
+                          range(1, 4), same_bytes=True, **settings)
+        wait_until(lambda: tasks(pg_url, "todo", "doing") == [], 30, "the held job's tasks ran")
+        assert server.client.job(held)["state"] == "paused"
+        assert [(f["state"], f["attempt"]) for f in server.client.frames(held)] == [
+            ("queued", 0)] * 2
+        assert server.client.action(held, "resume")["state"] in ("queued", "running")
+        check_outputs(server, server.wait_job(held), direct, "showcase.usda", range(1, 3),
+                      same_bytes=True, **settings)
+        wait_until(lambda: tasks(pg_url, "todo", "doing") == [], 30, "every task finished")
+        # A late or duplicate task for a published frame changes nothing.
+        frame = server.frame(jobs[0], 2)
+        [frame_id] = [f.id for f in store.frames_of(jobs[0]) if f.frame == 2]
         dispatcher.defer([(frame_id, 0)])
         wait_until(lambda: tasks(pg_url, "todo", "doing") == [], 30, "the duplicate task ran")
-        store.close()
     finally:
         dispatcher.close()
+        store.close()
     again = server.frame(jobs[0], 2)
     assert (again["attempt"], again["state"], again["sha256"]) == (
         frame["attempt"], "succeeded", frame["sha256"])

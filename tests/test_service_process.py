@@ -482,6 +482,14 @@ def test_command_line_bad_input_and_a_corrupt_upload(serve, tmp_path):
     assert logs.returncode == 0 and f"job {ok_id} frame 2 attempt 1: succeeded" in logs.stdout
     canceled = server.cli("cancel", ok_id)
     assert canceled.stdout.strip() == f"job {ok_id}: canceled"
+    held = server.cli("submit", "cornell_box.usda", "--frames", "3", "--res", "32x24",
+                      "--name", "held", "--paused")
+    assert held.returncode == 0 and "paused: 1 frames of held" in held.stderr, held.stderr
+    held_id = int(held.stdout.strip())
+    time.sleep(1.0)  # two idle workers poll every 0.25 s: neither claims the held frame
+    assert server.client.frames(held_id)[0]["attempt"] == 0
+    assert server.cli("resume", held_id).returncode == 0
+    assert server.wait_job(held_id)["state"] == "succeeded"
 
     for args, message in [
         (("submit", "cornell_box.usda", "--frames", "abc"), "frames: 'abc' is not N, A-B"),
