@@ -109,6 +109,24 @@ def test_camera_by_name_and_list_cameras(tmp_path, layer, capsys):
     assert "no camera named 'Top'" in capsys.readouterr().err
 
 
+def test_a_listing_whose_reader_went_away_ends_quietly(layer):
+    """`warpshade render STAGE --list-cameras | head -0`: no traceback, no "internal error",
+    the exit status of a shell tool killed by SIGPIPE."""
+    import os
+    import subprocess
+    import sys
+
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the first line is written
+    try:
+        proc = subprocess.run([sys.executable, "-c", "from warpshade.cli import run; run()",
+                               "render", str(layer), "--list-cameras"], stdout=write,
+                              stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert (proc.returncode, proc.stderr) == (141, "")
+
+
 def test_purposes_flag(tmp_path, layer, capsys):
     x = (np.arange(40) + 0.5) * 0.1 - 2.0
     guide_cols = np.abs(x - 1.6) < 0.1

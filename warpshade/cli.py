@@ -14,6 +14,7 @@ from .settings import DEFAULT_LIGHT_SAMPLES, LIGHT_UNITS, RenderSettings, parse_
 EXIT_USER_ERROR = 1
 EXIT_USAGE = 2
 EXIT_INTERNAL = 70
+EXIT_BROKEN_PIPE = 141    # 128 + SIGPIPE: what a shell tool killed by a closed pipe returns
 
 
 class _Parser(argparse.ArgumentParser):
@@ -239,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("warpshade: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout's reader went away (`| head`): stop quietly, as cat does
+        _detach_stdout()
+        return EXIT_BROKEN_PIPE
     except Exception as error:  # a bug: one line, the traceback only on request
         if os.environ.get("WARPSHADE_DEBUG"):
             traceback.print_exc()
@@ -247,6 +251,14 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERNAL
     finally:
         log.removeHandler(handler)
+
+
+def _detach_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's final flush of what is still
+    buffered for a reader that went away does not fail again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
 
 
 def run() -> None:
