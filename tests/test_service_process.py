@@ -319,9 +319,10 @@ def test_a_worker_killed_mid_frame_loses_nothing(serve, tmp_path):
 
 
 def check_a_killed_worker_loses_nothing(server, tmp_path, label="") -> None:
-    """SIGKILL a worker mid-frame: its attempt is lost to the lease sweep, another worker
-    re-runs the frame within lease TTL + sweep, and every published frame equals a direct
-    render."""
+    """SIGKILL a worker mid-frame: the lease sweep marks its attempt lost and re-queues the
+    frame within lease TTL + sweep, another worker re-runs it, and every published frame
+    equals a direct render. (When the re-run starts depends on when a worker is free: the
+    other one may be mid-frame, and the replacement must start; it is printed, not bounded.)"""
     job_id = server.client.submit(scene="cornell_box.usda", frames="1-3", **SLOW)["id"]
     frame, victim = wait_until(lambda: running_frame(server, job_id), 60, "a running frame")
     os.kill(server.worker_pid(victim), signal.SIGKILL)
@@ -331,10 +332,12 @@ def check_a_killed_worker_loses_nothing(server, tmp_path, label="") -> None:
     assert [(a["attempt"], a["state"]) for a in attempts] == [(1, "lost"), (2, "succeeded")]
     assert attempts[0]["worker"] == victim and attempts[1]["worker"] != victim
     assert "no heartbeat" in attempts[0]["error"]
+    requeued_after = attempts[0]["finished_at"] - killed_at
     rerun_after = attempts[1]["started_at"] - killed_at
-    print(f"\n{label}SIGKILLed worker's frame re-claimed {rerun_after:.2f}s after the kill "
-          f"(lease {LEASE_TTL}s + sweep {SWEEP}s)")
-    assert rerun_after <= LEASE_TTL + SWEEP + MARGIN
+    print(f"\n{label}SIGKILLed worker's frame re-queued {requeued_after:.2f}s and re-claimed "
+          f"{rerun_after:.2f}s after the kill (lease {LEASE_TTL}s + sweep {SWEEP}s)")
+    assert requeued_after <= LEASE_TTL + SWEEP + MARGIN
+    assert attempts[1]["started_at"] >= attempts[0]["finished_at"]
     check_outputs(server, job, DirectRenders(tmp_path / "direct"), "cornell_box.usda",
                   range(1, 4), same_bytes=True, **SLOW)
 

@@ -22,33 +22,79 @@ SCENE = ROOT / "scenes" / "usd" / "showcase.usda"
 PREVIOUS = b"the previous frame, which must survive"
 
 
-def start_long_render(out: Path):
-    # Large enough to run for seconds on two cores.
-    return subprocess.Popen([sys.executable, "-m", "warpshade.cli", "render", str(SCENE), "-o",
-                             str(out), "--res", "1600x900", "--spp", "16", "-q"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+COMMAND = [sys.executable, "-m", "warpshade.cli", "render", str(SCENE), "--res", "1600x900",
+           "--spp", "16"]   # seconds of tracing on two cores
 
 
-def wait_until_rendering(proc, seconds=1.5):
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.stderr.read().decode()
-        time.sleep(0.05)
+class Render:
+    """`warpshade render` with stderr on a pseudo-terminal, so that it draws its progress bar:
+    the bar's first percentage says the render is tracing, whatever the machine's speed."""
+
+    def __init__(self, out: Path):
+        import pty
+
+        self.controller, terminal = pty.openpty()
+        self.proc = subprocess.Popen([*COMMAND, "-o", str(out)], stdout=subprocess.DEVNULL,
+                                     stderr=terminal)
+        os.close(terminal)
+        self.text = ""
+
+    def read(self) -> bool:
+        """Read what the render wrote; False once its side of the terminal is closed."""
+        import select
+
+        if not select.select([self.controller], [], [], 0.1)[0]:
+            return True
+        try:
+            chunk = os.read(self.controller, 65536)
+        except OSError:  # EIO: the process ended and its output is drained
+            return False
+        self.text += chunk.decode(errors="replace")
+        return bool(chunk)
+
+    def wait_until_tracing(self, timeout: float = 120) -> None:
+        deadline = time.monotonic() + timeout
+        while "%" not in self.text:
+            assert self.proc.poll() is None, self.text
+            assert time.monotonic() < deadline, f"no progress in {timeout}s: {self.text}"
+            self.read()
+
+    def finish(self) -> tuple[int, str]:
+        self.proc.wait(timeout=60)
+        while self.read():
+            pass
+        os.close(self.controller)
+        return self.proc.returncode, self.text
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
 def test_interrupted_render_leaves_the_destination_untouched(tmp_path, sig):
     out = tmp_path / "frame.exr"
     out.write_bytes(PREVIOUS)
-    proc = start_long_render(out)
-    wait_until_rendering(proc)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == (130 if sig == signal.SIGINT else -signal.SIGKILL), err
+    render = Render(out)
+    render.wait_until_tracing()
+    render.proc.send_signal(sig)
+    code, err = render.finish()
+    assert code == (130 if sig == signal.SIGINT else -signal.SIGKILL), err
     if sig == signal.SIGINT:
-        assert b"interrupted" in err and b"Traceback" not in err
+        assert "warpshade: interrupted" in err and "Traceback" not in err, err
     assert out.read_bytes() == PREVIOUS
     assert sorted(os.listdir(tmp_path)) == ["frame.exr"]  # nothing half-written beside it
+
+
+@pytest.mark.parametrize("delay", [0.1, 0.25, 0.4, 0.6, 0.9])
+def test_ctrl_c_while_the_command_starts_ends_with_one_line(tmp_path, delay):
+    """Ctrl-C while Python, USD and Warp load (the first second or so). USD's module loader
+    turns an interrupt into a warning and loads on, so without care the render would finish
+    and write its file as though nothing was pressed."""
+    out = tmp_path / "frame.exr"
+    proc = subprocess.Popen([*COMMAND, "-o", str(out), "-q"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert (proc.returncode, err) == (130, "warpshade: interrupted\n")
+    assert os.listdir(tmp_path) == []
 
 
 def test_cancel_stops_between_tiles():
@@ -69,3 +115,12 @@ def test_cancel_stops_between_tiles():
     # The renderer is still usable afterwards.
     image = renderer.render(settings)
     assert image.shape == (240, 320, 4) and np.isfinite(image).all()
+
+
+def test_the_command_starts_without_usd_or_warp():
+    """`import warpshade.cli` loads neither (the public names load on first use), so the
+    command's own Ctrl-C handling is in place before they do; and they still load on use."""
+    check = ("import sys, warpshade.cli; heavy = {'pxr', 'warp'} & set(sys.modules); "
+             "assert not heavy, heavy; import warpshade; warpshade.render_stage; "
+             "assert {'pxr', 'warp'} <= set(sys.modules)")
+    subprocess.run([sys.executable, "-c", check], check=True, timeout=120)

@@ -1,10 +1,37 @@
 """warpshade: USD stages rendered with NVIDIA Warp CPU kernels and the classic
-ambient + diffuse + specular lighting sum, to OpenEXR. See docs/contract.md."""
+ambient + diffuse + specular lighting sum, to OpenEXR. See docs/contract.md.
+
+The public names load on first use (PEP 562), so that `import warpshade.cli` is quick and the
+`warpshade` command handles Ctrl-C from its first moment: USD and Warp take a second to
+import, and a command that is interrupted then still ends with one line, not a traceback."""
+from __future__ import annotations
+
+import importlib
+
 __version__ = "0.1.0"
 
-from .api import RenderResult, StageRenderer, render_file, render_stage  # noqa: E402
-from .errors import SceneError, SettingsError, WarpshadeError  # noqa: E402
-from .settings import RenderSettings  # noqa: E402
+_PUBLIC = {"RenderResult": "api", "StageRenderer": "api", "render_file": "api",
+           "render_stage": "api", "SceneError": "errors", "SettingsError": "errors",
+           "WarpshadeError": "errors", "RenderSettings": "settings"}
 
-__all__ = ["RenderResult", "RenderSettings", "StageRenderer", "SceneError", "SettingsError", "WarpshadeError",
-           "render_file", "render_stage", "__version__"]
+__all__ = [*_PUBLIC, "__version__"]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
+    elif not name.startswith("__"):
+        try:  # a submodule: `import warpshade; warpshade.film.read_exr(...)`
+            value = importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as error:
+            if error.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

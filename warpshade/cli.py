@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
+import signal
 import sys
+import threading
 import traceback
 
 from . import __version__
@@ -143,9 +146,29 @@ def _resolution(text: str):
         raise argparse.ArgumentTypeError(str(error).removeprefix("--res: ")) from None
 
 
+@contextlib.contextmanager
+def _interrupts_held():
+    """Hold Ctrl-C while USD's Python modules load, and deliver it after. Tf's script module
+    loader reports an exception raised while it loads a library's wrappers (a
+    KeyboardInterrupt too) as a warning and carries on, half loaded: the interrupt would be
+    lost and the render would run to the end."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if held:
+        raise KeyboardInterrupt
+
+
 def _render(args) -> int:
-    from . import usd
-    from .api import StageRenderer
+    with _interrupts_held():  # USD's modules (and Warp) load here
+        from . import usd
+        from .api import StageRenderer
     from .frames import frame_path, has_frame_token, parse_framespec
     from .progress import ProgressBar
     from .usd.diagnostics import Diagnostics, log
@@ -266,7 +289,11 @@ def run() -> None:
     wrote is closed and in place (EXRs are written to a temporary name, fsynced, renamed);
     what is left is freeing the scene, its BVHs and Warp's runtime, about 0.2 s for a
     1.3 M-triangle stage, which the operating system does at once when the process ends."""
-    code = main()
+    try:
+        code = main()
+    except KeyboardInterrupt:  # before main()'s own handler is in place (argument parsing)
+        print("warpshade: interrupted", file=sys.stderr)
+        code = 130
     logging.shutdown()
     for stream in (sys.stdout, sys.stderr):
         try:
