@@ -401,7 +401,6 @@ def test_the_whole_service_killed_and_restarted_completes_every_job(serve, tmp_p
     done, running = wait_until(some_done_some_running, 90, "some frames done, some running")
     server.kill_all()
     restarted = serve(workers=2)
-    assert restarted.url != server.url or True  # a fresh port or the same: either works
     finished = [restarted.wait_job(j) for j in jobs]
     direct = DirectRenders(tmp_path / "direct")
     lost = 0
