@@ -185,6 +185,24 @@ def build_split(scene, repeat: int) -> dict:
     return figures
 
 
+def machine() -> dict:
+    """Which machine and code measured this: figures from different CPUs do not compare."""
+    cpu = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                cpu.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip()
+    return {"machine_cpu": cpu.get("model name", "unknown"),
+            "machine_cpu_mhz": cpu.get("cpu MHz", "unknown"),
+            "measured_at": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "commit": commit or "unknown"}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--stage", default=str(ROOT / "build" / "blob.usdc"))
@@ -203,7 +221,7 @@ def main(argv=None) -> int:
 
     import rays
 
-    results = {"stage": str(stage), "machine_cores": os.cpu_count()}
+    results = {"stage": str(stage), "machine_cores": os.cpu_count(), **machine()}
     results["peer"] = peer_comparison(stage, args.runs, scratch)
     results["rays"] = rays.measure(str(stage))
     results["in_process"] = in_process(stage)
