@@ -147,6 +147,19 @@ def test_submit_watch_preview_and_cancel_in_a_browser(tmp_path, browser):
             "== job 1 frame 2 attempt 1: succeeded (worker ")
         expect(page.locator("#log")).to_contain_text("rendered 32x24 at 1 spp")
 
+        # A job submitted on hold waits for its resume button.
+        form.locator("[name=frames]").fill("4")
+        form.locator("[name=paused]").check()
+        form.locator("button[type=submit]").click()
+        expect(page.locator("#submit-message")).to_have_text("job 2 submitted on hold: 1 frames")
+        form.locator("[name=paused]").uncheck()
+        row = page.locator('#jobs tr[data-job="2"]')
+        expect(row.locator(".badge")).to_have_text("paused")
+        assert server.client.job(2)["paused"] is True
+        assert server.client.frames(2)[0]["attempt"] == 0
+        row.locator('button[data-action="resume"]').click()
+        expect(row.locator(".badge")).to_have_text("succeeded")
+
         # A failed job's error, and its retry button (the scene fails again, at once).
         broken = tmp_path / "broken.usda"
         broken.write_bytes(BROKEN)

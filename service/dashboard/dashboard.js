@@ -412,12 +412,14 @@ async function submitJob(event) {
     const request = {
       scene, frames: data.get("frames").trim(), shadows: data.get("shadows") === "on",
       spp: integer(data, "spp"), priority: integer(data, "priority"),
+      paused: data.get("paused") === "on",
     };
     const width = integer(data, "width");
     const height = integer(data, "height");
     if (width !== null || height !== null) request.resolution = [width, height];
     const job = await api("POST", "v1/jobs", { json: request });
-    message.textContent = `job ${job.id} submitted: ${job.frames.total} frames`;
+    message.textContent = `job ${job.id} submitted${job.paused ? " on hold" : ""}: ` +
+      `${job.frames.total} frames`;
     form.elements.file.value = "";
     select(job.id);
   } catch (error) {
