@@ -220,7 +220,7 @@ def _submit(args) -> int:
                             camera=args.camera, shadows=args.shadows, seed=args.seed,
                             priority=args.priority, name=args.name, output=args.output,
                             light_units=args.light_units, light_samples=args.light_samples,
-                            paused=args.paused or None)
+                            paused=args.paused)
         print(job["id"], flush=True)
         if not args.quiet:
             print(f"warpshade: job {job['id']} {job['state']}: {job['frames']['total']} frames "
