@@ -1,5 +1,9 @@
 """Rays per second per core: warpshade's Warp queries against Embree (embreex) on the same rays.
 
+Warp is measured twice on each ray set: with `wp.Mesh`'s own binary-BVH queries
+(`wp.mesh_query_ray`, `wp.mesh_query_ray_anyhit`) and with the 4-wide BVH the renderer traces
+(`warpshade/wide_bvh.py`), alternated, on the same mesh; the two must agree on every ray.
+
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
 the renderer traces: from each primary hit facing the camera, towards every shadowed light that
 faces the point (N·L > 0), offset as in docs/contract.md. Both engines trace the identical
@@ -19,6 +23,7 @@ import warp as wp
 
 from warpshade import RenderSettings, runtime, usd
 from warpshade.accel import BVH_CONSTRUCTOR
+from warpshade.wide_bvh import WideBvh, wide_any, wide_closest
 from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
 from warpshade.scene import LIGHT_POINT
 
@@ -44,6 +49,36 @@ def occluded_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
                     out: wp.array(dtype=int)):
     i = wp.tid()
     out[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], directions[i], t_max[i]), 1, 0)
+
+
+@wp.kernel
+def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
+                        origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                        t_out: wp.array(dtype=float), face_out: wp.array(dtype=int),
+                        u_out: wp.array(dtype=float), v_out: wp.array(dtype=float)):
+    i = wp.tid()
+    t = float(0.0)
+    u = float(0.0)
+    v = float(0.0)
+    n = wp.vec3()
+    face = int(0)
+    overflow = int(0)
+    face_out[i] = -1
+    if wide_closest(mesh, nodes, 0, origins[i], directions[i], 1.0e30, t, u, v, n, face,
+                    overflow) != 0:
+        t_out[i] = t
+        face_out[i] = face
+        u_out[i] = u
+        v_out[i] = v
+
+
+@wp.kernel
+def wide_occluded_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
+                         origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                         t_max: wp.array(dtype=float), out: wp.array(dtype=int)):
+    i = wp.tid()
+    overflow = int(0)
+    out[i] = wide_any(mesh, nodes, 0, origins[i], directions[i], t_max[i], overflow)
 
 
 def camera_rays(scene):
@@ -109,6 +144,17 @@ def median_seconds(fn, repeat):
     return statistics.median(times)
 
 
+def alternated_medians(fns, repeat):
+    """Median seconds of each of `fns`, run in turn A B A B ... `repeat` times."""
+    times = [[] for _ in fns]
+    for _ in range(repeat):
+        for fn, out in zip(fns, times):
+            start = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - start)
+    return [statistics.median(t) for t in times]
+
+
 def measure(stage_path: str, repeat: int = 3) -> dict:
     from embreex import rtcore_scene as rtcs
     from embreex.mesh_construction import TriangleMesh
@@ -125,21 +171,43 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
     t_out, u_out, v_out = (wp.zeros(n, dtype=float) for _ in range(3))
     face_out = wp.zeros(n, dtype=int)
 
+    wide = WideBvh([mesh], [len(tris.indices[:tris.mesh_count])])
+    start = time.perf_counter()
+    wide.collapse(0)
+    wide_build = time.perf_counter() - start
+    wide_out = [wp.zeros(n, dtype=float), wp.zeros(n, dtype=int), wp.zeros(n, dtype=float),
+                wp.zeros(n, dtype=float)]
+
     def warp_primary():
         wp.launch(closest_kernel, dim=n, inputs=[mesh.id, arrays["o"], arrays["d"], t_out,
                                                   face_out, u_out, v_out])
+
+    def wide_primary():
+        wp.launch(wide_closest_kernel, dim=n, inputs=[mesh.id, wide.nodes, arrays["o"],
+                                                       arrays["d"], *wide_out])
     warp_primary()  # compile / load
-    warp_p = median_seconds(warp_primary, repeat)
+    wide_primary()
+    warp_p, wide_p = alternated_medians([warp_primary, wide_primary], repeat)
+    primary_agree = float(np.mean((wide_out[1].numpy() >= 0) == (face_out.numpy() >= 0)))
+    primary_t_equal = float(np.mean(wide_out[0].numpy() == t_out.numpy()))
     so, sd, st = shadow_rays(scene, o, d, t_out.numpy(), face_out.numpy(), u_out.numpy(),
                              v_out.numpy())
     s_arrays = [wp.array(so, dtype=wp.vec3), wp.array(sd, dtype=wp.vec3),
                 wp.array(st, dtype=float)]
     s_out = wp.zeros(len(so), dtype=int)
 
+    wide_s_out = wp.zeros(len(so), dtype=int)
+
     def warp_shadow():
         wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
+
+    def wide_shadow():
+        wp.launch(wide_occluded_kernel, dim=len(so), inputs=[mesh.id, wide.nodes, *s_arrays,
+                                                              wide_s_out])
     warp_shadow()
-    warp_s = median_seconds(warp_shadow, repeat)
+    wide_shadow()
+    warp_s, wide_s = alternated_medians([warp_shadow, wide_shadow], repeat)
+    shadow_wide_agree = float(np.mean(wide_s_out.numpy() == s_out.numpy()))
 
     embree = rtcs.EmbreeScene()
     start = time.perf_counter()
@@ -154,6 +222,11 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
     return {
         "triangles": int(scene.triangles.count), "primary_rays": n, "shadow_rays": len(so),
         "warp_primary_mrays_per_s": n / warp_p / 1e6,
+        "wide_primary_mrays_per_s": n / wide_p / 1e6,
+        "wide_shadow_mrays_per_s": len(so) / wide_s / 1e6,
+        "wide_primary_hit_agreement": primary_agree, "wide_primary_t_equal": primary_t_equal,
+        "wide_shadow_agreement": shadow_wide_agree, "wide_collapse_s": wide_build,
+        "wide_nodes": wide.node_count[0], "wide_depth": wide.depth[0],
         "embree_primary_mrays_per_s": n / embree_p / 1e6,
         "warp_shadow_mrays_per_s": len(so) / warp_s / 1e6,
         "embree_shadow_mrays_per_s": len(so) / embree_s / 1e6,

@@ -16,6 +16,7 @@ import warp as wp
 from .runtime import DEVICE
 from .scene import Scene
 from .shapes import intersect_shape
+from .wide_bvh import WideBvh, wide_any, wide_closest
 
 BVH_CONSTRUCTOR = "sah"
 # From this many world triangles on, they are split in two halves (by centroid, along the
@@ -31,6 +32,9 @@ class GeometryData:
     mesh_row_base: wp.array(dtype=wp.int32)   # where each part's rows start
     split_axis: int                           # 2 parts: part 0 holds the lower centroids
     split_value: float
+    wide: int                                 # 1: query the parts' 4-wide BVHs (wide_bvh.py)
+    wide_nodes: wp.array(dtype=wp.float32)
+    wide_base: wp.array(dtype=wp.int32)       # per part, its first node
     normals: wp.array(dtype=wp.vec3)          # shading normals
     normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
     tri_material: wp.array(dtype=wp.int32)
@@ -110,6 +114,7 @@ class Geometry:
         elif same_topology:
             self._points.assign(tris.points)
             _in_parallel([mesh.refit for mesh in self.meshes])
+            self._collapse_wide()
             action = "refit"
         else:
             action = "rebuilt" if self._indices_host is not None else "built"
@@ -157,11 +162,21 @@ class Geometry:
                 lambda part=part: wp.Mesh(points=self._points, indices=part,
                                           bvh_constructor=self.bvh_constructor)
                 for part in parts])
+        self._wide = WideBvh(self.meshes, [len(r) for r in rows] if self.meshes else [])
+        data.wide_nodes = self._wide.nodes
+        data.wide_base = wp.array(self._wide.base, dtype=wp.int32, device=DEVICE)
+        self._collapse_wide()
         data.meshes = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64,
                                device=DEVICE)
         data.mesh_rows = wp.array(np.concatenate(rows), dtype=wp.int32, device=DEVICE)
         data.mesh_row_base = wp.array(np.cumsum([0] + [len(r) for r in rows[:-1]],
                                                 dtype=np.int32), dtype=wp.int32, device=DEVICE)
+
+    def _collapse_wide(self) -> None:
+        """The 4-wide BVHs from the parts' binary ones (the collapses run at once)."""
+        _in_parallel([lambda part=part: self._wide.collapse(part)
+                      for part in range(len(self.meshes))])
+        self.data.wide = 1 if self.meshes and self._wide.usable else 0
 
     def _update_instances(self, instances) -> None:
         """One wp.Mesh per prototype (kept while its triangles stay the same) and a wp.Bvh
@@ -223,7 +238,7 @@ def _halves(points: np.ndarray, indices: np.ndarray):
 
 def _in_parallel(calls: list) -> list:
     """Run native Warp builds (they release the GIL) on one thread each; results in order."""
-    if len(calls) == 1:
+    if len(calls) <= 1:
         return [calls[0]()]
     with concurrent.futures.ThreadPoolExecutor(len(calls)) as pool:
         return list(pool.map(lambda call: call(), calls))
@@ -234,6 +249,61 @@ def _prototype_mesh(points: np.ndarray, indices: np.ndarray, constructor: str):
     p = wp.array(points, dtype=wp.vec3, device=DEVICE)
     i = wp.array(indices.ravel(), dtype=wp.int32, device=DEVICE)
     return wp.Mesh(points=p, indices=i, bvh_constructor=constructor), p, i
+
+
+@wp.struct
+class MeshHit:
+    found: int
+    t: float
+    u: float
+    v: float
+    normal: wp.vec3  # unit geometric normal
+    face: int        # in the part's own triangle order
+
+
+@wp.func
+def part_closest(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec3,
+                 t_max: float) -> MeshHit:
+    """Closest triangle of world mesh part `part` along the ray in [0, t_max): its 4-wide BVH,
+    or `wp.mesh_query_ray` where that is not in use."""
+    h = MeshHit()
+    overflow = int(1)
+    if g.wide != 0:
+        t = float(0.0)
+        u = float(0.0)
+        v = float(0.0)
+        normal = wp.vec3()
+        face = int(0)
+        overflow = int(0)
+        h.found = wide_closest(g.meshes[part], g.wide_nodes, g.wide_base[part], origin,
+                               direction, t_max, t, u, v, normal, face, overflow)
+        h.t = t
+        h.u = u
+        h.v = v
+        h.normal = normal
+        h.face = face
+    if overflow != 0:
+        q = wp.mesh_query_ray(g.meshes[part], origin, direction, t_max)
+        h.found = wp.where(q.result, 1, 0)
+        h.t = q.t
+        h.u = q.u
+        h.v = q.v
+        h.normal = q.normal
+        h.face = q.face
+    return h
+
+
+@wp.func
+def part_occluded(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec3,
+                  t_max: float) -> bool:
+    """Whether a triangle of world mesh part `part` lies along the ray in [0, t_max)."""
+    if g.wide != 0:
+        overflow = int(0)
+        hit = wide_any(g.meshes[part], g.wide_nodes, g.wide_base[part], origin, direction,
+                       t_max, overflow)
+        if overflow == 0:
+            return hit != 0
+    return wp.mesh_query_ray_anyhit(g.meshes[part], origin, direction, t_max)
 
 
 def make_queries(features: TraceFeatures):
@@ -288,8 +358,8 @@ def make_queries(features: TraceFeatures):
                 first = 1  # the half on the origin's side first: the other then culls early
             for k in range(parts):
                 part = (first + k) % parts
-                q = wp.mesh_query_ray(g.meshes[part], origin, direction, hit.t)
-                if q.result:
+                q = part_closest(g, part, origin, direction, hit.t)
+                if q.found != 0:
                     row = g.mesh_rows[g.mesh_row_base[part] + q.face]
                     n = q.normal
                     if wp.static(SMOOTH):
@@ -341,8 +411,12 @@ def make_queries(features: TraceFeatures):
     def occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
         """Whether any surface lies along the ray in (0, t_max)."""
         if wp.static(TRIANGLES):
-            for part in range(g.meshes.shape[0]):
-                if wp.mesh_query_ray_anyhit(g.meshes[part], origin, direction, t_max):
+            parts = g.meshes.shape[0]
+            first = int(0)
+            if parts == 2 and origin[g.split_axis] > g.split_value:
+                first = 1  # the half on the origin's side first, where the nearest occluders are
+            for k in range(parts):
+                if part_occluded(g, (first + k) % parts, origin, direction, t_max):
                     return True
         if wp.static(INSTANCES):
             iq = wp.bvh_query_ray(g.instance_bvh, origin, direction)

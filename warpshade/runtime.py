@@ -8,6 +8,9 @@ import threading
 import warp as wp
 
 DEVICE = "cpu"
+# Every module, not only this one: kernels compile in about half the time without adjoints,
+# and the ray queries' native snippets (wide_bvh.py) have none.
+wp.config.enable_backward = False
 _lock = threading.Lock()
 _ready = False
 # Printed by Warp's native library on machines without a CUDA driver; noise for a CPU renderer.
@@ -22,7 +25,6 @@ def init() -> None:
         if _ready:
             return
         wp.config.log_level = wp.LOG_WARNING
-        wp.set_module_options({"enable_backward": False})
         with tempfile.TemporaryFile(mode="w+b") as captured:
             saved = os.dup(2)
             os.dup2(captured.fileno(), 2)

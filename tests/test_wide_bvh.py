@@ -1,0 +1,161 @@
+"""The 4-wide BVH the renderer traces (warpshade/wide_bvh.py), against `wp.Mesh`'s own
+queries, the reference: the same hits (t bit for bit) on random soups, on a grid hit exactly
+through its vertices and edges, on the smallest trees, with each BVH builder; a tree too deep
+for the stack falls back to `wp.Mesh` and renders the same image."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from pxr import Vt
+
+from warpshade import runtime, wide_bvh
+from warpshade.wide_bvh import WideBvh, wide_any, wide_closest
+
+import test_accel_split
+
+runtime.init()
+
+
+@wp.kernel
+def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), origins: wp.array(dtype=wp.vec3),
+          directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+          out_f: wp.array2d(dtype=float), out_i: wp.array2d(dtype=int)):
+    """Per ray: wide then reference closest hit (found, face, t, u, v, normal) and any hit."""
+    i = wp.tid()
+    t = float(0.0)
+    u = float(0.0)
+    v = float(0.0)
+    n = wp.vec3()
+    face = int(-1)
+    overflow = int(0)
+    found = wide_closest(mesh, nodes, 0, origins[i], directions[i], t_max[i], t, u, v, n, face,
+                         overflow)
+    out_i[i, 0] = found
+    out_i[i, 1] = wp.where(found != 0, face, -1)
+    out_f[i, 0] = wp.where(found != 0, t, -1.0)
+    out_f[i, 1] = wp.where(found != 0, u, -1.0)
+    out_f[i, 2] = wp.where(found != 0, v, -1.0)
+    out_f[i, 3] = wp.where(found != 0, n[2], -2.0)
+    out_i[i, 2] = wide_any(mesh, nodes, 0, origins[i], directions[i], t_max[i], overflow)
+    out_i[i, 3] = overflow
+    q = wp.mesh_query_ray(mesh, origins[i], directions[i], t_max[i])
+    out_i[i, 4] = wp.where(q.result, 1, 0)
+    out_i[i, 5] = wp.where(q.result, q.face, -1)
+    out_f[i, 4] = wp.where(q.result, q.t, -1.0)
+    out_f[i, 5] = wp.where(q.result, q.u, -1.0)
+    out_f[i, 6] = wp.where(q.result, q.v, -1.0)
+    out_f[i, 7] = wp.where(q.result, q.normal[2], -2.0)
+    out_i[i, 6] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], directions[i], t_max[i]),
+                           1, 0)
+
+
+def trace_both(points, indices, origins, directions, t_max, constructor="sah", leaf_size=None):
+    mesh = wp.Mesh(points=wp.array(np.asarray(points, np.float32), dtype=wp.vec3),
+                   indices=wp.array(np.asarray(indices, np.int32).ravel(), dtype=wp.int32),
+                   bvh_constructor=constructor, bvh_leaf_size=leaf_size)
+    wide = WideBvh([mesh], [len(indices)])
+    wide.collapse(0)
+    n = len(origins)
+    out_f = wp.zeros((n, 8), dtype=float)
+    out_i = wp.zeros((n, 7), dtype=int)
+    wp.launch(_both, n, inputs=[mesh.id, wide.nodes,
+                                wp.array(np.asarray(origins, np.float32), dtype=wp.vec3),
+                                wp.array(np.asarray(directions, np.float32), dtype=wp.vec3),
+                                wp.array(np.asarray(t_max, np.float32), dtype=float),
+                                out_f, out_i])
+    return wide, out_f.numpy(), out_i.numpy()
+
+
+def assert_same_hits(f, i, ties_allowed=False):
+    assert not i[:, 3].any(), "the stack never runs out on these trees"
+    np.testing.assert_array_equal(i[:, 0], i[:, 4])     # found
+    np.testing.assert_array_equal(f[:, 0], f[:, 4])     # t, bit for bit
+    np.testing.assert_array_equal(i[:, 2], i[:, 6])     # any hit
+    same_face = i[:, 1] == i[:, 5]
+    if not ties_allowed:
+        assert same_face.all()
+    # Where two triangles are hit at exactly the same t, either may be reported; the rest
+    # of the hit is then that triangle's own.
+    np.testing.assert_array_equal(f[same_face, 1:4], f[same_face, 5:8])
+
+
+def unit_rays(rng, n, spread=3.0):
+    origins = rng.normal(size=(n, 3)) * spread
+    directions = rng.normal(size=(n, 3))
+    return origins, directions / np.linalg.norm(directions, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("constructor", ["sah", "median", "cubql"])
+def test_a_triangle_soup_gives_the_reference_hits(constructor):
+    rng = np.random.default_rng(7)
+    points = rng.normal(size=(6000, 3))
+    indices = rng.integers(0, len(points), size=(20000, 3))
+    origins, directions = unit_rays(rng, 20000)
+    t_max = rng.uniform(0.5, 8.0, size=len(origins))  # some rays end before their hit
+    wide, f, i = trace_both(points, indices, origins, directions, t_max, constructor)
+    assert 0.2 < i[:, 4].mean() < 0.95
+    assert_same_hits(f, i)
+    np.testing.assert_array_equal(i[:, 2], i[:, 0])  # a hit before t_max iff a closest one
+    assert wide.usable and wide.node_count[0] <= wide_bvh.capacity(len(indices))
+
+
+def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
+    """Rays straight down (two zero direction components) exactly through the vertices and
+    edge midpoints of a flat grid: watertight in both, with the same t."""
+    k = 64
+    x, y = np.meshgrid(np.arange(k + 1, dtype=float), np.arange(k + 1, dtype=float))
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    v = np.arange((k + 1) * (k + 1)).reshape(k + 1, k + 1)
+    a, b, c, d = v[:-1, :-1].ravel(), v[:-1, 1:].ravel(), v[1:, 1:].ravel(), v[1:, :-1].ravel()
+    indices = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    sx, sy = np.meshgrid(np.arange(0.5, 2 * k - 0.5) / 2, np.arange(0.5, 2 * k - 0.5) / 2)
+    origins = np.stack([sx.ravel(), sy.ravel(), np.full(sx.size, 5.0)], axis=1)
+    directions = np.tile([0.0, 0.0, -1.0], (len(origins), 1))
+    _, f, i = trace_both(points, indices, origins, directions, np.full(len(origins), 1e30))
+    assert i[:, 0].all(), "every ray hits the grid"
+    np.testing.assert_array_equal(f[:, 0], 5.0)
+    assert_same_hits(f, i, ties_allowed=True)
+
+
+@pytest.mark.parametrize("count", [1, 2, 5])
+def test_the_smallest_trees_have_empty_slots_that_nothing_hits(count):
+    rng = np.random.default_rng(count)
+    points = rng.normal(size=(3 * count, 3))
+    indices = np.arange(3 * count).reshape(count, 3)
+    centroids = points.reshape(count, 3, 3).mean(axis=1)
+    targets = np.repeat(centroids, 50, axis=0) + rng.normal(size=(50 * count, 3)) * 0.3
+    origins = targets + rng.normal(size=targets.shape) * 4.0
+    directions = targets - origins
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    wide, f, i = trace_both(points, indices, origins, directions, np.full(len(origins), 1e30),
+                            leaf_size=1)
+    assert i[:, 4].any()
+    assert_same_hits(f, i)
+    assert wide.node_count[0] == (1 if count <= 4 else 2)  # a leaf per triangle
+
+
+def test_a_tree_too_deep_for_the_stack_falls_back_to_the_mesh_queries(monkeypatch):
+    stage, _, _ = test_accel_split.scene()
+    renderer, (wide,) = test_accel_split.render_all(stage, [None])
+    assert renderer._renderer.geometry.data.wide == 1
+    monkeypatch.setattr(wide_bvh, "MAX_DEPTH", 1)
+    renderer, (reference,) = test_accel_split.render_all(stage, [None])
+    assert renderer._renderer.geometry.data.wide == 0
+    assert (reference[..., 3] > 0).mean() > 0.4
+    np.testing.assert_array_equal(wide, reference)
+
+
+def test_a_refit_recollapses_the_wide_nodes():
+    """After the points move, the wide boxes are the refit binary tree's: the refit frame
+    renders as a fresh build of the moved mesh does (one BVH; test_accel_split.py has two)."""
+    stage, ball, points = test_accel_split.scene()
+    moved = points * 1.1 + (0.2, 0.0, 0.0)
+    ball.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)), 1)
+    ball.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(moved.astype(np.float32)), 2)
+    renderer, (before, refit) = test_accel_split.render_all(stage, [1, 2])
+    assert renderer.last_update == "refit"
+    assert len(renderer._renderer.geometry.meshes) == 1
+    _, (fresh,) = test_accel_split.render_all(stage, [2])
+    assert np.mean(np.any(before != fresh, axis=-1)) > 0.05  # the ball did move
+    np.testing.assert_array_equal(refit, fresh)
