@@ -1,7 +1,7 @@
 """Rays per second per core: warpshade's Warp queries against Embree (embreex) on the same rays.
 
 Warp is measured twice on each ray set: with `wp.Mesh`'s own binary-BVH queries
-(`wp.mesh_query_ray`, `wp.mesh_query_ray_anyhit`) and with the 4-wide BVH the renderer traces
+(`wp.mesh_query_ray`, `wp.mesh_query_ray_anyhit`) and with the 8-wide BVH the renderer traces
 (`warpshade/wide_bvh.py`), alternated, on the same mesh; the two must agree on every ray.
 
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from warpshade import RenderSettings, runtime, usd
-from warpshade.accel import BVH_CONSTRUCTOR
+from warpshade.accel import BVH_CONSTRUCTOR, BVH_LEAF_SIZE
 from warpshade.wide_bvh import WideBvh, wide_any, wide_closest
 from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
 from warpshade.scene import LIGHT_POINT
@@ -53,6 +53,7 @@ def occluded_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
 
 @wp.kernel
 def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
+                        triangles: wp.array(dtype=wp.float32),
                         origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                         t_out: wp.array(dtype=float), face_out: wp.array(dtype=int),
                         u_out: wp.array(dtype=float), v_out: wp.array(dtype=float)):
@@ -64,8 +65,8 @@ def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
     face = int(0)
     overflow = int(0)
     face_out[i] = -1
-    if wide_closest(mesh, nodes, 0, origins[i], directions[i], 1.0e30, t, u, v, n, face,
-                    overflow) != 0:
+    if wide_closest(mesh, nodes, 0, triangles, 0, origins[i], directions[i], 1.0e30, t, u, v,
+                    n, face, overflow) != 0:
         t_out[i] = t
         face_out[i] = face
         u_out[i] = u
@@ -74,11 +75,13 @@ def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
 
 @wp.kernel
 def wide_occluded_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
+                         triangles: wp.array(dtype=wp.float32),
                          origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                          t_max: wp.array(dtype=float), out: wp.array(dtype=int)):
     i = wp.tid()
     overflow = int(0)
-    out[i] = wide_any(mesh, nodes, 0, origins[i], directions[i], t_max[i], overflow)
+    out[i] = wide_any(mesh, nodes, 0, triangles, 0, origins[i], directions[i], t_max[i],
+                      overflow)
 
 
 def camera_rays(scene):
@@ -164,7 +167,7 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
     tris = scene.triangles  # one wp.Mesh over every triangle: Warp's own traversal, measured
     mesh = wp.Mesh(points=wp.array(tris.points, dtype=wp.vec3),
                    indices=wp.array(tris.indices[:tris.mesh_count].ravel(), dtype=wp.int32),
-                   bvh_constructor=BVH_CONSTRUCTOR)
+                   bvh_constructor=BVH_CONSTRUCTOR, bvh_leaf_size=BVH_LEAF_SIZE)
     o, d = camera_rays(scene)
     n = len(o)
     arrays = {k: wp.array(v, dtype=wp.vec3) for k, v in (("o", o), ("d", d))}
@@ -183,8 +186,8 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
                                                   face_out, u_out, v_out])
 
     def wide_primary():
-        wp.launch(wide_closest_kernel, dim=n, inputs=[mesh.id, wide.nodes, arrays["o"],
-                                                       arrays["d"], *wide_out])
+        wp.launch(wide_closest_kernel, dim=n, inputs=[mesh.id, wide.nodes, wide.triangles,
+                                                       arrays["o"], arrays["d"], *wide_out])
     warp_primary()  # compile / load
     wide_primary()
     warp_p, wide_p = alternated_medians([warp_primary, wide_primary], repeat)
@@ -202,7 +205,8 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
         wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
 
     def wide_shadow():
-        wp.launch(wide_occluded_kernel, dim=len(so), inputs=[mesh.id, wide.nodes, *s_arrays,
+        wp.launch(wide_occluded_kernel, dim=len(so), inputs=[mesh.id, wide.nodes,
+                                                              wide.triangles, *s_arrays,
                                                               wide_s_out])
     warp_shadow()
     wide_shadow()

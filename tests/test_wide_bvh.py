@@ -1,4 +1,4 @@
-"""The 4-wide BVH the renderer traces (warpshade/wide_bvh.py), against `wp.Mesh`'s own
+"""The 8-wide BVH the renderer traces (warpshade/wide_bvh.py), against `wp.Mesh`'s own
 queries, the reference: the same hits (t bit for bit) on random soups, on a grid hit exactly
 through its vertices and edges, on the smallest trees, with each BVH builder; a tree too deep
 for the stack falls back to `wp.Mesh` and renders the same image."""
@@ -18,7 +18,8 @@ runtime.init()
 
 
 @wp.kernel
-def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), origins: wp.array(dtype=wp.vec3),
+def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
+          triangles: wp.array(dtype=wp.float32), origins: wp.array(dtype=wp.vec3),
           directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
           out_f: wp.array2d(dtype=float), out_i: wp.array2d(dtype=int)):
     """Per ray: wide then reference closest hit (found, face, t, u, v, normal) and any hit."""
@@ -29,15 +30,16 @@ def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), origins: wp.array(
     n = wp.vec3()
     face = int(-1)
     overflow = int(0)
-    found = wide_closest(mesh, nodes, 0, origins[i], directions[i], t_max[i], t, u, v, n, face,
-                         overflow)
+    found = wide_closest(mesh, nodes, 0, triangles, 0, origins[i], directions[i], t_max[i], t,
+                         u, v, n, face, overflow)
     out_i[i, 0] = found
     out_i[i, 1] = wp.where(found != 0, face, -1)
     out_f[i, 0] = wp.where(found != 0, t, -1.0)
     out_f[i, 1] = wp.where(found != 0, u, -1.0)
     out_f[i, 2] = wp.where(found != 0, v, -1.0)
     out_f[i, 3] = wp.where(found != 0, n[2], -2.0)
-    out_i[i, 2] = wide_any(mesh, nodes, 0, origins[i], directions[i], t_max[i], overflow)
+    out_i[i, 2] = wide_any(mesh, nodes, 0, triangles, 0, origins[i], directions[i], t_max[i],
+                           overflow)
     out_i[i, 3] = overflow
     q = wp.mesh_query_ray(mesh, origins[i], directions[i], t_max[i])
     out_i[i, 4] = wp.where(q.result, 1, 0)
@@ -59,7 +61,7 @@ def trace_both(points, indices, origins, directions, t_max, constructor="sah", l
     n = len(origins)
     out_f = wp.zeros((n, 8), dtype=float)
     out_i = wp.zeros((n, 7), dtype=int)
-    wp.launch(_both, n, inputs=[mesh.id, wide.nodes,
+    wp.launch(_both, n, inputs=[mesh.id, wide.nodes, wide.triangles,
                                 wp.array(np.asarray(origins, np.float32), dtype=wp.vec3),
                                 wp.array(np.asarray(directions, np.float32), dtype=wp.vec3),
                                 wp.array(np.asarray(t_max, np.float32), dtype=float),
@@ -118,7 +120,7 @@ def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
     assert_same_hits(f, i, ties_allowed=True)
 
 
-@pytest.mark.parametrize("count", [1, 2, 5])
+@pytest.mark.parametrize("count", [1, 2, wide_bvh.WIDTH + 1])
 def test_the_smallest_trees_have_empty_slots_that_nothing_hits(count):
     rng = np.random.default_rng(count)
     points = rng.normal(size=(3 * count, 3))
@@ -132,7 +134,7 @@ def test_the_smallest_trees_have_empty_slots_that_nothing_hits(count):
                             leaf_size=1)
     assert i[:, 4].any()
     assert_same_hits(f, i)
-    assert wide.node_count[0] == (1 if count <= 4 else 2)  # a leaf per triangle
+    assert wide.node_count[0] == (1 if count <= wide_bvh.WIDTH else 2)  # a leaf per triangle
 
 
 def test_a_tree_too_deep_for_the_stack_falls_back_to_the_mesh_queries(monkeypatch):

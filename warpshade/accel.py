@@ -18,7 +18,10 @@ from .scene import Scene
 from .shapes import intersect_shape
 from .wide_bvh import WideBvh, wide_any, wide_closest
 
-BVH_CONSTRUCTOR = "sah"
+# cuBQL builds the blob of bench/ in 0.20 s against SAH's 0.52 s, and through the 8-wide
+# nodes its tree traces within 2% of SAH's (bench/accuracy.py compares the builders).
+BVH_CONSTRUCTOR = "cubql"
+BVH_LEAF_SIZE = 4  # triangles per leaf at most (cuBQL's own default, 0, means 1)
 # From this many world triangles on, they are split in two halves (by centroid, along the
 # longest axis) whose BVHs are built on two threads; the split depends on the mesh alone, so
 # the image does not depend on the machine.
@@ -32,9 +35,11 @@ class GeometryData:
     mesh_row_base: wp.array(dtype=wp.int32)   # where each part's rows start
     split_axis: int                           # 2 parts: part 0 holds the lower centroids
     split_value: float
-    wide: int                                 # 1: query the parts' 4-wide BVHs (wide_bvh.py)
+    wide: int                                 # 1: query the parts' 8-wide BVHs (wide_bvh.py)
     wide_nodes: wp.array(dtype=wp.float32)
     wide_base: wp.array(dtype=wp.int32)       # per part, its first node
+    wide_triangles: wp.array(dtype=wp.float32)  # the parts' triangle corners in leaf order
+    wide_tri_base: wp.array(dtype=wp.int32)   # per part, its first triangle there
     normals: wp.array(dtype=wp.vec3)          # shading normals
     normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
     tri_material: wp.array(dtype=wp.int32)
@@ -160,11 +165,14 @@ class Geometry:
         if len(indices):
             self.meshes = _in_parallel([
                 lambda part=part: wp.Mesh(points=self._points, indices=part,
-                                          bvh_constructor=self.bvh_constructor)
+                                          bvh_constructor=self.bvh_constructor,
+                                          bvh_leaf_size=BVH_LEAF_SIZE)
                 for part in parts])
         self._wide = WideBvh(self.meshes, [len(r) for r in rows] if self.meshes else [])
         data.wide_nodes = self._wide.nodes
         data.wide_base = wp.array(self._wide.base, dtype=wp.int32, device=DEVICE)
+        data.wide_triangles = self._wide.triangles
+        data.wide_tri_base = wp.array(self._wide.tri_base, dtype=wp.int32, device=DEVICE)
         self._collapse_wide()
         data.meshes = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64,
                                device=DEVICE)
@@ -173,7 +181,7 @@ class Geometry:
                                                 dtype=np.int32), dtype=wp.int32, device=DEVICE)
 
     def _collapse_wide(self) -> None:
-        """The 4-wide BVHs from the parts' binary ones (the collapses run at once)."""
+        """The 8-wide BVHs from the parts' binary ones (the collapses run at once)."""
         _in_parallel([lambda part=part: self._wide.collapse(part)
                       for part in range(len(self.meshes))])
         self.data.wide = 1 if self.meshes and self._wide.usable else 0
@@ -248,7 +256,8 @@ def _prototype_mesh(points: np.ndarray, indices: np.ndarray, constructor: str):
     """(wp.Mesh, its arrays): the arrays must live as long as the mesh."""
     p = wp.array(points, dtype=wp.vec3, device=DEVICE)
     i = wp.array(indices.ravel(), dtype=wp.int32, device=DEVICE)
-    return wp.Mesh(points=p, indices=i, bvh_constructor=constructor), p, i
+    return (wp.Mesh(points=p, indices=i, bvh_constructor=constructor,
+                    bvh_leaf_size=BVH_LEAF_SIZE), p, i)
 
 
 @wp.struct
@@ -264,7 +273,7 @@ class MeshHit:
 @wp.func
 def part_closest(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec3,
                  t_max: float) -> MeshHit:
-    """Closest triangle of world mesh part `part` along the ray in [0, t_max): its 4-wide BVH,
+    """Closest triangle of world mesh part `part` along the ray in [0, t_max): its 8-wide BVH,
     or `wp.mesh_query_ray` where that is not in use."""
     h = MeshHit()
     overflow = int(1)
@@ -275,8 +284,9 @@ def part_closest(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec3
         normal = wp.vec3()
         face = int(0)
         overflow = int(0)
-        h.found = wide_closest(g.meshes[part], g.wide_nodes, g.wide_base[part], origin,
-                               direction, t_max, t, u, v, normal, face, overflow)
+        h.found = wide_closest(g.meshes[part], g.wide_nodes, g.wide_base[part],
+                               g.wide_triangles, g.wide_tri_base[part], origin, direction,
+                               t_max, t, u, v, normal, face, overflow)
         h.t = t
         h.u = u
         h.v = v
@@ -299,8 +309,8 @@ def part_occluded(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec
     """Whether a triangle of world mesh part `part` lies along the ray in [0, t_max)."""
     if g.wide != 0:
         overflow = int(0)
-        hit = wide_any(g.meshes[part], g.wide_nodes, g.wide_base[part], origin, direction,
-                       t_max, overflow)
+        hit = wide_any(g.meshes[part], g.wide_nodes, g.wide_base[part], g.wide_triangles,
+                       g.wide_tri_base[part], origin, direction, t_max, overflow)
         if overflow == 0:
             return hit != 0
     return wp.mesh_query_ray_anyhit(g.meshes[part], origin, direction, t_max)

@@ -1,22 +1,28 @@
-"""A 4-wide BVH over a `wp.Mesh`'s triangles, traversed with SIMD box tests.
+"""An 8-wide BVH over a `wp.Mesh`'s triangles, traversed with SIMD box tests.
 
 `wp.Mesh`'s BVH is binary: a ray visits one node per level and tests two boxes there, one
-after the other. Collapsing it into 4-wide nodes (each node keeps up to four of the binary
-tree's descendants, the largest first, as in Embree's BVH4) halves the levels a ray walks
-down, and the four child boxes of a node are tested at once in 4-lane vector registers
-(clang vector extensions; Warp compiles CPU kernels with `-march=native`).
+after the other. Collapsing it into 8-wide nodes (each node keeps up to eight of the binary
+tree's descendants, the largest opened first, as Embree's BVH8 does) cuts the levels a ray
+walks down to about a third, and the eight child boxes of a node are tested at once in
+8-lane vector registers (clang vector extensions; Warp compiles CPU kernels with
+`-march=native`). On bench/'s 1.3 M-triangle blob, 8 wide traces 10-25% more rays per second
+than 4 wide, and 16 wide fewer (`WIDTH`).
 
-The leaves are `wp.Mesh`'s own: the same primitive ranges, tested with the same watertight
-ray-triangle test (`wp::intersect_ray_tri_woop`), so a hit's t, barycentrics and normal are
-bit for bit those of `wp.mesh_query_ray`; only which of two triangles at exactly the same t
-is reported may differ. `wp.Mesh` stays the reference the tests compare against, and the
-fallback for a tree too deep for the traversal's stack (`WideBvh.usable`), which never
-happens for the builders' depth-limited trees.
+The leaves are `wp.Mesh`'s own: the same primitive ranges, their triangles' corners copied
+side by side in the tree's order (36 bytes a triangle), tested with the watertight
+ray-triangle test of `wp::intersect_ray_tri_woop` (its per-ray shear set up once per ray),
+so a hit's t, barycentrics and normal are bit for bit those of `wp.mesh_query_ray`; only
+which of two triangles at exactly the same t is reported may differ. Closest-hit queries
+visit children near to far; any-hit queries in slot order (sorting costs more than it
+saves there). `wp.Mesh` stays the reference the tests compare against, and the fallback for
+a tree too deep for the traversal's stack (`WideBvh.usable`), which never happens for the
+builders' depth-limited trees.
 
-Each node is 32 slots of 4 bytes (two cache lines): the children's boxes as
-lower x, upper x, lower y, upper y, lower z, upper z (4 floats each), then 4 child links and
-4 leaf sizes as int32. A link >= 0 is an inner node's index; a leaf links to -(first + 1),
-`first` being its first slot in the BVH's primitive order; an empty slot has an empty box.
+Each node is 8·WIDTH slots of 4 bytes (four cache lines): the children's boxes as lower x,
+upper x, lower y, upper y, lower z, upper z (WIDTH floats each), then WIDTH child links and
+WIDTH leaf sizes as int32. A link >= 0 is an inner node's index; a leaf links to
+-(first + 1), `first` being its first slot in the BVH's primitive order; an empty slot has an
+empty box.
 """
 from __future__ import annotations
 
@@ -25,15 +31,17 @@ import warp as wp
 
 from .runtime import DEVICE
 
-NODE_SLOTS = 32
-STACK_SIZE = 128  # entries; a node pushes at most 3, so trees up to 42 wide levels fit
-MAX_DEPTH = STACK_SIZE // 3
+WIDTH = 8  # children per node
+NODE_SLOTS = 8 * WIDTH  # 6 box planes and 2 int rows of WIDTH each
+STACK_SIZE = 128  # entries; a node pushes at most WIDTH − 1
+MAX_DEPTH = STACK_SIZE // (WIDTH - 1)
 
 _COLLAPSE = """
     using namespace wp;
+    const int W = %(width)d, SLOTS = %(slots)d;
     Mesh m = mesh_get(mesh);
     const BVH& bvh = m.bvh;
-    float* out = nodes.data + base * 32;
+    float* out = nodes.data + base * SLOTS;
     int* source = scratch.data + base;
     const float inf = __builtin_inff();
     int count = 1;
@@ -45,10 +53,10 @@ _COLLAPSE = """
             depth += 1;
             level_end = count;
         }
-        int child[4];
+        int child[W];
         int n = 1;
         child[0] = source[k];
-        while (n < 4) {  // open the largest inner child until there are four
+        while (n < W) {  // open the largest inner child until there are W
             int widest = -1;
             float widest_area = -1.0f;
             for (int c = 0; c < n; ++c) {
@@ -69,65 +77,125 @@ _COLLAPSE = """
             child[widest] = bvh.node_lowers[opened].i;
             child[n++] = bvh.node_uppers[opened].i;
         }
-        float* node = out + k * 32;
-        int* link = (int*)(node + 24);
-        for (int c = 0; c < 4; ++c) {
+        float* node = out + k * SLOTS;
+        int* link = (int*)(node + 6 * W);
+        for (int c = 0; c < W; ++c) {
             if (c < n) {
                 const BVHPackedNodeHalf lo = bvh.node_lowers[child[c]];
                 const BVHPackedNodeHalf hi = bvh.node_uppers[child[c]];
-                node[c] = lo.x; node[4 + c] = hi.x;
-                node[8 + c] = lo.y; node[12 + c] = hi.y;
-                node[16 + c] = lo.z; node[20 + c] = hi.z;
+                node[c] = lo.x; node[W + c] = hi.x;
+                node[2 * W + c] = lo.y; node[3 * W + c] = hi.y;
+                node[4 * W + c] = lo.z; node[5 * W + c] = hi.z;
                 if (lo.b) {
                     link[c] = -int(lo.i) - 1;
-                    link[4 + c] = int(hi.i) - int(lo.i);
+                    link[W + c] = int(hi.i) - int(lo.i);
                 } else {
                     link[c] = count;
-                    link[4 + c] = 0;
+                    link[W + c] = 0;
                     source[count++] = child[c];
                 }
             } else {
-                node[c] = inf; node[4 + c] = -inf;
-                node[8 + c] = inf; node[12 + c] = -inf;
-                node[16 + c] = inf; node[20 + c] = -inf;
+                node[c] = inf; node[W + c] = -inf;
+                node[2 * W + c] = inf; node[3 * W + c] = -inf;
+                node[4 * W + c] = inf; node[5 * W + c] = -inf;
                 link[c] = -1;
-                link[4 + c] = 0;
+                link[W + c] = 0;
             }
+        }
+    }
+    // The leaves' triangles in the tree's primitive order, their corners side by side:
+    // a leaf's triangles are then one run of memory, not three dependent loads each.
+    float* corners = triangles.data + tri_base * 9;
+    for (int slot = 0; slot < bvh.num_items; ++slot) {
+        const int face = bvh.primitive_indices[slot];
+        for (int c = 0; c < 3; ++c) {
+            const vec3 p = m.points[m.indices[face * 3 + c]];
+            corners[slot * 9 + c * 3 + 0] = p[0];
+            corners[slot * 9 + c * 3 + 1] = p[1];
+            corners[slot * 9 + c * 3 + 2] = p[2];
         }
     }
     info[0] = count;
     info[1] = depth;
-"""
+""" % {"width": WIDTH, "slots": NODE_SLOTS}
 
 
 @wp.func_native(_COLLAPSE)
 def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), scratch: wp.array(dtype=wp.int32),
-              base: int, info: wp.array(dtype=wp.int32)): ...
+              base: int, triangles: wp.array(dtype=wp.float32), tri_base: int,
+              info: wp.array(dtype=wp.int32)): ...
 
 
 @wp.kernel
 def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-                     scratch: wp.array(dtype=wp.int32), base: int, info: wp.array(dtype=wp.int32)):
-    _collapse(mesh, nodes, scratch, base, info)
+                     scratch: wp.array(dtype=wp.int32), base: int,
+                     triangles: wp.array(dtype=wp.float32), tri_base: int,
+                     info: wp.array(dtype=wp.int32)):
+    _collapse(mesh, nodes, scratch, base, triangles, tri_base, info)
 
 
-# The traversal, shared by the closest-hit and any-hit queries. Children are visited near to
-# far: the leaves among a node's hit children are tested at once, the inner ones pushed far
-# first. A stack entry keeps its entry distance and is dropped when a closer hit was found.
+# The traversal, shared by the closest-hit and any-hit queries. The leaves among a node's hit
+# children are tested at once; the inner ones are visited near to far when `ordered` (pushed
+# far first). A stack entry keeps its entry distance and is dropped once a closer hit is found.
 _TRAVERSE = """
     using namespace wp;
-    typedef float f4 __attribute__((ext_vector_type(4)));
-    typedef int i4 __attribute__((ext_vector_type(4)));
+    const int W = %(width)d, SLOTS = %(slots)d;
+    typedef float fw __attribute__((ext_vector_type(%(width)d)));
+    typedef int iw __attribute__((ext_vector_type(%(width)d)));
     Mesh m = mesh_get(mesh);
-    const float* all = nodes.data + base * 32;
+    const float* all = nodes.data + base * SLOTS;
+    const float* corners = triangles.data + tri_base * 9;
     const vec3 d = mesh_query_ray_safe_dir(direction);
     const float rx = 1.0f / d[0], ry = 1.0f / d[1], rz = 1.0f / d[2];
-    const int near_x = rx >= 0.0f ? 0 : 4, near_y = ry >= 0.0f ? 8 : 12;
-    const int near_z = rz >= 0.0f ? 16 : 20;
-    const int far_x = near_x ^ 4, far_y = near_y ^ 4, far_z = near_z ^ 4;
-    const f4 ox = origin[0], oy = origin[1], oz = origin[2];
-    const f4 irx = rx, iry = ry, irz = rz;
-    const f4 zero = 0.0f;
+    const int near_x = rx >= 0.0f ? 0 : W, near_y = ry >= 0.0f ? 2 * W : 3 * W;
+    const int near_z = rz >= 0.0f ? 4 * W : 5 * W;
+    const int far_x = near_x ^ W, far_y = near_y ^ W, far_z = near_z ^ W;
+    const fw ox = origin[0], oy = origin[1], oz = origin[2];
+    const fw irx = rx, iry = ry, irz = rz;
+    const fw zero = 0.0f;
+    // wp::intersect_ray_tri_woop's watertight test (Woop, Benthin and Wald 2013), operation
+    // for operation, with its per-ray shear set up once here rather than per triangle.
+    const int kz = max_dim(direction);
+    int kx = kz + 1 == 3 ? 0 : kz + 1;
+    int ky = kx + 1 == 3 ? 0 : kx + 1;
+    if (direction[kz] < 0.0f) {
+        const int swap = kx;
+        kx = ky;
+        ky = swap;
+    }
+    const float Sx = direction[kx] / direction[kz];
+    const float Sy = direction[ky] / direction[kz];
+    const float Sz = 1.0f / direction[kz];
+    auto watertight = [&](const float* c, float& t, float& u, float& v) -> bool {
+        const float Ax = (c[kx] - origin[kx]) - Sx * (c[kz] - origin[kz]);
+        const float Ay = (c[ky] - origin[ky]) - Sy * (c[kz] - origin[kz]);
+        const float Bx = (c[3 + kx] - origin[kx]) - Sx * (c[3 + kz] - origin[kz]);
+        const float By = (c[3 + ky] - origin[ky]) - Sy * (c[3 + kz] - origin[kz]);
+        const float Cx = (c[6 + kx] - origin[kx]) - Sx * (c[6 + kz] - origin[kz]);
+        const float Cy = (c[6 + ky] - origin[ky]) - Sy * (c[6 + kz] - origin[kz]);
+        float U = diff_product(Cx, By, Cy, Bx);
+        float V = diff_product(Ax, Cy, Ay, Cx);
+        float W = diff_product(Bx, Ay, By, Ax);
+        if (U == 0.0f || V == 0.0f || W == 0.0f) {
+            U = (float)((double)Cx * (double)By - (double)Cy * (double)Bx);
+            V = (float)((double)Ax * (double)Cy - (double)Ay * (double)Cx);
+            W = (float)((double)Bx * (double)Ay - (double)By * (double)Ax);
+        }
+        if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f))
+            return false;
+        const float det = U + V + W;
+        if (det == 0.0f)
+            return false;
+        const float T = U * (Sz * (c[kz] - origin[kz])) + V * (Sz * (c[3 + kz] - origin[kz]))
+                        + W * (Sz * (c[6 + kz] - origin[kz]));
+        if (xorf(T, sign_mask(det)) < 0.0f)
+            return false;
+        const float rcp_det = 1.0f / det;
+        u = U * rcp_det;
+        v = V * rcp_det;
+        t = T * rcp_det;
+        return true;
+    };
     float best = t_max;
     int stack_node[%(stack)d];
     float stack_t[%(stack)d];
@@ -135,30 +203,30 @@ _TRAVERSE = """
     int node = 0;
     %(declare)s
     while (true) {
-        const float* box = all + node * 32;
-        const int* link = (const int*)(box + 24);
-        f4 lx, fx, ly, fy, lz, fz;
-        __builtin_memcpy(&lx, box + near_x, 16);
-        __builtin_memcpy(&fx, box + far_x, 16);
-        __builtin_memcpy(&ly, box + near_y, 16);
-        __builtin_memcpy(&fy, box + far_y, 16);
-        __builtin_memcpy(&lz, box + near_z, 16);
-        __builtin_memcpy(&fz, box + far_z, 16);
-        const f4 enter = __builtin_elementwise_max(
+        const float* box = all + node * SLOTS;
+        const int* link = (const int*)(box + 6 * W);
+        fw lx, fx, ly, fy, lz, fz;
+        __builtin_memcpy(&lx, box + near_x, sizeof(fw));
+        __builtin_memcpy(&fx, box + far_x, sizeof(fw));
+        __builtin_memcpy(&ly, box + near_y, sizeof(fw));
+        __builtin_memcpy(&fy, box + far_y, sizeof(fw));
+        __builtin_memcpy(&lz, box + near_z, sizeof(fw));
+        __builtin_memcpy(&fz, box + far_z, sizeof(fw));
+        const fw enter = __builtin_elementwise_max(
             __builtin_elementwise_max((lx - ox) * irx, (ly - oy) * iry), (lz - oz) * irz);
-        const f4 leave = __builtin_elementwise_min(
+        const fw leave = __builtin_elementwise_min(
             __builtin_elementwise_min((fx - ox) * irx, (fy - oy) * iry), (fz - oz) * irz);
-        const i4 hit = (__builtin_elementwise_max(enter, zero) <= leave) & (enter < best);
-        int inner[4];
-        float inner_t[4];
+        const iw hit = (__builtin_elementwise_max(enter, zero) <= leave) & (enter < best);
+        int inner[W];
+        float inner_t[W];
         int inner_count = 0;
-        for (int c = 0; c < 4; ++c) {
+        for (int c = 0; c < W; ++c) {
             if (!hit[c])
                 continue;
             const int child = link[c];
             if (child >= 0) {
                 int at = inner_count++;  // insertion by entry distance, nearest first
-                while (at > 0 && inner_t[at - 1] > enter[c]) {
+                while (%(ordered)s && at > 0 && inner_t[at - 1] > enter[c]) {
                     inner[at] = inner[at - 1];
                     inner_t[at] = inner_t[at - 1];
                     --at;
@@ -168,17 +236,11 @@ _TRAVERSE = """
                 continue;
             }
             const int first = -child - 1;
-            const int last = first + link[4 + c];
+            const int last = first + link[W + c];
             for (int slot = first; slot < last; ++slot) {
-                const int face = m.bvh.primitive_indices[slot];
-                const vec3 p = m.points[m.indices[face * 3 + 0]];
-                const vec3 q = m.points[m.indices[face * 3 + 1]];
-                const vec3 r = m.points[m.indices[face * 3 + 2]];
-                float tri_t, tri_u, tri_v, tri_sign;
-                vec3 n;
-                if (intersect_ray_tri_woop(origin, direction, p, q, r, tri_t, tri_u, tri_v,
-                                           tri_sign, &n)
-                    && tri_t < best && tri_t >= 0.0f) {
+                const float* corner = corners + slot * 9;
+                float tri_t, tri_u, tri_v;
+                if (watertight(corner, tri_t, tri_u, tri_v) && tri_t < best && tri_t >= 0.0f) {
                     %(on_hit)s
                 }
             }
@@ -213,14 +275,16 @@ _TRAVERSE = """
 """
 
 _CLOSEST = _TRAVERSE % {
-    "stack": STACK_SIZE,
-    "declare": "bool found = false;",
+    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS,
+    "declare": "bool found = false;", "ordered": "true",
     "on_hit": """best = tri_t;
                     found = true;
-                    face_out = face;
+                    face_out = m.bvh.primitive_indices[slot];
                     u = tri_u;
                     v = tri_v;
-                    normal = n;""",
+                    const vec3 p(corner[0], corner[1], corner[2]);
+                    normal = cross(vec3(corner[3], corner[4], corner[5]) - p,
+                                   vec3(corner[6], corner[7], corner[8]) - p);""",
     "finish": """t = best;
     if (found)
         normal = normalize(normal);
@@ -228,8 +292,8 @@ _CLOSEST = _TRAVERSE % {
 }
 
 _ANY = _TRAVERSE % {
-    "stack": STACK_SIZE,
-    "declare": "",
+    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS,
+    "declare": "", "ordered": "false",
     "on_hit": "return 1;",
     "finish": "return 0;",
 }
@@ -237,7 +301,8 @@ _ANY = _TRAVERSE % {
 
 @wp.func_native(_CLOSEST)
 def wide_closest(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), base: int,
-                 origin: wp.vec3, direction: wp.vec3, t_max: float, t: wp.ref[float],
+                 triangles: wp.array(dtype=wp.float32), tri_base: int, origin: wp.vec3,
+                 direction: wp.vec3, t_max: float, t: wp.ref[float],
                  u: wp.ref[float], v: wp.ref[float], normal: wp.ref[wp.vec3],
                  face_out: wp.ref[int], overflow: wp.ref[int]) -> int:
     """Closest triangle along the ray in [0, t_max): 1 and its t, barycentrics (as
@@ -247,7 +312,8 @@ def wide_closest(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), base: int,
 
 
 @wp.func_native(_ANY)
-def wide_any(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), base: int, origin: wp.vec3,
+def wide_any(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), base: int,
+             triangles: wp.array(dtype=wp.float32), tri_base: int, origin: wp.vec3,
              direction: wp.vec3, t_max: float, overflow: wp.ref[int]) -> int:
     """1 if a triangle lies along the ray in [0, t_max), else 0 (`overflow` as above)."""
     ...
@@ -261,12 +327,14 @@ def capacity(triangles: int) -> int:
 
 
 class WideBvh:
-    """4-wide nodes for one or more `wp.Mesh`es, each in its own region of one array."""
+    """Wide nodes for one or more `wp.Mesh`es, each in its own region of one array."""
 
     def __init__(self, meshes: list[wp.Mesh], triangles: list[int]):
         self.meshes = meshes
         sizes = [capacity(n) for n in triangles]
         self.base = np.cumsum([0] + sizes[:-1]).astype(np.int32)
+        self.tri_base = np.cumsum([0] + list(triangles[:-1])).astype(np.int32)
+        self.triangles = wp.empty(int(sum(triangles)) * 9, dtype=wp.float32, device=DEVICE)
         # Sized for the worst case; pages never written are never resident.
         self.nodes = wp.empty(int(sum(sizes)) * NODE_SLOTS, dtype=wp.float32, device=DEVICE)
         self._scratch = wp.empty(int(sum(sizes)), dtype=wp.int32, device=DEVICE)
@@ -277,7 +345,8 @@ class WideBvh:
     def collapse(self, part: int) -> None:
         """(Re)build part `part`'s nodes from its mesh's BVH (after a build or a refit)."""
         wp.launch(_collapse_kernel, 1, inputs=[self.meshes[part].id, self.nodes, self._scratch,
-                                               int(self.base[part]), self._info[part]],
+                                               int(self.base[part]), self.triangles,
+                                               int(self.tri_base[part]), self._info[part]],
                   device=DEVICE)
         self.node_count[part], self.depth[part] = (int(x) for x in self._info[part].numpy())
 
