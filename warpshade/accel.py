@@ -247,7 +247,7 @@ def _halves(points: np.ndarray, indices: np.ndarray):
 def _in_parallel(calls: list) -> list:
     """Run native Warp builds (they release the GIL) on one thread each; results in order."""
     if len(calls) <= 1:
-        return [calls[0]()]
+        return [call() for call in calls]
     with concurrent.futures.ThreadPoolExecutor(len(calls)) as pool:
         return list(pool.map(lambda call: call(), calls))
 
@@ -368,14 +368,14 @@ def make_queries(features: TraceFeatures):
                 first = 1  # the half on the origin's side first: the other then culls early
             for k in range(parts):
                 part = (first + k) % parts
-                q = part_closest(g, part, origin, direction, hit.t)
-                if q.found != 0:
-                    row = g.mesh_rows[g.mesh_row_base[part] + q.face]
-                    n = q.normal
+                mq = part_closest(g, part, origin, direction, hit.t)
+                if mq.found != 0:
+                    row = g.mesh_rows[g.mesh_row_base[part] + mq.face]
+                    n = mq.normal
                     if wp.static(SMOOTH):
                         # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
-                        n = wp.normalize(corner_normal(g, row, q.u, q.v))
-                    hit = triangle_hit(g, row, g.tri_instance[row], q.t, q.normal, n, q.u, q.v)
+                        n = wp.normalize(corner_normal(g, row, mq.u, mq.v))
+                    hit = triangle_hit(g, row, g.tri_instance[row], mq.t, mq.normal, n, mq.u, mq.v)
         if wp.static(INSTANCES):
             # Two levels: the instances' boxes, then the ray in the prototype's own space (the
             # direction is not normalized there, so t stays the world distance).
