@@ -52,8 +52,9 @@ def occluded_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
 
 
 @wp.kernel
-def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-                        triangles: wp.array(dtype=wp.float32),
+def wide_closest_kernel(nodes: wp.array(dtype=wp.float32),
+                        triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
+                        root: int,
                         origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                         t_out: wp.array(dtype=float), face_out: wp.array(dtype=int),
                         u_out: wp.array(dtype=float), v_out: wp.array(dtype=float)):
@@ -65,7 +66,7 @@ def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
     face = int(0)
     overflow = int(0)
     face_out[i] = -1
-    if wide_closest(mesh, nodes, 0, triangles, 0, origins[i], directions[i], 1.0e30, t, u, v,
+    if wide_closest(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30, t, u, v,
                     n, face, overflow) != 0:
         t_out[i] = t
         face_out[i] = face
@@ -74,14 +75,13 @@ def wide_closest_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
 
 
 @wp.kernel
-def wide_occluded_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-                         triangles: wp.array(dtype=wp.float32),
+def wide_occluded_kernel(nodes: wp.array(dtype=wp.float32),
+                         triangles: wp.array(dtype=wp.float32), root: int,
                          origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                          t_max: wp.array(dtype=float), out: wp.array(dtype=int)):
     i = wp.tid()
     overflow = int(0)
-    out[i] = wide_any(mesh, nodes, 0, triangles, 0, origins[i], directions[i], t_max[i],
-                      overflow)
+    out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i], overflow)
 
 
 def camera_rays(scene):
@@ -174,9 +174,10 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
     t_out, u_out, v_out = (wp.zeros(n, dtype=float) for _ in range(3))
     face_out = wp.zeros(n, dtype=int)
 
-    wide = WideBvh([mesh], [len(tris.indices[:tris.mesh_count])])
+    wide = WideBvh([mesh], [np.arange(tris.mesh_count)])
     start = time.perf_counter()
     wide.collapse(0)
+    wide.join()
     wide_build = time.perf_counter() - start
     wide_out = [wp.zeros(n, dtype=float), wp.zeros(n, dtype=int), wp.zeros(n, dtype=float),
                 wp.zeros(n, dtype=float)]
@@ -186,8 +187,9 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
                                                   face_out, u_out, v_out])
 
     def wide_primary():
-        wp.launch(wide_closest_kernel, dim=n, inputs=[mesh.id, wide.nodes, wide.triangles,
-                                                       arrays["o"], arrays["d"], *wide_out])
+        wp.launch(wide_closest_kernel, dim=n, inputs=[wide.nodes, wide.triangles, wide.rows,
+                                                       wide.root, arrays["o"], arrays["d"],
+                                                       *wide_out])
     warp_primary()  # compile / load
     wide_primary()
     warp_p, wide_p = alternated_medians([warp_primary, wide_primary], repeat)
@@ -205,9 +207,8 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
         wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
 
     def wide_shadow():
-        wp.launch(wide_occluded_kernel, dim=len(so), inputs=[mesh.id, wide.nodes,
-                                                              wide.triangles, *s_arrays,
-                                                              wide_s_out])
+        wp.launch(wide_occluded_kernel, dim=len(so), inputs=[wide.nodes, wide.triangles,
+                                                              wide.root, *s_arrays, wide_s_out])
     warp_shadow()
     wide_shadow()
     warp_s, wide_s = alternated_medians([warp_shadow, wide_shadow], repeat)

@@ -19,7 +19,8 @@ runtime.init()
 
 @wp.kernel
 def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-          triangles: wp.array(dtype=wp.float32), origins: wp.array(dtype=wp.vec3),
+          triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32), root: int,
+          origins: wp.array(dtype=wp.vec3),
           directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
           out_f: wp.array2d(dtype=float), out_i: wp.array2d(dtype=int)):
     """Per ray: wide then reference closest hit (found, face, t, u, v, normal) and any hit."""
@@ -30,7 +31,7 @@ def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
     n = wp.vec3()
     face = int(-1)
     overflow = int(0)
-    found = wide_closest(mesh, nodes, 0, triangles, 0, origins[i], directions[i], t_max[i], t,
+    found = wide_closest(nodes, triangles, rows, root, origins[i], directions[i], t_max[i], t,
                          u, v, n, face, overflow)
     out_i[i, 0] = found
     out_i[i, 1] = wp.where(found != 0, face, -1)
@@ -38,7 +39,7 @@ def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
     out_f[i, 1] = wp.where(found != 0, u, -1.0)
     out_f[i, 2] = wp.where(found != 0, v, -1.0)
     out_f[i, 3] = wp.where(found != 0, n[2], -2.0)
-    out_i[i, 2] = wide_any(mesh, nodes, 0, triangles, 0, origins[i], directions[i], t_max[i],
+    out_i[i, 2] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i],
                            overflow)
     out_i[i, 3] = overflow
     q = wp.mesh_query_ray(mesh, origins[i], directions[i], t_max[i])
@@ -56,12 +57,13 @@ def trace_both(points, indices, origins, directions, t_max, constructor="sah", l
     mesh = wp.Mesh(points=wp.array(np.asarray(points, np.float32), dtype=wp.vec3),
                    indices=wp.array(np.asarray(indices, np.int32).ravel(), dtype=wp.int32),
                    bvh_constructor=constructor, bvh_leaf_size=leaf_size)
-    wide = WideBvh([mesh], [len(indices)])
+    wide = WideBvh([mesh], [np.arange(len(indices))])
     wide.collapse(0)
+    wide.join()
     n = len(origins)
     out_f = wp.zeros((n, 8), dtype=float)
     out_i = wp.zeros((n, 7), dtype=int)
-    wp.launch(_both, n, inputs=[mesh.id, wide.nodes, wide.triangles,
+    wp.launch(_both, n, inputs=[mesh.id, wide.nodes, wide.triangles, wide.rows, wide.root,
                                 wp.array(np.asarray(origins, np.float32), dtype=wp.vec3),
                                 wp.array(np.asarray(directions, np.float32), dtype=wp.vec3),
                                 wp.array(np.asarray(t_max, np.float32), dtype=float),
@@ -161,3 +163,56 @@ def test_a_refit_recollapses_the_wide_nodes():
     _, (fresh,) = test_accel_split.render_all(stage, [2])
     assert np.mean(np.any(before != fresh, axis=-1)) > 0.05  # the ball did move
     np.testing.assert_array_equal(refit, fresh)
+
+
+def test_two_parts_joined_under_a_top_node_give_the_hits_of_one_mesh():
+    """The halves of accel.py's split, each its own wp.Mesh, traced as one tree from the top
+    node: the reference is one wp.Mesh over all the triangles; rows are the caller's."""
+    from warpshade import accel
+
+    rng = np.random.default_rng(11)
+    points = rng.normal(size=(6000, 3)) * (3.0, 1.0, 1.0)
+    indices = rng.integers(0, len(points), size=(20000, 3))
+    (below, above), _, _ = accel._halves(points, indices)
+    pts = wp.array(points.astype(np.float32), dtype=wp.vec3)
+    halves = [wp.Mesh(points=pts, indices=wp.array(indices[r].astype(np.int32).ravel(),
+                                                    dtype=wp.int32)) for r in (below, above)]
+    wide = WideBvh(halves, [below, above])
+    wide.collapse(0)
+    wide.collapse(1)
+    wide.join()
+    assert wide.root == 0 and wide.usable
+    origins, directions = unit_rays(rng, 20000)
+    t_max = np.full(len(origins), 1e30)
+    _, f, i = trace_both(points, indices, origins, directions, t_max)  # one mesh: reference
+    joined = wp.zeros((len(origins), 2), dtype=float)
+    joined_i = wp.zeros((len(origins), 2), dtype=int)
+    wp.launch(_joined, len(origins), inputs=[wide.nodes, wide.triangles, wide.rows, wide.root,
+                                              wp.array(origins.astype(np.float32), dtype=wp.vec3),
+                                              wp.array(directions.astype(np.float32),
+                                                       dtype=wp.vec3), joined, joined_i])
+    jf, ji = joined.numpy(), joined_i.numpy()
+    assert 0.3 < i[:, 4].mean() < 0.99
+    np.testing.assert_array_equal(jf[:, 0], f[:, 4])        # t, bit for bit
+    np.testing.assert_array_equal(ji[:, 0] >= 0, i[:, 4] == 1)
+    assert np.mean(ji[:, 0] == i[:, 5]) > 0.999              # rows (ties aside)
+    np.testing.assert_array_equal(ji[:, 1], i[:, 6])         # any hit
+
+
+@wp.kernel
+def _joined(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+            rows: wp.array(dtype=wp.int32), root: int, origins: wp.array(dtype=wp.vec3),
+            directions: wp.array(dtype=wp.vec3), out_f: wp.array2d(dtype=float),
+            out_i: wp.array2d(dtype=int)):
+    i = wp.tid()
+    t = float(0.0)
+    u = float(0.0)
+    v = float(0.0)
+    n = wp.vec3()
+    row = int(-1)
+    overflow = int(0)
+    found = wide_closest(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30, t, u,
+                         v, n, row, overflow)
+    out_f[i, 0] = wp.where(found != 0, t, -1.0)
+    out_i[i, 0] = wp.where(found != 0, row, -1)
+    out_i[i, 1] = wide_any(nodes, triangles, root, origins[i], directions[i], 1.0e30, overflow)

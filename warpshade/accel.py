@@ -35,11 +35,11 @@ class GeometryData:
     mesh_row_base: wp.array(dtype=wp.int32)   # where each part's rows start
     split_axis: int                           # 2 parts: part 0 holds the lower centroids
     split_value: float
-    wide: int                                 # 1: query the parts' 8-wide BVHs (wide_bvh.py)
+    wide: int                                 # 1: query the 8-wide BVH (wide_bvh.py)
+    wide_root: int
     wide_nodes: wp.array(dtype=wp.float32)
-    wide_base: wp.array(dtype=wp.int32)       # per part, its first node
-    wide_triangles: wp.array(dtype=wp.float32)  # the parts' triangle corners in leaf order
-    wide_tri_base: wp.array(dtype=wp.int32)   # per part, its first triangle there
+    wide_triangles: wp.array(dtype=wp.float32)  # the triangles' corners in leaf order
+    wide_rows: wp.array(dtype=wp.int32)       # per leaf slot, its triangle row
     normals: wp.array(dtype=wp.vec3)          # shading normals
     normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
     tri_material: wp.array(dtype=wp.int32)
@@ -168,11 +168,11 @@ class Geometry:
                                           bvh_constructor=self.bvh_constructor,
                                           bvh_leaf_size=BVH_LEAF_SIZE)
                 for part in parts])
-        self._wide = WideBvh(self.meshes, [len(r) for r in rows] if self.meshes else [])
+        self._wide = WideBvh(self.meshes, rows if self.meshes else [])
+        data.wide_root = self._wide.root
         data.wide_nodes = self._wide.nodes
-        data.wide_base = wp.array(self._wide.base, dtype=wp.int32, device=DEVICE)
         data.wide_triangles = self._wide.triangles
-        data.wide_tri_base = wp.array(self._wide.tri_base, dtype=wp.int32, device=DEVICE)
+        data.wide_rows = self._wide.rows
         self._collapse_wide()
         data.meshes = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64,
                                device=DEVICE)
@@ -181,9 +181,10 @@ class Geometry:
                                                 dtype=np.int32), dtype=wp.int32, device=DEVICE)
 
     def _collapse_wide(self) -> None:
-        """The 8-wide BVHs from the parts' binary ones (the collapses run at once)."""
+        """The 8-wide BVH from the parts' binary ones (their collapses run at once)."""
         _in_parallel([lambda part=part: self._wide.collapse(part)
                       for part in range(len(self.meshes))])
+        self._wide.join()
         self.data.wide = 1 if self.meshes and self._wide.usable else 0
 
     def _update_instances(self, instances) -> None:
@@ -267,53 +268,63 @@ class MeshHit:
     u: float
     v: float
     normal: wp.vec3  # unit geometric normal
-    face: int        # in the part's own triangle order
+    row: int         # triangle row (Scene.triangles)
 
 
 @wp.func
-def part_closest(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec3,
-                 t_max: float) -> MeshHit:
-    """Closest triangle of world mesh part `part` along the ray in [0, t_max): its 8-wide BVH,
-    or `wp.mesh_query_ray` where that is not in use."""
+def mesh_closest(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> MeshHit:
+    """Closest world triangle along the ray in [0, t_max): the 8-wide BVH, or the parts'
+    `wp.mesh_query_ray` where that is not in use."""
     h = MeshHit()
+    h.found = 0
     overflow = int(1)
     if g.wide != 0:
         t = float(0.0)
         u = float(0.0)
         v = float(0.0)
         normal = wp.vec3()
-        face = int(0)
+        row = int(0)
         overflow = int(0)
-        h.found = wide_closest(g.meshes[part], g.wide_nodes, g.wide_base[part],
-                               g.wide_triangles, g.wide_tri_base[part], origin, direction,
-                               t_max, t, u, v, normal, face, overflow)
+        h.found = wide_closest(g.wide_nodes, g.wide_triangles, g.wide_rows, g.wide_root, origin,
+                               direction, t_max, t, u, v, normal, row, overflow)
         h.t = t
         h.u = u
         h.v = v
         h.normal = normal
-        h.face = face
+        h.row = row
     if overflow != 0:
-        q = wp.mesh_query_ray(g.meshes[part], origin, direction, t_max)
-        h.found = wp.where(q.result, 1, 0)
-        h.t = q.t
-        h.u = q.u
-        h.v = q.v
-        h.normal = q.normal
-        h.face = q.face
+        h.found = 0
+        h.t = t_max
+        parts = g.meshes.shape[0]
+        first = int(0)
+        if parts == 2 and origin[g.split_axis] > g.split_value:
+            first = 1  # the half on the origin's side first: the other then culls early
+        for k in range(parts):
+            part = (first + k) % parts
+            q = wp.mesh_query_ray(g.meshes[part], origin, direction, h.t)
+            if q.result:
+                h.found = 1
+                h.t = q.t
+                h.u = q.u
+                h.v = q.v
+                h.normal = q.normal
+                h.row = g.mesh_rows[g.mesh_row_base[part] + q.face]
     return h
 
 
 @wp.func
-def part_occluded(g: GeometryData, part: int, origin: wp.vec3, direction: wp.vec3,
-                  t_max: float) -> bool:
-    """Whether a triangle of world mesh part `part` lies along the ray in [0, t_max)."""
+def mesh_occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
+    """Whether a world triangle lies along the ray in [0, t_max)."""
     if g.wide != 0:
         overflow = int(0)
-        hit = wide_any(g.meshes[part], g.wide_nodes, g.wide_base[part], g.wide_triangles,
-                       g.wide_tri_base[part], origin, direction, t_max, overflow)
+        hit = wide_any(g.wide_nodes, g.wide_triangles, g.wide_root, origin, direction, t_max,
+                       overflow)
         if overflow == 0:
             return hit != 0
-    return wp.mesh_query_ray_anyhit(g.meshes[part], origin, direction, t_max)
+    for part in range(g.meshes.shape[0]):
+        if wp.mesh_query_ray_anyhit(g.meshes[part], origin, direction, t_max):
+            return True
+    return False
 
 
 def make_queries(features: TraceFeatures):
@@ -362,20 +373,14 @@ def make_queries(features: TraceFeatures):
         hit.t = t_max
         hit.face = -1
         if wp.static(TRIANGLES):
-            parts = g.meshes.shape[0]
-            first = int(0)
-            if parts == 2 and origin[g.split_axis] > g.split_value:
-                first = 1  # the half on the origin's side first: the other then culls early
-            for k in range(parts):
-                part = (first + k) % parts
-                mq = part_closest(g, part, origin, direction, hit.t)
-                if mq.found != 0:
-                    row = g.mesh_rows[g.mesh_row_base[part] + mq.face]
-                    n = mq.normal
-                    if wp.static(SMOOTH):
-                        # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
-                        n = wp.normalize(corner_normal(g, row, mq.u, mq.v))
-                    hit = triangle_hit(g, row, g.tri_instance[row], mq.t, mq.normal, n, mq.u, mq.v)
+            mq = mesh_closest(g, origin, direction, hit.t)
+            if mq.found != 0:
+                row = mq.row
+                n = mq.normal
+                if wp.static(SMOOTH):
+                    # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
+                    n = wp.normalize(corner_normal(g, row, mq.u, mq.v))
+                hit = triangle_hit(g, row, g.tri_instance[row], mq.t, mq.normal, n, mq.u, mq.v)
         if wp.static(INSTANCES):
             # Two levels: the instances' boxes, then the ray in the prototype's own space (the
             # direction is not normalized there, so t stays the world distance).
@@ -421,13 +426,8 @@ def make_queries(features: TraceFeatures):
     def occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
         """Whether any surface lies along the ray in (0, t_max)."""
         if wp.static(TRIANGLES):
-            parts = g.meshes.shape[0]
-            first = int(0)
-            if parts == 2 and origin[g.split_axis] > g.split_value:
-                first = 1  # the half on the origin's side first, where the nearest occluders are
-            for k in range(parts):
-                if part_occluded(g, (first + k) % parts, origin, direction, t_max):
-                    return True
+            if mesh_occluded(g, origin, direction, t_max):
+                return True
         if wp.static(INSTANCES):
             iq = wp.bvh_query_ray(g.instance_bvh, origin, direction)
             inst = int(0)

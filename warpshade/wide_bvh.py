@@ -43,6 +43,7 @@ _COLLAPSE = """
     const BVH& bvh = m.bvh;
     float* out = nodes.data + base * SLOTS;
     int* source = scratch.data + base;
+    int* slot_rows = rows.data + tri_base;
     const float inf = __builtin_inff();
     int count = 1;
     int depth = 1;
@@ -87,10 +88,10 @@ _COLLAPSE = """
                 node[2 * W + c] = lo.y; node[3 * W + c] = hi.y;
                 node[4 * W + c] = lo.z; node[5 * W + c] = hi.z;
                 if (lo.b) {
-                    link[c] = -int(lo.i) - 1;
+                    link[c] = -(tri_base + int(lo.i)) - 1;
                     link[W + c] = int(hi.i) - int(lo.i);
                 } else {
-                    link[c] = count;
+                    link[c] = base + count;
                     link[W + c] = 0;
                     source[count++] = child[c];
                 }
@@ -108,12 +109,23 @@ _COLLAPSE = """
     float* corners = triangles.data + tri_base * 9;
     for (int slot = 0; slot < bvh.num_items; ++slot) {
         const int face = bvh.primitive_indices[slot];
+        slot_rows[slot] = part_rows.data[face];
         for (int c = 0; c < 3; ++c) {
             const vec3 p = m.points[m.indices[face * 3 + c]];
             corners[slot * 9 + c * 3 + 0] = p[0];
             corners[slot * 9 + c * 3 + 1] = p[1];
             corners[slot * 9 + c * 3 + 2] = p[2];
         }
+    }
+    // The part's bounds: its root's children's.
+    for (int axis = 0; axis < 3; ++axis) {
+        float lo = inf, hi = -inf;
+        for (int c = 0; c < W; ++c) {
+            lo = min(lo, out[2 * axis * W + c]);
+            hi = max(hi, out[(2 * axis + 1) * W + c]);
+        }
+        bounds[axis] = lo;
+        bounds[3 + axis] = hi;
     }
     info[0] = count;
     info[1] = depth;
@@ -122,16 +134,18 @@ _COLLAPSE = """
 
 @wp.func_native(_COLLAPSE)
 def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), scratch: wp.array(dtype=wp.int32),
-              base: int, triangles: wp.array(dtype=wp.float32), tri_base: int,
-              info: wp.array(dtype=wp.int32)): ...
+              base: int, triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
+              part_rows: wp.array(dtype=wp.int32), tri_base: int,
+              bounds: wp.array(dtype=wp.float32), info: wp.array(dtype=wp.int32)): ...
 
 
 @wp.kernel
 def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
                      scratch: wp.array(dtype=wp.int32), base: int,
-                     triangles: wp.array(dtype=wp.float32), tri_base: int,
-                     info: wp.array(dtype=wp.int32)):
-    _collapse(mesh, nodes, scratch, base, triangles, tri_base, info)
+                     triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
+                     part_rows: wp.array(dtype=wp.int32), tri_base: int,
+                     bounds: wp.array(dtype=wp.float32), info: wp.array(dtype=wp.int32)):
+    _collapse(mesh, nodes, scratch, base, triangles, rows, part_rows, tri_base, bounds, info)
 
 
 # The traversal, shared by the closest-hit and any-hit queries. The leaves among a node's hit
@@ -142,9 +156,8 @@ _TRAVERSE = """
     const int W = %(width)d, SLOTS = %(slots)d;
     typedef float fw __attribute__((ext_vector_type(%(width)d)));
     typedef int iw __attribute__((ext_vector_type(%(width)d)));
-    Mesh m = mesh_get(mesh);
-    const float* all = nodes.data + base * SLOTS;
-    const float* corners = triangles.data + tri_base * 9;
+    const float* all = nodes.data;
+    const float* corners = triangles.data;
     const vec3 d = mesh_query_ray_safe_dir(direction);
     const float rx = 1.0f / d[0], ry = 1.0f / d[1], rz = 1.0f / d[2];
     const int near_x = rx >= 0.0f ? 0 : W, near_y = ry >= 0.0f ? 2 * W : 3 * W;
@@ -200,7 +213,7 @@ _TRAVERSE = """
     int stack_node[%(stack)d];
     float stack_t[%(stack)d];
     int top = 0;
-    int node = 0;
+    int node = root;
     %(declare)s
     while (true) {
         const float* box = all + node * SLOTS;
@@ -279,7 +292,7 @@ _CLOSEST = _TRAVERSE % {
     "declare": "bool found = false;", "ordered": "true",
     "on_hit": """best = tri_t;
                     found = true;
-                    face_out = m.bvh.primitive_indices[slot];
+                    row = rows.data[slot];
                     u = tri_u;
                     v = tri_v;
                     const vec3 p(corner[0], corner[1], corner[2]);
@@ -300,21 +313,21 @@ _ANY = _TRAVERSE % {
 
 
 @wp.func_native(_CLOSEST)
-def wide_closest(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), base: int,
-                 triangles: wp.array(dtype=wp.float32), tri_base: int, origin: wp.vec3,
+def wide_closest(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                 rows: wp.array(dtype=wp.int32), root: int, origin: wp.vec3,
                  direction: wp.vec3, t_max: float, t: wp.ref[float],
                  u: wp.ref[float], v: wp.ref[float], normal: wp.ref[wp.vec3],
-                 face_out: wp.ref[int], overflow: wp.ref[int]) -> int:
-    """Closest triangle along the ray in [0, t_max): 1 and its t, barycentrics (as
-    `wp.mesh_query_ray`'s), unit geometric normal and face; or 0. `overflow` is set when the
-    stack ran out (the answer is then incomplete)."""
+                 row: wp.ref[int], overflow: wp.ref[int]) -> int:
+    """Closest triangle along the ray in [0, t_max) in the tree from node `root`: 1 and its
+    t, barycentrics (as `wp.mesh_query_ray`'s), unit geometric normal and row (`rows` of its
+    slot); or 0. `overflow` is set when the stack ran out (the answer is then incomplete)."""
     ...
 
 
 @wp.func_native(_ANY)
-def wide_any(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), base: int,
-             triangles: wp.array(dtype=wp.float32), tri_base: int, origin: wp.vec3,
-             direction: wp.vec3, t_max: float, overflow: wp.ref[int]) -> int:
+def wide_any(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+             root: int, origin: wp.vec3, direction: wp.vec3, t_max: float,
+             overflow: wp.ref[int]) -> int:
     """1 if a triangle lies along the ray in [0, t_max), else 0 (`overflow` as above)."""
     ...
 
@@ -327,30 +340,55 @@ def capacity(triangles: int) -> int:
 
 
 class WideBvh:
-    """Wide nodes for one or more `wp.Mesh`es, each in its own region of one array."""
+    """Wide nodes for the parts of one triangle set (one `wp.Mesh` each, built at once), in
+    one array: node 0 is a top node over the parts' roots when there are several, so that a
+    ray walks one tree, nearest part first. Links and leaf slots are absolute; `rows` maps a
+    slot to the caller's triangle row."""
 
-    def __init__(self, meshes: list[wp.Mesh], triangles: list[int]):
+    def __init__(self, meshes: list[wp.Mesh], part_rows: list[np.ndarray]):
         self.meshes = meshes
+        triangles = [len(r) for r in part_rows]
         sizes = [capacity(n) for n in triangles]
-        self.base = np.cumsum([0] + sizes[:-1]).astype(np.int32)
-        self.tri_base = np.cumsum([0] + list(triangles[:-1])).astype(np.int32)
-        self.triangles = wp.empty(int(sum(triangles)) * 9, dtype=wp.float32, device=DEVICE)
+        self.base = (1 + np.cumsum([0] + sizes[:-1])).astype(np.int32)
+        self.tri_base = np.cumsum([0] + triangles[:-1]).astype(np.int32)
+        self.root = 0 if len(meshes) > 1 else 1
         # Sized for the worst case; pages never written are never resident.
-        self.nodes = wp.empty(int(sum(sizes)) * NODE_SLOTS, dtype=wp.float32, device=DEVICE)
-        self._scratch = wp.empty(int(sum(sizes)), dtype=wp.int32, device=DEVICE)
+        self.nodes = wp.empty((1 + int(sum(sizes))) * NODE_SLOTS, dtype=wp.float32,
+                              device=DEVICE)
+        self.triangles = wp.empty(int(sum(triangles)) * 9, dtype=wp.float32, device=DEVICE)
+        self.rows = wp.empty(int(sum(triangles)), dtype=wp.int32, device=DEVICE)
+        self._part_rows = [wp.array(np.ascontiguousarray(r, np.int32), dtype=wp.int32,
+                                    device=DEVICE) for r in part_rows]
+        self._scratch = wp.empty(int(sum(sizes)) + 1, dtype=wp.int32, device=DEVICE)
+        self._bounds = [wp.zeros(6, dtype=wp.float32, device=DEVICE) for _ in meshes]
         self._info = [wp.zeros(2, dtype=wp.int32, device=DEVICE) for _ in meshes]
         self.node_count = [0] * len(meshes)
         self.depth = [0] * len(meshes)
 
     def collapse(self, part: int) -> None:
-        """(Re)build part `part`'s nodes from its mesh's BVH (after a build or a refit)."""
-        wp.launch(_collapse_kernel, 1, inputs=[self.meshes[part].id, self.nodes, self._scratch,
-                                               int(self.base[part]), self.triangles,
-                                               int(self.tri_base[part]), self._info[part]],
-                  device=DEVICE)
+        """(Re)build part `part`'s nodes from its mesh's BVH (after a build or a refit); then
+        `join` the parts."""
+        wp.launch(_collapse_kernel, 1, inputs=[
+            self.meshes[part].id, self.nodes, self._scratch, int(self.base[part]),
+            self.triangles, self.rows, self._part_rows[part], int(self.tri_base[part]),
+            self._bounds[part], self._info[part]], device=DEVICE)
         self.node_count[part], self.depth[part] = (int(x) for x in self._info[part].numpy())
+
+    def join(self) -> None:
+        """Node 0 over the parts' roots (their bounds as its children's boxes)."""
+        if len(self.meshes) < 2:
+            return
+        top = self.nodes.numpy()[:NODE_SLOTS]
+        boxes = top[:6 * WIDTH].reshape(6, WIDTH)
+        boxes[0::2], boxes[1::2] = np.inf, -np.inf  # empty slots
+        links = top[6 * WIDTH:].view(np.int32)
+        links[:WIDTH], links[WIDTH:] = -1, 0
+        for k, bounds in enumerate(self._bounds):
+            b = bounds.numpy()
+            boxes[0::2, k], boxes[1::2, k] = b[:3], b[3:]
+            links[k] = self.base[k]
 
     @property
     def usable(self) -> bool:
-        """Whether every part's tree fits the traversal's stack."""
-        return all(d <= MAX_DEPTH for d in self.depth)
+        """Whether the tree fits the traversal's stack."""
+        return all(d + 1 <= MAX_DEPTH for d in self.depth)
