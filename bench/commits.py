@@ -32,7 +32,7 @@ def main() -> None:
     parser.add_argument("--stage", type=Path, default=ROOT / "build" / "blob.usdc")
     parser.add_argument("--runs", type=int, default=5)
     args = parser.parse_args()
-    stage = args.stage
+    stage = args.stage.resolve()
     if not stage.exists():
         stage.parent.mkdir(parents=True, exist_ok=True)
         scenes.write_stage(str(stage))
@@ -48,6 +48,7 @@ def main() -> None:
                                             "-o", str(tmp / f"{commit}.exr")])
         variants["peer"] = (str(ROOT), [PYTHON, str(ROOT / "bench" / "peer_embree.py"),
                                         str(stage), "-o", str(tmp / "peer.exr")])
+        os.chdir(tmp)  # `python -m` puts the working directory first on sys.path
         try:
             times = {name: [] for name in variants}
             for round_ in range(args.runs + 1):
