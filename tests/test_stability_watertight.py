@@ -1,6 +1,6 @@
 """Watertightness: rays aimed exactly at the shared edges and vertices of a closed mesh never
-pass through it (docs/stability.md, "Watertightness"). The renderer's triangle query
-(`wp.mesh_query_ray`, Woop et al.'s watertight test) loses none; a naive Möller–Trumbore test
+pass through it (docs/stability.md, "Watertightness"). The renderer's triangle query (its
+8-wide BVH with `wp.mesh_query_ray`'s watertight test, Woop et al.'s) loses none; a naive Möller–Trumbore test
 on the same rays does, which shows the rays really are the hard ones."""
 from __future__ import annotations
 
