@@ -216,3 +216,26 @@ def _joined(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.floa
     out_f[i, 0] = wp.where(found != 0, t, -1.0)
     out_i[i, 0] = wp.where(found != 0, row, -1)
     out_i[i, 1] = wide_any(nodes, triangles, root, origins[i], directions[i], 1.0e30, overflow)
+
+
+@pytest.mark.parametrize("constructor", ["sah", "cubql"])
+def test_degenerate_trees_coincident_and_exponentially_spaced_layers(constructor):
+    """Thousands of coincident triangles (no split separates them) and layers at spacings
+    2^-k (the deepest trees a builder makes): the same t as wp.Mesh, and the stack holds."""
+    rng = np.random.default_rng(5)
+    tri = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    coincident = np.tile(tri, (4000, 1))
+    layers = np.concatenate([tri + (0.0, 0.0, 2.0 ** -k) for k in range(40)])
+    jitter = rng.uniform(-0.01, 0.01, size=(2000, 3, 3))
+    cloud = (np.tile(tri, (2000, 1, 1)) + jitter).reshape(-1, 3) + (0.0, 0.0, -1.0)
+    points = np.concatenate([coincident, layers, cloud])
+    indices = np.arange(len(points)).reshape(-1, 3)
+    targets = rng.uniform(0.0, 0.5, size=(5000, 3)) * (1.0, 1.0, 0.0)
+    origins = targets + (0.0, 0.0, 5.0)
+    directions = np.tile([0.0, 0.0, -1.0], (len(origins), 1)) \
+        + rng.normal(size=(len(origins), 3)) * 1e-3
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    wide, f, i = trace_both(points, indices, origins, directions,
+                            rng.uniform(1.0, 10.0, size=len(origins)), constructor)
+    assert wide.usable and i[:, 4].mean() > 0.5
+    assert_same_hits(f, i, ties_allowed=True)
