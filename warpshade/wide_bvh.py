@@ -57,7 +57,10 @@ _COLLAPSE = """
         int child[W];
         int n = 1;
         child[0] = source[k];
-        while (n < W) {  // open the largest inner child until there are W
+        // Open the largest inner child until there are W (root_width at the part's root,
+        // whose children the top node takes over when there are several parts).
+        const int limit = k == 0 ? root_width : W;
+        while (n < limit) {
             int widest = -1;
             float widest_area = -1.0f;
             for (int c = 0; c < n; ++c) {
@@ -117,16 +120,6 @@ _COLLAPSE = """
             corners[slot * 9 + c * 3 + 2] = p[2];
         }
     }
-    // The part's bounds: its root's children's.
-    for (int axis = 0; axis < 3; ++axis) {
-        float lo = inf, hi = -inf;
-        for (int c = 0; c < W; ++c) {
-            lo = min(lo, out[2 * axis * W + c]);
-            hi = max(hi, out[(2 * axis + 1) * W + c]);
-        }
-        bounds[axis] = lo;
-        bounds[3 + axis] = hi;
-    }
     info[0] = count;
     info[1] = depth;
 """ % {"width": WIDTH, "slots": NODE_SLOTS}
@@ -134,18 +127,19 @@ _COLLAPSE = """
 
 @wp.func_native(_COLLAPSE)
 def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), scratch: wp.array(dtype=wp.int32),
-              base: int, triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
+              base: int, root_width: int, triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
               part_rows: wp.array(dtype=wp.int32), tri_base: int,
-              bounds: wp.array(dtype=wp.float32), info: wp.array(dtype=wp.int32)): ...
+              info: wp.array(dtype=wp.int32)): ...
 
 
 @wp.kernel
 def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-                     scratch: wp.array(dtype=wp.int32), base: int,
+                     scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
                      triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
                      part_rows: wp.array(dtype=wp.int32), tri_base: int,
-                     bounds: wp.array(dtype=wp.float32), info: wp.array(dtype=wp.int32)):
-    _collapse(mesh, nodes, scratch, base, triangles, rows, part_rows, tri_base, bounds, info)
+                     info: wp.array(dtype=wp.int32)):
+    _collapse(mesh, nodes, scratch, base, root_width, triangles, rows, part_rows, tri_base,
+              info)
 
 
 # The traversal, shared by the closest-hit and any-hit queries. The leaves among a node's hit
@@ -352,6 +346,9 @@ class WideBvh:
         self.base = (1 + np.cumsum([0] + sizes[:-1])).astype(np.int32)
         self.tri_base = np.cumsum([0] + triangles[:-1]).astype(np.int32)
         self.root = 0 if len(meshes) > 1 else 1
+        if len(meshes) > WIDTH:
+            raise ValueError(f"at most {WIDTH} parts, not {len(meshes)}")
+        self.root_width = WIDTH // max(len(meshes), 1)
         # Sized for the worst case; pages never written are never resident.
         self.nodes = wp.empty((1 + int(sum(sizes))) * NODE_SLOTS, dtype=wp.float32,
                               device=DEVICE)
@@ -360,7 +357,6 @@ class WideBvh:
         self._part_rows = [wp.array(np.ascontiguousarray(r, np.int32), dtype=wp.int32,
                                     device=DEVICE) for r in part_rows]
         self._scratch = wp.empty(int(sum(sizes)) + 1, dtype=wp.int32, device=DEVICE)
-        self._bounds = [wp.zeros(6, dtype=wp.float32, device=DEVICE) for _ in meshes]
         self._info = [wp.zeros(2, dtype=wp.int32, device=DEVICE) for _ in meshes]
         self.node_count = [0] * len(meshes)
         self.depth = [0] * len(meshes)
@@ -370,23 +366,29 @@ class WideBvh:
         `join` the parts."""
         wp.launch(_collapse_kernel, 1, inputs=[
             self.meshes[part].id, self.nodes, self._scratch, int(self.base[part]),
+            self.root_width,
             self.triangles, self.rows, self._part_rows[part], int(self.tri_base[part]),
-            self._bounds[part], self._info[part]], device=DEVICE)
+            self._info[part]], device=DEVICE)
         self.node_count[part], self.depth[part] = (int(x) for x in self._info[part].numpy())
 
     def join(self) -> None:
-        """Node 0 over the parts' roots (their bounds as its children's boxes)."""
+        """Node 0 over the parts: it takes over their roots' children (each root was opened
+        to `root_width` children only), so the top level is one full node of tight boxes, not
+        a node over the parts' bounds (a half that holds a large ground overlaps the other)."""
         if len(self.meshes) < 2:
             return
-        top = self.nodes.numpy()[:NODE_SLOTS]
+        nodes = self.nodes.numpy()
+        top = nodes[:NODE_SLOTS]
         boxes = top[:6 * WIDTH].reshape(6, WIDTH)
+        links = top[6 * WIDTH:].view(np.int32).reshape(2, WIDTH)
         boxes[0::2], boxes[1::2] = np.inf, -np.inf  # empty slots
-        links = top[6 * WIDTH:].view(np.int32)
-        links[:WIDTH], links[WIDTH:] = -1, 0
-        for k, bounds in enumerate(self._bounds):
-            b = bounds.numpy()
-            boxes[0::2, k], boxes[1::2, k] = b[:3], b[3:]
-            links[k] = self.base[k]
+        links[0], links[1] = -1, 0
+        width = self.root_width
+        for k, base in enumerate(self.base):
+            root = nodes[base * NODE_SLOTS:(base + 1) * NODE_SLOTS]
+            lanes = slice(k * width, (k + 1) * width)
+            boxes[:, lanes] = root[:6 * WIDTH].reshape(6, WIDTH)[:, :width]
+            links[:, lanes] = root[6 * WIDTH:].view(np.int32).reshape(2, WIDTH)[:, :width]
 
     @property
     def usable(self) -> bool:
