@@ -224,22 +224,26 @@ _TRAVERSE = """
         const fw leave = __builtin_elementwise_min(
             __builtin_elementwise_min((fx - ox) * irx, (fy - oy) * iry), (fz - oz) * irz);
         const iw hit = (__builtin_elementwise_max(enter, zero) <= leave) & (enter < best);
+        typedef bool bw __attribute__((ext_vector_type(%(width)d)));
+        unsigned lanes = __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bw));
+        float enter_t[W];
+        __builtin_memcpy(enter_t, &enter, sizeof(fw));
         int inner[W];
         float inner_t[W];
         int inner_count = 0;
-        for (int c = 0; c < W; ++c) {
-            if (!hit[c])
-                continue;
+        while (lanes) {
+            const int c = __builtin_ctz(lanes);
+            lanes &= lanes - 1;
             const int child = link[c];
             if (child >= 0) {
                 int at = inner_count++;  // insertion by entry distance, nearest first
-                while (%(ordered)s && at > 0 && inner_t[at - 1] > enter[c]) {
+                while (%(ordered)s && at > 0 && inner_t[at - 1] > enter_t[c]) {
                     inner[at] = inner[at - 1];
                     inner_t[at] = inner_t[at - 1];
                     --at;
                 }
                 inner[at] = child;
-                inner_t[at] = enter[c];
+                inner_t[at] = enter_t[c];
                 continue;
             }
             const int first = -child - 1;
