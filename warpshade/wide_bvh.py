@@ -33,7 +33,9 @@ from .runtime import DEVICE
 
 WIDTH = 8  # children per node
 NODE_SLOTS = 8 * WIDTH  # 6 box planes and 2 int rows of WIDTH each
-STACK_SIZE = 128  # entries; a node pushes at most WIDTH − 1
+# Entries; a node pushes at most WIDTH − 1, so 36 levels fit: Warp's builders stop splitting
+# at depth 32, and a wide tree is never deeper than its binary one (plus the top node).
+STACK_SIZE = 256
 MAX_DEPTH = STACK_SIZE // (WIDTH - 1)
 
 _COLLAPSE = """
