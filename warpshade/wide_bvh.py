@@ -128,10 +128,14 @@ _COLLAPSE = """
 
 
 @wp.func_native(_COLLAPSE)
-def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32), scratch: wp.array(dtype=wp.int32),
-              base: int, root_width: int, triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
+def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
+              scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
+              triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
               part_rows: wp.array(dtype=wp.int32), tri_base: int,
-              info: wp.array(dtype=wp.int32)): ...
+              info: wp.array(dtype=wp.int32)):
+    """Write part `mesh`'s wide nodes from `base` on, its leaf triangles and rows from
+    `tri_base` on; info = (node count, depth)."""
+    ...
 
 
 @wp.kernel
