@@ -23,9 +23,11 @@ import warp as wp
 
 from warpshade import RenderSettings, runtime, usd
 from warpshade.accel import BVH_CONSTRUCTOR, BVH_LEAF_SIZE
-from warpshade.wide_bvh import WideBvh, wide_any, wide_closest
+from warpshade.wide_bvh import WideBvh, wide_any, wide_hit
 from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
 from warpshade.scene import LIGHT_POINT
+
+wp.set_module_options({"enable_backward": False})  # the wide queries have no adjoints
 
 
 @wp.kernel
@@ -59,19 +61,13 @@ def wide_closest_kernel(nodes: wp.array(dtype=wp.float32),
                         t_out: wp.array(dtype=float), face_out: wp.array(dtype=int),
                         u_out: wp.array(dtype=float), v_out: wp.array(dtype=float)):
     i = wp.tid()
-    t = float(0.0)
-    u = float(0.0)
-    v = float(0.0)
-    n = wp.vec3()
-    face = int(0)
-    overflow = int(0)
+    h = wide_hit(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30)
     face_out[i] = -1
-    if wide_closest(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30, t, u, v,
-                    n, face, overflow) != 0:
-        t_out[i] = t
-        face_out[i] = face
-        u_out[i] = u
-        v_out[i] = v
+    if h.found != 0:
+        t_out[i] = h.t
+        face_out[i] = h.row
+        u_out[i] = h.u
+        v_out[i] = h.v
 
 
 @wp.kernel

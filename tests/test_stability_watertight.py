@@ -86,7 +86,7 @@ def edge_rays(points, faces, rng):
 def trace_closest(geometry, origins, directions):
     closest_hit, _ = make_queries(geometry.features)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def kernel(g: GeometryData, o: wp.array(dtype=wp.vec3), d: wp.array(dtype=wp.vec3),
                found: wp.array(dtype=wp.int32)):
         i = wp.tid()

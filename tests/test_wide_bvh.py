@@ -10,11 +10,12 @@ import warp as wp
 from pxr import Vt
 
 from warpshade import runtime, wide_bvh
-from warpshade.wide_bvh import WideBvh, wide_any, wide_closest
+from warpshade.wide_bvh import WideBvh, wide_any, wide_hit
 
 import test_accel_split
 
 runtime.init()
+wp.set_module_options({"enable_backward": False})  # the wide queries have no adjoints
 
 
 @wp.kernel
@@ -25,23 +26,18 @@ def _both(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
           out_f: wp.array2d(dtype=float), out_i: wp.array2d(dtype=int)):
     """Per ray: wide then reference closest hit (found, face, t, u, v, normal) and any hit."""
     i = wp.tid()
-    t = float(0.0)
-    u = float(0.0)
-    v = float(0.0)
-    n = wp.vec3()
-    face = int(-1)
+    h = wide_hit(nodes, triangles, rows, root, origins[i], directions[i], t_max[i])
+    found = h.found != 0
+    out_i[i, 0] = h.found
+    out_i[i, 1] = wp.where(found, h.row, -1)
+    out_f[i, 0] = wp.where(found, h.t, -1.0)
+    out_f[i, 1] = wp.where(found, h.u, -1.0)
+    out_f[i, 2] = wp.where(found, h.v, -1.0)
+    out_f[i, 3] = wp.where(found, h.normal[2], -2.0)
     overflow = int(0)
-    found = wide_closest(nodes, triangles, rows, root, origins[i], directions[i], t_max[i], t,
-                         u, v, n, face, overflow)
-    out_i[i, 0] = found
-    out_i[i, 1] = wp.where(found != 0, face, -1)
-    out_f[i, 0] = wp.where(found != 0, t, -1.0)
-    out_f[i, 1] = wp.where(found != 0, u, -1.0)
-    out_f[i, 2] = wp.where(found != 0, v, -1.0)
-    out_f[i, 3] = wp.where(found != 0, n[2], -2.0)
     out_i[i, 2] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i],
                            overflow)
-    out_i[i, 3] = overflow
+    out_i[i, 3] = h.overflow + overflow
     q = wp.mesh_query_ray(mesh, origins[i], directions[i], t_max[i])
     out_i[i, 4] = wp.where(q.result, 1, 0)
     out_i[i, 5] = wp.where(q.result, q.face, -1)
@@ -205,16 +201,10 @@ def _joined(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.floa
             directions: wp.array(dtype=wp.vec3), out_f: wp.array2d(dtype=float),
             out_i: wp.array2d(dtype=int)):
     i = wp.tid()
-    t = float(0.0)
-    u = float(0.0)
-    v = float(0.0)
-    n = wp.vec3()
-    row = int(-1)
+    h = wide_hit(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30)
+    out_f[i, 0] = wp.where(h.found != 0, h.t, -1.0)
+    out_i[i, 0] = wp.where(h.found != 0, h.row, -1)
     overflow = int(0)
-    found = wide_closest(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30, t, u,
-                         v, n, row, overflow)
-    out_f[i, 0] = wp.where(found != 0, t, -1.0)
-    out_i[i, 0] = wp.where(found != 0, row, -1)
     out_i[i, 1] = wide_any(nodes, triangles, root, origins[i], directions[i], 1.0e30, overflow)
 
 

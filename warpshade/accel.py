@@ -16,7 +16,7 @@ import warp as wp
 from .runtime import DEVICE
 from .scene import Scene
 from .shapes import intersect_shape
-from .wide_bvh import WideBvh, wide_any, wide_closest
+from .wide_bvh import WideBvh, WideHit, wide_any, wide_hit
 
 # cuBQL builds the blob of bench/ in 0.20 s against SAH's 0.52 s, and through the 8-wide
 # nodes its tree traces within 2% of SAH's (bench/accuracy.py compares the builders).
@@ -261,38 +261,16 @@ def _prototype_mesh(points: np.ndarray, indices: np.ndarray, constructor: str):
                     bvh_leaf_size=BVH_LEAF_SIZE), p, i)
 
 
-@wp.struct
-class MeshHit:
-    found: int
-    t: float
-    u: float
-    v: float
-    normal: wp.vec3  # unit geometric normal
-    row: int         # triangle row (Scene.triangles)
-
-
 @wp.func
-def mesh_closest(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> MeshHit:
+def mesh_closest(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> WideHit:
     """Closest world triangle along the ray in [0, t_max): the 8-wide BVH, or the parts'
-    `wp.mesh_query_ray` where that is not in use."""
-    h = MeshHit()
-    h.found = 0
-    overflow = int(1)
+    `wp.mesh_query_ray` where that is not in use (`row` is the triangle's row)."""
+    h = WideHit()
+    h.overflow = 1
     if g.wide != 0:
-        t = float(0.0)
-        u = float(0.0)
-        v = float(0.0)
-        normal = wp.vec3()
-        row = int(0)
-        overflow = int(0)
-        h.found = wide_closest(g.wide_nodes, g.wide_triangles, g.wide_rows, g.wide_root, origin,
-                               direction, t_max, t, u, v, normal, row, overflow)
-        h.t = t
-        h.u = u
-        h.v = v
-        h.normal = normal
-        h.row = row
-    if overflow != 0:
+        h = wide_hit(g.wide_nodes, g.wide_triangles, g.wide_rows, g.wide_root, origin,
+                     direction, t_max)
+    if h.overflow != 0:
         h.found = 0
         h.t = t_max
         parts = g.meshes.shape[0]

@@ -168,7 +168,9 @@ def _make_render_kernel(features: KernelFeatures):
                 color = color + term
         return color
 
-    @wp.kernel(module="unique")
+    # No adjoints: a renderer needs no gradients (compiles in about half the time), and the
+    # ray queries' native snippets (wide_bvh.py) have none.
+    @wp.kernel(module="unique", enable_backward=False)
     def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
                     cam: CameraData, offset_scene: float, offset_position: float, width: int,
                     height: int, row0: int, rows: int,

@@ -1,4 +1,6 @@
-"""Warp start-up: once per process, quiet, CPU, no gradients (a renderer needs none)."""
+"""Warp start-up: once per process, quiet, CPU. (warpshade's kernels compile without adjoints,
+set on each of them and their modules, not in Warp's global config, which belongs to the
+caller.)"""
 from __future__ import annotations
 
 import os
@@ -8,9 +10,6 @@ import threading
 import warp as wp
 
 DEVICE = "cpu"
-# Every module, not only this one: kernels compile in about half the time without adjoints,
-# and the ray queries' native snippets (wide_bvh.py) have none.
-wp.config.enable_backward = False
 _lock = threading.Lock()
 _ready = False
 # Printed by Warp's native library on machines without a CUDA driver; noise for a CPU renderer.

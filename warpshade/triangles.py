@@ -9,6 +9,8 @@ import warp as wp
 
 from . import runtime
 
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def _face_normals(points: wp.array(dtype=wp.vec3d), indices: wp.array2d(dtype=wp.int32),

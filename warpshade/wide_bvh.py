@@ -31,6 +31,8 @@ import warp as wp
 
 from .runtime import DEVICE
 
+wp.set_module_options({"enable_backward": False})  # the snippets have no adjoints
+
 WIDTH = 8  # children per node
 NODE_SLOTS = 8 * WIDTH  # 6 box planes and 2 int rows of WIDTH each
 # Entries; a node pushes at most WIDTH − 1, so 36 levels fit: Warp's builders stop splitting
@@ -334,6 +336,40 @@ def wide_any(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.flo
              overflow: wp.ref[int]) -> int:
     """1 if a triangle lies along the ray in [0, t_max), else 0 (`overflow` as above)."""
     ...
+
+
+@wp.struct
+class WideHit:
+    found: int
+    t: float
+    u: float
+    v: float
+    normal: wp.vec3  # unit geometric normal
+    row: int         # `rows` of the hit's slot
+    overflow: int    # 1: the stack ran out, the rest is incomplete
+
+
+@wp.func
+def wide_hit(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+             rows: wp.array(dtype=wp.int32), root: int, origin: wp.vec3, direction: wp.vec3,
+             t_max: float) -> WideHit:
+    """`wide_closest` as one value."""
+    t = float(0.0)
+    u = float(0.0)
+    v = float(0.0)
+    normal = wp.vec3()
+    row = int(-1)
+    overflow = int(0)
+    h = WideHit()
+    h.found = wide_closest(nodes, triangles, rows, root, origin, direction, t_max, t, u, v,
+                           normal, row, overflow)
+    h.t = t
+    h.u = u
+    h.v = v
+    h.normal = normal
+    h.row = row
+    h.overflow = overflow
+    return h
 
 
 def capacity(triangles: int) -> int:
