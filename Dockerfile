@@ -9,7 +9,7 @@
 #
 # The install is the README's and CI's (scripts/test.sh) step for step, run in the image's
 # WORKDIR: a venv in .venv, pip upgraded, the project installed (CI adds -e and the test
-# extras), `warpshade warmup`. tests/test_dockerfile.py fails when they drift apart; no
+# extras), `warpshade warmup`. tests/service/test_dockerfile.py fails when they drift apart; no
 # container engine runs on the machines that build this project, so that test is what checks
 # this file.
 FROM python:3.11-slim

@@ -18,7 +18,7 @@ import warp as wp  # noqa: E402
 from pxr import Gf, UsdGeom  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path[:0] = [str(ROOT / "tests"), str(ROOT / "tests" / "stability")]
 
 import warpshade  # noqa: E402
 from warpshade import runtime, usd  # noqa: E402

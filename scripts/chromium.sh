@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Make sure Debian's chromium is at /usr/bin/chromium for the dashboard's browser test
-# (tests/test_service_dashboard.py drives it with Playwright; Playwright's own browser
+# (tests/service/test_service_dashboard.py drives it with Playwright; Playwright's own browser
 # download is never used). Installs the package with apt-get when it is missing.
 set -euo pipefail
 if [ -x /usr/bin/chromium ]; then

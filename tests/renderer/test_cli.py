@@ -12,7 +12,7 @@ import pytest
 from warpshade.cli import main
 from warpshade.film import read_exr
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "scenes" / "usd" / "showcase.usda"
 CORNELL = ROOT / "scenes" / "usd" / "cornell_box.usda"
 

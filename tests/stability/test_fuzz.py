@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 import warpshade
 from warpshade.film import read_exr
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("WARPSHADE_SHARED_SCENES", ROOT.parent / "shared" / "scenes"))
 SEEDS = sorted((ROOT / "scenes" / "usd").glob("*.usda")) + [
     p for p in (SHARED / "usdgeom_schema_tests/schemaTests/usdGeom/primitives/all_primitives.usda",

@@ -132,7 +132,7 @@ def test_two_level_instances_render_like_flattened_copies():
 
 SHARED = __import__("pathlib").Path(__import__("os").environ.get(
     "WARPSHADE_SHARED_SCENES",
-    __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "scenes"))
+    __import__("pathlib").Path(__file__).resolve().parents[3] / "shared" / "scenes"))
 
 
 @pytest.mark.parametrize("root", [

@@ -21,7 +21,7 @@ from service.settings import ServiceSettings
 from service.store import sha256_file
 from service.worker import Worker
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENES = ROOT / "scenes" / "usd"
 CORNELL = SCENES / "cornell_box.usda"
 STARTUP_TIMEOUT = 20.0

@@ -17,7 +17,7 @@ from service.errors import Conflict
 from service.store import JobStore, job_state, sha256_file
 from service.worker import Worker
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENES = ROOT / "scenes" / "usd"
 TTL = 600.0
 

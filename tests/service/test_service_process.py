@@ -26,7 +26,7 @@ from service import testing
 from service.client import Client
 from service.store import sha256_file
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENES = ROOT / "scenes" / "usd"
 LEASE_TTL = 2.0
 HEARTBEAT = LEASE_TTL / 3

@@ -17,7 +17,7 @@ from service import testing
 from service.store import JobStore
 from test_service_process import LEASE_TTL, DirectRenders, Serve, check_outputs, wait_until
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "bench"))
 
 import service_throughput  # noqa: E402  (bench/service_throughput.py)

@@ -13,7 +13,7 @@ import pytest
 
 from warpshade.film import read_exr
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENES = Path(os.environ.get("WARPSHADE_SHARED_SCENES", ROOT.parent / "shared" / "scenes"))
 TIMEOUT_S = 300
 

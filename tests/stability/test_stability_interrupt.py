@@ -17,7 +17,7 @@ import warpshade
 from warpshade.render import RenderCanceled, Renderer
 from warpshade import usd
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENE = ROOT / "scenes" / "usd" / "showcase.usda"
 PREVIOUS = b"the previous frame, which must survive"
 

@@ -16,7 +16,7 @@ from warpshade.frames import frame_path, parse_framespec
 
 W, H = 40, 30
 SHARED = Path(os.environ.get("WARPSHADE_SHARED_SCENES",
-                             Path(__file__).resolve().parents[2] / "shared" / "scenes"))
+                             Path(__file__).resolve().parents[3] / "shared" / "scenes"))
 
 
 @pytest.mark.parametrize("spec,times", [

@@ -47,7 +47,7 @@ L, HEIGHT = 2.0, 1.0
 X, Y = ortho_pixel_points(W, H)
 RHO2 = X**2 + Y**2
 SCENES = Path(os.environ.get("WARPSHADE_SHARED_SCENES",
-                             Path(__file__).resolve().parents[2] / "shared" / "scenes"))
+                             Path(__file__).resolve().parents[3] / "shared" / "scenes"))
 LUXTEST = SCENES / "luxtest_usdlux" / "usd"
 
 
