@@ -7,7 +7,8 @@ One frame, `Worker.run_one()`:
    so when it changes nothing (the job was canceled, or the lease was swept while this process
    was stopped) the render's cancel flag is set and it stops before its next tile (tiles in
    flight finish): cancel takes effect within one heartbeat.
-3. Render with the scene cache (the stage and BVHs are kept between frames of one scene).
+3. Render through the scene cache's `warpshade.StageRenderer`, the frame pipeline of
+   `warpshade render` (the stage and BVHs are kept between frames of one scene).
 4. Fenced publish: write the EXR to a temporary file beside the final path, fsync it, read it
    back, hash it; commit "succeeded" with its size and sha256 `WHERE attempt = this attempt`;
    only if that commit changed the row rename the file into place and fsync the folder.
@@ -34,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 from warpshade import __version__, film, runtime
-from warpshade.api import exr_attributes
 from warpshade.errors import WarpshadeError
 from warpshade.render import RenderCanceled
 
@@ -221,26 +221,23 @@ class Worker:
                 prepared = self.scenes.prepare(claim.scene_path, settings,
                                                float(claim.render.get("origin_time",
                                                                       claim.frame)))
-                renderer, how = prepared.renderer, prepared.geometry
-                check_samples(renderer.scene.resolution, settings.spp,
-                              claim.render.get("max_samples"))
+                frame = prepared.frame
+                how, scene = frame.geometry, frame.scene
+                check_samples(scene.resolution, settings.spp, claim.render.get("max_samples"))
                 s = prepared.seconds
                 attempt_log(f"scene {claim.scene_path} at time {claim.frame}: stage "
-                            f"{'opened' if s['open'] > 0 else 'kept'}, geometry {how} "
+                            f"{'opened' if prepared.opened else 'kept'}, geometry {how} "
                             f"(open {s['open']:.3f}s, read {s['read']:.3f}s, "
                             f"bvh {s['bvh']:.3f}s)")
-                t = time.perf_counter()
-                image = renderer.render(settings, progress=progress, cancel=current)
-                trace_seconds = time.perf_counter() - t
-            width, height = renderer.scene.resolution
-            # Camera rays and shadow rays, as warpshade's ray budget counts them.
-            rays = width * height * settings.spp * (1 + renderer.scene.lights.shadow_rays)
+                result = prepared.renderer.trace(frame, progress=progress, cancel=current)
+            image, rays, trace_seconds = result.image, result.rays, result.seconds["trace"]
+            width, height = scene.resolution
             attempt_log(f"rendered {width}x{height} at {settings.spp} spp, camera "
-                        f"{renderer.scene.camera.path}, trace {trace_seconds:.3f}s")
+                        f"{scene.camera.path}, trace {trace_seconds:.3f}s")
             final.parent.mkdir(parents=True, exist_ok=True)
-            # Temporary file beside the final path; write_exr writes it atomically (fsynced).
-            film.write_exr(str(tmp), image,
-                           exr_attributes(prepared.stage, renderer.scene, settings))
+            # Temporary file beside the final path, written as `warpshade render` writes the
+            # frame (atomically, fsynced).
+            result.write_exr(str(tmp))
             check = film.read_exr(str(tmp))
             if check.shape != image.shape or not np.array_equal(check, image, equal_nan=True):
                 raise OSError(f"{tmp}: the EXR read back differs from the rendered image")

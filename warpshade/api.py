@@ -1,4 +1,10 @@
-"""The Python API for pipelines: render an open `Usd.Stage` (or a file) to NumPy and/or EXR."""
+"""The Python API for pipelines: render an open `Usd.Stage` (or a file) to NumPy and/or EXR.
+
+One frame pipeline for every front end: `warpshade render`, `render_stage` and the service's
+workers all go through `StageRenderer`: `prepare` (read the stage at the frame's time, check the
+frame against the limits, bring the BVH up to date), `trace` (the pixels), then
+`RenderResult.write_exr` (the EXR, its header from `film.exr_attributes`).
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -7,12 +13,14 @@ import time as time_module
 
 import numpy as np
 
-from . import __version__, film, usd
-from .usd.diagnostics import log
+from . import film, usd
+from .camera import camera_matrices  # noqa: F401 - part of the API since the first release
 from .errors import WarpshadeError
+from .film import exr_attributes
 from .render import Renderer
 from .scene import Scene
 from .settings import RenderSettings, check_ray_budget, check_resolution
+from .usd.diagnostics import log
 
 
 @dataclasses.dataclass
@@ -21,10 +29,32 @@ class RenderResult:
     scene: Scene
     seconds: dict[str, float]  # "read", "build", "trace", "write"
     aovs: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # settings.aovs
+    stage: object = None       # the pxr Usd.Stage it was rendered from
+    settings: RenderSettings | None = None  # the frame's, its time included
+    rays: int = 0              # camera and shadow rays at most, as the ray budget counts them
 
     @property
     def warnings(self) -> list[str]:
         return self.scene.notes
+
+    def write_exr(self, path: str, attributes: dict | None = None) -> None:
+        """Write the frame as `warpshade render` does, atomically (`film.write_exr`): float32
+        R, G, B, A, the AOVs (float16 where the settings ask), the header of
+        `film.exr_attributes` and any further `attributes`."""
+        header = {**exr_attributes(self.stage, self.scene, self.settings), **(attributes or {})}
+        film.write_exr(path, self.image, header,
+                       film.aov_channels(self.aovs, set(self.settings.half_aovs)))
+
+
+@dataclasses.dataclass(frozen=True)
+class PreparedFrame:
+    """A frame read and checked, its BVH up to date: what `StageRenderer.trace` renders."""
+
+    scene: Scene
+    settings: RenderSettings
+    rays: int                  # as `RenderResult.rays`
+    geometry: str              # what the BVH needed: built, kept, refit or rebuilt
+    seconds: dict[str, float]  # "read", "build"
 
 
 def check_output_path(path: str | None, extension: str, flag: str) -> None:
@@ -58,35 +88,86 @@ def render_stage(stage, settings: RenderSettings | None = None, *, exr_path: str
 class StageRenderer:
     """Renders frames of one open stage. Between frames the BVH is kept when the geometry does
     not change, refitted when only points move, rebuilt when the topology changes; lights,
-    materials, the camera and visibility are re-read at every frame."""
+    materials, the camera and visibility are re-read at every frame.
 
-    def __init__(self, stage, settings: RenderSettings | None = None):
+    Camera-relative space: every frame of a sequence uses one origin, so that a moving camera
+    does not move the geometry (the BVH is kept) and a frame's bytes do not depend on which
+    frames came before it. By default that is the camera position at the first frame this
+    renderer reads; `origin_time` names the frame instead (a service worker that may start in
+    the middle of a job passes the job's first frame, and writes what `warpshade render
+    --frames` writes).
+
+    Each warning is logged once for all frames (`warn_once`), or at every frame."""
+
+    def __init__(self, stage, settings: RenderSettings | None = None, *, warn_once: bool = True):
         self.stage = stage
         self.settings = settings or RenderSettings()
+        self.warn_once = warn_once
         self._renderer: Renderer | None = None
-        self._origin = None
+        self._origin = None            # the first frame's origin
+        self._origins: dict = {}       # the settings at an origin_time → that frame's origin
         self._warned: set[str] = set()
+        self._frame: PreparedFrame | None = None  # the frame the BVH is up to date for
         self.last_update = None  # "built", "kept", "refit" or "rebuilt"
 
-    def render(self, time: float | None = None, *, exr_path: str | None = None,
+    def render(self, time: float | None = None, *, settings: RenderSettings | None = None,
+               origin_time: float | None = None, exr_path: str | None = None,
                preview_path: str | None = None, progress=None, cancel=None,
                header_times: bool = False) -> RenderResult:
-        """Render at `time` (default: the settings' time); see `render_stage`. With
+        """Render at `time` (default: the settings' time) with `settings` (default: this
+        renderer's); see `render_stage`, and the class for `origin_time`. With
         `header_times`, the EXR header also carries the frame's seconds (read, BVH, trace and
         their sum): the file then differs between runs of the same command."""
-        settings = self.settings if time is None else self.settings.replace(time=time)
         check_output_path(exr_path, ".exr", "output")
         check_output_path(preview_path, ".png", "--preview")
+        result = self.trace(self.prepare(time, settings=settings, origin_time=origin_time),
+                            progress=progress, cancel=cancel)
         t0 = time_module.perf_counter()
-        scene = usd.load_scene(self.stage, settings, origin=self._origin, log_warnings=False)
-        for line in scene.notes:  # each warning once per sequence, not once per frame
+        if exr_path:
+            sec = result.seconds
+            result.write_exr(exr_path, {
+                "warpshade:readSeconds": f"{sec['read']:.3f}",
+                "warpshade:bvhSeconds": f"{sec['build']:.3f}",
+                "warpshade:traceSeconds": f"{sec['trace']:.3f}",
+                "warpshade:renderSeconds": f"{sec['read'] + sec['build'] + sec['trace']:.3f}",
+            } if header_times else None)
+        if preview_path:
+            film.write_png(preview_path, result.image)
+        result.seconds["write"] = time_module.perf_counter() - t0
+        return result
+
+    def prepare(self, time: float | None = None, *, settings: RenderSettings | None = None,
+                origin_time: float | None = None) -> PreparedFrame:
+        """Read the frame at `time` (default: the settings' time), check its resolution and
+        ray budget, and bring the BVH up to date for it. Raises SceneError / SettingsError
+        naming what is wrong."""
+        settings = settings or self.settings
+        if time is not None:
+            settings = settings.replace(time=time)
+        t0 = time_module.perf_counter()
+        if origin_time is None:
+            origin = self._origin
+        else:
+            key = settings.replace(time=origin_time)
+            origin = self._origins.get(key)
+            if origin is None and settings.time != origin_time:
+                # The first frame read is not the sequence's first: read that one once for its
+                # camera position.
+                origin = self._origins[key] = usd.load_scene(self.stage, key,
+                                                             log_warnings=False).origin
+        scene = usd.load_scene(self.stage, settings, origin=origin, log_warnings=False)
+        if origin_time is not None:
+            self._origins.setdefault(key, scene.origin)
+        for line in scene.notes:  # each warning once per sequence, or at every frame
             if line not in self._warned:
-                self._warned.add(line)
+                if self.warn_once:
+                    self._warned.add(line)
                 log.warning(line)
         check_resolution(scene.resolution, settings.spp)
-        check_ray_budget(scene.resolution, settings.spp, scene.lights.shadow_rays,
-                         settings.max_rays)
+        rays = check_ray_budget(scene.resolution, settings.spp, scene.lights.shadow_rays,
+                                settings.max_rays)
         t1 = time_module.perf_counter()
+        self._frame = None
         if self._renderer is None:
             self._renderer = Renderer(scene)
             self._origin = scene.origin
@@ -94,80 +175,25 @@ class StageRenderer:
         else:
             self.last_update = self._renderer.update(scene)
         t2 = time_module.perf_counter()
+        self._frame = PreparedFrame(scene, settings, rays, self.last_update,
+                                    {"read": t1 - t0, "build": t2 - t1})
+        return self._frame
+
+    def trace(self, frame: PreparedFrame, *, progress=None, cancel=None) -> RenderResult:
+        """Render the frame `prepare` returned last (RuntimeError for any other): its image and
+        AOVs, with what `RenderResult.write_exr` needs. Raises RenderCanceled when `cancel` is
+        set."""
+        if frame is not self._frame:
+            raise RuntimeError("StageRenderer.trace: the frame is not the one prepared last")
+        settings = frame.settings
+        t0 = time_module.perf_counter()
         image = self._renderer.render(settings, progress=progress, cancel=cancel)
         aovs = {name: self._renderer.aovs[name] for name in settings.aovs}
-        t3 = time_module.perf_counter()
-        if exr_path:
-            attributes = exr_attributes(self.stage, scene, settings)
-            if header_times:
-                attributes.update({"warpshade:readSeconds": f"{t1 - t0:.3f}",
-                                   "warpshade:bvhSeconds": f"{t2 - t1:.3f}",
-                                   "warpshade:traceSeconds": f"{t3 - t2:.3f}",
-                                   "warpshade:renderSeconds": f"{t3 - t0:.3f}"})
-            film.write_exr(exr_path, image, attributes,
-                           film.aov_channels(aovs, set(settings.half_aovs)))
-        if preview_path:
-            film.write_png(preview_path, image)
-        t4 = time_module.perf_counter()
-        return RenderResult(image=image, scene=scene, aovs=aovs,
-                            seconds={"read": t1 - t0, "build": t2 - t1, "trace": t3 - t2,
-                                     "write": t4 - t3})
+        seconds = {**frame.seconds, "trace": time_module.perf_counter() - t0}
+        return RenderResult(image=image, scene=frame.scene, seconds=seconds, aovs=aovs,
+                            stage=self.stage, settings=settings, rays=frame.rays)
 
 
 def render_file(path: str, settings: RenderSettings | None = None, **outputs) -> RenderResult:
     """Open the USD file at `path` and render it (see `render_stage`)."""
     return render_stage(usd.open_stage(path), settings, **outputs)
-
-
-def camera_matrices(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """OpenEXR's worldToCamera and worldToNDC (Imath row-vector convention, p' = p·M).
-
-    Camera space is USD's (looking down −Z, +Y up). NDC is warpshade's pixel mapping: after the
-    divide by w, x and y run from −1 to 1 across the image (y up), as in docs/contract.md."""
-    cam = scene.camera
-    world_from_camera = cam.world_from_camera.copy()
-    world_from_camera[:3, 3] += scene.origin
-    camera_from_world = np.linalg.inv(world_from_camera)
-    # x_ndc = (x − cx) / (hAperture/2) on the window plane (z = −1 for perspective, the
-    # camera's xy plane for orthographic), cx the horizontal aperture offset; y likewise.
-    h, v = cam.horizontal_aperture, cam.vertical_aperture
-    cx, cy = cam.horizontal_aperture_offset, cam.vertical_aperture_offset
-    if cam.orthographic:
-        projection = np.diag([20.0 / h, 20.0 / v, 0.0, 1.0])
-        projection[0, 3] = -2.0 * cx / h
-        projection[1, 3] = -2.0 * cy / v
-        projection[2, 3] = 1.0
-    else:
-        projection = np.zeros((4, 4))
-        projection[0, 0] = 2.0 * cam.focal_length / h
-        projection[1, 1] = 2.0 * cam.focal_length / v
-        projection[0, 2] = 2.0 * cx / h
-        projection[1, 2] = 2.0 * cy / v
-        projection[2, 3] = 1.0
-        projection[3, 2] = -1.0
-    # C order: OpenEXR reads the array's memory as rows.
-    return (np.ascontiguousarray(camera_from_world.T, dtype=np.float32),
-            np.ascontiguousarray((projection @ camera_from_world).T, dtype=np.float32))
-
-
-def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
-    """Header attributes. Nothing that varies between runs (no timings), so the same command
-    writes the same bytes."""
-    world_to_camera, world_to_ndc = camera_matrices(scene)
-    units = {}
-    if scene.lights.physical:  # classic headers stay as they were
-        units = {"warpshade:lightUnits": "physical",
-                 "warpshade:lightSamples": str(scene.lights.light_samples)}
-    return {
-        "worldToCamera": world_to_camera,
-        "worldToNDC": world_to_ndc,
-        "software": f"warpshade {__version__}",
-        "warpshade:stage": stage.GetRootLayer().identifier,
-        "warpshade:camera": scene.camera.path,
-        "warpshade:time": "earliest" if scene.time is None else f"{scene.time:g}",
-        "warpshade:spp": str(settings.spp),
-        "warpshade:sampler": settings.sampler,
-        "warpshade:seed": str(settings.seed),
-        "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
-        **units,
-    }

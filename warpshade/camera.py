@@ -4,13 +4,16 @@ Pixel (i, j), row 0 at the top, sub-pixel position (sx, sy) in [0, 1)²:
 ndc x = 2(i + sx)/W − 1, y = 1 − 2(j + sy)/H. Perspective: direction
 (x·hAperture/2/f, y·vAperture/2/f, −1) from the camera origin; orthographic: direction (0, 0, −1)
 from (x·hAperture/20, y·vAperture/20, 0). Then the camera's world transform; unit direction.
+
+On the host: the kernel's `CameraData`, and the camera's matrices as OpenEXR headers carry them
+(`camera_matrices`, written by `film.exr_attributes`).
 """
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
 
-from .scene import Camera
+from .scene import Camera, Scene
 
 # USD gives orthographic apertures in tenths of a scene unit.
 ORTHO_APERTURE_UNIT = 0.1
@@ -58,3 +61,34 @@ def camera_data(camera: Camera) -> CameraData:
     data.center_y = camera.vertical_aperture_offset * scale
     data.orthographic = int(camera.orthographic)
     return data
+
+
+def camera_matrices(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """OpenEXR's worldToCamera and worldToNDC (Imath row-vector convention, p' = p·M).
+
+    Camera space is USD's (looking down −Z, +Y up). NDC is warpshade's pixel mapping: after the
+    divide by w, x and y run from −1 to 1 across the image (y up), as in docs/contract.md."""
+    cam = scene.camera
+    world_from_camera = cam.world_from_camera.copy()
+    world_from_camera[:3, 3] += scene.origin
+    camera_from_world = np.linalg.inv(world_from_camera)
+    # x_ndc = (x − cx) / (hAperture/2) on the window plane (z = −1 for perspective, the
+    # camera's xy plane for orthographic), cx the horizontal aperture offset; y likewise.
+    h, v = cam.horizontal_aperture, cam.vertical_aperture
+    cx, cy = cam.horizontal_aperture_offset, cam.vertical_aperture_offset
+    if cam.orthographic:
+        projection = np.diag([20.0 / h, 20.0 / v, 0.0, 1.0])
+        projection[0, 3] = -2.0 * cx / h
+        projection[1, 3] = -2.0 * cy / v
+        projection[2, 3] = 1.0
+    else:
+        projection = np.zeros((4, 4))
+        projection[0, 0] = 2.0 * cam.focal_length / h
+        projection[1, 1] = 2.0 * cam.focal_length / v
+        projection[0, 2] = 2.0 * cx / h
+        projection[1, 2] = 2.0 * cy / v
+        projection[2, 3] = 1.0
+        projection[3, 2] = -1.0
+    # C order: OpenEXR reads the array's memory as rows.
+    return (np.ascontiguousarray(camera_from_world.T, dtype=np.float32),
+            np.ascontiguousarray((projection @ camera_from_world).T, dtype=np.float32))

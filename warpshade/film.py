@@ -1,4 +1,5 @@
-"""Writing images: float32 OpenEXR (R, G, B, A) and a tone-mapped PNG preview.
+"""Writing images: float32 OpenEXR (R, G, B, A, the AOVs, a header naming how the frame was
+made) and a tone-mapped PNG preview.
 
 Both are written atomically: to a temporary file beside the destination, flushed and
 fsynced, then renamed into place, so an interrupted render never leaves a partial file.
@@ -14,7 +15,11 @@ import zlib
 import numpy as np
 import OpenEXR
 
+from . import __version__
+from .camera import camera_matrices
 from .errors import WarpshadeError
+from .scene import Scene
+from .settings import RenderSettings
 
 
 @contextlib.contextmanager
@@ -63,6 +68,30 @@ def aov_channels(aovs: dict, half: set[str] = frozenset()) -> dict:
         for k, channel in enumerate(AOV_CHANNELS[name]):
             channels[channel] = np.ascontiguousarray(planes[..., k], dtype=dtype)
     return channels
+
+
+def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
+    """A frame's header attributes: the camera's matrices (`camera.camera_matrices`), the
+    stage, camera, time and sampling that made it. Nothing that varies between runs (no
+    timings), so the same command writes the same bytes."""
+    world_to_camera, world_to_ndc = camera_matrices(scene)
+    units = {}
+    if scene.lights.physical:  # classic headers stay as they were
+        units = {"warpshade:lightUnits": "physical",
+                 "warpshade:lightSamples": str(scene.lights.light_samples)}
+    return {
+        "worldToCamera": world_to_camera,
+        "worldToNDC": world_to_ndc,
+        "software": f"warpshade {__version__}",
+        "warpshade:stage": stage.GetRootLayer().identifier,
+        "warpshade:camera": scene.camera.path,
+        "warpshade:time": "earliest" if scene.time is None else f"{scene.time:g}",
+        "warpshade:spp": str(settings.spp),
+        "warpshade:sampler": settings.sampler,
+        "warpshade:seed": str(settings.seed),
+        "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
+        **units,
+    }
 
 
 def write_exr(path: str, rgba: np.ndarray, attributes: dict | None = None,
