@@ -69,7 +69,7 @@ def main(argv=None) -> int:
         ax.set_title("\n".join(textwrap.wrap(label, 34)), fontsize=6)
     fig.suptitle(f"warpshade: {rendered} of {len(roots)} root layers of the scene folder, "
                  f"{width}x{height}, {args.spp} spp (stage cameras, else framing)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / fig.get_figheight()))  # room for the title
     fig.savefig(args.out, dpi=100)
     print(f"{args.out}: {rendered}/{len(roots)} rendered")
     return 0
