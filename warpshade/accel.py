@@ -1,9 +1,12 @@
-"""Acceleration structures and ray queries: one `wp.Mesh` (a BVH over every triangle) and a
-`wp.Bvh` over the world bounds of the analytic shapes.
+"""Acceleration structures and ray queries, intersection only: the world triangles' BVH (one
+`wp.Mesh`, or two halves, traced through their 8-wide collapse), a `wp.Bvh` over the world
+bounds of the analytic shapes, and a `wp.Bvh` over two-level instances of prototype meshes.
 
-Two queries, two names (pbrt's Intersect / IntersectP): `closest_hit` for camera rays and
-`occluded` (any hit, stops at the first occluder) for shadow rays. Both are generated per scene
-feature set, so a scene without triangles or without shapes never tests them.
+Two queries, two names (pbrt's Intersect / IntersectP): `closest_hit` for camera rays, which
+returns a `Hit` (t, kind, primitive, barycentrics: what the surface record is made from, see
+`surface`), and `occluded` (any hit, stops at the first occluder) for shadow rays. Both are
+generated per scene feature set, so a scene without triangles or without shapes never tests
+them.
 """
 from __future__ import annotations
 
@@ -40,42 +43,28 @@ class GeometryData:
     wide_nodes: wp.array(dtype=wp.float32)
     wide_triangles: wp.array(dtype=wp.float32)  # the triangles' corners in leaf order
     wide_rows: wp.array(dtype=wp.int32)       # per leaf slot, its triangle row
-    normals: wp.array(dtype=wp.vec3)          # shading normals
-    normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
-    tri_material: wp.array(dtype=wp.int32)
-    tri_double_sided: wp.array(dtype=wp.int32)
-    tri_prim: wp.array(dtype=wp.int32)
-    tri_instance: wp.array(dtype=wp.int32)
-    uvs: wp.array(dtype=wp.vec2)              # texture coordinates
-    uv_index: wp.array(dtype=wp.int32)        # 3 per triangle, into uvs
-    colors: wp.array(dtype=wp.vec3)           # displayColor values
-    color_index: wp.array(dtype=wp.int32)     # 3 per triangle, into colors
     shape_bvh: wp.uint64
     shape_kind: wp.array(dtype=wp.int32)
     shape_object_from_world: wp.array(dtype=wp.mat44)
     shape_size: wp.array(dtype=wp.float32)
-    shape_material: wp.array(dtype=wp.int32)
-    shape_double_sided: wp.array(dtype=wp.int32)
-    shape_prim: wp.array(dtype=wp.int32)
-    shape_instance: wp.array(dtype=wp.int32)
     instance_bvh: wp.uint64                          # over the instances' world bounds
     instance_mesh: wp.array(dtype=wp.uint64)         # its prototype's wp.Mesh
     instance_object_from_world: wp.array(dtype=wp.mat44)
     instance_tri_base: wp.array(dtype=wp.int32)      # first attribute row of its prototype
-    instance_id: wp.array(dtype=wp.int32)
+
+
+# What a hit is on (Hit.kind).
+HIT_TRIANGLE = 0
+HIT_SHAPE = 1
 
 
 @wp.struct
 class Hit:
     found: int
     t: float
-    ng: wp.vec3        # unit geometric normal, front side
-    n: wp.vec3         # unit shading normal
-    material: int
-    double_sided: int
-    prim: int          # index into Scene.prim_paths
-    instance: int      # PointInstancer instance index, -1 outside instancers
-    face: int          # triangle index, −1 for analytic shapes
+    kind: int          # HIT_TRIANGLE or HIT_SHAPE
+    primitive: int     # a triangle's attribute row (`Triangles`), a shape's index (`Shapes`)
+    instance: int      # the two-level instance of a prototype's triangle, −1 for world geometry
     u: float           # barycentrics (wp.mesh_eval_position's): p = u·p0 + v·p1 + (1−u−v)·p2
     v: float
 
@@ -111,7 +100,7 @@ class Geometry:
                                  smooth=tris.count > 0 and not tris.flat,
                                  instances=has_instances)
         data = self.data
-        arr = _device_array
+        arr = device_array
         flat_indices = tris.indices[:tris.mesh_count]
         same_topology = bool(self.meshes) and np.array_equal(self._indices_host, flat_indices)
         if same_topology and np.array_equal(self._points_host, tris.points):
@@ -125,16 +114,6 @@ class Geometry:
             action = "rebuilt" if self._indices_host is not None else "built"
             self._build_meshes(tris.points, flat_indices)
         self._indices_host, self._points_host = flat_indices, tris.points
-        data.normals = arr(tris.normals, wp.vec3)
-        data.normal_index = arr(tris.normal_index, wp.int32)
-        data.tri_material = arr(tris.material, wp.int32)
-        data.tri_double_sided = arr(tris.double_sided, wp.int32)
-        data.uvs = arr(tris.uvs, wp.vec2)
-        data.uv_index = arr(tris.uv_index, wp.int32)
-        data.colors = arr(tris.colors, wp.vec3)
-        data.color_index = arr(tris.color_index, wp.int32)
-        data.tri_prim = arr(tris.prim, wp.int32)
-        data.tri_instance = arr(tris.instance, wp.int32)
         if shapes.count:  # a BVH over a few boxes: rebuilt every time, it costs microseconds
             self._lower = arr(shapes.lower, wp.vec3)
             self._upper = arr(shapes.upper, wp.vec3)
@@ -143,10 +122,6 @@ class Geometry:
         data.shape_kind = arr(shapes.kind, wp.int32)
         data.shape_object_from_world = arr(shapes.object_from_world, wp.mat44)
         data.shape_size = arr(shapes.size, wp.float32)
-        data.shape_material = arr(shapes.material, wp.int32)
-        data.shape_double_sided = arr(shapes.double_sided, wp.int32)
-        data.shape_prim = arr(shapes.prim, wp.int32)
-        data.shape_instance = arr(shapes.instance, wp.int32)
         self._update_instances(instances if has_instances else None)
         self.features = features
         return action
@@ -160,7 +135,7 @@ class Geometry:
         data.split_axis, data.split_value = 0, 0.0
         if len(indices) >= SPLIT_MIN_TRIANGLES:
             rows, data.split_axis, data.split_value = _halves(points, indices)
-        parts = [_device_array(indices[r], wp.int32) for r in rows]
+        parts = [device_array(indices[r], wp.int32) for r in rows]
         self._part_indices = parts  # the meshes point into these arrays
         if len(indices):
             self.meshes = _in_parallel([
@@ -196,7 +171,6 @@ class Geometry:
             data.instance_mesh = arr(np.zeros(0, np.uint64), wp.uint64)
             data.instance_object_from_world = arr(np.zeros((0, 4, 4), np.float32), wp.mat44)
             data.instance_tri_base = arr(np.zeros(0, np.int32), wp.int32)
-            data.instance_id = arr(np.zeros(0, np.int32), wp.int32)
             return
         kept = getattr(self, "_prototypes", {})
         self._prototypes = {}
@@ -210,14 +184,13 @@ class Geometry:
                                  wp.uint64)
         data.instance_object_from_world = arr(instances.object_from_world, wp.mat44)
         data.instance_tri_base = arr(instances.tri_base[instances.proto], wp.int32)
-        data.instance_id = arr(instances.instance, wp.int32)
         self._instance_lower = arr(instances.lower, wp.vec3)
         self._instance_upper = arr(instances.upper, wp.vec3)
         self.instance_bvh = wp.Bvh(self._instance_lower, self._instance_upper)
         data.instance_bvh = self.instance_bvh.id
 
 
-def _device_array(a: np.ndarray, dtype) -> wp.array:
+def device_array(a: np.ndarray, dtype) -> wp.array:
     """`a` as a Warp array of `dtype` (multi-column arrays flattened for scalar dtypes). On
     the CPU device a contiguous array is shared, not copied; an index array broadcast from
     one row (every corner at entry 0, no mesh has the attribute) becomes zeros."""
@@ -307,38 +280,16 @@ def mesh_occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: f
 
 def make_queries(features: TraceFeatures):
     """Build (closest_hit, occluded) Warp functions specialised for `features`."""
-    TRIANGLES, SHAPES, SMOOTH = features.triangles, features.shapes, features.smooth
-    INSTANCES = features.instances
+    TRIANGLES, SHAPES, INSTANCES = features.triangles, features.shapes, features.instances
 
     @wp.func
-    def corner_normal(g: GeometryData, row: int, u: float, v: float) -> wp.vec3:
-        """The shading normal interpolated over triangle `row` (unnormalized)."""
-        base = row * 3
-        return (u * g.normals[g.normal_index[base]] + v * g.normals[g.normal_index[base + 1]]
-                + (1.0 - u - v) * g.normals[g.normal_index[base + 2]])
-
-    @wp.func
-    def normal_to_world(object_from_world: wp.mat44, n: wp.vec3) -> wp.vec3:
-        """Inverse transpose of world_from_object = transpose of object_from_world's linear part."""
-        m = object_from_world
-        return wp.normalize(wp.vec3(m[0, 0] * n[0] + m[1, 0] * n[1] + m[2, 0] * n[2],
-                                    m[0, 1] * n[0] + m[1, 1] * n[1] + m[2, 1] * n[2],
-                                    m[0, 2] * n[0] + m[1, 2] * n[1] + m[2, 2] * n[2]))
-
-    @wp.func
-    def triangle_hit(g: GeometryData, row: int, instance: int, t: float, ng: wp.vec3,
-                     n: wp.vec3, u: float, v: float) -> Hit:
-        """A hit on triangle `row`, with its attributes."""
+    def triangle_hit(row: int, instance: int, t: float, u: float, v: float) -> Hit:
         hit = Hit()
         hit.found = 1
         hit.t = t
-        hit.ng = ng
-        hit.n = n
-        hit.material = g.tri_material[row]
-        hit.double_sided = g.tri_double_sided[row]
-        hit.prim = g.tri_prim[row]
+        hit.kind = HIT_TRIANGLE
+        hit.primitive = row
         hit.instance = instance
-        hit.face = row
         hit.u = u
         hit.v = v
         return hit
@@ -349,16 +300,11 @@ def make_queries(features: TraceFeatures):
         hit = Hit()
         hit.found = 0
         hit.t = t_max
-        hit.face = -1
+        hit.instance = -1
         if wp.static(TRIANGLES):
             mq = mesh_closest(g, origin, direction, hit.t)
             if mq.found != 0:
-                row = mq.row
-                n = mq.normal
-                if wp.static(SMOOTH):
-                    # Barycentrics as wp.mesh_eval_position: p = u·p0 + v·p1 + (1−u−v)·p2.
-                    n = wp.normalize(corner_normal(g, row, mq.u, mq.v))
-                hit = triangle_hit(g, row, g.tri_instance[row], mq.t, mq.normal, n, mq.u, mq.v)
+                hit = triangle_hit(mq.row, -1, mq.t, mq.u, mq.v)
         if wp.static(INSTANCES):
             # Two levels: the instances' boxes, then the ray in the prototype's own space (the
             # direction is not normalized there, so t stays the world distance).
@@ -369,35 +315,19 @@ def make_queries(features: TraceFeatures):
                 q = wp.mesh_query_ray(g.instance_mesh[inst], wp.transform_point(m, origin),
                                       wp.transform_vector(m, direction), hit.t)
                 if q.result:
-                    row = g.instance_tri_base[inst] + q.face
-                    ng = normal_to_world(m, q.normal)
-                    n = ng
-                    if wp.static(SMOOTH):
-                        # As for world meshes: corners to world and normalized, then
-                        # interpolated (docs/contract.md, "Normals and sides").
-                        b = row * 3
-                        n = wp.normalize(
-                            q.u * normal_to_world(m, g.normals[g.normal_index[b]])
-                            + q.v * normal_to_world(m, g.normals[g.normal_index[b + 1]])
-                            + (1.0 - q.u - q.v)
-                            * normal_to_world(m, g.normals[g.normal_index[b + 2]]))
-                    hit = triangle_hit(g, row, g.instance_id[inst], q.t, ng, n, q.u, q.v)
+                    hit = triangle_hit(g.instance_tri_base[inst] + q.face, inst, q.t, q.u, q.v)
         if wp.static(SHAPES):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)
             while wp.bvh_query_next(query, index, hit.t):
-                s = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
+                t = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
                                     g.shape_size[index], origin, direction, 0.0, hit.t)
-                if s.t < hit.t:
+                if t < hit.t:
                     hit.found = 1
-                    hit.t = s.t
-                    hit.ng = s.normal
-                    hit.n = s.normal
-                    hit.material = g.shape_material[index]
-                    hit.double_sided = g.shape_double_sided[index]
-                    hit.prim = g.shape_prim[index]
-                    hit.instance = g.shape_instance[index]
-                    hit.face = -1
+                    hit.t = t
+                    hit.kind = HIT_SHAPE
+                    hit.primitive = index
+                    hit.instance = -1
         return hit
 
     @wp.func
@@ -418,9 +348,8 @@ def make_queries(features: TraceFeatures):
             query = wp.bvh_query_ray(g.shape_bvh, origin, direction)
             index = int(0)
             while wp.bvh_query_next(query, index, t_max):
-                s = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
-                                    g.shape_size[index], origin, direction, 0.0, t_max)
-                if s.t < t_max:
+                if intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
+                                   g.shape_size[index], origin, direction, 0.0, t_max) < t_max:
                     return True
         return False
 

@@ -1,24 +1,37 @@
 """Lights as the kernels see them (how UsdLux prims become these is `warpshade.usd.lights`).
 
-Classic mode: point and distant lights with intensity Is, and the ambient Ia; no light falls off
-with distance (docs/contract.md, "Lights").
+Every light answers the shading loop the same question (pbrt's `SampleLi`, Mitsuba's
+`sample_direction`): for a shaded point and a point u of the unit square, a `LightSample` — the
+direction to the light, where a shadow ray towards it ends, and the weight the material's
+coefficients multiply. What a light returns depends on the units (a compile-time choice,
+`light_sampler`); the loop that uses it does not.
 
-Physical mode (docs/contract.md, "Physical light units"): each light sample carries the
-irradiance E it delivers to the shaded point, with inverse-square falloff and the cosines at both
-ends; area lights are sampled on an nx × ny stratified grid:
+Classic mode (docs/contract.md, "Lights"): point and distant lights are delta lights with one
+sample of weight Is, no falloff with distance; the receiver's cosine max(0, N·L) is left to the
+diffuse term.
+
+Physical mode (docs/contract.md, "Physical light units"): each sample carries the irradiance E
+it delivers to the shaded point, with inverse-square falloff and the cosines at both ends; area
+lights are sampled on an nx × ny stratified grid (`Lights.samples` per point):
 - point (treatAsPoint): E = I·max(0, N·L)/d²;
 - sphere: uniform in the solid angle Ω of the cap seen from the point, E_i = L·max(0, N·ω)·Ω;
 - rect, disk: uniform in area A, E_i = L·max(0, N·ω)·max(0, −ω·n_light)·A/r²;
 - distant: uniform in the cone's solid angle Ω, E_i = L·max(0, N·ω)·Ω (angle 0: E = E⊥·N·L).
-The caller averages the samples of a light (each E_i counts 1/samples).
+The sample's weight is then E_i/(π·samples): its share of the light's average, as the radiance
+a white Lambertian surface reflects (the cosine is in E_i already).
+
+Adding a light type: its sampling here (a branch of the sampler of each units it is read in)
+and its reading in `warpshade.usd.lights`.
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import warp as wp
 
 from .runtime import DEVICE
+from .sampling import stratification
 from .scene import LIGHT_DISTANT, LIGHT_POINT, LIGHT_RECT, LIGHT_SPHERE, Lights
 
 # Shadow rays towards a distant light are unbounded.
@@ -34,41 +47,41 @@ class LightData:
     intensity: wp.array(dtype=wp.vec3)   # Is per channel (physical: I, E⊥ or L, see scene.Lights)
     shadowed: wp.array(dtype=wp.int32)
     ambient: wp.vec3                     # Ia per channel
-    # Physical mode only (see scene.Lights):
     axis_u: wp.array(dtype=wp.vec3)      # rect edge / disk semi-axis / distant tangent
     axis_v: wp.array(dtype=wp.vec3)
     normal: wp.array(dtype=wp.vec3)      # rect, disk: unit emission direction
     size: wp.array(dtype=wp.float32)     # sphere radius; distant 1 − cos(angle/2); rect, disk area
-    samples: wp.array(dtype=wp.int32)    # light samples per shaded point
+    samples: wp.array(dtype=wp.int32)    # light samples per shaded point (classic: 1)
     strata: wp.array(dtype=wp.int32)     # nx of the samples' nx × ny grid
 
 
 @wp.struct
 class LightSample:
-    direction: wp.vec3  # unit L, from the point towards the light
-    distance: float     # to the light; UNBOUNDED for distant lights
+    direction: wp.vec3  # unit L (ω), from the shaded point towards the light (its sampled point)
+    end: wp.vec3        # where the shadow ray ends when `bounded`: the light or its sampled point
+    bounded: int        # 1: the shadow ray ends at `end`; 0: it is unbounded (distant lights)
+    weight: wp.vec3     # what md and ms multiply: classic Is; physical E_i/(π·samples)
+    cosine: float       # the receiver's cosine the diffuse term applies: classic max(0, N·L);
+                        # physical 1 (E_i holds it)
 
 
 @wp.func
-def sample_light(lights: LightData, k: int, p: wp.vec3) -> LightSample:
-    """L and the distance to light `k` as seen from world point `p`."""
+def sample_classic(lights: LightData, k: int, p: wp.vec3, n: wp.vec3, u: wp.vec2) -> LightSample:
+    """Light `k` as a delta light seen from world point `p` of unit normal `n` (`u` unused)."""
     s = LightSample()
+    s.bounded = 0
     if lights.kind[k] == LIGHT_POINT:
         to_light = lights.vector[k] - p
-        s.distance = wp.length(to_light)
-        s.direction = to_light / s.distance
+        distance = wp.length(to_light)
+        s.direction = to_light / distance
+        s.end = lights.vector[k]
+        if distance < UNBOUNDED:
+            s.bounded = 1
     else:
         s.direction = lights.vector[k]
-        s.distance = UNBOUNDED
+    s.weight = lights.intensity[k]
+    s.cosine = wp.max(0.0, wp.dot(n, s.direction))
     return s
-
-
-@wp.struct
-class IrradianceSample:
-    direction: wp.vec3   # unit ω, from the point towards the sampled point of the light
-    position: wp.vec3    # the sampled point on the light (distant: unused)
-    bounded: int         # 1: the shadow ray ends at `position`; 0: unbounded (distant)
-    irradiance: wp.vec3  # E_i, before the 1/samples average
 
 
 @wp.func
@@ -92,13 +105,16 @@ def _basis_u(axis: wp.vec3) -> wp.vec3:
 
 
 @wp.func
-def sample_irradiance(lights: LightData, k: int, p: wp.vec3, n: wp.vec3, u1: float,
-                      u2: float) -> IrradianceSample:
-    """One sample of the irradiance light `k` delivers to the point `p` of unit normal `n`
-    (physical mode), at (u1, u2) in [0, 1)²."""
-    s = IrradianceSample()
+def sample_physical(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
+                    u: wp.vec2) -> LightSample:
+    """One sample of the irradiance light `k` delivers to world point `p` of unit normal `n`, at
+    u in [0, 1)² (physical mode)."""
+    s = LightSample()
     s.bounded = 1
-    s.irradiance = wp.vec3(0.0)
+    s.cosine = 1.0
+    e = wp.vec3(0.0)  # E_i
+    u1 = u[0]
+    u2 = u[1]
     kind = lights.kind[k]
     centre = lights.vector[k]
     if kind == LIGHT_POINT:
@@ -106,29 +122,29 @@ def sample_irradiance(lights: LightData, k: int, p: wp.vec3, n: wp.vec3, u1: flo
         to_light = centre - p
         d2 = wp.dot(to_light, to_light)
         s.direction = to_light / wp.sqrt(d2)
-        s.position = centre
-        s.irradiance = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) / d2)
+        s.end = centre
+        e = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) / d2)
     elif kind == LIGHT_DISTANT:
         s.bounded = 0
-        s.position = p
+        s.end = p
         one_minus_cos = lights.size[k]
         if one_minus_cos == 0.0:
             # A delta light of irradiance E⊥ on a facing surface.
             s.direction = centre
-            s.irradiance = lights.intensity[k] * wp.max(0.0, wp.dot(n, centre))
+            e = lights.intensity[k] * wp.max(0.0, wp.dot(n, centre))
         else:
             # Uniform over the cone of solid angle Ω = 2π(1 − cos θ₀): E_i = L·cosθ·Ω.
             s.direction = _cone_direction(centre, lights.axis_u[k], lights.axis_v[k],
                                           one_minus_cos, u1, u2)
             omega = float(TWO_PI) * one_minus_cos
-            s.irradiance = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * omega)
+            e = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * omega)
     elif kind == LIGHT_SPHERE:
         to_centre = centre - p
         d2 = wp.dot(to_centre, to_centre)
         radius = lights.size[k]
         r2 = radius * radius
         s.direction = n
-        s.position = centre
+        s.end = centre
         if d2 > r2:  # one-sided: nothing reaches a point inside the sphere
             # Uniform over the visible cap's cone, sin θmax = r/d:
             # 1 − cos θmax = sin²θmax / (1 + cos θmax), without cancellation for far lights.
@@ -136,14 +152,15 @@ def sample_irradiance(lights: LightData, k: int, p: wp.vec3, n: wp.vec3, u1: flo
             axis = to_centre / d
             sin2_max = r2 / d2
             one_minus_cos = sin2_max / (1.0 + wp.sqrt(1.0 - sin2_max))
-            u = _basis_u(axis)
-            s.direction = _cone_direction(axis, u, wp.cross(axis, u), one_minus_cos, u1, u2)
+            basis = _basis_u(axis)
+            s.direction = _cone_direction(axis, basis, wp.cross(axis, basis), one_minus_cos,
+                                          u1, u2)
             omega = float(TWO_PI) * one_minus_cos
-            s.irradiance = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * omega)
+            e = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * omega)
             # The shadow ray ends where the direction first meets the sphere.
             b = wp.dot(s.direction, to_centre)
             t = b - wp.sqrt(wp.max(0.0, r2 - (d2 - b * b)))
-            s.position = p + t * s.direction
+            s.end = p + t * s.direction
     else:
         # Rect (u1, u2 across the edges) or disk (radius √u1, angle 2π·u2), uniform in area.
         if kind == LIGHT_RECT:
@@ -156,19 +173,20 @@ def sample_irradiance(lights: LightData, k: int, p: wp.vec3, n: wp.vec3, u1: flo
         w = q - p
         r2 = wp.dot(w, w)
         s.direction = w / wp.sqrt(r2)
-        s.position = q
+        s.end = q
         # E_i = L·cosθ·cosθ'·A/r², cosθ' at the light (it emits along `normal` only).
         cos_light = wp.max(0.0, -wp.dot(s.direction, lights.normal[k]))
-        s.irradiance = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * cos_light
-                                              * lights.size[k] / r2)
+        e = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * cos_light
+                                   * lights.size[k] / r2)
+    # The sample's share of the light's average, then the Lambertian 1/π.
+    s.weight = (e * (1.0 / float(lights.samples[k]))) * float(1.0 / math.pi)
     return s
 
 
-def stratification(count: int) -> tuple[int, int]:
-    """Grid (nx, ny), nx·ny = count, nx the largest divisor of count not above √count (pixel
-    samples and light samples alike)."""
-    nx = max(d for d in range(1, math.isqrt(count) + 1) if count % d == 0)
-    return nx, count // nx
+def light_sampler(physical: bool):
+    """The sampler of the units in effect (classic delta lights, or physical samples), one
+    signature: (lights, k, p, n, u) -> LightSample."""
+    return sample_physical if physical else sample_classic
 
 
 def light_data(lights: Lights) -> LightData:
@@ -183,7 +201,9 @@ def light_data(lights: Lights) -> LightData:
     data.axis_v = wp.array(lights.axis_v, dtype=wp.vec3, device=DEVICE)
     data.normal = wp.array(lights.normal, dtype=wp.vec3, device=DEVICE)
     data.size = wp.array(lights.size, dtype=wp.float32, device=DEVICE)
-    data.samples = wp.array(lights.samples, dtype=wp.int32, device=DEVICE)
-    data.strata = wp.array([stratification(int(c))[0] for c in lights.samples],
-                           dtype=wp.int32, device=DEVICE)
+    # Classic lights are delta lights: one sample each, whatever `samples` holds.
+    samples = lights.samples if lights.physical else np.ones(lights.count, np.int32)
+    data.samples = wp.array(samples, dtype=wp.int32, device=DEVICE)
+    data.strata = wp.array([stratification(int(c))[0] for c in samples], dtype=wp.int32,
+                           device=DEVICE)
     return data

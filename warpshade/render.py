@@ -1,9 +1,12 @@
-"""The frame: camera rays, closest hits, shadow rays and the lighting sum, in tiles of rows
-launched from a thread pool (one Warp CPU launch runs on one core; launches from several
-Python threads run in parallel).
+"""The frame: camera rays, closest hits, their surface records and the lighting sum, in tiles
+of rows launched from a thread pool (one Warp CPU launch runs on one core; launches from
+several Python threads run in parallel).
 
-Kernels are generated per feature set (triangles, shapes, smooth normals, shadows, specular,
-jittered samples, physical light units) so that a scene pays only for what it uses.
+Per pixel sample: `camera.camera_ray` → `accel` closest hit → `surface` record →
+`shading` light loop (its shadow rays through `accel`'s any-hit query) → the pixel's average and
+its AOVs. Kernels are generated per feature set (triangles, shapes, smooth normals, shadows,
+specular, textures, jittered samples, physical light units) so that a scene pays only for what
+it uses.
 """
 from __future__ import annotations
 
@@ -19,20 +22,18 @@ from . import runtime, triangles
 from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
 from .errors import WarpshadeError
-from .lights import (UNBOUNDED, LightData, light_data, sample_irradiance, sample_light,
-                     stratification)
+from .lights import UNBOUNDED, LightData, light_data
+from .materials import MaterialData, material_data
 from .runtime import DEVICE
+from .sampling import stratification, stratified_point
 from .scene import Scene
 from .settings import AOVS, RenderSettings
-from .shading import (MaterialData, ShadeFeatures, make_irradiance_term, make_light_term,
-                      material_data)
-from .textures import TextureData, sample_texture, texture_data
+from .shading import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, ShadeFeatures,
+                      make_shade, shadow_lift)
+from .surface import SurfaceData, make_surface, surface_data
+from .textures import TextureData, texture_data
 
-# Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
-# scales with the scene, so the offset holds at any unit scale, and a part that scales with the
-# hit point's magnitude, to stay above float32 rounding of positions far from the origin.
-OFFSET_SCENE_FRACTION = 1.0e-4
-OFFSET_POSITION_FRACTION = 1.0e-5
+
 # Physical mode: the light samples' random numbers come from a stream of their own, keyed by
 # (seed, pixel, pixel sample, light), apart from the pixel jitter's.
 LIGHT_STREAM = 0x5EED
@@ -78,102 +79,17 @@ def render_kernel(features: KernelFeatures):
 
 def _make_render_kernel(features: KernelFeatures):
     closest_hit, occluded = make_queries(features.trace)
-    light_term = make_light_term(features.shade)
-    irradiance_term = make_irradiance_term(features.shade)
+    surface_at = make_surface(features.trace, features.shade.textures)
+    shade = make_shade(features.shade, occluded, features.shadows, features.physical)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
     PHYSICAL = features.physical
-    TEXTURES = features.shade.textures
-
-    @wp.func
-    def shadow_lift(offset_scene: float, offset_position: float, p: wp.vec3,
-                    eye: wp.vec3) -> float:
-        """How far a shadow ray starts off the surface (docs/contract.md, "Shadows"): |P − C|
-        counts because float32 rounding grows with the distance from the camera."""
-        e = p - eye
-        return offset_scene + offset_position * wp.max(wp.abs(e[0]),
-                                                       wp.max(wp.abs(e[1]), wp.abs(e[2])))
-
-    @wp.func
-    def shadowed(g: GeometryData, p: wp.vec3, ng: wp.vec3, lift: float, direction: wp.vec3,
-                 bounded: bool, position: wp.vec3) -> bool:
-        """Whether something lies between p and the light along `direction` (up to `position`
-        when the light is bounded): a shadow ray from p lifted to the light's side of the
-        surface."""
-        side = 1.0
-        if wp.dot(ng, direction) < 0.0:
-            side = -1.0
-        start = p + (side * lift) * ng
-        to_light = direction
-        t_max = float(UNBOUNDED)
-        if bounded:
-            delta = position - start
-            t_max = wp.length(delta)
-            to_light = delta / t_max
-        return occluded(g, start, to_light, t_max)
-
-    @wp.func
-    def shade(g: GeometryData, materials: MaterialData, lights: LightData, offset_scene: float,
-              offset_position: float, eye: wp.vec3, hit_t: float, ng: wp.vec3, n: wp.vec3,
-              m: int, ma: wp.vec3, md: wp.vec3, origin: wp.vec3,
-              direction: wp.vec3) -> wp.vec3:
-        p = origin + hit_t * direction
-        v = -direction
-        color = wp.cw_mul(ma, lights.ambient)
-        if wp.dot(v, n) < 0.0:
-            return color  # seen from behind: diffuse and specular are 0
-        for k in range(lights.count):
-            ls = sample_light(lights, k, p)
-            term = light_term(materials, m, md, n, v, ls.direction, lights.intensity[k])
-            if wp.static(SHADOWS):
-                # Only a light that would add something needs a shadow ray (about half of them
-                # face away, N·L < 0, and add exactly 0 either way).
-                if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
-                                                or term[2] != 0.0):
-                    if shadowed(g, p, ng, shadow_lift(offset_scene, offset_position, p, eye),
-                                ls.direction, ls.distance < UNBOUNDED, lights.vector[k]):
-                        continue
-            color = color + term
-        return color
-
-    @wp.func
-    def shade_physical(g: GeometryData, materials: MaterialData, lights: LightData,
-                       offset_scene: float, offset_position: float, eye: wp.vec3, hit_t: float,
-                       ng: wp.vec3, n: wp.vec3, m: int, ma: wp.vec3, md: wp.vec3,
-                       origin: wp.vec3, direction: wp.vec3, light_key: int) -> wp.vec3:
-        """The sum in physical light units: each light's irradiance averaged over its
-        stratified samples, each sample with its own shadow ray."""
-        p = origin + hit_t * direction
-        v = -direction
-        color = wp.cw_mul(ma, lights.ambient)
-        if wp.dot(v, n) < 0.0:
-            return color  # seen from behind: diffuse and specular are 0
-        lift = shadow_lift(offset_scene, offset_position, p, eye)
-        for k in range(lights.count):
-            count = lights.samples[k]
-            nx = lights.strata[k]
-            ny = count / nx
-            weight = 1.0 / float(count)
-            rng = wp.rand_init(light_key, k)
-            for i in range(count):
-                # Stratified jitter: one uniform point in cell (i mod nx, i div nx).
-                u1 = (float(i % nx) + wp.randf(rng)) / float(nx)
-                u2 = (float(i / nx) + wp.randf(rng)) / float(ny)
-                ls = sample_irradiance(lights, k, p, n, u1, u2)
-                term = irradiance_term(materials, m, md, n, v, ls.direction,
-                                       ls.irradiance * weight)
-                if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
-                                                or term[2] != 0.0):
-                    if shadowed(g, p, ng, lift, ls.direction, ls.bounded != 0, ls.position):
-                        continue
-                color = color + term
-        return color
 
     # No adjoints: a renderer needs no gradients (compiles in about half the time), and the
     # ray queries' native snippets (wide_bvh.py) have none.
     @wp.kernel(module="unique", enable_backward=False)
-    def render_tile(g: GeometryData, materials: MaterialData, lights: LightData,
-                    cam: CameraData, offset_scene: float, offset_position: float, width: int,
-                    height: int, row0: int, rows: int,
+    def render_tile(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
+                    lights: LightData, cam: CameraData, offset_scene: float,
+                    offset_position: float, width: int, height: int, row0: int, rows: int,
                     spp: int, nx: int, ny: int, stratified: int, seed: int,
                     image: wp.array(dtype=wp.vec4), aov: AovData, textures: TextureData):
         # The tile's pixels in blocks of PIXEL_BLOCK columns × its rows, one block after the
@@ -219,55 +135,33 @@ def _make_render_kernel(features: KernelFeatures):
                 sx = wp.randf(state)
                 sy = wp.randf(state)
                 if stratified != 0:
-                    # Stratified jitter: one uniform point in cell (s mod nx, s div nx).
-                    sx = (float(s % nx) + sx) / float(nx)
-                    sy = (float(s / nx) + sy) / float(ny)
+                    cell = stratified_point(s, nx, ny, sx, sy)
+                    sx = cell[0]
+                    sy = cell[1]
             x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
             y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
             ray = camera_ray(cam, x_ndc, y_ndc)
             hit = closest_hit(g, ray.origin, ray.direction, float(UNBOUNDED))
             if hit.found != 0:
-                ng = hit.ng
-                n = hit.n
-                # Sides: a double-sided surface hit from behind is shaded as its front.
-                if hit.double_sided != 0 and wp.dot(ray.direction, ng) > 0.0:
-                    ng = -ng
-                    n = -n
-                m = hit.material
-                ma = materials.ambient[m]
-                md = materials.diffuse[m]
-                if wp.static(TEXTURES):
-                    b = hit.face * 3
-                    w = 1.0 - hit.u - hit.v
-                    if materials.texture[m] >= 0 and hit.face >= 0:
-                        # Diffuse texture at the hit's st (barycentric over the corners).
-                        st = (hit.u * g.uvs[g.uv_index[b]] + hit.v * g.uvs[g.uv_index[b + 1]]
-                              + w * g.uvs[g.uv_index[b + 2]])
-                        ma = sample_texture(textures, materials.texture[m], st)
-                        md = ma * materials.diffuse_scale[m]
-                    elif materials.vertex_color[m] != 0 and hit.face >= 0:
-                        # Interpolated displayColor (uniform, vertex or faceVarying).
-                        ma = (hit.u * g.colors[g.color_index[b]]
-                              + hit.v * g.colors[g.color_index[b + 1]]
-                              + w * g.colors[g.color_index[b + 2]])
-                        md = ma
+                surface = surface_at(g, surfaces, materials, textures, hit, ray.origin,
+                                     ray.direction)
+                lift = float(0.0)
+                if wp.static(SHADOWS):
+                    lift = shadow_lift(offset_scene, offset_position, surface.p, eye)
+                light_key = int(0)
                 if wp.static(PHYSICAL):
-                    c = shade_physical(g, materials, lights, offset_scene, offset_position, eye,
-                                       hit.t, ng, n, m, ma, md, ray.origin, ray.direction,
-                                       int(wp.rand_init(pixel_key, s)))
-                else:
-                    c = shade(g, materials, lights, offset_scene, offset_position, eye, hit.t,
-                              ng, n, m, ma, md, ray.origin, ray.direction)
+                    light_key = int(wp.rand_init(pixel_key, s))
+                c = shade(g, materials, lights, surface, lift, light_key)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
                 if wp.static(AOVS):
                     # Continuous AOVs are averaged like the colour; ids come from sample 0.
                     depth += hit.t
-                    normal = normal + n
-                    albedo = albedo + md
+                    normal = normal + surface.n
+                    albedo = albedo + surface.md
                     position = position + ray.origin + hit.t * ray.direction
                     if s == 0:
-                        prim = float(hit.prim)
-                        instance = float(hit.instance)
+                        prim = float(surface.prim)
+                        instance = float(surface.instance)
         image[pixel] = total / float(spp)
         if wp.static(AOVS):
             weight = 1.0 / float(spp)
@@ -350,6 +244,7 @@ class Renderer:
         requires (see `Geometry.update`); lights, materials and the camera are re-read."""
         action = self.geometry.update(scene) if geometry else "built"
         self.scene = scene
+        self.surfaces = surface_data(scene)
         self.materials = material_data(scene.materials)
         self.textures = texture_data(scene.textures)
         self.lights = light_data(scene.lights)
@@ -415,7 +310,8 @@ class Renderer:
                 raise RenderCanceled("render canceled")
             count = min(rows, height - row0)
             wp.launch(kernel, dim=count * width, device=DEVICE,
-                      inputs=[self.geometry.data, self.materials, self.lights, self.camera,
+                      inputs=[self.geometry.data, self.surfaces, self.materials, self.lights,
+                              self.camera,
                               self.offset_scene, self.offset_position, width, height, row0,
                               count, settings.spp, nx, ny,
                               int(settings.sampler == "stratified"), settings.seed, image, aov,

@@ -1,34 +1,31 @@
-"""The lighting sum (docs/contract.md, "The sum"), per RGB channel:
+"""The lighting sum (docs/contract.md, "The sum"): one loop over the lights and their samples,
+each sample (`lights.LightSample`: direction L, weight W, the cosine c the diffuse term still
+applies) adding, per RGB channel,
 
-    I = ma·Ia + Σ_lights [ md·Is·max(0, N·L) + ms·Is·max(0, R·V)^mh ],  R = 2(N·L)N − L
+    I = ma·Ia + Σ_lights Σ_samples [ md·W·c + ms·W·max(0, R·V)^mh ],  R = 2(N·L)N − L
 
-diffuse and specular are 0 where V·N < 0; specular is also 0 where L·N < 0.
-
-In physical light units (docs/contract.md, "Physical light units") each light sample i brings
-the irradiance E_i (the receiver's cosine included) from direction ω_i, and the sum becomes
-
-    I = ma·Ia + Σ_lights Σ_i (E_i/π) [ md + ms·max(0, R_i·V)^mh ],  R_i = 2(N·ω_i)N − ω_i
+unless a shadow ray finds something between the point and the light. Diffuse and specular are 0
+where V·N < 0; specular is also 0 where L·N < 0. In classic units a light is one sample of
+W = Is, c = max(0, N·L); in physical units (docs/contract.md, "Physical light units") sample i
+brings W = E_i/(π·samples), c = 1 (the irradiance E_i holds the receiver's cosine).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import warp as wp
 
-from .runtime import DEVICE
-from .scene import Materials
+from .accel import GeometryData
+from .lights import UNBOUNDED, LightData, LightSample, light_sampler
+from .materials import MaterialData
+from .sampling import stratified_point
+from .surface import Surface
 
-
-@wp.struct
-class MaterialData:
-    ambient: wp.array(dtype=wp.vec3)    # ma
-    diffuse: wp.array(dtype=wp.vec3)    # md
-    specular: wp.array(dtype=wp.vec3)   # ms
-    shininess: wp.array(dtype=wp.float32)  # mh
-    texture: wp.array(dtype=wp.int32)      # diffuse texture, −1 for none
-    diffuse_scale: wp.array(dtype=wp.float32)  # md = diffuse_scale · texture colour
-    vertex_color: wp.array(dtype=wp.int32)     # 1: ma = md = the interpolated displayColor
+# Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
+# scales with the scene, so the offset holds at any unit scale, and a part that scales with the
+# hit point's magnitude, to stay above float32 rounding of positions far from the origin.
+OFFSET_SCENE_FRACTION = 1.0e-4
+OFFSET_POSITION_FRACTION = 1.0e-5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,51 +44,89 @@ def specular_lobe(materials: MaterialData, m: int, n: wp.vec3, v: wp.vec3, l: wp
     return wp.cw_mul(materials.specular[m], weight) * lobe
 
 
+@wp.func
+def shadow_lift(offset_scene: float, offset_position: float, p: wp.vec3,
+                eye: wp.vec3) -> float:
+    """How far a shadow ray starts off the surface (docs/contract.md, "Shadows"): |P − C|
+    counts because float32 rounding grows with the distance from the camera."""
+    e = p - eye
+    return offset_scene + offset_position * wp.max(wp.abs(e[0]),
+                                                   wp.max(wp.abs(e[1]), wp.abs(e[2])))
+
+
 def make_light_term(features: ShadeFeatures):
     SPECULAR = features.specular
 
     @wp.func
-    def light_term(materials: MaterialData, m: int, md: wp.vec3, n: wp.vec3, v: wp.vec3,
-                   l: wp.vec3, intensity: wp.vec3) -> wp.vec3:
-        """One light's diffuse + specular at a point where V·N ≥ 0 (the caller checks); md is
-        the diffuse coefficient there (the material's, or its texture's)."""
-        n_dot_l = wp.dot(n, l)
-        color = wp.cw_mul(md, intensity) * wp.max(0.0, n_dot_l)
+    def light_term(materials: MaterialData, surface: Surface, s: LightSample) -> wp.vec3:
+        """One light sample's diffuse + specular at a point where V·N ≥ 0 (the caller
+        checks)."""
+        n_dot_l = wp.dot(surface.n, s.direction)
+        color = wp.cw_mul(surface.md, s.weight) * s.cosine
         if wp.static(SPECULAR):
             if n_dot_l >= 0.0:
-                color = color + specular_lobe(materials, m, n, v, l, n_dot_l, intensity)
+                color = color + specular_lobe(materials, surface.material, surface.n,
+                                              surface.wo, s.direction, n_dot_l, s.weight)
         return color
 
     return light_term
 
 
-def make_irradiance_term(features: ShadeFeatures):
-    SPECULAR = features.specular
+def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool):
+    """The lighting sum at a surface point, for the kernel's features: `occluded` is the
+    scene's any-hit query, `shadows` whether any light casts shadows, `physical` the units."""
+    light_term = make_light_term(features)
+    sample_light = light_sampler(physical)
+    SHADOWS, PHYSICAL = shadows, physical
 
     @wp.func
-    def irradiance_term(materials: MaterialData, m: int, md: wp.vec3, n: wp.vec3, v: wp.vec3,
-                        l: wp.vec3, irradiance: wp.vec3) -> wp.vec3:
-        """One light sample's (E/π)·(md + ms·max(0, R·V)^mh) at a point where V·N ≥ 0 (the
-        caller checks): Lambertian diffuse md·E/π, and the classic Phong lobe weighted by the
-        same E/π. `irradiance` E already holds max(0, N·L), so it is 0 where L·N < 0."""
-        radiance = irradiance * float(1.0 / math.pi)
-        color = wp.cw_mul(md, radiance)
-        if wp.static(SPECULAR):
-            n_dot_l = wp.dot(n, l)
-            if n_dot_l >= 0.0:
-                color = color + specular_lobe(materials, m, n, v, l, n_dot_l, radiance)
+    def shadowed(g: GeometryData, surface: Surface, lift: float, s: LightSample) -> bool:
+        """Whether something lies between the point and the light sample: a shadow ray lifted
+        to the light's side of the surface, up to the sample's end when it is bounded."""
+        side = 1.0
+        if wp.dot(surface.ng, s.direction) < 0.0:
+            side = -1.0
+        start = surface.p + (side * lift) * surface.ng
+        to_light = s.direction
+        t_max = float(UNBOUNDED)
+        if s.bounded != 0:
+            delta = s.end - start
+            t_max = wp.length(delta)
+            to_light = delta / t_max
+        return occluded(g, start, to_light, t_max)
+
+    @wp.func
+    def shade(g: GeometryData, materials: MaterialData, lights: LightData, surface: Surface,
+              lift: float, light_key: int) -> wp.vec3:
+        """I at `surface`; `lift` is the shadow rays' offset (`shadow_lift`), `light_key` the
+        (pixel, pixel sample)'s key of the light samples' random numbers (physical units)."""
+        color = wp.cw_mul(surface.ma, lights.ambient)
+        if wp.dot(surface.wo, surface.n) < 0.0:
+            return color  # seen from behind: diffuse and specular are 0
+        for k in range(lights.count):
+            count = lights.samples[k]
+            nx = lights.strata[k]
+            ny = count / nx
+            rng = wp.uint32(0)
+            if wp.static(PHYSICAL):
+                # One stream per (pixel, pixel sample, light), two numbers per light sample.
+                rng = wp.rand_init(light_key, k)
+            for i in range(count):
+                u = wp.vec2(0.0)
+                if wp.static(PHYSICAL):
+                    x = wp.randf(rng)
+                    y = wp.randf(rng)
+                    u = stratified_point(i, nx, ny, x, y)
+                s = sample_light(lights, k, surface.p, surface.n, u)
+                term = light_term(materials, surface, s)
+                if wp.static(SHADOWS):
+                    # Only a sample that would add something needs a shadow ray (about half of
+                    # them face away, N·L < 0, and add exactly 0 either way).
+                    if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
+                                                    or term[2] != 0.0):
+                        if shadowed(g, surface, lift, s):
+                            continue
+                color = color + term
         return color
 
-    return irradiance_term
-
-
-def material_data(materials: Materials) -> MaterialData:
-    data = MaterialData()
-    data.ambient = wp.array(materials.ambient, dtype=wp.vec3, device=DEVICE)
-    data.diffuse = wp.array(materials.diffuse, dtype=wp.vec3, device=DEVICE)
-    data.specular = wp.array(materials.specular, dtype=wp.vec3, device=DEVICE)
-    data.shininess = wp.array(materials.shininess, dtype=wp.float32, device=DEVICE)
-    data.texture = wp.array(materials.texture, dtype=wp.int32, device=DEVICE)
-    data.diffuse_scale = wp.array(materials.diffuse_scale, dtype=wp.float32, device=DEVICE)
-    data.vertex_color = wp.array(materials.vertex_color, dtype=wp.int32, device=DEVICE)
-    return data
+    return shade
