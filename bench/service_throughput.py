@@ -43,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
+from report import service_table  # noqa: E402  (bench/report.py: the same table as docs/performance.md)
 from scenes import define_blob, define_camera_and_settings, define_ground  # noqa: E402  (bench/scenes.py)
 
 RESULTS = ROOT / "bench" / "results" / "service_throughput.json"
@@ -198,21 +199,6 @@ def machine() -> dict:
     return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version()}
 
 
-def table(results: list[dict]) -> str:
-    """The README's table (Markdown)."""
-    lines = ["| queue | workers | frames/min | vs 1 worker | window | each worker busy | "
-             "frames per worker |", "| --- | --- | --- | --- | --- | --- | --- |"]
-    single = {r["queue"]: r["frames_per_minute"] for r in results if r["processes"] == 1}
-    for r in results:
-        busy = ", ".join(f"{w['utilisation']:.1%}" for w in r["workers"])
-        shares = " / ".join(str(w["frames"]) for w in r["workers"])
-        ratio = (f"{r['frames_per_minute'] / single[r['queue']]:.2f}x"
-                 if r["queue"] in single else "-")
-        lines.append(f"| {r['queue']} | {r['processes']} | {r['frames_per_minute']:.0f} | "
-                     f"{ratio} | {r['window_seconds']:.1f} s | {busy} | {shares} |")
-    return "\n".join(lines)
-
-
 def main(argv=None) -> int:
     from warpshade.settings import parse_resolution
 
@@ -278,7 +264,7 @@ def main(argv=None) -> int:
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
-    print(table(results))
+    print(service_table(report))
     print(f"wrote {out}", file=sys.stderr)
     return 0
 
