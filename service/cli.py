@@ -3,31 +3,41 @@
     warpshade serve --data DIR [--db postgresql://...] [--queue poll|procrastinate]
                     [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]
     warpshade worker --data DIR [--db postgresql://...] [--queue poll|procrastinate]
-    warpshade submit STAGE [--frames 1-48] [--res WxH] [--spp N] [--camera PATH]
+    warpshade submit STAGE [--frames 1:48] [--res WxH] [--spp N] [--camera PATH] ...
                      [--priority P] [--paused] [--server URL] [--wait]
     warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
     warpshade workers
 
 Client commands talk to `--server` (default $WARPSHADE_SERVER, else http://127.0.0.1:8470)
 with the bearer token in $WARPSHADE_TOKEN. Each prints one line and exits 1 on error.
+`submit`'s render flags are the settings table's (warpshade/settings.py, the rows a job
+carries), read and checked as `warpshade render` reads them.
+
+This module imports none of the service's dependencies (the `service` extra): a command that
+needs them says in one line what to install when they are missing.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
 import time
 from pathlib import Path
 
+from warpshade.cli import add_setting_flags, flag_names, settings_from_flags
 from warpshade.errors import WarpshadeError
-from warpshade.settings import LIGHT_UNITS, parse_resolution
+from warpshade.frames import parse_framespec
 
 from .settings import DEFAULT_PORT, ServiceSettings, database_from_env, token_from_env
 
 # How often `submit --wait` asks for the job's state.
 WAIT_POLL = 0.5
 FINISHED = ("succeeded", "failed", "canceled")
+# What `pip install 'warpshade[service]'` brings (pyproject.toml), by import name.
+SERVICE_MODULES = ("fastapi", "starlette", "pydantic", "uvicorn", "sqlalchemy", "psycopg",
+                   "procrastinate", "httpx")
 
 
 def add_commands(commands) -> None:
@@ -66,24 +76,17 @@ def add_commands(commands) -> None:
     submit = commands.add_parser("submit", help="submit a render job")
     submit.add_argument("stage", help="a local USD file (uploaded), an uploaded scene id, or "
                                       "a path under the server's --scene-root")
-    submit.add_argument("--frames", default="1", help="frames (USD time codes): N, A-B, "
-                                                      "A-BxSTEP, comma-separated (default 1)")
-    submit.add_argument("--res", type=_resolution, metavar="WxH",
-                        help="resolution (default: the stage's render settings)")
-    submit.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1)")
-    submit.add_argument("--camera", help="camera prim path")
-    submit.add_argument("--shadows", action="store_true", help="every light casts shadows")
-    submit.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
-    submit.add_argument("--light-units", choices=LIGHT_UNITS,
-                        help="classic or physical (default: the stage's, else classic)")
-    submit.add_argument("--light-samples", type=int, metavar="N",
-                        help="physical units: samples per area light (default: the stage's, "
-                             "else 16)")
+    submit.add_argument("--frames", default="1", metavar="FRAMESPEC",
+                        help="whole frames (USD time codes) from 0, in `warpshade render`'s "
+                             "FRAMESPEC: 101:109x2, 1-9, 1,5,10 (default 1)")
+    add_setting_flags(submit, job=True)
     submit.add_argument("--priority", type=int, default=0, help="higher runs first (default 0)")
     submit.add_argument("--paused", action="store_true",
                         help="submit on hold: nothing renders until `warpshade resume ID`")
     submit.add_argument("--name", help="output file name (default: the stage's stem)")
-    submit.add_argument("--output", help="frame path template under DIR/outputs (default "
+    submit.add_argument("--output", help="frame path template under DIR/outputs, with the "
+                                         "frame as #### or $F4 (as for `warpshade render`) "
+                                         "or {frame}, and {job}, {name} (default "
                                          "{job}/{name}.{frame:04d}.exr)")
     submit.add_argument("--wait", action="store_true",
                         help="wait for the job to finish (progress bar on a terminal)")
@@ -155,11 +158,16 @@ def _server_option(parser) -> None:
                         "$WARPSHADE_SERVER, else http://127.0.0.1:8470)")
 
 
-def _resolution(text: str):
+def _service(module: str):
+    """`service.<module>`, or a one-line error saying what to install when the service's
+    dependencies are missing."""
     try:
-        return parse_resolution(text)
-    except WarpshadeError as error:
-        raise argparse.ArgumentTypeError(str(error).removeprefix("--res: ")) from None
+        return importlib.import_module(f"{__package__}.{module}")
+    except ModuleNotFoundError as error:
+        if (error.name or "").partition(".")[0] not in SERVICE_MODULES:
+            raise
+        raise WarpshadeError(f"this command needs the job service's dependencies ({error.name} "
+                             "is not installed): pip install 'warpshade[service]'") from None
 
 
 def _settings(args, **extra) -> ServiceSettings:
@@ -174,8 +182,7 @@ def _settings(args, **extra) -> ServiceSettings:
 # -- serve and worker -----------------------------------------------------------------------
 
 def _serve(args) -> int:
-    from .server import Service
-
+    Service = _service("server").Service
     settings = _settings(args, host=args.host, port=args.port, workers=args.workers,
                          scene_root=Path(args.scene_root) if args.scene_root else None,
                          max_upload_bytes=int(args.max_upload_mb * (1 << 20)),
@@ -184,17 +191,13 @@ def _serve(args) -> int:
 
 
 def _worker(args) -> int:
-    from .server import exit_with_parent, stop_on_signals
-    from .worker import Worker
-
-    worker = Worker(_settings(args))
-    stop_on_signals(worker.stop)
+    server = _service("server")
+    worker = _service("worker").Worker(_settings(args))
+    server.stop_on_signals(worker.stop)
     if args.parent_pid:
-        exit_with_parent(args.parent_pid, worker.stop)
+        server.exit_with_parent(args.parent_pid, worker.stop)
     if worker.settings.queue == "procrastinate":
-        from .queue import run_worker
-
-        run_worker(worker)
+        _service("queue").run_worker(worker)
     else:
         worker.run()
     return 0
@@ -203,24 +206,24 @@ def _worker(args) -> int:
 # -- clients --------------------------------------------------------------------------------
 
 def _client(args):
-    from .client import Client
-
-    return Client(args.server, token_from_env())
+    return _service("client").Client(args.server, token_from_env())
 
 
 def _submit(args) -> int:
     from warpshade.progress import ProgressBar
 
+    # The job's settings and frames, checked here as `warpshade render` checks them; the
+    # server checks them again, with its own limits.
+    settings = settings_from_flags(args)
+    with flag_names():
+        parse_framespec(args.frames, whole=True)
     with _client(args) as client:
         scene = args.stage
         if os.path.isfile(args.stage):
             scene = client.upload(args.stage)
-        job = client.submit(scene=scene, frames=args.frames,
-                            resolution=list(args.res) if args.res else None, spp=args.spp,
-                            camera=args.camera, shadows=args.shadows, seed=args.seed,
-                            priority=args.priority, name=args.name, output=args.output,
-                            light_units=args.light_units, light_samples=args.light_samples,
-                            paused=args.paused)
+        job = client.submit(scene=scene, frames=args.frames, priority=args.priority,
+                            name=args.name, output=args.output, paused=args.paused,
+                            **settings.job_values())
         print(job["id"], flush=True)
         if not args.quiet:
             print(f"warpshade: job {job['id']} {job['state']}: {job['frames']['total']} frames "

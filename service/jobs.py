@@ -1,6 +1,12 @@
 """What a job asks for, checked: the frame list, the render settings, the scene it names and
 where each frame's EXR goes. Every check raises `InvalidRequest` naming the request field, so
-the HTTP layer answers 422 with that name and the CLI prints it as one line."""
+the HTTP layer answers 422 with that name and the CLI prints it as one line.
+
+The render settings are a `RenderSettings`, built and checked by the settings table
+(warpshade/settings.py) exactly as `warpshade render` builds them; the frames are a FRAMESPEC
+read by warpshade/frames.py (`101:109x2`, `1-9`, `1,5,10`), whole frames from 0. A job's
+output template takes the frame as `####` or `$F4`, as `warpshade render -o` does, or as the
+format field `{frame}`, with `{job}` and `{name}`."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +16,8 @@ import string
 from pathlib import Path, PurePosixPath
 
 from warpshade.errors import SettingsError
-from warpshade.settings import MAX_SIDE, MAX_SPP, RenderSettings
+from warpshade.frames import frame_path, has_frame_token, parse_framespec
+from warpshade.settings import JOB_SETTINGS, RenderSettings
 
 from .errors import InvalidRequest
 from .settings import ServiceSettings
@@ -28,100 +35,79 @@ MAX_NAME = 100
 
 @dataclasses.dataclass(frozen=True)
 class JobSpec:
-    """A checked job request. `scene_path` is the absolute file the workers open; `render`
-    holds what every frame shares (the frame sets only the USD time)."""
+    """A checked job request. `scene_path` is the absolute file the workers open; `settings`
+    is what every frame shares (the frame sets only the USD time)."""
 
     scene: str                 # as given: an uploaded scene id or a path under the scene root
     scene_path: str
     name: str
     frames: tuple[int, ...]
-    render: dict               # RenderSettings fields: resolution, camera, spp, shadows, seed,
-                               # light_units, light_samples
     priority: int
     output: str                # template relative to DIR/outputs
+    settings: RenderSettings = dataclasses.field(default_factory=RenderSettings)
+    max_samples: int | None = None  # the service's width · height · spp limit at submission
     paused: bool = False       # submitted on hold: no frame runs until the job is resumed
+
+    @property
+    def render(self) -> dict:
+        """What the store keeps of the settings (JSON; GET /v1/jobs/ID shows it as `render`):
+        the settings a job carries, the sample limit, for a resolution the worker reads from
+        the stage, and the origin time: every frame is rendered camera-relative to the camera
+        at the job's first frame, as `warpshade render --frames` does (see scene_cache.py)."""
+        limit = {} if self.max_samples is None else {"max_samples": self.max_samples}
+        return {**self.settings.job_values(), **limit, "origin_time": self.frames[0]}
 
     def output_path(self, job_id: int, frame: int) -> str:
         """The frame's output, relative to DIR/outputs (POSIX separators)."""
-        return self.output.format(job=job_id, name=self.name, frame=frame)
+        return _fill(self.output, job_id, self.name, frame)
+
+
+def _fill(template: str, job_id: int, name: str, frame: int) -> str:
+    """An output template's fields, then its frame tokens (#### / $F4), filled in."""
+    return frame_path(template.format(job=job_id, name=name, frame=frame), frame)
 
 
 def render_settings(render: dict, frame: int, threads: int = 1) -> RenderSettings:
-    """The warpshade settings of one frame of a job (the frame is the USD time code)."""
-    resolution = render.get("resolution")
-    return RenderSettings(resolution=tuple(resolution) if resolution else None,
-                          camera=render.get("camera"), time=float(frame),
-                          spp=render.get("spp", 1), shadows=render.get("shadows", False),
-                          seed=render.get("seed", 0), threads=threads,
-                          light_units=render.get("light_units"),
-                          light_samples=render.get("light_samples"))
+    """The warpshade settings of one frame of a job, from the job's stored `render` (the frame
+    is the USD time code)."""
+    return RenderSettings.from_job_values(render, time=float(frame), threads=threads)
 
 
 def parse_frames(text: str, limit: int) -> tuple[int, ...]:
-    """``"1-48"``, ``"7"``, ``"1-9x2"`` (every 2nd), ``"1,5,10-12"`` → sorted whole frames."""
-    if not isinstance(text, str) or not text.strip():
-        raise InvalidRequest("frames", f"{text!r} is not a frame list such as \"1-48\"")
-    frames: set[int] = set()
-    for part in text.split(","):
-        match = re.fullmatch(r"\s*(\d{1,9})\s*(?:-\s*(\d{1,9})\s*(?:x\s*(\d{1,9})\s*)?)?", part)
-        if not match:
-            raise InvalidRequest("frames", f"{part.strip()!r} is not N, A-B or A-BxSTEP "
-                                           "(whole frames from 0)")
-        first = int(match[1])
-        last = int(match[2]) if match[2] else first
-        step = int(match[3]) if match[3] else 1
-        if last < first or step < 1:
-            raise InvalidRequest("frames", f"{part.strip()!r} is an empty range")
-        if (last - first) // step + 1 + len(frames) > limit:
-            raise InvalidRequest("frames", f"{text!r} is more than {limit} frames")
-        frames.update(range(first, last + 1, step))
-    return tuple(sorted(frames))
-
-
-def check_render(resolution, spp: int, camera: str | None, shadows: bool, seed: int,
-                 settings: ServiceSettings, light_units: str | None = None,
-                 light_samples: int | None = None) -> dict:
-    """The shared render settings of a job, within the service's limits."""
-    # The limit travels with the job: a frame whose resolution comes from the stage is
-    # checked against it by the worker, once the stage is read.
-    render = {"spp": spp, "shadows": bool(shadows), "seed": seed,
-              "max_samples": settings.max_samples_per_frame}
-    if resolution is not None:
-        if len(resolution) != 2:
-            raise InvalidRequest("resolution", f"{resolution!r} is not [width, height]")
-        width, height = resolution
-        if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
-            raise InvalidRequest("resolution", f"{width}x{height} is outside 1..{MAX_SIDE} "
-                                               "pixels a side")
-        if width * height * spp > settings.max_samples_per_frame:
-            raise InvalidRequest("resolution", f"{width}x{height} at {spp} spp is "
-                                               f"{width * height * spp} samples a frame, more "
-                                               f"than this service's limit of "
-                                               f"{settings.max_samples_per_frame}")
-        render["resolution"] = [width, height]
-    if not 1 <= spp <= MAX_SPP:
-        raise InvalidRequest("spp", f"{spp} is not from 1 to {MAX_SPP}")
-    if camera is not None:
-        render["camera"] = camera
-    if light_units is not None:  # else the stage's render settings, else classic
-        render["light_units"] = light_units
-    if light_samples is not None:
-        render["light_samples"] = light_samples
-    try:  # the renderer's own checks (camera path form, seed range), at submission time
-        render_settings(render, 0)
+    """A FRAMESPEC of whole frames (``"1:48"``, ``"1-48"``, ``"1:9x2"``, ``"1,5,10:12"``), at
+    most `limit` of them → sorted frames."""
+    try:
+        times = parse_framespec(text, whole=True, limit=limit)
     except SettingsError as error:
-        field, _, message = str(error).partition(": ")
-        raise InvalidRequest(field, message) from None
-    return render
+        raise InvalidRequest(error.field, error.reason) from None
+    return tuple(sorted(int(t) for t in times))
 
 
-def check_samples(resolution, spp: int, limit: int | None) -> None:
-    """A frame's width · height · spp within the job's limit (SettingsError otherwise)."""
+def check_render(values: dict, service: ServiceSettings) -> RenderSettings:
+    """The settings every frame of a job shares (`values` by RenderSettings field name), within
+    the service's limits."""
+    unknown = sorted(set(values) - set(JOB_SETTINGS))
+    if unknown:
+        raise InvalidRequest(unknown[0], "unknown field")
+    try:
+        settings = RenderSettings(**values)
+        if settings.resolution is not None:
+            check_samples(settings.resolution, settings.spp, service.max_samples_per_frame,
+                          where="")
+    except SettingsError as error:
+        raise InvalidRequest(error.field or "render", error.reason) from None
+    return settings
+
+
+def check_samples(resolution, spp: int, limit: int | None,
+                  where: str = " (from the stage)") -> None:
+    """A frame's width · height · spp within the service's `limit` (SettingsError naming the
+    resolution otherwise; `where` says where the resolution came from)."""
     width, height = resolution
     if limit is not None and width * height * spp > limit:
-        raise SettingsError(f"resolution: {width}x{height} (from the stage) at {spp} spp is "
-                            f"{width * height * spp} samples a frame, more than this "
-                            f"service's limit of {limit}")
+        raise SettingsError(f"{width}x{height}{where} at {spp} spp is {width * height * spp} "
+                            f"samples a frame, more than this service's limit of {limit}",
+                            field="resolution")
 
 
 def check_output_template(template: str) -> str:
@@ -139,11 +125,12 @@ def check_output_template(template: str) -> str:
         raise InvalidRequest("output", f"unknown field {{{sorted(unknown)[0]}}}; allowed: "
                                        "{job}, {name}, {frame}")
     try:
-        sample = template.format(job=1, name="scene", frame=1)
+        sample = _fill(template, 1, "scene", 1)
     except (ValueError, TypeError) as error:
         raise InvalidRequest("output", f"{template!r} is not a valid template ({error})") from None
-    if "frame" not in fields:
-        raise InvalidRequest("output", "must contain {frame}, else every frame writes one file")
+    if "frame" not in fields and not has_frame_token(template):
+        raise InvalidRequest("output", "must contain {frame}, #### or $F4, else every frame "
+                                       "writes one file")
     path = PurePosixPath(sample)
     if "\\" in template or path.is_absolute() or ".." in path.parts or "." in path.parts:
         raise InvalidRequest("output", f"{template!r} must stay inside the output root "
@@ -191,13 +178,12 @@ def resolve_scene(ref: str, settings: ServiceSettings, uploaded) -> str:
     return str(real)
 
 
-def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resolution=None,
-              spp: int = 1, camera: str | None = None, shadows: bool = False, priority: int = 0,
-              seed: int = 0, name: str | None = None, output: str = DEFAULT_OUTPUT,
-              light_units: str | None = None, light_samples: int | None = None,
-              paused: bool = False, uploaded=lambda scene_id: None) -> JobSpec:
-    """Check a job request. `uploaded(id)` returns (path, file name) of an uploaded scene,
-    or None. Raises InvalidRequest naming the first field at fault."""
+def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", priority: int = 0,
+              name: str | None = None, output: str = DEFAULT_OUTPUT, paused: bool = False,
+              uploaded=lambda scene_id: None, **render) -> JobSpec:
+    """Check a job request; `render` holds the RenderSettings fields a job carries
+    (JOB_SETTINGS: resolution, camera, spp, ...). `uploaded(id)` returns (path, file name) of
+    an uploaded scene, or None. Raises InvalidRequest naming the first field at fault."""
     found = {}
 
     def uploaded_path(scene_id):
@@ -207,11 +193,8 @@ def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", resol
     scene_path = resolve_scene(scene, settings, uploaded_path)
     stem_of = found["scene"][1] if found.get("scene") else scene_path
     frame_list = parse_frames(frames, settings.max_frames)
-    render = check_render(resolution, spp, camera, shadows, seed, settings, light_units,
-                          light_samples)
-    # Every frame is rendered camera-relative to the camera at the job's first frame, as
-    # `warpshade render --frames` does (see scene_cache.py).
-    render["origin_time"] = frame_list[0]
+    job_settings = check_render(render, settings)
     return JobSpec(scene=scene, scene_path=scene_path, name=job_name(name, stem_of),
-                   frames=frame_list, render=render, priority=priority,
-                   output=check_output_template(output), paused=paused)
+                   frames=frame_list, settings=job_settings, priority=priority,
+                   output=check_output_template(output),
+                   max_samples=settings.max_samples_per_frame, paused=paused)

@@ -12,12 +12,22 @@ import traceback
 
 from . import __version__
 from .errors import SettingsError, WarpshadeError
-from .settings import DEFAULT_LIGHT_SAMPLES, LIGHT_UNITS, RenderSettings, parse_resolution
+from .settings import SETTINGS, RenderSettings, Setting, parse_resolution
 
 EXIT_USER_ERROR = 1
 EXIT_USAGE = 2
 EXIT_INTERNAL = 70
 EXIT_BROKEN_PIPE = 141    # 128 + SIGPIPE: what a shell tool killed by a closed pipe returns
+# Other packages add commands (the job service: serve, worker, submit, jobs, ...) through this
+# entry point group: each entry is a function that takes the `add_subparsers()` object.
+COMMANDS_GROUP = "warpshade.commands"
+# The flag of each field a flag sets: the settings table's, and the frame list's.
+FLAGS = {**{row.name: row.flag for row in SETTINGS.values() if row.flag},
+         "half_aovs": SETTINGS["aovs"].flag, "frames": "--frames"}
+
+
+class UsageError(WarpshadeError):
+    """A flag's value cannot be honoured; the message starts with the flag."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -34,71 +44,127 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("stage", help="USD file (.usd, .usda, .usdc, .usdz)")
     render.add_argument("-o", "--output", help="output .exr path (required unless "
                                                 "--list-cameras)")
-    render.add_argument("--camera", help="camera prim path or name (default: the render "
-                                         "settings' camera, else the stage's camera, else "
-                                         "framing)")
     render.add_argument("--list-cameras", action="store_true",
                         help="print the stage's cameras, one path a line, and exit")
-    render.add_argument("--purposes",
-                        help="UsdGeom purposes to render, comma-separated: default, render, "
-                             "proxy, guide (default: the render settings' includedPurposes, "
-                             "else default,render)")
     render.add_argument("--variant", action="append", default=[], metavar="PRIM:SET=VALUE",
                         help="select a variant before rendering (repeatable)")
     render.add_argument("--session-layer", metavar="FILE",
                         help="a layer composed over the stage (strongest), e.g. overrides")
-    render.add_argument("--res", type=_resolution, metavar="WxH",
-                        help="resolution (default: the stage's render settings, else 640x480)")
-    render.add_argument("--spp", type=int, default=1, help="samples per pixel (default 1)")
-    render.add_argument("--frame", type=float, metavar="TIME", help="USD time code to render")
     render.add_argument("--frames", metavar="FRAMESPEC",
                         help="frames to render into an output path with a frame token "
-                             "(out.####.exr or out.$F4.exr): 101:105, 101:109x2, 1,5,10 "
-                             "(default with a token: the stage's start:end time codes)")
-    render.add_argument("--shadows", action="store_true", help="every light casts shadows")
-    render.add_argument("--no-default-light", action="store_true",
-                        help="leave a stage without lights unlit (default: a headlight)")
-    render.add_argument("--threads", type=int, help="worker threads (default: all cores)")
-    render.add_argument("--seed", type=int, default=0, help="sampling seed for --spp > 1")
-    render.add_argument("--sampler", choices=("stratified", "random"), default="stratified",
-                        help="sample placement for --spp > 1 (default stratified)")
-    render.add_argument("--light-units", choices=LIGHT_UNITS,
-                        help="classic: the contract's Is, no falloff; physical: the irradiance "
-                             "UsdLux lights deliver, with soft shadows (default: the render "
-                             "settings' warpshade:lightUnits, else classic)")
-    render.add_argument("--light-samples", type=int, metavar="N",
-                        help="physical units: stratified samples (and shadow rays) per area "
-                             "light and shaded point (default: the render settings' "
-                             f"warpshade:lightSamples, else {DEFAULT_LIGHT_SAMPLES})")
+                             "(out.####.exr or out.$F4.exr): 101:105, 101:109x2, 1,5,10, "
+                             "1-9 (default with a token: the stage's start:end time codes)")
+    add_setting_flags(render)
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
     render.add_argument("--header-times", action="store_true",
                         help="write the frame's render seconds (read, BVH, trace, total) in "
                              "the EXR header; without it the same command writes the same bytes")
-    render.add_argument("--aov", action="append", default=[], metavar="NAME[:half]",
-                        help="add an AOV to the EXR: depth, normal, albedo, position, primId, "
-                             "instanceId; ':half' writes it as half floats; comma lists work")
-    render.add_argument("--max-rays", type=int, default=RenderSettings.max_rays,
-                        help="refuse frames tracing more rays, W*H*spp*(1+shadow rays), "
-                             "one shadow ray per shadowed light (per light sample in physical "
-                             "units) (default %(default).3g)")
     render.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bar and no summary")
     warm = commands.add_parser("warmup", help="compile every render kernel into Warp's cache")
     warm.add_argument("-q", "--quiet", action="store_true")
     warm.set_defaults(run=_warmup)
     render.set_defaults(run=_render)
-    _add_service_commands(commands)
+    _add_registered_commands(commands)
     return parser
 
 
-def _add_service_commands(commands) -> None:
-    """The render-job service's commands (serve, worker, submit, jobs, ...) live in the
-    `service` package; each registers its parser and sets `run`."""
+def _add_registered_commands(commands) -> None:
+    """The commands other installed packages register (COMMANDS_GROUP). The renderer knows
+    none of them: without the job service, `warpshade` is the renderer's commands alone."""
+    from importlib.metadata import entry_points
+
+    for entry in entry_points(group=COMMANDS_GROUP):
+        try:
+            add_commands = entry.load()
+        except ImportError as error:  # a broken plugin costs its commands, not the renderer's
+            print(f"warpshade: warning: the commands of {entry.value} are unavailable: {error}",
+                  file=sys.stderr)
+            continue
+        add_commands(commands)
+
+
+# -- the settings table on the command line ------------------------------------------------
+
+def add_setting_flags(parser, *, job: bool = False) -> None:
+    """Add a flag for each row of the settings table that has one (with `job`, only the
+    settings a render job carries). `settings_from_flags` reads them back."""
+    rows = [row for row in SETTINGS.values() if row.flag is not None and (row.job or not job)]
+    for row in rows:
+        parser.add_argument(row.flag, dest=row.name, **_argument(row))
+    parser.set_defaults(setting_flags=tuple(row.name for row in rows))
+
+
+def _argument(row: Setting) -> dict:
+    """argparse's spelling of one setting: its parser, default and help."""
+    default = row.default
+    shown = f" (default {default:g})" if row.kind == "int" and default is not None else ""
+    if row.kind == "bool":  # a flag that turns on what is off, or off what is on
+        return {"action": "store_false" if default else "store_true",
+                "help": f"do not {row.help}" if default else row.help}
+    if row.kind == "choice":
+        shown = f" (default {default})" if default is not None else ""
+        return {"choices": row.choices, "default": default, "help": row.help + shown}
+    if row.kind == "names":  # comma lists, repeatable
+        extra = ("; NAME:half writes it as half floats" if row.name == "aovs" else "")
+        return {"action": "append", "metavar": row.metavar,
+                "help": f"{row.help}{extra}; comma-separated, repeatable"}
+    parse = {"int": int, "float": float, "text": str, "resolution": _resolution}[row.kind]
+    return {"type": parse, "default": default, "metavar": row.metavar, "help": row.help + shown}
+
+
+def settings_from_flags(args, **others) -> RenderSettings:
+    """The RenderSettings of the flags `add_setting_flags` added, with `others` on top.
+    Raises UsageError naming the flag of a value the settings refuse."""
+    values = {name: getattr(args, name) for name in args.setting_flags}
+    for name in [n for n in values if SETTINGS[n].kind == "names"]:
+        items = [v.strip() for text in values.pop(name) or () for v in text.split(",")]
+        if name == "aovs":
+            values.update(_aovs([v for v in items if v]))
+        elif items:
+            values[name] = tuple(items)
+    with flag_names():
+        return RenderSettings(**values, **others)
+
+
+@contextlib.contextmanager
+def flag_names():
+    """A SettingsError naming a field a flag sets, raised again as a UsageError naming the
+    flag: the library names fields, the command line its flags."""
     try:
-        from service.cli import add_commands
-    except ImportError:  # the service package is not installed
-        return
-    add_commands(commands)
+        yield
+    except SettingsError as error:
+        if error.field not in FLAGS:
+            raise
+        raise UsageError(f"{FLAGS[error.field]}: {error.reason}") from None
+
+
+def _aovs(items: list[str]) -> dict:
+    names, half = [], []
+    for item in items:
+        name, _, kind = item.partition(":")
+        if kind not in ("", "half", "float"):
+            raise UsageError(f"--aov: {item!r}: the type after ':' is half or float")
+        names.append(name)
+        if kind == "half":
+            half.append(name)
+    return {"aovs": tuple(dict.fromkeys(names)), "half_aovs": tuple(half)}
+
+
+def _variant(text: str) -> tuple[str, str, str]:
+    prim, sep, rest = text.partition(":")
+    set_name, eq, value = rest.partition("=")
+    if not (sep and eq and prim.startswith("/") and set_name and value):
+        raise UsageError(f"--variant: {text!r} is not PRIM:SET=VALUE, e.g. "
+                         "/Asset:modelingVariant=Tall")
+    return prim, set_name, value
+
+
+def _resolution(text: str):
+    try:
+        return parse_resolution(text)
+    except SettingsError as error:
+        raise argparse.ArgumentTypeError(error.reason) from None
 
 
 def _warmup(args) -> int:
@@ -116,34 +182,6 @@ def _warmup(args) -> int:
         print(f"warpshade: {count} kernels ready in {time.perf_counter() - start:.1f}s",
               file=sys.stderr)
     return 0
-
-
-def _aovs(values: list[str]) -> dict:
-    names, half = [], []
-    for item in (v.strip() for text in values for v in text.split(",") if v.strip()):
-        name, _, kind = item.partition(":")
-        if kind not in ("", "half", "float"):
-            raise SettingsError(f"--aov: {item!r}: the type after ':' is half or float")
-        names.append(name)
-        if kind == "half":
-            half.append(name)
-    return {"aovs": tuple(dict.fromkeys(names)), "half_aovs": tuple(half)}
-
-
-def _variant(text: str) -> tuple[str, str, str]:
-    prim, sep, rest = text.partition(":")
-    set_name, eq, value = rest.partition("=")
-    if not (sep and eq and prim.startswith("/") and set_name and value):
-        raise SettingsError(f"--variant: {text!r} is not PRIM:SET=VALUE, e.g. "
-                            "/Asset:modelingVariant=Tall")
-    return prim, set_name, value
-
-
-def _resolution(text: str):
-    try:
-        return parse_resolution(text)
-    except WarpshadeError as error:
-        raise argparse.ArgumentTypeError(str(error).removeprefix("--res: ")) from None
 
 
 @contextlib.contextmanager
@@ -173,17 +211,10 @@ def _render(args) -> int:
     from .progress import ProgressBar
     from .usd.diagnostics import Diagnostics, log
 
-    settings = RenderSettings(resolution=args.res, camera=args.camera, time=args.frame,
-                              spp=args.spp, shadows=args.shadows, threads=args.threads,
-                              seed=args.seed, sampler=args.sampler, max_rays=args.max_rays,
-                              purposes=(tuple(p.strip() for p in args.purposes.split(","))
-                                        if args.purposes else None),
-                              default_light=not args.no_default_light,
-                              light_units=args.light_units, light_samples=args.light_samples,
-                              **_aovs(args.aov))
+    settings = settings_from_flags(args)
     variants = [_variant(text) for text in args.variant]
-    if args.frames is not None and args.frame is not None:
-        raise SettingsError("--frame and --frames: give one or the other")
+    if args.frames is not None and args.time is not None:
+        raise UsageError("--frame and --frames: give one or the other")
     stage = usd.open_stage(args.stage, args.session_layer, variants)
     if args.list_cameras:
         print("\n".join(usd.list_cameras(stage)))
@@ -198,10 +229,10 @@ def _render(args) -> int:
         for line in diag.lines():
             log.warning(line)
         if not products:
-            raise SettingsError("-o/--output: an output .exr path is required (the stage's "
+            raise UsageError("-o/--output: an output .exr path is required (the stage's "
                                 "render settings name no RenderProduct)")
         jobs = [(p.path, settings.replace(camera=args.camera or p.camera,
-                                          resolution=args.res or p.resolution,
+                                          resolution=args.resolution or p.resolution,
                                           pixel_aspect=p.pixel_aspect,
                                           conform_policy=p.conform_policy,
                                           aovs=tuple(dict.fromkeys(settings.aovs + p.aovs)),
@@ -209,17 +240,18 @@ def _render(args) -> int:
                 for p in products]
     tokens = any(has_frame_token(output) for output, _ in jobs)
     if args.frames is not None and not tokens:
-        raise SettingsError(f"--frames: the output {jobs[0][0]!r} needs a frame token "
+        raise UsageError(f"--frames: the output {jobs[0][0]!r} needs a frame token "
                             "(#### or $F4) to write several frames")
     if args.preview and tokens and not has_frame_token(args.preview):
-        raise SettingsError(f"--preview: {args.preview!r} needs a frame token like the output")
+        raise UsageError(f"--preview: {args.preview!r} needs a frame token like the output")
     if args.frames is not None:
-        times = parse_framespec(args.frames)
-    elif tokens and args.frame is None:
+        with flag_names():
+            times = parse_framespec(args.frames)
+    elif tokens and args.time is None:
         start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
         times = parse_framespec(f"{start:g}:{max(start, end):g}")
     else:
-        times = [args.frame]
+        times = [args.time]
 
     renderers = [StageRenderer(stage, job_settings) for _, job_settings in jobs]
     for k, t in enumerate(times):

@@ -25,4 +25,12 @@ class SceneError(WarpshadeError):
 
 
 class SettingsError(WarpshadeError):
-    """A render setting is out of range or malformed (resolution, spp, threads, ...)."""
+    """A render setting is out of range or malformed (resolution, spp, threads, ...).
+
+    With `field` (a `RenderSettings` field, or ``frames``), the message is
+    ``"<field>: <reason>"``; front ends read `field` and `reason` to say it their way (the
+    CLI names the flag, the service's API the request field)."""
+
+    def __init__(self, message: str, *, field: str | None = None):
+        super().__init__(f"{field}: {message}" if field else message)
+        self.field, self.reason = field, message

@@ -1,9 +1,15 @@
-"""Frame ranges and per-frame output paths, the way usdrecord and husk users write them.
+"""Frame lists and per-frame output paths: one syntax for `warpshade render --frames`,
+`warpshade submit --frames` and the `frames` of POST /v1/jobs.
 
-FRAMESPEC (usdrecord): comma-separated items, each a time (``101``), a range ``start:end``
-(inclusive, step 1), or a range with a step ``start:endxstep`` (``101:109x2``). Output paths
-carry a frame token: ``#`` runs (``####`` is the frame padded to 4 digits) or Houdini-style
-``$F`` / ``$F4``.
+FRAMESPEC (usdrecord's): comma-separated items, each a time (``101``), a range ``101:109``
+(inclusive, step 1) or a range with a step ``101:109x2``; ``-`` between the two ends reads
+the same as ``:`` (``1-9``, ``1-9x2``: the service's first spelling). Times may be
+fractional or negative (``-2:2x0.5``); a render job's frames are whole frames from 0
+(``whole=True``), since each one names its output file.
+
+Output paths carry a frame token: ``#`` runs (``####`` is the frame padded to 4 digits) or
+Houdini-style ``$F`` / ``$F4``. The service's templates also take the fields ``{frame}``,
+``{job}`` and ``{name}`` (service/jobs.py).
 """
 from __future__ import annotations
 
@@ -12,33 +18,44 @@ import re
 from .errors import SettingsError
 
 MAX_FRAMES = 100_000
-_ITEM = re.compile(r"\s*(-?\d+(?:\.\d+)?)(?:\s*:\s*(-?\d+(?:\.\d+)?)(?:\s*x\s*(\d+(?:\.\d+)?))?)?\s*")
 _TOKEN = re.compile(r"#+|\$F(\d*)")
 
 
-def parse_framespec(text: str) -> list[float]:
-    """The times a FRAMESPEC names, in order, without repeats."""
-    times: list[float] = []
-    for item in text.split(","):
-        match = _ITEM.fullmatch(item)
+def _item_pattern(number: str, step: str) -> re.Pattern:
+    return re.compile(rf"\s*({number})\s*(?:[:-]\s*({number})\s*(?:x\s*({step})\s*)?)?")
+
+
+# One item of a FRAMESPEC: times (signed, fractional), or whole frames from 0.
+_ITEM = {False: _item_pattern(r"-?\d+(?:\.\d+)?", r"\d+(?:\.\d+)?"),
+         True: _item_pattern(r"\d{1,9}", r"\d{1,9}")}
+
+
+def parse_framespec(text: str, *, whole: bool = False, limit: int = MAX_FRAMES) -> list[float]:
+    """The times a FRAMESPEC names, in order, without repeats. `whole`: only whole frames from
+    0. Raises SettingsError naming the field ``frames`` and the item at fault."""
+    if not isinstance(text, str) or not text.strip():
+        raise SettingsError(f"{text!r} is not a frame list such as 101:109x2", field="frames")
+    times: dict[float, None] = {}
+    for item in (part.strip() for part in text.split(",")):
+        match = _ITEM[whole].fullmatch(item)
         if not match:
-            raise SettingsError(f"--frames: {item.strip()!r} is not a frame, START:END or "
-                                f"START:ENDxSTEP (in {text!r})")
+            frames = " in whole frames from 0" if whole else ""
+            raise SettingsError(f"{item!r} is not N, A-B or A-BxSTEP{frames} (':' or '-' "
+                                "between A and B, e.g. 101:109x2)", field="frames")
         start = float(match[1])
         end = float(match[2]) if match[2] is not None else start
         step = float(match[3]) if match[3] is not None else 1.0
         if step <= 0:
-            raise SettingsError(f"--frames: step {match[3]} in {item.strip()!r} must be > 0")
+            raise SettingsError(f"{item!r} is an empty range (step {match[3]}: a step is above "
+                                "0)", field="frames")
         if end < start:
-            raise SettingsError(f"--frames: {item.strip()!r} ends before it starts")
+            raise SettingsError(f"{item!r} is an empty range (it ends before it starts)",
+                                field="frames")
         count = int((end - start) / step + 1e-9) + 1
-        if len(times) + count > MAX_FRAMES:
-            raise SettingsError(f"--frames: {text!r} names more than {MAX_FRAMES} frames")
-        for k in range(count):
-            t = start + k * step
-            if t not in times:
-                times.append(t)
-    return times
+        if len(times) + count > limit:
+            raise SettingsError(f"{text!r} is more than {limit} frames", field="frames")
+        times.update((start + k * step, None) for k in range(count))
+    return list(times)
 
 
 def has_frame_token(path: str) -> bool:

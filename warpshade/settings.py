@@ -1,14 +1,22 @@
-"""The one typed settings object for a render, with defaults, descriptions and limits.
+"""The one typed settings object for a render: every setting stated once, in one table, with
+its type, default, limits, description and command-line flag.
 
-The CLI builds it from its flags, the service from a job request, pipelines by hand; every
-value is checked here, so a bad value fails before any USD is read.
+`RenderSettings`' fields are the table (each field's metadata holds its `Setting` row;
+`SETTINGS` lists them by name). From it the CLI builds the `render` and `submit` flags
+(warpshade/cli.py) and the service its request model (service/routes_jobs.py) and the settings
+a job stores (`RenderSettings.job_values` / `from_job_values`). Every value is checked here,
+once, so a bad value fails before any USD is read, with a `SettingsError` naming the field;
+only the CLI turns a field into its flag. To add a render setting: a field here (and where the
+renderer reads it); `job=True` also puts it on `warpshade submit` and POST /v1/jobs.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 import re
+from collections.abc import Mapping
 
 from .errors import SettingsError
 
@@ -16,6 +24,7 @@ from .errors import SettingsError
 MAX_SIDE = 16384
 MAX_PIXEL_SAMPLES = 1 << 32  # width · height · spp
 MAX_SPP = 65536
+MAX_SEED = 2**31 - 1
 # Default budget of rays per frame: W·H·spp·(1 + shadowed lights). A 4K frame at 16 spp with
 # eight shadowed lights is 1.2e10; the budget refuses what would run for hours on a CPU.
 DEFAULT_MAX_RAYS = 20_000_000_000
@@ -37,95 +46,110 @@ DEFAULT_LIGHT_UNITS = "classic"
 DEFAULT_LIGHT_SAMPLES = 16
 MAX_LIGHT_SAMPLES = 4096
 
+KINDS = ("int", "float", "bool", "text", "choice", "names", "resolution")
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One row of the settings table.
+
+    kind: int (a whole number from `low` to `high`), float (a finite number above `low`),
+        bool, text (a non-empty string), choice (one of `choices`), names (a tuple of
+        `choices`, at least `low` of them), resolution ((width, height), 1..MAX_SIDE a side).
+    help: what it does, and what decides it when it is None ("take it from the stage").
+    flag: its command-line spelling; None: not on the command line. A bool that defaults to
+        True is turned off by its flag (``--no-default-light``).
+    job: a render job carries it (`warpshade submit`'s flags, POST /v1/jobs' fields).
+    name, default: the field's, filled in by `SETTINGS`.
+    """
+
+    kind: str
+    help: str
+    flag: str | None = None
+    metavar: str | None = None
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    job: bool = False
+    name: str = ""
+    default: object = None
+
+
+def _setting(default, kind: str, help: str, **row):
+    assert kind in KINDS, kind
+    return dataclasses.field(default=default, metadata={"setting": Setting(kind, help, **row)})
+
 
 @dataclasses.dataclass(frozen=True)
 class RenderSettings:
-    """What to render and how. ``None`` means "take it from the stage".
+    """What to render and how; each field is described in its `Setting` (`SETTINGS[name]`).
+    ``None`` means "take it from the stage". Raises SettingsError naming the field."""
 
-    resolution: (width, height) in pixels; else the stage's UsdRender.Settings, else 640×480.
-    camera: a camera prim path (or a camera's prim name); else the render settings' camera,
-        else the stage's first camera, else a camera framing the scene's bounds.
-    time: a USD time code; else the stage's start time code, else its earliest time sample.
-    spp: samples per pixel (1 = one ray through each pixel centre).
-    shadows: every light casts shadows (otherwise only lights with ShadowAPI enabled).
-    threads: worker threads for tiles (default: the machine's cores).
-    seed: the sampling seed for spp > 1.
-    sampler: "stratified" (jittered on an nx × ny grid) or "random" (uniform in the pixel),
-        for spp > 1.
-    tile_rows: image rows per tile.
-    max_rays: refuse a frame whose rays, W·H·spp·(1 + shadowed lights), exceed this.
-    purposes: the UsdGeom purposes rendered (of default, render, proxy, guide); else the
-        render settings' includedPurposes, else default and render.
-    aovs: outputs beside the colour: depth, normal, albedo, position, primId, instanceId.
-    half_aovs: those of `aovs` written as half floats (ids stay float32).
-    default_light: light a stage that has no lights with a headlight.
-    light_units: "classic" (the contract's Is, no falloff) or "physical" (the irradiance a
-        UsdLux light delivers); else the render settings' warpshade:lightUnits, else classic.
-    light_samples: stratified samples per area light and shaded point in physical mode (each
-        with its own shadow ray); else the render settings' warpshade:lightSamples, else 16.
-    pixel_aspect: the pixels' width over their height; else the render settings'
-        pixelAspectRatio (a RenderProduct's own, for its product), else 1.
-    conform_policy: how the camera's apertures fit the image (one of CONFORM_POLICIES, as
-        UsdRender's aspectRatioConformPolicy); else the render settings' (a RenderProduct's
-        own, for its product), else expandAperture.
-    """
-
-    resolution: tuple[int, int] | None = None
-    camera: str | None = None
-    time: float | None = None
-    spp: int = 1
-    shadows: bool = False
-    threads: int | None = None
-    seed: int = 0
-    sampler: str = "stratified"
-    tile_rows: int = DEFAULT_TILE_ROWS
-    max_rays: int = DEFAULT_MAX_RAYS
-    purposes: tuple[str, ...] | None = None
-    aovs: tuple[str, ...] = ()
-    half_aovs: tuple[str, ...] = ()
-    default_light: bool = True
-    light_units: str | None = None
-    light_samples: int | None = None
-    pixel_aspect: float | None = None
-    conform_policy: str | None = None
+    resolution: tuple[int, int] | None = _setting(
+        None, "resolution", "image width and height in pixels (default: the stage's render "
+        "settings, else 640x480)", flag="--res", metavar="WxH", job=True)
+    camera: str | None = _setting(
+        None, "text", "camera prim path or prim name (default: the render settings' camera, "
+        "else the stage's first camera, else a camera framing the scene's bounds)",
+        flag="--camera", metavar="PATH", job=True)
+    time: float | None = _setting(
+        None, "float", "USD time code to render (default: the stage's start time code, else "
+        "its earliest time sample)", flag="--frame", metavar="TIME")
+    spp: int = _setting(1, "int", "samples per pixel (1: one ray through each pixel centre)",
+                        flag="--spp", metavar="N", low=1, high=MAX_SPP, job=True)
+    shadows: bool = _setting(False, "bool", "every light casts shadows (otherwise only lights "
+                             "with ShadowAPI enabled)", flag="--shadows", job=True)
+    threads: int | None = _setting(None, "int", "worker threads for tiles (default: the "
+                                   "machine's cores)", flag="--threads", metavar="N", low=1)
+    seed: int = _setting(0, "int", "sampling seed, for more than one sample per pixel",
+                         flag="--seed", metavar="N", low=0, high=MAX_SEED, job=True)
+    sampler: str = _setting("stratified", "choice", "sample placement, for more than one "
+                            "sample per pixel: stratified (jittered on an nx × ny grid) or "
+                            "random (uniform in the pixel)", flag="--sampler",
+                            choices=SAMPLERS)
+    tile_rows: int = _setting(DEFAULT_TILE_ROWS, "int", "image rows per tile", low=1)
+    max_rays: int = _setting(DEFAULT_MAX_RAYS, "int", "refuse a frame tracing more rays, "
+                             "W·H·spp·(1 + shadow rays per camera ray): one shadow ray per "
+                             "shadowed light, one per light sample in physical units",
+                             flag="--max-rays", metavar="N", low=1)
+    purposes: tuple[str, ...] | None = _setting(
+        None, "names", "UsdGeom purposes to render, of default, render, proxy, guide "
+        "(default: the render settings' includedPurposes, else default and render)",
+        flag="--purposes", metavar="LIST", choices=PURPOSES, low=1)
+    aovs: tuple[str, ...] = _setting(
+        (), "names", "outputs beside the colour: depth, normal, albedo, position, primId, "
+        "instanceId", flag="--aov", metavar="NAME[:half]", choices=AOVS)
+    half_aovs: tuple[str, ...] = _setting(
+        (), "names", "those of the AOVs written as half floats (ids stay float32)",
+        choices=AOVS)
+    default_light: bool = _setting(True, "bool", "light a stage that has no lights with a "
+                                   "headlight", flag="--no-default-light")
+    light_units: str | None = _setting(
+        None, "choice", "classic (the contract's Is, no falloff) or physical (the irradiance "
+        "UsdLux lights deliver, with soft shadows) (default: the render settings' "
+        "warpshade:lightUnits, else classic)", flag="--light-units", choices=LIGHT_UNITS,
+        job=True)
+    light_samples: int | None = _setting(
+        None, "int", "physical units: stratified samples (each with its shadow ray) per area "
+        "light and shaded point (default: the render settings' warpshade:lightSamples, else "
+        f"{DEFAULT_LIGHT_SAMPLES})", flag="--light-samples", metavar="N", low=1,
+        high=MAX_LIGHT_SAMPLES, job=True)
+    pixel_aspect: float | None = _setting(
+        None, "float", "the pixels' width over their height (default: the render settings' "
+        "pixelAspectRatio, a RenderProduct's own for its product, else 1)", low=0)
+    conform_policy: str | None = _setting(
+        None, "choice", "how the camera's apertures fit the image, as UsdRender's "
+        "aspectRatioConformPolicy (default: the render settings', a RenderProduct's own for "
+        "its product, else expandAperture)", choices=CONFORM_POLICIES)
 
     def __post_init__(self):
-        if self.resolution is not None:
-            check_resolution(self.resolution)
-        if not isinstance(self.spp, int) or not 1 <= self.spp <= MAX_SPP:
-            raise SettingsError(f"spp: {self.spp!r} is not a whole number from 1 to {MAX_SPP}")
-        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
-            raise SettingsError(f"threads: {self.threads!r} is not a whole number >= 1")
-        if not isinstance(self.tile_rows, int) or self.tile_rows < 1:
-            raise SettingsError(f"tile_rows: {self.tile_rows!r} is not a whole number >= 1")
-        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
-            raise SettingsError(f"seed: {self.seed!r} is not a whole number from 0 to 2^31-1")
-        if not isinstance(self.max_rays, int) or self.max_rays < 1:
-            raise SettingsError(f"max_rays: {self.max_rays!r} is not a whole number >= 1")
-        if self.sampler not in SAMPLERS:
-            raise SettingsError(f"sampler: {self.sampler!r} is not one of {', '.join(SAMPLERS)}")
-        if self.light_units is not None and self.light_units not in LIGHT_UNITS:
-            raise SettingsError(f"light_units: {self.light_units!r} is not one of "
-                                f"{', '.join(LIGHT_UNITS)}")
-        if self.light_samples is not None:
-            check_light_samples(self.light_samples, "light_samples")
-        if self.pixel_aspect is not None and not (
-                isinstance(self.pixel_aspect, (int, float)) and math.isfinite(self.pixel_aspect)
-                and self.pixel_aspect > 0):
-            raise SettingsError(f"pixel_aspect: {self.pixel_aspect!r} is not a positive finite "
-                                "number")
-        if self.conform_policy is not None and self.conform_policy not in CONFORM_POLICIES:
-            raise SettingsError(f"conform_policy: {self.conform_policy!r} is not one of "
-                                f"{', '.join(CONFORM_POLICIES)}")
-        if self.camera is not None and not self.camera.strip():
-            raise SettingsError("camera: empty; give a camera prim path or name")
-        unknown = [a for a in self.aovs if a not in AOVS]
-        if unknown:
-            raise SettingsError(f"aovs: {', '.join(unknown)}: choose from {', '.join(AOVS)}")
-        bad = [p for p in (self.purposes or ()) if p not in PURPOSES]
-        if bad or self.purposes == ():
-            raise SettingsError(f"purposes: {', '.join(bad) or 'none given'}: choose from "
-                                f"{', '.join(PURPOSES)}")
+        for name, row in SETTINGS.items():
+            value = getattr(self, name)
+            if value is None and row.default is None:
+                continue  # the stage decides
+            checked = check(row, value)
+            if checked is not value:
+                object.__setattr__(self, name, checked)
 
     @property
     def thread_count(self) -> int:
@@ -133,6 +157,66 @@ class RenderSettings:
 
     def replace(self, **changes) -> "RenderSettings":
         return dataclasses.replace(self, **changes)
+
+    def job_values(self) -> dict:
+        """The settings a render job carries that are set (None: the stage decides), as JSON
+        values: what the service stores with a job and its API shows as the job's `render`."""
+        values = {}
+        for name in JOB_SETTINGS:
+            value = getattr(self, name)
+            if value is not None:
+                values[name] = list(value) if isinstance(value, tuple) else value
+        return values
+
+    @classmethod
+    def from_job_values(cls, values: Mapping, **others) -> "RenderSettings":
+        """The settings of `job_values` (other keys are ignored), with `others` (e.g. the
+        frame's time) on top."""
+        return cls(**{name: values[name] for name in JOB_SETTINGS if name in values}, **others)
+
+
+SETTINGS: dict[str, Setting] = {
+    f.name: dataclasses.replace(f.metadata["setting"], name=f.name, default=f.default)
+    for f in dataclasses.fields(RenderSettings)}
+JOB_SETTINGS = tuple(name for name, row in SETTINGS.items() if row.job)
+
+
+def check(row: Setting, value, field: str | None = None):
+    """`value` as setting `row` takes it (a resolution or names as a tuple), or SettingsError
+    naming `field` (default: the setting's name)."""
+    field = field or row.name
+    low, high = row.low, row.high
+    if row.kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int) \
+                or (low is not None and value < low) or (high is not None and value > high):
+            bounds = f"from {low} to {high}" if high is not None else f">= {low}"
+            raise SettingsError(f"{value!r} is not a whole number {bounds}", field=field)
+    elif row.kind == "float":
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                or not math.isfinite(value) or (low is not None and value <= low):
+            above = f" above {low:g}" if low is not None else ""
+            raise SettingsError(f"{value!r} is not a finite number{above}", field=field)
+    elif row.kind == "bool":
+        if not isinstance(value, bool):
+            raise SettingsError(f"{value!r} is not true or false", field=field)
+    elif row.kind == "text":
+        if not isinstance(value, str) or not value.strip():
+            raise SettingsError(f"{value!r} is empty or not text", field=field)
+    elif row.kind == "choice":
+        if value not in row.choices:
+            raise SettingsError(f"{value!r} is not one of {', '.join(row.choices)}",
+                                field=field)
+    elif row.kind == "names":
+        if isinstance(value, str):
+            raise SettingsError(f"{value!r} is not a list of names", field=field)
+        value = tuple(value)
+        unknown = [str(v) for v in value if v not in row.choices]
+        if unknown or len(value) < (low or 0):
+            raise SettingsError(f"{', '.join(unknown) or 'none given'}: choose from "
+                                f"{', '.join(row.choices)}", field=field)
+    elif row.kind == "resolution":
+        value = check_resolution(value, source=field)
+    return value
 
 
 def check_resolution(resolution, spp: int = 1, source: str = "resolution") -> tuple[int, int]:
@@ -142,22 +226,20 @@ def check_resolution(resolution, spp: int = 1, source: str = "resolution") -> tu
         if (width, height) != tuple(resolution):
             raise ValueError
     except (TypeError, ValueError):
-        raise SettingsError(f"{source}: {resolution!r} is not a pair of whole numbers") from None
+        raise SettingsError(f"{resolution!r} is not a pair of whole numbers",
+                            field=source) from None
     if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
-        raise SettingsError(f"{source}: {width}x{height} is outside 1..{MAX_SIDE} pixels a side")
+        raise SettingsError(f"{width}x{height} is outside 1..{MAX_SIDE} pixels a side",
+                            field=source)
     if width * height * spp > MAX_PIXEL_SAMPLES:
-        raise SettingsError(f"{source}: {width}x{height} at {spp} spp exceeds "
-                            f"{MAX_PIXEL_SAMPLES} samples")
+        raise SettingsError(f"{width}x{height} at {spp} spp exceeds {MAX_PIXEL_SAMPLES} samples",
+                            field=source)
     return width, height
 
 
 def check_light_samples(value, source: str) -> int:
     """`value` as light samples (1..MAX_LIGHT_SAMPLES), or SettingsError naming `source`."""
-    if isinstance(value, bool) or not isinstance(value, int) \
-            or not 1 <= value <= MAX_LIGHT_SAMPLES:
-        raise SettingsError(f"{source}: {value!r} is not a whole number from 1 to "
-                            f"{MAX_LIGHT_SAMPLES}")
-    return value
+    return check(SETTINGS["light_samples"], value, field=source)
 
 
 def check_ray_budget(resolution, spp: int, shadow_rays: int, max_rays: int) -> int:
@@ -174,8 +256,8 @@ def check_ray_budget(resolution, spp: int, shadow_rays: int, max_rays: int) -> i
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
-    """Parse ``"WxH"`` (e.g. ``1280x720``)."""
+    """Parse ``"WxH"`` (e.g. ``1280x720``); SettingsError naming ``resolution`` otherwise."""
     match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
     if not match:
-        raise SettingsError(f"--res: {text!r} is not WIDTHxHEIGHT, e.g. 1280x720")
-    return check_resolution((int(match[1]), int(match[2])), source="--res")
+        raise SettingsError(f"{text!r} is not WIDTHxHEIGHT, e.g. 1280x720", field="resolution")
+    return check_resolution((int(match[1]), int(match[2])))

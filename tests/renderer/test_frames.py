@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -21,15 +22,40 @@ SHARED = Path(os.environ.get("WARPSHADE_SHARED_SCENES",
 
 @pytest.mark.parametrize("spec,times", [
     ("101:105", [101, 102, 103, 104, 105]), ("101:109x2", [101, 103, 105, 107, 109]),
-    ("1,5,10:12", [1, 5, 10, 11, 12]), ("1:2x0.5", [1, 1.5, 2]), ("7", [7]), ("3,3,2", [3, 2])])
+    ("1,5,10:12", [1, 5, 10, 11, 12]), ("1:2x0.5", [1, 1.5, 2]), ("7", [7]), ("3,3,2", [3, 2]),
+    # '-' between the ends reads as ':' (the service's first spelling); times may be negative.
+    ("1-3", [1, 2, 3]), ("1-9x4", [1, 5, 9]), (" 3, 1-2 ,3", [3, 1, 2]), ("-3", [-3]),
+    ("-2--1", [-2, -1]), ("-1:1", [-1, 0, 1])])
 def test_framespec(spec, times):
     assert parse_framespec(spec) == times
 
 
-@pytest.mark.parametrize("spec", ["abc", "5:1", "1:5x0", "1:5x-1", "1:", "1:99999999"])
-def test_bad_framespec_names_the_item(spec):
-    with pytest.raises(warpshade.SettingsError, match="--frames"):
+@pytest.mark.parametrize("spec, message", [
+    ("abc", "'abc' is not N, A-B or A-BxSTEP"), ("5:1", "'5:1' is an empty range"),
+    ("1:5x0", "'1:5x0' is an empty range (step 0"), ("1:5x-1", "'1:5x-1' is not N"),
+    ("1:", "'1:' is not N"), ("1,,2", "'' is not N"), ("", "'' is not a frame list"),
+    ("1:99999999", "'1:99999999' is more than 100000 frames")])
+def test_bad_framespec_names_the_field_and_the_item(spec, message):
+    """A library error: it names the field (`frames`), never a flag."""
+    with pytest.raises(warpshade.SettingsError) as error:
         parse_framespec(spec)
+    assert (error.value.field, error.value.reason[:len(message)]) == ("frames", message)
+    assert str(error.value) == f"frames: {error.value.reason}"
+
+
+@pytest.mark.parametrize("spec, frames", [("1:3", [1, 2, 3]), ("0-4x2", [0, 2, 4]),
+                                          ("10,2", [10, 2])])
+def test_whole_frames(spec, frames):
+    assert parse_framespec(spec, whole=True) == frames
+
+
+@pytest.mark.parametrize("spec, message", [
+    ("-3", "'-3' is not N, A-B or A-BxSTEP in whole frames from 0"),
+    ("1.5", "'1.5' is not N, A-B or A-BxSTEP in whole frames from 0"),
+    ("1:2x0.5", "'1:2x0.5' is not N"), ("1:20", "'1:20' is more than 10 frames")])
+def test_whole_frames_refuse_times_and_keep_their_limit(spec, message):
+    with pytest.raises(warpshade.SettingsError, match="^frames: " + re.escape(message)):
+        parse_framespec(spec, whole=True, limit=10)
 
 
 @pytest.mark.parametrize("template,time,path", [
@@ -86,6 +112,17 @@ def test_frames_flag_and_its_errors(tmp_path):
     assert main(["render", str(path), "-o", str(tmp_path / "plain.exr"), "--frames", "1:3",
                  "-q"]) == 1  # several frames need a token
     assert not (tmp_path / "plain.exr").exists()
+
+
+def test_a_bad_frames_flag_is_named_by_the_cli(tmp_path, capsys):
+    stage = moving_ball_stage()
+    path = tmp_path / "ball.usda"
+    stage.GetRootLayer().Export(str(path))
+    assert main(["render", str(path), "-o", str(tmp_path / "f.####.exr"), "--frames", "3:1",
+                 "-q"]) == 1
+    assert capsys.readouterr().err.splitlines() == [
+        "warpshade: error: --frames: '3:1' is an empty range (it ends before it starts)"]
+    assert list(tmp_path.glob("f.*.exr")) == []
 
 
 def test_bvh_is_kept_for_static_geometry_and_refit_when_points_move():
