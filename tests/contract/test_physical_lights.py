@@ -437,7 +437,7 @@ def test_cli_flags_and_header(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(args + ["--light-units", "physical", "--light-samples", "0"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["warpshade: error: light_samples: 0 is not a whole number from 1 to 4096"]
+    assert err == ["warpshade: error: --light-samples: 0 is not a whole number from 1 to 4096"]
     with pytest.raises(SystemExit) as exit_:
         cli.main(args + ["--light-units", "lux"])
     assert exit_.value.code == 2

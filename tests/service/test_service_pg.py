@@ -29,8 +29,7 @@ def store_url(tmp_path, database_url) -> str:
 
 def spec(frames: int, output: str = "{job}/{name}.{frame:04d}.exr", priority: int = 0):
     return jobs.JobSpec(scene="s.usda", scene_path="/nowhere/s.usda", name="s",
-                        frames=tuple(range(1, frames + 1)), render={}, priority=priority,
-                        output=output)
+                        frames=tuple(range(1, frames + 1)), priority=priority, output=output)
 
 
 def run_threads(count: int, target) -> list[BaseException]:

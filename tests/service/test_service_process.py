@@ -498,7 +498,7 @@ def test_command_line_bad_input_and_a_corrupt_upload(serve, tmp_path):
         (("submit", "../x.usda"), "scene: '../x.usda' may not contain '..' (HTTP 422)"),
         (("submit", "/srv/elsewhere/shot.usda"), "is outside the scene root"),
         (("submit", SCENES / "missing.usda"), "is not a file under the scene root"),
-        (("submit", "cornell_box.usda", "--spp", "0"), "spp: Input should be greater than"),
+        (("submit", "cornell_box.usda", "--spp", "0"), "--spp: 0 is not a whole number from 1"),
         (("status", "9999"), "job 9999: no such job (HTTP 404)"),
     ]:
         result = server.cli(*args)
