@@ -14,7 +14,7 @@ import time as time_module
 import numpy as np
 
 from . import film, usd
-from .camera import camera_matrices  # noqa: F401 - part of the API since the first release
+from .camera import camera_matrices  # noqa: F401 - re-exported: callers import it from here
 from .errors import WarpshadeError
 from .film import exr_attributes
 from .render import Renderer

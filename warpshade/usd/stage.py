@@ -1,83 +1,28 @@
-"""Open a stage and read it, at one time, into a `Scene`."""
+"""Reading an open stage, at one time, into a `Scene`: the walk over its prims (instance
+proxies, PointInstancers and native instances included), the camera chosen, the lights
+resolved, then the parts packed into arrays (`scene_arrays`). Opening a stage is `opening`."""
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
 
 from ..errors import SceneError
-from ..scene import Camera, Instances, Materials, Scene, Shapes, Triangles, corners_at_first_entry
+from ..scene import Camera, Materials, Scene
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
-from .geometry import MeshPart, read_mesh, read_shape, shape_world_bounds, transform_part
+from .geometry import MeshPart, read_mesh, read_shape, transform_part
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
+from .opening import first_line
+from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
 
 SHAPE_TYPES = (UsdGeom.Sphere, UsdGeom.Cube)
 # A prototype used at least this often is kept once and placed per instance (two levels);
 # below it, instances are flattened into the one world-space BVH.
 TWO_LEVEL_MIN_USES = 2
-
-
-def open_stage(path: str, session_layer: str | None = None,
-               variants: list[tuple[str, str, str]] = ()) -> Usd.Stage:
-    """Open a USD layer as a stage, with an optional session layer file over it and variant
-    selections (prim path, variant set, variant) authored in the session layer. Raises
-    SceneError naming the file, prim, variant set or variant on any failure."""
-    stage = _open(path, session_layer)
-    if variants:
-        with Usd.EditContext(stage, stage.GetSessionLayer()):
-            for prim_path, set_name, value in variants:
-                select_variant(stage, prim_path, set_name, value)
-    return stage
-
-
-def select_variant(stage, prim_path: str, set_name: str, value: str) -> None:
-    layer = stage.GetRootLayer().identifier
-    prim = stage.GetPrimAtPath(prim_path) if Sdf.Path.IsValidPathString(prim_path) else None
-    if not prim:
-        raise SceneError(f"--variant: no prim at {prim_path}", layer=layer)
-    sets = prim.GetVariantSets()
-    if not sets.HasVariantSet(set_name):
-        raise SceneError(f"--variant: no variant set {set_name!r} (it has "
-                         f"{', '.join(sets.GetNames()) or 'none'})", layer=layer, prim=prim_path)
-    variant_set = sets.GetVariantSet(set_name)
-    names = variant_set.GetVariantNames()
-    if value not in names:
-        raise SceneError(f"--variant: {set_name} has no variant {value!r} (it has "
-                         f"{', '.join(names)})", layer=layer, prim=prim_path)
-    variant_set.SetVariantSelection(value)
-
-
-def _open(path: str, session_layer: str | None) -> Usd.Stage:
-    if not os.path.exists(path):
-        raise SceneError("no such file", layer=path)
-    if os.path.isdir(path):
-        raise SceneError("is a folder, not a USD file", layer=path)
-    if not Sdf.FileFormat.FindByExtension(os.path.splitext(path)[1].lstrip(".") or "-"):
-        raise SceneError("is not a USD file (unknown extension)", layer=path)
-    session = None
-    if session_layer is not None:
-        if not os.path.isfile(session_layer):
-            raise SceneError("--session-layer: no such file", layer=session_layer)
-        try:
-            session = Sdf.Layer.FindOrOpen(session_layer)
-        except Tf.ErrorException as error:
-            raise SceneError(f"--session-layer: cannot be opened as USD: {_first_line(error)}",
-                             layer=session_layer) from None
-        if session is None:
-            raise SceneError("--session-layer: cannot be opened as USD", layer=session_layer)
-    try:
-        stage = (Usd.Stage.Open(path) if session is None
-                 else Usd.Stage.Open(Sdf.Layer.FindOrOpen(path), session))
-    except Tf.ErrorException as error:
-        raise SceneError(f"cannot be opened as USD: {_first_line(error)}", layer=path) from None
-    if stage is None:
-        raise SceneError("cannot be opened as USD", layer=path)
-    return stage
 
 
 def list_cameras(stage) -> list[str]:
@@ -103,13 +48,6 @@ def resolve_camera(stage, name: str) -> str:
                      f"{', '.join(matches)}; give the path", layer=layer)
 
 
-def _first_line(error: Exception) -> str:
-    """The first message of a Tf error ("Error in 'func' at line N in file F : 'message'")."""
-    first = [part for part in str(error).split("Error in ") if part.strip()][0]
-    message = first.split(" : ", 1)[1] if " : " in first else first
-    return " ".join(message.split()).strip("'\" ")[:300]
-
-
 def render_time(stage, settings: RenderSettings) -> Usd.TimeCode:
     if settings.time is not None:
         return Usd.TimeCode(settings.time)
@@ -133,7 +71,7 @@ def load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool
     try:
         scene = _load_scene(stage, settings, camera_relative, origin)
     except Tf.ErrorException as error:
-        raise SceneError(f"USD error: {_first_line(error)}",
+        raise SceneError(f"USD error: {first_line(error)}",
                          layer=stage.GetRootLayer().identifier) from None
     if log_warnings:
         for line in scene.notes:
@@ -152,7 +90,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
         raise SceneError("no renderable geometry (Mesh, Sphere or Cube) at time "
                          f"{_time_text(time)}", layer=layer)
 
-    lower, upper = _world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
+    lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
                                  walk.instances)
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
@@ -186,12 +124,12 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     camera.world_from_camera[:3, 3] -= origin
     ma, md, ms, mh = walk.materials.arrays()
     texture, diffuse_scale, vertex_color = walk.materials.texture_arrays()
-    return Scene(triangles=_concatenate_meshes(walk.mesh_parts + walk.proto_parts,
-                                               walk.part_prims + walk.proto_prims, origin,
-                                               mesh_count=len(walk.mesh_parts)),
-                 instances=_instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
-                                            origin),
-                 shapes=_shape_arrays(walk.shape_parts, origin),
+    return Scene(triangles=concatenate_meshes(walk.mesh_parts + walk.proto_parts,
+                                              walk.part_prims + walk.proto_prims, origin,
+                                              mesh_count=len(walk.mesh_parts)),
+                 instances=instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
+                                           origin),
+                 shapes=shape_arrays(walk.shape_parts, origin),
                  materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh,
                                      texture=texture, diffuse_scale=diffuse_scale,
                                      vertex_color=vertex_color),
@@ -200,19 +138,6 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                  prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
                  origin=origin, time=None if time.IsEarliestTime() else time.GetValue(),
                  notes=diag.lines())
-
-
-def _world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=()):
-    lows = [p.points.min(axis=0) for p in mesh_parts]
-    highs = [p.points.max(axis=0) for p in mesh_parts]
-    for low, high in _instance_bounds(proto_parts, instances):
-        lows.append(low)
-        highs.append(high)
-    for part, _ in shape_parts:
-        low, high = shape_world_bounds(part)
-        lows.append(low)
-        highs.append(high)
-    return np.min(lows, axis=0), np.max(highs, axis=0)
 
 
 class _Traversal:
@@ -249,7 +174,7 @@ class _Traversal:
             try:
                 self._visit_prim(prim, iterator, to_world, instance)
             except Tf.ErrorException as error:
-                raise SceneError(f"USD error: {_first_line(error)}",
+                raise SceneError(f"USD error: {first_line(error)}",
                                  layer=self.stage.GetRootLayer().identifier,
                                  prim=str(prim.GetPath())) from None
 
@@ -433,6 +358,7 @@ class _Traversal:
             self._instance_mesh(mesh_prim, world, -1, binding_prim=proxy)
         return True
 
+
 def _included_purposes(stage, time) -> tuple[str, ...]:
     """The includedPurposes of the stage's render settings named by renderSettingsPrimPath."""
     path = stage.GetMetadata("renderSettingsPrimPath")
@@ -470,113 +396,3 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
     diag.warn(f"no camera in the stage: framing the scene's bounds from the "
               f"{'-Y' if up_axis == UsdGeom.Tokens.z else '+Z'} side ({up_axis}-up)")
     return cameras.framing_camera(*bounds, resolution, up_axis)
-
-
-def _instance_bounds(proto_parts, instances):
-    """World AABB of every instance: its prototype's box corners through its matrix."""
-    boxes = [(p.points.min(axis=0), p.points.max(axis=0)) for p in proto_parts]
-    for proto, world_from_stage, _ in instances:
-        low, high = boxes[proto]
-        corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T
-        world = corners @ world_from_stage[:3, :3].T + world_from_stage[:3, 3]
-        yield world.min(axis=0), world.max(axis=0)
-
-
-def _instance_arrays(mesh_parts, proto_parts, instances, origin) -> Instances:
-    moved = np.eye(4)
-    moved[:3, 3] = -origin
-    tri_counts = [len(p.indices) for p in proto_parts]
-    first_row = sum(len(p.indices) for p in mesh_parts)
-    bounds = list(_instance_bounds(proto_parts, instances))
-    n = len(instances)
-    return Instances(
-        points=[p.points.astype(np.float32) for p in proto_parts],
-        indices=[p.indices.astype(np.int32) for p in proto_parts],
-        tri_base=(first_row + np.concatenate([[0], np.cumsum(tri_counts)[:-1]])).astype(np.int32)
-        if proto_parts else np.zeros(0, np.int32),
-        proto=np.array([i[0] for i in instances], np.int32),
-        object_from_world=np.array([np.linalg.inv(moved @ i[1]) for i in instances],
-                                   np.float32).reshape(n, 4, 4),
-        instance=np.array([i[2] for i in instances], np.int32),
-        lower=(np.array([b[0] for b in bounds]).reshape(n, 3) - origin).astype(np.float32),
-        upper=(np.array([b[1] for b in bounds]).reshape(n, 3) - origin).astype(np.float32),
-    )
-
-
-def _concatenate_meshes(parts, part_prims, origin, mesh_count=None) -> Triangles:
-    """All mesh parts' triangle attributes in one table. The first `mesh_count` parts are
-    world-space meshes (their points, moved to camera-relative space, form the one flat BVH);
-    the rest are instanced prototypes, whose points live in `Instances`."""
-    if not parts:
-        return Triangles(points=np.zeros((0, 3), np.float32), indices=np.zeros((0, 3), np.int32),
-                         normals=np.zeros((0, 3), np.float32),
-                         normal_index=np.zeros((0, 3), np.int32),
-                         material=np.zeros(0, np.int32), double_sided=np.zeros(0, np.int32),
-                         prim=np.zeros(0, np.int32), instance=np.zeros(0, np.int32),
-                         flat=True)
-    mesh_count = len(parts) if mesh_count is None else mesh_count
-    world_parts = parts[:mesh_count]
-    offsets = np.cumsum([0] + [len(p.points) for p in world_parts])
-    normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
-    points = ((np.concatenate([p.points for p in world_parts]) - origin).astype(np.float32)
-              if world_parts else np.zeros((0, 3), np.float32))
-    return Triangles(
-        points=points,
-        indices=np.concatenate([p.indices + o for p, o in zip(world_parts, offsets)]
-                               + [p.indices for p in parts[mesh_count:]], dtype=np.int32),
-        mesh_count=int(sum(len(p.indices) for p in world_parts)),
-        normals=np.concatenate([p.normals for p in parts], dtype=np.float32),
-        normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)],
-                                    dtype=np.int32),
-        material=np.concatenate([p.face_material for p in parts], dtype=np.int32),
-        double_sided=np.concatenate([np.full(len(p.indices), int(p.double_sided), np.int32)
-                                     for p in parts]),
-        prim=np.concatenate([np.full(len(p.indices), i, np.int32)
-                             for p, i in zip(parts, part_prims)]),
-        instance=np.concatenate([np.full(len(p.indices), p.instance, np.int32) for p in parts]),
-        flat=all(p.flat for p in parts),
-        **_uv_arrays(parts),
-    )
-
-
-def _uv_arrays(parts) -> dict:
-    """Concatenated st and displayColor values with per-corner indices; meshes without them
-    point at a first placeholder entry."""
-    out = {}
-    for values_name, index_name, placeholder in (("uvs", "uv_index", (0.0, 0.0)),
-                                                 ("colors", "color_index", (0.18,) * 3)):
-        if all(getattr(p, values_name) is None for p in parts):
-            out[values_name] = np.asarray([placeholder], np.float32)
-            out[index_name] = corners_at_first_entry(sum(len(p.indices) for p in parts))
-            continue
-        values = [np.asarray([placeholder], np.float32)]
-        indices, offset = [], 1
-        for p in parts:
-            if getattr(p, values_name) is None:
-                indices.append(np.zeros((len(p.indices), 3), np.int32))
-            else:
-                values.append(getattr(p, values_name))
-                indices.append(getattr(p, index_name) + offset)
-                offset += len(getattr(p, values_name))
-        out[values_name] = np.concatenate(values).astype(np.float32)
-        out[index_name] = np.concatenate(indices).astype(np.int32)
-    return out
-
-
-def _shape_arrays(parts, origin) -> Shapes:
-    n = len(parts)
-    bounds = [np.asarray(shape_world_bounds(p)) - origin for p, _ in parts]
-    moved = np.eye(4)
-    moved[:3, 3] = -origin
-    return Shapes(
-        kind=np.array([p.kind for p, _ in parts], np.int32),
-        object_from_world=np.array([np.linalg.inv(moved @ p.world_from_object)
-                                    for p, _ in parts], np.float32).reshape(n, 4, 4),
-        size=np.array([p.size for p, _ in parts], np.float32),
-        material=np.array([p.material for p, _ in parts], np.int32),
-        double_sided=np.array([int(p.double_sided) for p, _ in parts], np.int32),
-        prim=np.array([i for _, i in parts], np.int32),
-        instance=np.array([p.instance for p, _ in parts], np.int32),
-        lower=np.array([b[0] for b in bounds], np.float32).reshape(n, 3),
-        upper=np.array([b[1] for b in bounds], np.float32).reshape(n, 3),
-    )

@@ -1,0 +1,133 @@
+"""The walk's parts packed into the `Scene`'s arrays: every mesh's triangles in one table
+(world meshes first, then instanced prototypes), the instances' matrices and bounds, the
+analytic shapes; all moved to camera-relative space (minus `origin`, in float64, before the
+cast to float32)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..scene import Instances, Shapes, Triangles, corners_at_first_entry
+from .geometry import shape_world_bounds
+
+
+def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=()):
+    lows = [p.points.min(axis=0) for p in mesh_parts]
+    highs = [p.points.max(axis=0) for p in mesh_parts]
+    for low, high in _instance_bounds(proto_parts, instances):
+        lows.append(low)
+        highs.append(high)
+    for part, _ in shape_parts:
+        low, high = shape_world_bounds(part)
+        lows.append(low)
+        highs.append(high)
+    return np.min(lows, axis=0), np.max(highs, axis=0)
+
+
+def _instance_bounds(proto_parts, instances):
+    """World AABB of every instance: its prototype's box corners through its matrix."""
+    boxes = [(p.points.min(axis=0), p.points.max(axis=0)) for p in proto_parts]
+    for proto, world_from_stage, _ in instances:
+        low, high = boxes[proto]
+        corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T
+        world = corners @ world_from_stage[:3, :3].T + world_from_stage[:3, 3]
+        yield world.min(axis=0), world.max(axis=0)
+
+
+def instance_arrays(mesh_parts, proto_parts, instances, origin) -> Instances:
+    moved = np.eye(4)
+    moved[:3, 3] = -origin
+    tri_counts = [len(p.indices) for p in proto_parts]
+    first_row = sum(len(p.indices) for p in mesh_parts)
+    bounds = list(_instance_bounds(proto_parts, instances))
+    n = len(instances)
+    return Instances(
+        points=[p.points.astype(np.float32) for p in proto_parts],
+        indices=[p.indices.astype(np.int32) for p in proto_parts],
+        tri_base=(first_row + np.concatenate([[0], np.cumsum(tri_counts)[:-1]])).astype(np.int32)
+        if proto_parts else np.zeros(0, np.int32),
+        proto=np.array([i[0] for i in instances], np.int32),
+        object_from_world=np.array([np.linalg.inv(moved @ i[1]) for i in instances],
+                                   np.float32).reshape(n, 4, 4),
+        instance=np.array([i[2] for i in instances], np.int32),
+        lower=(np.array([b[0] for b in bounds]).reshape(n, 3) - origin).astype(np.float32),
+        upper=(np.array([b[1] for b in bounds]).reshape(n, 3) - origin).astype(np.float32),
+    )
+
+
+def concatenate_meshes(parts, part_prims, origin, mesh_count=None) -> Triangles:
+    """All mesh parts' triangle attributes in one table. The first `mesh_count` parts are
+    world-space meshes (their points, moved to camera-relative space, form the one flat BVH);
+    the rest are instanced prototypes, whose points live in `Instances`."""
+    if not parts:
+        return Triangles(points=np.zeros((0, 3), np.float32), indices=np.zeros((0, 3), np.int32),
+                         normals=np.zeros((0, 3), np.float32),
+                         normal_index=np.zeros((0, 3), np.int32),
+                         material=np.zeros(0, np.int32), double_sided=np.zeros(0, np.int32),
+                         prim=np.zeros(0, np.int32), instance=np.zeros(0, np.int32),
+                         flat=True)
+    mesh_count = len(parts) if mesh_count is None else mesh_count
+    world_parts = parts[:mesh_count]
+    offsets = np.cumsum([0] + [len(p.points) for p in world_parts])
+    normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
+    points = ((np.concatenate([p.points for p in world_parts]) - origin).astype(np.float32)
+              if world_parts else np.zeros((0, 3), np.float32))
+    return Triangles(
+        points=points,
+        indices=np.concatenate([p.indices + o for p, o in zip(world_parts, offsets)]
+                               + [p.indices for p in parts[mesh_count:]], dtype=np.int32),
+        mesh_count=int(sum(len(p.indices) for p in world_parts)),
+        normals=np.concatenate([p.normals for p in parts], dtype=np.float32),
+        normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)],
+                                    dtype=np.int32),
+        material=np.concatenate([p.face_material for p in parts], dtype=np.int32),
+        double_sided=np.concatenate([np.full(len(p.indices), int(p.double_sided), np.int32)
+                                     for p in parts]),
+        prim=np.concatenate([np.full(len(p.indices), i, np.int32)
+                             for p, i in zip(parts, part_prims)]),
+        instance=np.concatenate([np.full(len(p.indices), p.instance, np.int32) for p in parts]),
+        flat=all(p.flat for p in parts),
+        **_uv_arrays(parts),
+    )
+
+
+def _uv_arrays(parts) -> dict:
+    """Concatenated st and displayColor values with per-corner indices; meshes without them
+    point at a first placeholder entry."""
+    out = {}
+    for values_name, index_name, placeholder in (("uvs", "uv_index", (0.0, 0.0)),
+                                                 ("colors", "color_index", (0.18,) * 3)):
+        if all(getattr(p, values_name) is None for p in parts):
+            out[values_name] = np.asarray([placeholder], np.float32)
+            out[index_name] = corners_at_first_entry(sum(len(p.indices) for p in parts))
+            continue
+        values = [np.asarray([placeholder], np.float32)]
+        indices, offset = [], 1
+        for p in parts:
+            if getattr(p, values_name) is None:
+                indices.append(np.zeros((len(p.indices), 3), np.int32))
+            else:
+                values.append(getattr(p, values_name))
+                indices.append(getattr(p, index_name) + offset)
+                offset += len(getattr(p, values_name))
+        out[values_name] = np.concatenate(values).astype(np.float32)
+        out[index_name] = np.concatenate(indices).astype(np.int32)
+    return out
+
+
+def shape_arrays(parts, origin) -> Shapes:
+    n = len(parts)
+    bounds = [np.asarray(shape_world_bounds(p)) - origin for p, _ in parts]
+    moved = np.eye(4)
+    moved[:3, 3] = -origin
+    return Shapes(
+        kind=np.array([p.kind for p, _ in parts], np.int32),
+        object_from_world=np.array([np.linalg.inv(moved @ p.world_from_object)
+                                    for p, _ in parts], np.float32).reshape(n, 4, 4),
+        size=np.array([p.size for p, _ in parts], np.float32),
+        material=np.array([p.material for p, _ in parts], np.int32),
+        double_sided=np.array([int(p.double_sided) for p, _ in parts], np.int32),
+        prim=np.array([i for _, i in parts], np.int32),
+        instance=np.array([p.instance for p, _ in parts], np.int32),
+        lower=np.array([b[0] for b in bounds], np.float32).reshape(n, 3),
+        upper=np.array([b[1] for b in bounds], np.float32).reshape(n, 3),
+    )
