@@ -133,13 +133,44 @@ def test_exr_channels_types_and_camera_matrices(tmp_path):
                                [0, 0, 0, 1], atol=1e-6)
 
 
+def test_exr_header_names_the_frame_and_its_camera(tmp_path):
+    """The header every front end writes (`film.exr_attributes`): how the frame was made, and
+    the camera's matrices in closed form, Imath row vectors (p' = p·M)."""
+    stage = new_stage()
+    eye = np.eye(4)
+    eye[:3, 3] = (0.5, 0.3, 8.0)
+    perspective_camera(stage, world_from_camera=eye, focal=25.0, aperture=(24.0, 18.0))
+    quad(stage, "/Wall", half=5.0, z=-1.0)
+    distant_light(stage, "/Sun", (0, 0, 1))
+    path = tmp_path / "s.usda"
+    stage.GetRootLayer().Export(str(path))
+    out = tmp_path / "header.exr"
+    assert main(["render", str(path), "-o", str(out), "--res", "32x24", "--camera", "/Cam",
+                 "--frame", "2", "--spp", "4", "--seed", "7", "--shadows", "-q"]) == 0
+    header = read_exr_header(str(out))
+    assert {key: value for key, value in header.items() if isinstance(value, str)} == {
+        "software": f"warpshade {warpshade.__version__}", "warpshade:stage": str(path),
+        "warpshade:camera": "/Cam", "warpshade:time": "2", "warpshade:spp": "4",
+        "warpshade:sampler": "stratified", "warpshade:seed": "7", "warpshade:shadows": "all"}
+    world_to_camera = np.eye(4)
+    world_to_camera[3, :3] = (-0.5, -0.3, -8.0)
+    np.testing.assert_allclose(header["worldToCamera"], world_to_camera, atol=1e-6)
+    # Perspective: x_ndc = (2f/h)·x / −z, y_ndc = (2f/v)·y / −z, w = −z.
+    projection = np.array([[2 * 25.0 / 24.0, 0, 0, 0], [0, 2 * 25.0 / 18.0, 0, 0],
+                           [0, 0, 0, -1.0], [0, 0, 1.0, 0]])
+    np.testing.assert_allclose(header["worldToNDC"], world_to_camera @ projection, atol=1e-6)
+    # The matrices are `camera.camera_matrices`, still importable from the API.
+    assert warpshade.api.camera_matrices is warpshade.camera.camera_matrices
+    assert warpshade.api.exr_attributes is warpshade.film.exr_attributes
+
+
 def test_bad_aov_names(capsys):
     with pytest.raises(warpshade.SettingsError, match="aovs: beauty"):
         warpshade.RenderSettings(aovs=("depth", "beauty"))
     assert main(["render", "x.usda", "-o", "x.exr", "--aov", "depth:int8"]) == 1
     assert "--aov: 'depth:int8'" in capsys.readouterr().err
     assert main(["render", "x.usda", "-o", "x.exr", "--aov", "beauty"]) == 1
-    assert "aovs: beauty" in capsys.readouterr().err
+    assert "--aov: beauty: choose from depth, normal" in capsys.readouterr().err  # the flag
 
 
 PRODUCTS = '''#usda 1.0
