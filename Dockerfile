@@ -8,10 +8,10 @@
 #       worker --data /data --db postgresql://render@db/farm --queue procrastinate
 #
 # The install is the README's and CI's (scripts/test.sh) step for step, run in the image's
-# WORKDIR: a venv in .venv, pip upgraded, the project installed (CI adds -e and the test
-# extras), `warpshade warmup`. tests/service/test_dockerfile.py fails when they drift apart; no
-# container engine runs on the machines that build this project, so that test is what checks
-# this file.
+# WORKDIR: a venv in .venv, pip upgraded, the project installed with the service extra (what
+# `serve` needs; CI adds -e and the test extra), `warpshade warmup`.
+# tests/service/test_dockerfile.py fails when they drift apart; no container engine runs on the
+# machines that build this project, so that test is what checks this file.
 FROM python:3.11-slim
 
 # The user the service runs as; it owns the install, the kernel cache and /data.
@@ -34,7 +34,7 @@ COPY --chown=warpshade:warpshade warpshade/ warpshade/
 COPY --chown=warpshade:warpshade service/ service/
 RUN python3 -m venv .venv \
  && .venv/bin/python -m pip install -q --upgrade pip \
- && .venv/bin/python -m pip install -q . \
+ && .venv/bin/python -m pip install -q '.[service]' \
  && .venv/bin/warpshade warmup
 
 VOLUME ["/data"]

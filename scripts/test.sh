@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Install warpshade with its test dependencies into .venv and run the whole suite (slow cases
-# included). pytest exits 5 when it collects no tests; that is a failure here too.
+# Install warpshade with the job service's and the tests' dependencies (the service and test
+# extras) into .venv and run the whole suite (slow cases included). pytest exits 5 when it
+# collects no tests; that is a failure here too.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[test]'
+.venv/bin/python -m pip install -q -e '.[service,test]'
 .venv/bin/warpshade warmup
 # The service's tests also run on PostgreSQL (a fresh database per run): start it if needed.
 export WARPSHADE_TEST_DSN="${WARPSHADE_TEST_DSN:-postgresql+psycopg://postgres@127.0.0.1:5432/postgres}"

@@ -1,6 +1,7 @@
 """The Dockerfile, checked without a container engine (none runs on the machines that build
 this project): its install is scripts/test.sh's (what CI runs) step for step and the README's
-quick start is part of it; the warmup runs as the non-root user into the kernel cache the
+quick start is part of it, each with the extras of what it runs (the image: the service; CI:
+the service and the tests); the warmup runs as the non-root user into the kernel cache the
 service reads; the entry point, port and health check agree with each other and with the
 API; everything it copies exists and is not excluded by .dockerignore. Its health-check
 command is run against a live API."""
@@ -57,30 +58,67 @@ def is_install(command: str) -> bool:
             or (command.startswith(".venv/bin/") and " pytest" not in command))
 
 
-def dockerfile_install() -> list[str]:
+def dockerfile_steps() -> list[str]:
     commands = []
     for word, args in instructions(DOCKERFILE):
         if word == "RUN":
             commands += [c.strip() for c in args.split("&&") if is_install(c.strip())]
-    return [normalized(c) for c in commands]
+    return commands
 
 
-def ci_install() -> list[str]:
+def ci_steps() -> list[str]:
     commands = []
     for line in (ROOT / "scripts" / "test.sh").read_text().splitlines():
         line = line.split(" #")[0].strip()
         if line and not line.startswith("#") and is_install(line):
-            commands.append(normalized(line))
+            commands.append(line)
     return commands
 
 
-def readme_install() -> list[str]:
-    """The README's quick start (its first shell block): the steps before the first render."""
+def readme_quick_start() -> list[str]:
+    """The README's quick start: the commands of its first shell block's first line."""
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"```bash\n(.*?)```", readme, re.S).group(1)
-    first = block.splitlines()[0]
-    steps = [c.strip() for c in first.split("&&")]
-    return [normalized(c) for c in steps if is_install(c) and "warpshade render" not in c]
+    return [c.strip() for c in block.splitlines()[0].split("&&")]
+
+
+def readme_steps() -> list[str]:
+    """The quick start's steps before the first render."""
+    return [c for c in readme_quick_start() if is_install(c) and "warpshade render" not in c]
+
+
+def dockerfile_install() -> list[str]:
+    return [normalized(c) for c in dockerfile_steps()]
+
+
+def ci_install() -> list[str]:
+    return [normalized(c) for c in ci_steps()]
+
+
+def readme_install() -> list[str]:
+    return [normalized(c) for c in readme_steps()]
+
+
+def installed_extras(steps: list[str]) -> set[str]:
+    """The extras the project is installed with (``.[service,test]``) by install steps."""
+    extras = set()
+    for step in steps:
+        for word in shlex.split(step):
+            match = re.fullmatch(r"\.\[([^\]]*)\]", word)
+            if match:
+                extras |= {e.strip() for e in match[1].split(",")}
+    return extras
+
+
+def service_commands() -> set[str]:
+    """The `warpshade` commands the job service registers (they need its extra)."""
+    import argparse
+
+    from service.cli import add_commands
+
+    commands = argparse.ArgumentParser().add_subparsers()
+    add_commands(commands)
+    return set(commands.choices)
 
 
 def test_the_image_installs_exactly_as_ci_does():
@@ -91,6 +129,27 @@ def test_the_image_installs_exactly_as_ci_does():
     assert dockerfile_install() == ci
     # The README's quick start is the same install, less the pip upgrade and the warmup.
     assert readme_install() == ["python3 -m venv .venv", ".venv/bin/python -m pip install ."]
+
+
+def test_each_install_brings_the_extras_of_what_it_runs():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert installed_extras(ci_steps()) == {"service", "test"}
+    assert installed_extras(dockerfile_steps()) == {"service"}  # serve and worker, no tests
+    assert installed_extras(ci_steps()) <= set(project["optional-dependencies"])
+    # The README's first command installs what it runs: the service's commands need its extra.
+    runs = {c.split("warpshade ", 1)[1].split()[0] for c in readme_quick_start()
+            if "bin/warpshade " in c}
+    assert "render" in runs
+    if runs & service_commands():
+        assert "service" in installed_extras(readme_steps()), runs
+
+
+def test_extras_are_read_from_the_install_target():
+    assert installed_extras([".venv/bin/python -m pip install -q -e '.[service,test]'"]) == {
+        "service", "test"}
+    assert installed_extras([".venv/bin/pip install -e ."]) == set()
+    assert {"serve", "worker", "submit", "jobs"} <= service_commands()
+    assert "render" not in service_commands()
 
 
 def test_the_install_steps_are_compared_as_written():

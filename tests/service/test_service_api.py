@@ -149,6 +149,17 @@ def test_a_path_under_the_scene_root_and_a_usdz_upload(live, tmp_path):
             f"{name}.0001.exr"
 
 
+def test_a_framespec_and_a_render_style_output_template(live):
+    """`frames` is `warpshade render`'s FRAMESPEC, and the output takes its frame tokens."""
+    job = live.submit(scene="cornell_box.usda", frames="3:5x2", output="{job}/shot.$F4.exr")
+    assert job.status_code == 201, job.text
+    job_id = job.json()["id"]
+    assert [(o.frame, o.state) for o in live.drain()] == [(3, "succeeded"), (5, "succeeded")]
+    outputs = live.http.get(f"/v1/jobs/{job_id}").json()["outputs"]
+    assert [Path(o["path"]).relative_to(live.settings.outputs_dir).as_posix()
+            for o in outputs] == [f"{job_id}/shot.0003.exr", f"{job_id}/shot.0005.exr"]
+
+
 def test_pause_resume_cancel_retry(live):
     job = live.submit(scene="cornell_box.usda", frames="1-3").json()["id"]
     post = lambda verb: live.http.post(f"/v1/jobs/{job}/{verb}")  # noqa: E731
@@ -253,6 +264,9 @@ BAD_JOBS = [
     ({"scene": "cornell_box.usda", "frames": "abc"}, 422,
      "frames: 'abc' is not N, A-B or A-BxSTEP"),
     ({"scene": "cornell_box.usda", "frames": "1-1000"}, 422, "frames: '1-1000' is more than 500"),
+    ({"scene": "cornell_box.usda", "frames": "1:2x0.5"}, 422, "frames: '1:2x0.5' is not N"),
+    ({"scene": "cornell_box.usda", "output": "{job}/{name}.exr"}, 422,
+     "output: must contain {frame}, #### or $F4"),
     ({"scene": "cornell_box.usda", "frames": 12}, 422, "frames: Input should be a valid string"),
     ({"scene": "cornell_box.usda", "spp": 0}, 422, "spp: Input should be greater than or equal to 1"),
     ({"scene": "cornell_box.usda", "spp": "4"}, 422, "spp: Input should be a valid integer"),
