@@ -96,21 +96,22 @@ def add_setting_flags(parser, *, job: bool = False) -> None:
 
 
 def _argument(row: Setting) -> dict:
-    """argparse's spelling of one setting: its parser, default and help."""
-    default = row.default
-    shown = f" (default {default:g})" if row.kind == "int" and default is not None else ""
-    if row.kind == "bool":  # a flag that turns on what is off, or off what is on
-        return {"action": "store_false" if default else "store_true",
-                "help": f"do not {row.help}" if default else row.help}
-    if row.kind == "choice":
-        shown = f" (default {default})" if default is not None else ""
-        return {"choices": row.choices, "default": default, "help": row.help + shown}
-    if row.kind == "names":  # comma lists, repeatable
-        extra = ("; NAME:half writes it as half floats" if row.name == "aovs" else "")
+    """argparse's spelling of one setting: how its text is read, its default and its help."""
+    if row.kind == "bool":  # a flag turns on what is off by default, or off what is on
+        on = bool(row.default)
+        return {"action": "store_false" if on else "store_true",
+                "help": f"do not {row.help}" if on else row.help}
+    if row.kind == "names":  # comma lists, repeatable; --aov NAME:half also sets half_aovs
+        half = "; NAME:half writes it as half floats" if row.name == "aovs" else ""
         return {"action": "append", "metavar": row.metavar,
-                "help": f"{row.help}{extra}; comma-separated, repeatable"}
-    parse = {"int": int, "float": float, "text": str, "resolution": _resolution}[row.kind]
-    return {"type": parse, "default": default, "metavar": row.metavar, "help": row.help + shown}
+                "help": f"{row.help}{half}; comma-separated, repeatable"}
+    shown = "" if row.default is None else (
+        f" (default {row.default:g})" if row.kind == "int" else f" (default {row.default})")
+    if row.kind == "choice":
+        return {"choices": row.choices, "default": row.default, "help": row.help + shown}
+    read = {"int": int, "float": float, "text": str, "resolution": _resolution}[row.kind]
+    return {"type": read, "default": row.default, "metavar": row.metavar,
+            "help": row.help + shown}
 
 
 def settings_from_flags(args, **others) -> RenderSettings:
