@@ -1,4 +1,5 @@
-"""The service's commands on the `warpshade` command line (registered by warpshade/cli.py):
+"""The service's commands on the `warpshade` command line (added through the
+`warpshade.commands` entry point, pyproject.toml; the renderer does not know them):
 
     warpshade serve --data DIR [--db postgresql://...] [--queue poll|procrastinate]
                     [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]

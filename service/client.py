@@ -1,5 +1,6 @@
 """A small HTTP client for the service (what `warpshade submit/jobs/status/...` use). Errors
-become `ServiceUnavailable` carrying the server's one-line message."""
+become `ServiceUnavailable` carrying the server's one-line message. httpx comes with the
+service extra (`pip install 'warpshade[service]'`)."""
 from __future__ import annotations
 
 import os

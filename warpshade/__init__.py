@@ -3,7 +3,10 @@ ambient + diffuse + specular lighting sum, to OpenEXR. See docs/contract.md.
 
 The public names load on first use (PEP 562), so that `import warpshade.cli` is quick and the
 `warpshade` command handles Ctrl-C from its first moment: USD and Warp take a second to
-import, and a command that is interrupted then still ends with one line, not a traceback."""
+import, and a command that is interrupted then still ends with one line, not a traceback.
+
+The renderer needs only warp-lang, usd-core, numpy, OpenEXR and Pillow; the render job service
+(the `service` package: `warpshade serve`, `submit`, ...) needs the `service` extra."""
 from __future__ import annotations
 
 import importlib
