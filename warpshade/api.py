@@ -7,6 +7,7 @@ frame against the limits, bring the BVH up to date), `trace` (the pixels), then
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 import time as time_module
@@ -21,6 +22,10 @@ from .render import Renderer
 from .scene import Scene
 from .settings import RenderSettings, check_ray_budget, check_resolution
 from .usd.diagnostics import log
+
+# Origins a renderer remembers for `origin_time` (one per sequence it serves: a worker's jobs of
+# one scene); one forgotten is read again, the same.
+ORIGINS_KEPT = 64
 
 
 @dataclasses.dataclass
@@ -105,7 +110,8 @@ class StageRenderer:
         self.warn_once = warn_once
         self._renderer: Renderer | None = None
         self._origin = None            # the first frame's origin
-        self._origins: dict = {}       # the settings at an origin_time → that frame's origin
+        # The settings at an origin_time → that frame's origin, most recently used last.
+        self._origins: collections.OrderedDict = collections.OrderedDict()
         self._warned: set[str] = set()
         self._frame: PreparedFrame | None = None  # the frame the BVH is up to date for
         self.last_update = None  # "built", "kept", "refit" or "rebuilt"
@@ -158,6 +164,9 @@ class StageRenderer:
         scene = usd.load_scene(self.stage, settings, origin=origin, log_warnings=False)
         if origin_time is not None:
             self._origins.setdefault(key, scene.origin)
+            self._origins.move_to_end(key)
+            while len(self._origins) > ORIGINS_KEPT:
+                self._origins.popitem(last=False)
         for line in scene.notes:  # each warning once per sequence, or at every frame
             if line not in self._warned:
                 if self.warn_once:

@@ -122,7 +122,8 @@ def test_published_frames_are_stage_renderer_frames_for_each_job_sharing_a_worke
             assert output(service, job, frame).read_bytes() == direct.read_bytes(), (job, frame)
 
 
-def test_origin_time_fixes_the_camera_relative_origin_at_that_frame_per_settings(service):
+def test_origin_time_fixes_the_camera_relative_origin_at_that_frame_per_settings(
+        service, monkeypatch):
     """The origin-time option the scene cache uses: a renderer whose first frame is a job's
     third reads the first frame once for its camera position; another job on the same renderer
     (another camera) gets its own first frame's; without it, a frame is relative to its own
@@ -137,10 +138,14 @@ def test_origin_time_fixes_the_camera_relative_origin_at_that_frame_per_settings
     far = renderer.prepare(2.0, settings=near.replace(camera="/Far"), origin_time=1.0)
     np.testing.assert_array_equal(far.scene.origin, [1.3, 0.7, 14.0])
     assert (third.geometry, far.geometry) == ("built", "refit")
+    monkeypatch.setattr(warpshade.api, "ORIGINS_KEPT", 1)  # the far job's origin only
+    again = renderer.prepare(2.0, origin_time=1.0)  # the near job's first frame, read again
+    np.testing.assert_array_equal(again.scene.origin, [0.0, 0.0, 6.0])
+    assert list(renderer._origins) == [near.replace(time=1.0)]
     alone = warpshade.StageRenderer(stage, near).prepare(3.0)
     np.testing.assert_array_equal(alone.scene.origin, [-0.2, 0.0, 5.0])
     with pytest.raises(RuntimeError, match="not the one prepared last"):
-        renderer.trace(third)  # the BVH is the far camera's now
+        renderer.trace(third)  # the BVH is another frame's now
 
 
 # 2500 × 2000 pixels at 1 spp, each with one camera ray and 4096 shadow rays (the rect light's
