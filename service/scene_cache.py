@@ -52,17 +52,16 @@ class SceneCache:
         t0 = time.perf_counter()
         stat = os.stat(path)
         key = (stat.st_size, stat.st_mtime_ns)
-        entry = self._entries.get(path)
-        opened = entry is None or entry[0] != key
+        seen, renderer = self._entries.get(path, (None, None))
+        opened = seen != key
         if opened:
             self._entries.pop(path, None)
             # Every attempt keeps its own log: the warnings are logged at every frame.
-            entry = (key, StageRenderer(usd.open_stage(path), warn_once=False))
-            self._entries[path] = entry
+            renderer = StageRenderer(usd.open_stage(path), warn_once=False)
+            self._entries[path] = (key, renderer)
             while len(self._entries) > self.capacity:
                 self._entries.popitem(last=False)
         self._entries.move_to_end(path)
-        renderer = entry[1]
         t1 = time.perf_counter()
         frame = renderer.prepare(settings=settings, origin_time=origin_time)
         return Prepared(renderer, frame, opened,
