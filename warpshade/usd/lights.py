@@ -19,6 +19,9 @@ Shadows: ShadowAPI applied with inputs:shadow:enable true, or every light when a
 
 USD matrices are row-vector; the `world_from_light` handed to `LightCollector.add` is already the
 column-convention 4×4 (``p_world = M @ [p, 1]``).
+
+Each UsdLux type has one reader (`READERS`, at the end) that maps it onto the model in either
+units; adding a light type adds its reader there and its sampling in `warpshade.lights`.
 """
 from __future__ import annotations
 
@@ -134,10 +137,7 @@ class LightCollector:
         self.physical = units == "physical"
         self.light_samples = samples if self.physical else 1
         for prim, world_from_light in self._pending:
-            if self.physical:
-                self._add_physical(prim, world_from_light, samples)
-            else:
-                self._add_classic(prim, world_from_light)
+            self._add(prim, world_from_light, samples)
         self._pending = []
 
     def _append(self, prim, kind, vector, intensity, axis_u=(0, 0, 0), axis_v=(0, 0, 0),
@@ -163,57 +163,39 @@ class LightCollector:
                             str(prim.GetPath()))
         self.ambient += is_
 
-    def _add_classic(self, prim, world_from_light: np.ndarray) -> None:
-        light = UsdLux.LightAPI(prim)
-        type_name = prim.GetTypeName()
-        is_ = light_intensity(light, self._time, self._diag)
-        if type_name in DOME_TYPES:
-            self._dome(prim, is_)
-            return
-        if type_name == "SphereLight":
-            kind, vector = LIGHT_POINT, world_from_light[:3, 3]
-        elif type_name == "DistantLight":
-            axis = world_from_light[:3, 2]
-            norm = np.linalg.norm(axis)
-            if not norm > 0:
-                self._diag.warn("distant light with a degenerate transform is ignored",
-                                str(prim.GetPath()))
-                return
-            kind, vector = LIGHT_DISTANT, axis / norm
-        else:
-            self._diag.warn(f"light type {type_name or 'unknown'} is not in the model, ignored",
-                            str(prim.GetPath()))
-            return
-        self._append(prim, kind, vector, is_)
-
-    def _add_physical(self, prim, world_from_light: np.ndarray, samples: int) -> None:
-        """One light in physical units (docs/contract.md, "Physical light units")."""
+    def _add(self, prim, world_from_light: np.ndarray, samples: int) -> None:
+        """One light prim in the units in effect: its type's reader in `READERS`."""
         light = UsdLux.LightAPI(prim)
         type_name = prim.GetTypeName()
         path = str(prim.GetPath())
-        radiance = light_intensity(light, self._time, self._diag, color_temperature=True)
+        value = light_intensity(light, self._time, self._diag, color_temperature=self.physical)
         if type_name in DOME_TYPES:
-            self._dome(prim, radiance)
+            self._dome(prim, value)
             return
-        if type_name not in ("SphereLight", "RectLight", "DiskLight", "DistantLight"):
+        reader, units = READERS.get(type_name, (None, ()))
+        if ("physical" if self.physical else "classic") not in units:
             self._diag.warn(f"light type {type_name or 'unknown'} is not in the model, ignored",
                             path)
             return
-        self._warn_unmodelled(prim, light)
-        normalize = bool(light.GetNormalizeAttr().Get(self._time))
-        linear = world_from_light[:3, :3]
-        centre = world_from_light[:3, 3]
-        if not abs(np.linalg.det(linear)) > 0:
-            self._diag.warn("lights with a degenerate (zero-scale) transform are ignored", path)
-            return
-        if type_name == "SphereLight":
-            self._sphere(prim, radiance, normalize, linear, centre, samples)
-        elif type_name == "DistantLight":
-            self._distant(prim, radiance, normalize, linear, samples)
-        else:
-            self._area(prim, type_name, radiance, normalize, linear, centre, samples)
+        if self.physical:
+            # Physical mode (docs/contract.md, "Physical light units").
+            self._warn_unmodelled(prim, light)
+            if not abs(np.linalg.det(world_from_light[:3, :3])) > 0:
+                self._diag.warn("lights with a degenerate (zero-scale) transform are ignored",
+                                path)
+                return
+        reader(self, prim, light, value, world_from_light, samples)
 
-    def _sphere(self, prim, radiance, normalize, linear, centre, samples) -> None:
+    def _sphere(self, prim, light, value, world_from_light, samples) -> None:
+        """Classic: a point light at the sphere's centre, Is = `value` (the radius ignored).
+        Physical: a sphere of world radius r of radiance L = `value`, or a point light of
+        intensity I with treatAsPoint or radius 0."""
+        centre = world_from_light[:3, 3]
+        if not self.physical:
+            self._append(prim, LIGHT_POINT, centre, value)
+            return
+        radiance = value
+        normalize, linear = self._normalize(light), world_from_light[:3, :3]
         sphere = UsdLux.SphereLight(prim)
         radius = _finite(prim, sphere.GetRadiusAttr(), self._time, minimum=0.0)
         scales = np.linalg.norm(linear, axis=0)
@@ -237,7 +219,18 @@ class LightCollector:
         self._append(prim, LIGHT_SPHERE, centre, self._clamp(prim, radiance), size=world_radius,
                      samples=samples)
 
-    def _area(self, prim, type_name, radiance, normalize, linear, centre, samples) -> None:
+    def _rect(self, prim, light, value, world_from_light, samples) -> None:
+        """Physical: a one-sided rectangle of radiance `value` (see `_area`)."""
+        self._area(prim, "RectLight", light, value, world_from_light, samples)
+
+    def _disk(self, prim, light, value, world_from_light, samples) -> None:
+        """Physical: a one-sided disk of radiance `value` (see `_area`)."""
+        self._area(prim, "DiskLight", light, value, world_from_light, samples)
+
+    def _area(self, prim, type_name, light, radiance, world_from_light, samples) -> None:
+        """A rect or disk light: world edge vectors or semi-axes, emitting along local −Z."""
+        normalize, linear = self._normalize(light), world_from_light[:3, :3]
+        centre = world_from_light[:3, 3]
         if type_name == "RectLight":
             rect = UsdLux.RectLight(prim)
             width = _finite(prim, rect.GetWidthAttr(), self._time, minimum=0.0)
@@ -268,7 +261,20 @@ class LightCollector:
         self._append(prim, kind, centre, self._clamp(prim, radiance), axis_u=axis_u,
                      axis_v=axis_v, normal=normal, size=area, samples=samples)
 
-    def _distant(self, prim, radiance, normalize, linear, samples) -> None:
+    def _distant(self, prim, light, value, world_from_light, samples) -> None:
+        """Classic: a distant light along the world +Z axis, Is = `value`. Physical: a cone of
+        half-angle angle/2 of radiance `value` (a delta light of irradiance E⊥ at angle 0)."""
+        if not self.physical:
+            axis = world_from_light[:3, 2]
+            norm = np.linalg.norm(axis)
+            if not norm > 0:
+                self._diag.warn("distant light with a degenerate transform is ignored",
+                                str(prim.GetPath()))
+                return
+            self._append(prim, LIGHT_DISTANT, axis / norm, value)
+            return
+        radiance = value
+        normalize, linear = self._normalize(light), world_from_light[:3, :3]
         angle = _finite(prim, UsdLux.DistantLight(prim).GetAngleAttr(), self._time,
                         minimum=0.0, below=360.0)
         axis = _unit(linear[:, 2])  # towards the light: it shines along its local −Z
@@ -292,6 +298,9 @@ class LightCollector:
             radiance = radiance / facing
         self._append(prim, LIGHT_DISTANT, axis, self._clamp(prim, radiance), axis_u=u,
                      axis_v=v, size=one_minus_cos, samples=samples)
+
+    def _normalize(self, light: UsdLux.LightAPI) -> bool:
+        return bool(light.GetNormalizeAttr().Get(self._time))
 
     def _warn_unmodelled(self, prim, light: UsdLux.LightAPI) -> None:
         """What physical mode does not model, once per kind."""
@@ -356,3 +365,14 @@ class LightCollector:
             samples=np.asarray(self.samples, np.int32),
             light_samples=self.light_samples,
         )
+
+
+# The UsdLux types in the model (DomeLights add to Ia in both units): each one's reader and the
+# units that read it. Adding a light type adds its reader and its line here, and its sampling
+# in `warpshade.lights`.
+READERS = {
+    "SphereLight": (LightCollector._sphere, ("classic", "physical")),
+    "DistantLight": (LightCollector._distant, ("classic", "physical")),
+    "RectLight": (LightCollector._rect, ("physical",)),
+    "DiskLight": (LightCollector._disk, ("physical",)),
+}
