@@ -1,12 +1,15 @@
 """Files under the output root: a frame's final EXR, the temporary files an attempt writes
 beside it (`.NAME.attemptN.WORKER.tmp.exr`, and the EXR writer's own `..NAME.attemptN.*`),
-and their checksums."""
+their checksums, and the check of published files against what the store recorded."""
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 from pathlib import Path
+
+log = logging.getLogger("warpshade.service")
 
 
 def sha256_file(path: str | os.PathLike) -> tuple[int, str]:
@@ -48,6 +51,30 @@ def finish_rename(final: Path, attempt: int, size: int, sha256: str) -> Path | N
                 fsync_dir(final.parent)
                 return tmp
     return None
+
+
+def check_published(outputs_dir: Path, published) -> list[tuple[object, str]]:
+    """The published frames (rows with job_id, frame, output, attempt, size, sha256) whose
+    file under `outputs_dir` is missing or differs from its record, each with the reason.
+    A missing file whose published bytes wait under the attempt's temporary name (its
+    worker died between publish and rename) is renamed instead; the attempt's other
+    temporary files beside a missing file are removed. Hashes every file it finds."""
+    bad = []
+    for row in published:
+        path = outputs_dir / row.output
+        if not path.is_file():
+            if finish_rename(path, row.attempt, row.size, row.sha256) is not None:
+                log.warning("job %s frame %s: its worker died before renaming the "
+                            "published file; renamed", row.job_id, row.frame)
+                continue
+            remove_partial_outputs(path, row.attempt)
+            bad.append((row, "output missing"))
+            continue
+        size, digest = sha256_file(path)
+        if (size, digest) != (row.size, row.sha256):
+            bad.append((row, f"output changed (size {size}, sha256 {digest[:12]}, "
+                             f"recorded {row.size}, {row.sha256[:12]})"))
+    return bad
 
 
 def fsync_dir(folder: Path) -> None:

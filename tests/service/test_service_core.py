@@ -14,7 +14,8 @@ from warpshade.film import read_exr
 from service import jobs, testing
 from service.settings import ServiceSettings
 from service.errors import Conflict
-from service.store import JobStore, job_state, sha256_file
+from service.outputs import sha256_file
+from service.store import JobStore, job_state
 from service.worker import Worker
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -656,32 +657,3 @@ def test_block_after_is_checked(tmp_path):
 
     with pytest.raises(SettingsError, match=r"^block_after: -1 is outside 0\.\.1000$"):
         ServiceSettings(data_dir=tmp_path, block_after=-1)
-
-
-def test_a_store_opened_on_an_older_database_adds_the_capabilities_column(
-        tmp_path, database_url):
-    """Databases created before workers had capabilities get the column (NULL) when a store
-    opens them; old rows list with no capabilities."""
-    import sqlalchemy as sa
-
-    url = database_url or f"sqlite:///{tmp_path / 'old.sqlite'}"
-    old = sa.MetaData()
-    sa.Table("workers", old, sa.Column("id", sa.String(100), primary_key=True),
-             sa.Column("host", sa.String(255), nullable=False),
-             sa.Column("pid", sa.Integer, nullable=False),
-             sa.Column("state", sa.String(16), nullable=False), sa.Column("frame_id", sa.Integer),
-             sa.Column("started_at", sa.Float, nullable=False),
-             sa.Column("last_heartbeat", sa.Float, nullable=False))
-    engine = sa.create_engine(url)
-    old.create_all(engine)
-    with engine.begin() as conn:
-        conn.execute(old.tables["workers"].insert().values(
-            id="old-worker", host="h", pid=1, state="idle", started_at=0.0, last_heartbeat=0.0))
-    engine.dispose()
-    clock = Clock()
-    store = JobStore(url, clock=clock)
-    store.register_worker("new-worker", "h", 2, {"device": "cpu", "threads": 1})
-    listed = {w["id"]: w["capabilities"] for w in store.list_workers(lease_ttl=10 ** 7)}
-    assert listed == {"old-worker": {}, "new-worker": {"device": "cpu", "threads": 1}}
-    store.close()
-    JobStore(url, clock=clock).close()  # a second open finds the column there

@@ -56,11 +56,13 @@ def test_concurrent_claimers_never_share_a_frame_and_the_last_publish_ends_the_j
     job_ids = [setup.create_job(spec(40, output=f"{i}/{{frame}}.exr")) for i in range(3)]
     claimed: dict[int, list] = {}
     lock = threading.Lock()
+    ready = threading.Barrier(6, timeout=60)  # all claim at once, none while others open
 
     def claimer(i):
         store = JobStore(url)  # its own engine and connections: another worker process
         worker = f"w{i}"
         store.register_worker(worker, "host", i)
+        ready.wait()
         while (claim := store.claim(worker, TTL)) is not None:
             with lock:
                 claimed.setdefault(claim.frame_id, []).append((worker, claim.attempt))

@@ -1,0 +1,87 @@
+"""Job control, what the API writes: scenes uploaded (content-addressed), jobs submitted
+with one queued frame task per frame, canceled, paused and resumed, and retried. Each is
+one transaction; cancel, pause and retry hold the job's row first (`locks`)."""
+from __future__ import annotations
+
+import sqlalchemy as sa
+
+from ..errors import Conflict
+from .database import Database
+from .locks import locked_job
+from .schema import CANCELED, FAILED, QUEUED, RUNNING, frames, jobs, scenes
+
+
+class Control(Database):
+    """Scenes and jobs as the API changes them (see the module)."""
+
+    def add_scene(self, scene_id: str, filename: str, fmt: str, size: int) -> None:
+        try:
+            with self._write() as conn:
+                if conn.execute(sa.select(scenes.c.id).where(scenes.c.id == scene_id)).first():
+                    return  # content-addressed: the same bytes are the same scene
+                conn.execute(scenes.insert().values(id=scene_id, filename=filename, format=fmt,
+                                                    size=size, created_at=self._now(conn)))
+        except sa.exc.IntegrityError:
+            pass  # the same upload, committed by another request in between
+
+    def create_job(self, spec) -> int:
+        """Insert a job (a `jobs.JobSpec`) and one queued task per frame; returns the job id.
+        Raises Conflict when a frame's output path belongs to another job."""
+        try:
+            with self._write() as conn:
+                now = self._now(conn)
+                job_id = conn.execute(jobs.insert().values(
+                    name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
+                    render=spec.render, output=spec.output, priority=spec.priority,
+                    paused=spec.paused, canceled=False,
+                    created_at=now)).inserted_primary_key[0]
+                outputs = [spec.output_path(job_id, f) for f in spec.frames]
+                taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
+                                     .where(frames.c.output.in_(outputs)).limit(1)).first()
+                if taken:
+                    raise Conflict(f"output: {taken.output} already belongs to job "
+                                   f"{taken.job_id}")
+                conn.execute(frames.insert(), [
+                    {"job_id": job_id, "frame": f, "state": QUEUED, "attempt": 0, "lost": 0,
+                     "failures": 0, "output": out} for f, out in zip(spec.frames, outputs)])
+        except sa.exc.IntegrityError:
+            # Two jobs naming the same outputs, submitted at the same moment (PostgreSQL:
+            # neither saw the other's uncommitted frames): the unique index refused one.
+            raise Conflict("output: another job submitted at the same time owns these "
+                           "outputs") from None
+        return job_id
+
+    def cancel(self, job_id: int) -> None:
+        """Cancel every queued and running frame; a running render stops at its worker's next
+        heartbeat (the renewal finds the frame no longer running under its attempt)."""
+        with self._write() as conn:
+            locked_job(conn, job_id)
+            now = self._now(conn)
+            conn.execute(jobs.update().where(jobs.c.id == job_id)
+                         .values(canceled=True, finished_at=now))
+            conn.execute(frames.update().where(frames.c.job_id == job_id,
+                                               frames.c.state.in_([QUEUED, RUNNING]))
+                         .values(state=CANCELED, lease_expires=None, worker_id=None,
+                                 finished_at=now))
+
+    def set_paused(self, job_id: int, paused: bool) -> None:
+        """Pause: no new frame of the job is claimed (running ones finish). Resume: undo."""
+        with self._write() as conn:
+            job = locked_job(conn, job_id)
+            if job.canceled:
+                raise Conflict(f"job {job_id}: is canceled (retry it to run it again)")
+            conn.execute(jobs.update().where(jobs.c.id == job_id).values(paused=paused))
+
+    def retry(self, job_id: int) -> int:
+        """Queue the job's failed and canceled frames again, with fresh retry budgets, and
+        lift a cancel. Blocked workers stay blocked (restart a fixed worker to lift its
+        blocks). Returns how many frames were queued."""
+        with self._write() as conn:
+            locked_job(conn, job_id)
+            count = conn.execute(frames.update().where(
+                frames.c.job_id == job_id, frames.c.state.in_([FAILED, CANCELED])).values(
+                state=QUEUED, lost=0, failures=0, error=None, finished_at=None)).rowcount
+            # Still finished when nothing was queued again (every frame had succeeded).
+            conn.execute(jobs.update().where(jobs.c.id == job_id).values(
+                canceled=False, **({"finished_at": None} if count else {})))
+        return count

@@ -1,0 +1,141 @@
+"""The store's database: one SQLAlchemy engine set up for its dialect, the store's clock,
+and the two kinds of transaction every store method runs in.
+
+What differs between databases is how a claim is made exclusive:
+- SQLite (the embedded default, one file in WAL mode): write transactions start with
+  ``BEGIN IMMEDIATE``, which takes the database's write lock up front, so two claims never
+  read the same queued row and no transaction has to upgrade a read lock (no deadlocks).
+- PostgreSQL (issue 5): the candidate rows are read ``FOR UPDATE SKIP LOCKED``, so claimers on
+  many machines lock different rows instead of waiting on one. The statements are written
+  with ``with_for_update(skip_locked=True)`` already; SQLite ignores the clause.
+
+Times are seconds since the epoch. SQLite (one machine) takes them from this process's
+clock; PostgreSQL (many machines) from the database server's ``clock_timestamp()``, read in
+the same transaction that uses it, so leases, heartbeats and sweeps agree whatever the
+workers' clocks say. Tests pass a fake `clock`, which then serves either database.
+
+Opening a store brings its database to the current schema (`migrations.upgrade`), in one
+transaction that processes opening the same database at once take in turn.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import sqlalchemy as sa
+from sqlalchemy import event
+
+from ..settings import normalize_url, redact_url
+from . import migrations
+
+
+class Database:
+    """An engine, its dialect's set-up and the store's clock; the base of every part of
+    `JobStore`."""
+
+    def __init__(self, url: str, *, clock: Callable[[], float] | None = None):
+        url = normalize_url(url)
+        self.url = url
+        self.sqlite = url.startswith("sqlite")
+        self.postgresql = url.startswith("postgresql")
+        # The database's clock on PostgreSQL (unless a test gives a fake one); else ours.
+        self.db_clock = clock is None and self.postgresql
+        self.clock = clock or time.time
+        if self.sqlite:
+            database = sa.engine.make_url(url).database
+            if database and database != ":memory:":
+                Path(database).parent.mkdir(parents=True, exist_ok=True)
+            # A generous busy timeout: writers queue on SQLite's one write lock.
+            self.engine = sa.create_engine(url, connect_args={"timeout": 60,
+                                                              "check_same_thread": False})
+            self._sqlite_transactions(self.engine)
+            self._migrate()
+        elif self.postgresql:
+            self.engine = sa.create_engine(url, pool_pre_ping=True, pool_size=4,
+                                           max_overflow=8, pool_recycle=1800)
+            self._postgresql_sessions(self.engine)
+            self._migrate_postgresql()
+        else:
+            self.engine = sa.create_engine(url, pool_pre_ping=True)
+            self._migrate()
+
+    # A session that sits inside a transaction this long (its process SIGSTOPped, its
+    # machine gone) is ended by the server, so its row locks never hold up the others.
+    IDLE_IN_TRANSACTION = "10s"
+
+    @classmethod
+    def _postgresql_sessions(cls, engine) -> None:
+        @event.listens_for(engine, "connect")
+        def _connect(dbapi_connection, _record):
+            autocommit = dbapi_connection.autocommit
+            dbapi_connection.autocommit = True
+            with dbapi_connection.cursor() as cursor:
+                cursor.execute("SET idle_in_transaction_session_timeout = "
+                               f"'{cls.IDLE_IN_TRANSACTION}'")
+                cursor.execute("SET application_name = 'warpshade'")
+            dbapi_connection.autocommit = autocommit
+
+    # Any number, the same in every process: serializes migrations (serve and its workers
+    # start at once against an empty database).
+    _CREATE_LOCK = 0x77617270  # "warp"
+
+    def _migrate_postgresql(self) -> None:
+        with self.engine.begin() as conn:
+            schema = conn.execute(sa.text("SELECT current_schema()")).scalar()
+            if schema is None:
+                path = conn.execute(sa.text("SHOW search_path")).scalar()
+                raise ValueError(f"database {redact_url(self.url)}: no schema of search_path "
+                                 f"{path!r} exists (create it, or name another with "
+                                 "?options=-csearch_path%3DNAME)")
+            conn.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"),
+                         {"key": self._CREATE_LOCK})
+            migrations.upgrade(conn, self._now(conn))
+
+    def _migrate(self) -> None:
+        """Migrate under the database's write lock (SQLite: BEGIN IMMEDIATE)."""
+        with self._write() as conn:
+            migrations.upgrade(conn, self._now(conn))
+
+    def _now(self, conn) -> float:
+        """Seconds since the epoch: the database server's clock on PostgreSQL."""
+        if self.db_clock:
+            return conn.execute(sa.text(
+                "SELECT CAST(EXTRACT(EPOCH FROM clock_timestamp()) AS DOUBLE PRECISION)")).scalar()
+        return self.clock()
+
+    def now(self) -> float:
+        """The store's clock (the database's on PostgreSQL)."""
+        if not self.db_clock:
+            return self.clock()
+        with self._read() as conn:
+            return self._now(conn)
+
+    @staticmethod
+    def _sqlite_transactions(engine) -> None:
+        """WAL (readers never block the writer, and survive a crash of any process), and
+        explicit transactions: BEGIN IMMEDIATE for writes, plain BEGIN for reads (the
+        SQLAlchemy recipe for pysqlite, which otherwise begins transactions lazily)."""
+
+        @event.listens_for(engine, "connect")
+        def _connect(dbapi_connection, _record):
+            dbapi_connection.isolation_level = None
+            cursor = dbapi_connection.cursor()
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA synchronous=FULL")  # a committed publish survives power loss
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.close()
+
+        @event.listens_for(engine, "begin")
+        def _begin(connection):
+            immediate = connection.get_execution_options().get("write", False)
+            connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    def _write(self):
+        return self.engine.execution_options(write=True).begin()
+
+    def _read(self):
+        return self.engine.begin()
+
+    def close(self) -> None:
+        self.engine.dispose()
