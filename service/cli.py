@@ -29,7 +29,7 @@ from pathlib import Path
 
 from warpshade.cli import add_setting_flags, flag_names, settings_from_flags
 from warpshade.errors import WarpshadeError
-from warpshade.frames import parse_framespec
+from warpshade.frames import FRAMESPEC_FORMS, parse_framespec
 
 from .settings import DEFAULT_PORT, ServiceSettings, database_from_env, token_from_env
 
@@ -78,8 +78,8 @@ def add_commands(commands) -> None:
     submit.add_argument("stage", help="a local USD file (uploaded), an uploaded scene id, or "
                                       "a path under the server's --scene-root")
     submit.add_argument("--frames", default="1", metavar="FRAMESPEC",
-                        help="whole frames (USD time codes) from 0, in `warpshade render`'s "
-                             "FRAMESPEC: 101:109x2, 1-9, 1,5,10 (default 1)")
+                        help="whole frames (USD time codes) from 0, as `warpshade render "
+                             f"--frames` reads them: {FRAMESPEC_FORMS} (default 1)")
     add_setting_flags(submit, job=True)
     submit.add_argument("--priority", type=int, default=0, help="higher runs first (default 0)")
     submit.add_argument("--paused", action="store_true",

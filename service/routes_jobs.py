@@ -17,6 +17,7 @@ from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, Str
                       StrictStr, create_model)
 
 from warpshade import film
+from warpshade.frames import FRAMESPEC_FORMS
 from warpshade.settings import JOB_SETTINGS, MAX_SIDE, SETTINGS, Setting
 
 from . import jobs as jobspec
@@ -67,8 +68,7 @@ JobRequest = create_model(
         "an uploaded scene id (POST /v1/scenes) or a path relative to the server's "
         "--scene-root"))),
     frames=(StrictStr, Field("1", max_length=1000, description=(
-        "whole frames (USD time codes) from 0, a FRAMESPEC: N, A:B, A:BxSTEP, "
-        "comma-separated; A-B for A:B (e.g. \"1:48\", \"101:109x2\", \"1-9\")"))),
+        f"whole frames (USD time codes) from 0, a FRAMESPEC: {FRAMESPEC_FORMS}"))),
     **{name: setting_field(SETTINGS[name]) for name in JOB_SETTINGS},
     priority=(StrictInt, Field(0, ge=-1000, le=1000, description=(
         "higher first; equal priorities first come first"))),

@@ -12,6 +12,7 @@ import traceback
 
 from . import __version__
 from .errors import SettingsError, WarpshadeError
+from .frames import FRAMESPEC_FORMS
 from .settings import SETTINGS, RenderSettings, Setting, parse_resolution
 
 EXIT_USER_ERROR = 1
@@ -52,8 +53,8 @@ def _parser() -> argparse.ArgumentParser:
                         help="a layer composed over the stage (strongest), e.g. overrides")
     render.add_argument("--frames", metavar="FRAMESPEC",
                         help="frames to render into an output path with a frame token "
-                             "(out.####.exr or out.$F4.exr): 101:105, 101:109x2, 1,5,10, "
-                             "1-9 (default with a token: the stage's start:end time codes)")
+                             f"(out.####.exr or out.$F4.exr): {FRAMESPEC_FORMS} (default "
+                             "with a token: the stage's start:end time codes)")
     add_setting_flags(render)
     render.add_argument("--preview", metavar="OUT.png", help="also write a tone-mapped PNG")
     render.add_argument("--header-times", action="store_true",

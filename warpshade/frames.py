@@ -18,6 +18,8 @@ import re
 from .errors import SettingsError
 
 MAX_FRAMES = 100_000
+# The FRAMESPEC's forms, as every front end's help shows them.
+FRAMESPEC_FORMS = "N, A:B, A:BxSTEP, comma-separated; A-B for A:B (e.g. 101:109x2, 1-9, 1,5,10)"
 _TOKEN = re.compile(r"#+|\$F(\d*)")
 
 

@@ -4,6 +4,7 @@ import hook refuses them, as in an environment where `pip install warpshade` ran
 the same bytes, and the service's commands say in one line what to install."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import tomllib
@@ -96,7 +97,9 @@ def test_service_commands_say_in_one_line_what_to_install(tmp_path, argv):
 
 def test_the_service_dependencies_are_an_extra():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    name = lambda requirement: requirement.split("[")[0].split(">")[0].split("<")[0].lower()  # noqa: E731
+    def name(requirement: str) -> str:
+        return re.split(r"[\[<>=]", requirement)[0].lower()
+
     base = {name(r) for r in project["dependencies"]}
     assert base == {"warp-lang", "usd-core", "openexr", "numpy", "pillow"}
     service = {name(r) for r in project["optional-dependencies"]["service"]}
