@@ -175,27 +175,30 @@ def _make_render_kernel(features: KernelFeatures):
     return render_tile
 
 
+def kernel_features(trace: TraceFeatures, specular: bool, textures: bool, shadows: bool,
+                    jitter: bool, physical: bool, aovs: bool = False) -> KernelFeatures:
+    """The kernel for a scene of these features. Physical light units compile specular and
+    shadows in (a runtime branch per light), so that they make no variants."""
+    if physical:
+        specular = shadows = True
+    return KernelFeatures(trace=trace, shade=ShadeFeatures(specular=specular, textures=textures),
+                          shadows=shadows, jitter=jitter, aovs=aovs, physical=physical)
+
+
 def all_features() -> list[KernelFeatures]:
-    """Every feature set a scene can need (for `warpshade warmup`)."""
+    """Every feature set a scene can need (for `warpshade warmup`): every geometry without
+    two-level instances, with textures on triangles only; AOVs with textures or in physical
+    light units, and two-level instances, compile on first use."""
     traces = [TraceFeatures(triangles=t, shapes=s, smooth=sm)
               for t in (True, False) for s in (True, False) for sm in (False, True)
               if (t or s) and (t or not sm)]
-    plain = [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec), shadows=sh,
-                            jitter=j, aovs=aov)
-             for trace in traces for spec in (False, True) for sh in (False, True)
-             for j in (False, True) for aov in (False, True)]
-    textured = [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=spec, textures=True),
-                               shadows=sh, jitter=j)
-                for trace in traces if trace.triangles for spec in (False, True)
-                for sh in (False, True) for j in (False, True)]
-    # Physical light units: specular and shadows are always compiled in (a runtime branch per
-    # light), so only geometry, jitter and textures make variants; with AOVs they compile on
-    # first use.
-    physical = [KernelFeatures(trace=trace, shade=ShadeFeatures(specular=True, textures=tex),
-                               shadows=True, jitter=j, physical=True)
-                for trace in traces for tex in (False, True) if trace.triangles or not tex
-                for j in (False, True)]
-    return plain + textured + physical
+    flags = (False, True)
+    variants = [kernel_features(trace, spec, tex, sh, j, phys, aov)
+                for phys in flags for trace in traces for tex in flags
+                if trace.triangles or not tex
+                for spec in flags for sh in flags for j in flags
+                for aov in flags if not (aov and (tex or phys))]
+    return list(dict.fromkeys(variants))  # physical ones repeat (specular, shadows compiled in)
 
 
 def warmup(progress=None, threads: int | None = None) -> int:
@@ -256,21 +259,12 @@ class Renderer:
         return action
 
     def features(self, spp: int) -> KernelFeatures:
-        lights = self.scene.lights
-        if lights.physical:
-            # One variant per geometry, jitter and textures (see `all_features`).
-            return KernelFeatures(
-                trace=self.geometry.features,
-                shade=ShadeFeatures(specular=True, textures=self._textured()),
-                shadows=True, jitter=spp > 1, physical=True)
-        return KernelFeatures(
-            trace=self.geometry.features,
-            shade=ShadeFeatures(
-                specular=self.scene.materials.has_specular and lights.count > 0,
-                textures=self._textured()),
-            shadows=bool(lights.count and lights.shadowed.any()),
-            jitter=spp > 1,
-        )
+        lights, materials = self.scene.lights, self.scene.materials
+        return kernel_features(self.geometry.features,
+                               specular=materials.has_specular and lights.count > 0,
+                               textures=self._textured(),
+                               shadows=bool(lights.count and lights.shadowed.any()),
+                               jitter=spp > 1, physical=lights.physical)
 
     def _textured(self) -> bool:
         return bool((self.scene.textures is not None and self.scene.textures.count
