@@ -8,6 +8,8 @@ What differs between databases is how a claim is made exclusive:
 - PostgreSQL (issue 5): the candidate rows are read ``FOR UPDATE SKIP LOCKED``, so claimers on
   many machines lock different rows instead of waiting on one. The statements are written
   with ``with_for_update(skip_locked=True)`` already; SQLite ignores the clause.
+The fencing ``WHERE attempt = ...`` (`leases`) makes every update safe on its own in either
+case.
 
 Times are seconds since the epoch. SQLite (one machine) takes them from this process's
 clock; PostgreSQL (many machines) from the database server's ``clock_timestamp()``, read in

@@ -16,7 +16,8 @@ processes opening one database at once apply each migration once):
 
 To change the schema: change the table in `schema.py`, and add the next numbered file that
 makes the same change to an existing database; tests/service/test_store_migrations.py checks
-that a database migrated step by step equals a fresh one.
+that a database migrated step by step equals a fresh one. A migration is frozen: it spells
+out its tables as they were then and never imports them from `schema.py`, which moves on.
 """
 from __future__ import annotations
 
@@ -32,6 +33,8 @@ from ..schema import metadata, schema_migrations
 
 @dataclasses.dataclass(frozen=True)
 class Migration:
+    """One numbered change: its version and name (from its file's name) and its upgrade."""
+
     version: int
     name: str
     upgrade: Callable
