@@ -1,5 +1,8 @@
 """An 8-wide BVH over a `wp.Mesh`'s triangles, traversed with SIMD box tests.
 
+(Over 400 lines on purpose: the collapse, the node layout and the native traversal that reads
+it are one data structure and change together.)
+
 `wp.Mesh`'s BVH is binary: a ray visits one node per level and tests two boxes there, one
 after the other. Collapsing it into 8-wide nodes (each node keeps up to eight of the binary
 tree's descendants, the largest opened first, as Embree's BVH8 does) cuts the levels a ray
