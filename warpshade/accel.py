@@ -46,7 +46,7 @@ class GeometryData:
     shape_bvh: wp.uint64
     shape_kind: wp.array(dtype=wp.int32)
     shape_object_from_world: wp.array(dtype=wp.mat44)
-    shape_size: wp.array(dtype=wp.float32)
+    shape_params: wp.array(dtype=wp.vec4)
     instance_bvh: wp.uint64                          # over the instances' world bounds
     instance_mesh: wp.array(dtype=wp.uint64)         # its prototype's wp.Mesh
     instance_object_from_world: wp.array(dtype=wp.mat44)
@@ -121,7 +121,7 @@ class Geometry:
             data.shape_bvh = self.shape_bvh.id
         data.shape_kind = arr(shapes.kind, wp.int32)
         data.shape_object_from_world = arr(shapes.object_from_world, wp.mat44)
-        data.shape_size = arr(shapes.size, wp.float32)
+        data.shape_params = arr(shapes.params, wp.vec4)
         self._update_instances(instances if has_instances else None)
         self.features = features
         return action
@@ -321,7 +321,7 @@ def make_queries(features: TraceFeatures):
             index = int(0)
             while wp.bvh_query_next(query, index, hit.t):
                 t = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
-                                    g.shape_size[index], origin, direction, 0.0, hit.t)
+                                    g.shape_params[index], origin, direction, 0.0, hit.t)
                 if t < hit.t:
                     hit.found = 1
                     hit.t = t
@@ -349,7 +349,7 @@ def make_queries(features: TraceFeatures):
             index = int(0)
             while wp.bvh_query_next(query, index, t_max):
                 if intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
-                                   g.shape_size[index], origin, direction, 0.0, t_max) < t_max:
+                                   g.shape_params[index], origin, direction, 0.0, t_max) < t_max:
                     return True
         return False
 

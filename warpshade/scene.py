@@ -14,6 +14,7 @@ import numpy as np
 # Shape kinds of the analytic gprims (see `shapes`).
 SHAPE_SPHERE = 0
 SHAPE_CUBE = 1
+SHAPE_CYLINDER = 2  # a cylinder, cone or truncated cone (UsdGeom Cylinder, Cone, Cylinder_1)
 
 # Light kinds (see `lights`). Classic mode uses the first two only; physical mode (docs/contract.md,
 # "Physical light units") all five.
@@ -75,13 +76,14 @@ class Triangles:
 
 @dataclasses.dataclass
 class Shapes:
-    """Analytic gprims: kind (S,) int32; object_from_world (S, 4, 4) float32; size (S,) float32
-    (sphere radius or cube half edge); material, double_sided, prim (S,) int32; world bounds
-    lower/upper (S, 3) float32."""
+    """Analytic gprims: kind (S,) int32; object_from_world (S, 4, 4) float32, the shape's
+    object space having its axis along Z; params (S, 4) float32, the shape's dimensions in
+    object space (each shape file says which); material, double_sided, prim (S,) int32; world
+    bounds lower/upper (S, 3) float32."""
 
     kind: np.ndarray
     object_from_world: np.ndarray
-    size: np.ndarray
+    params: np.ndarray
     material: np.ndarray
     double_sided: np.ndarray
     prim: np.ndarray

@@ -156,7 +156,7 @@ def make_surface(trace: TraceFeatures, textures: bool):
         if hit.kind == HIT_SHAPE:
             if wp.static(SHAPES):
                 s.ng = shape_normal(g.shape_kind[row], g.shape_object_from_world[row],
-                                    g.shape_size[row], origin, direction, hit.t)
+                                    g.shape_params[row], origin, direction, hit.t)
                 s.n = s.ng
                 s.material = a.shape_material[row]
                 double_sided = a.shape_double_sided[row]

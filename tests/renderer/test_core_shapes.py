@@ -17,26 +17,27 @@ MISS = 1.0e30
 
 @wp.kernel(enable_backward=False)
 def _trace(kind: wp.array(dtype=wp.int32), object_from_world: wp.array(dtype=wp.mat44),
-           size: wp.array(dtype=wp.float32), origin: wp.array(dtype=wp.vec3),
+           params: wp.array(dtype=wp.vec4), origin: wp.array(dtype=wp.vec3),
            direction: wp.array(dtype=wp.vec3), t_out: wp.array(dtype=wp.float32),
            n_out: wp.array(dtype=wp.vec3)):
     i = wp.tid()
-    t = intersect_shape(kind[i], object_from_world[i], size[i], origin[i], direction[i], 0.0,
+    t = intersect_shape(kind[i], object_from_world[i], params[i], origin[i], direction[i], 0.0,
                         MISS)
     t_out[i] = t
     if t < MISS:
-        n_out[i] = shape_normal(kind[i], object_from_world[i], size[i], origin[i],
+        n_out[i] = shape_normal(kind[i], object_from_world[i], params[i], origin[i],
                                 direction[i], t)
 
 
 def trace(cases):
-    """cases: (kind, world_from_object, size, origin, direction) → (t, world normal) per case."""
+    """cases: (kind, world_from_object, params (a number or up to 4), origin, direction) →
+    (t, world normal) per case."""
     runtime.init()
     count = len(cases)
     arrays = [wp.array(np.array([c[0] for c in cases], np.int32), dtype=wp.int32),
               wp.array(np.array([np.linalg.inv(c[1]) for c in cases], np.float32),
                        dtype=wp.mat44),
-              wp.array(np.array([c[2] for c in cases], np.float32), dtype=wp.float32),
+              wp.array(np.array([_params(c[2]) for c in cases], np.float32), dtype=wp.vec4),
               wp.array(np.array([c[3] for c in cases], np.float32), dtype=wp.vec3),
               wp.array(np.array([np.asarray(c[4]) / np.linalg.norm(c[4]) for c in cases],
                                 np.float32), dtype=wp.vec3)]
@@ -44,6 +45,11 @@ def trace(cases):
     n = wp.zeros(count, dtype=wp.vec3)
     wp.launch(_trace, dim=count, inputs=arrays + [t, n])
     return t.numpy(), n.numpy()
+
+
+def _params(p):
+    p = list(np.atleast_1d(p))
+    return p + [0.0] * (4 - len(p))
 
 
 def translate(x, y, z):
@@ -65,9 +71,9 @@ def scale(x, y, z):
 
 def test_every_shape_kind_is_registered_once_with_its_interface():
     kinds = [shape.KIND for shape in shapes.SHAPES]
-    assert sorted(kinds) == sorted({scene.SHAPE_SPHERE, scene.SHAPE_CUBE})
+    assert sorted(kinds) == sorted({scene.SHAPE_SPHERE, scene.SHAPE_CUBE, scene.SHAPE_CYLINDER})
     for shape in shapes.SHAPES:
-        assert callable(shape.intersect) and callable(shape.normal)
+        assert callable(shape.intersect) and callable(shape.normal) and callable(shape.bounds)
 
 
 def test_sphere_hits_and_normals_in_closed_form():
@@ -115,9 +121,65 @@ def test_the_range_starts_after_t_min(t_min, expected):
                                                               0.0, 1.0, 0.0, 0.0,
                                                               0.0, 0.0, 1.0, -3.0,
                                                               0.0, 0.0, 0.0, 1.0),
-                                 2.0, wp.vec3(0.0, 0.0, -7.0), wp.vec3(0.0, 0.0, 1.0), t_min,
+                                 wp.vec4(2.0, 0.0, 0.0, 0.0), wp.vec3(0.0, 0.0, -7.0), wp.vec3(0.0, 0.0, 1.0), t_min,
                                  MISS)
 
     out = wp.zeros(1, dtype=wp.float32)
     wp.launch(first, dim=1, inputs=[t_min, out])
     assert out.numpy()[0] == expected
+
+
+def test_cylinder_cone_and_frustum_hits_and_normals_in_closed_form():
+    """One shape, the truncated cone (bottom, top, half height): a cylinder, a cone (apex at
+    +Z), a frustum; sides, flat caps, an exit from inside, a miss past the end."""
+    k = scene.SHAPE_CYLINDER
+    cylinder, cone, frustum = (1.0, 1.0, 1.0), (1.0, 0.0, 1.0), (1.0, 0.5, 1.0)
+    t, n = trace([
+        (k, np.eye(4), cylinder, (0, 0, 5), (0, 0, -1)),        # the top cap
+        (k, np.eye(4), cylinder, (5, 0, 0.5), (-1, 0, 0)),      # the side
+        (k, np.eye(4), cylinder, (5, 0, 2), (-1, 0, 0)),        # past the top: a miss
+        (k, np.eye(4), cylinder, (0, 0, 0), (0, 1, 0)),         # from inside: the exit
+        (k, translate(0, 0, 1) @ scale(1, 1, 3), cylinder, (0, 0, 10), (0, 0, -1)),  # stretched
+        (k, np.eye(4), cone, (5, 0, 0), (-1, 0, 0)),            # the side, r(0) = 0.5
+        (k, np.eye(4), cone, (0.5, 0, 5), (0, 0, -1)),          # down onto the side
+        (k, np.eye(4), cone, (0.5, 0, -5), (0, 0, 1)),          # up onto the base
+        (k, np.eye(4), cone, (0.2, 0, 1.5), (0, 0, -1)),        # above the apex, onto the side at z = 0.6
+        (k, np.eye(4), frustum, (5, 0, 0), (-1, 0, 0)),         # r(0) = 0.75
+        (k, np.eye(4), frustum, (0, 0, 5), (0, 0, -1)),         # the smaller top cap
+        (k, np.eye(4), frustum, (0.9, 0, 5), (0, 0, -1)),       # beside the top cap: the side at z = −0.6
+    ])
+    np.testing.assert_allclose(t, [4.0, 4.0, MISS, 1.0, 6.0, 4.5, 5.0, 4.0, 1.5 - 0.6,
+                                   4.25, 4.0, 5.0 + 0.6], rtol=1e-6)
+    cone_side = np.array([2.0, 0.0, 1.0]) / math.sqrt(5.0)       # ∝ (1, 0, −b), b = −1/2
+    frustum_side = np.array([4.0, 0.0, 1.0]) / math.sqrt(17.0)   # b = −1/4
+    hit = t < MISS
+    np.testing.assert_allclose(n[hit], [[0, 0, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1], cone_side,
+                                        cone_side, [0, 0, -1], cone_side, frustum_side,
+                                        [0, 0, 1], frustum_side], atol=1e-6)
+
+
+def test_shape_bounds_enclose_every_hit_under_any_transform():
+    """The world box of each shape (its object box through the matrix) holds every point that
+    rays from all around hit, under a random rotation, shear and scale."""
+    from warpshade.usd.shapes import ShapePart, shape_world_bounds
+    rng = np.random.default_rng(7)
+    params = {scene.SHAPE_SPHERE: (0.7,), scene.SHAPE_CUBE: (0.5,),
+              scene.SHAPE_CYLINDER: (0.4, 0.9, 0.6)}
+    for kind, p in params.items():
+        m = np.eye(4)
+        m[:3, :3] = rng.normal(size=(3, 3))
+        m[:3, 3] = rng.normal(size=3)
+        part = ShapePart(kind=kind, world_from_object=m, params=tuple(_params(p)), material=0,
+                         double_sided=False)
+        lower, upper = shape_world_bounds(part)
+        centre = m[:3, 3]
+        directions = rng.normal(size=(400, 3))
+        origins = centre + 50.0 * directions / np.linalg.norm(directions, axis=1)[:, None]
+        targets = centre + 0.3 * rng.normal(size=(400, 3))
+        t, _ = trace([(kind, m, p, o, g - o) for o, g in zip(origins, targets)])
+        hit = t < MISS
+        unit = (targets - origins) / np.linalg.norm(targets - origins, axis=1)[:, None]
+        points = origins[hit] + t[hit, None] * unit[hit]
+        assert hit.sum() > 100
+        slack = 1e-4 * np.abs(upper - lower).max()
+        assert np.all(points >= lower - slack) and np.all(points <= upper + slack), kind

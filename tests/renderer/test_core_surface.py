@@ -51,7 +51,7 @@ def scene() -> Scene:
     sphere_from_world = np.eye(4, dtype=np.float32)
     sphere_from_world[:3, 3] = -SPHERE_CENTRE
     shapes = Shapes(kind=np.array([SHAPE_SPHERE], np.int32),
-                    object_from_world=sphere_from_world[None], size=np.array([0.5], np.float32),
+                    object_from_world=sphere_from_world[None], params=np.array([[0.5, 0, 0, 0]], np.float32),
                     material=np.array([2], np.int32), double_sided=np.zeros(1, np.int32),
                     prim=np.array([2], np.int32), instance=np.array([3], np.int32),
                     lower=(SPHERE_CENTRE - 0.5)[None].astype(np.float32),

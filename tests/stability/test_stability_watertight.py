@@ -125,7 +125,7 @@ def naive_moller_trumbore(points: wp.array(dtype=wp.vec3), faces: wp.array(dtype
 def mesh_scene(points, faces):
     n = len(faces)
     empty = Shapes(kind=np.zeros(0, np.int32), object_from_world=np.zeros((0, 4, 4), np.float32),
-                   size=np.zeros(0, np.float32), material=np.zeros(0, np.int32),
+                   params=np.zeros((0, 4), np.float32), material=np.zeros(0, np.int32),
                    double_sided=np.zeros(0, np.int32), prim=np.zeros(0, np.int32),
                    instance=np.zeros(0, np.int32), lower=np.zeros((0, 3), np.float32),
                    upper=np.zeros((0, 3), np.float32))
@@ -176,7 +176,7 @@ def test_rays_at_analytic_cube_edges_and_corners_hit():
     directions = (aims - origins) / np.linalg.norm(aims - origins, axis=1, keepdims=True)
     shapes = Shapes(kind=np.array([SHAPE_CUBE], np.int32),
                     object_from_world=np.eye(4, dtype=np.float32)[None],
-                    size=np.array([1.0], np.float32), material=np.zeros(1, np.int32),
+                    params=np.array([[1.0, 0, 0, 0]], np.float32), material=np.zeros(1, np.int32),
                     double_sided=np.zeros(1, np.int32), prim=np.zeros(1, np.int32),
                     instance=np.full(1, -1, np.int32), lower=np.full((1, 3), -1.0, np.float32), upper=np.full((1, 3), 1.0, np.float32))
     scene = mesh_scene(*icosphere(0))

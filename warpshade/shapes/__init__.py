@@ -3,32 +3,41 @@ interface that the kernels dispatch on by `scene.Shapes.kind`.
 
 A shape file defines
 - `KIND`, its `scene.SHAPE_*` value;
-- `intersect(o, d, size, t_min, t_max) -> float`: the nearest t in (t_min, t_max) where the
+- `bounds(params) -> (lower, upper)`: its object-space box (NumPy, for the shape BVH);
+- `intersect(o, d, params, t_min, t_max) -> float`: the nearest t in (t_min, t_max) where the
   object-space ray o + t·d meets the surface, else t_max;
-- `normal(p, size) -> wp.vec3`: the outward object-space normal at the surface point p (any
+- `normal(p, params) -> wp.vec3`: the outward object-space normal at the surface point p (any
   length: it is normalized in world space).
-`size` is the shape's one parameter (`scene.Shapes.size`); its other dimensions fold into
-object_from_world. Adding a shape adds its file and its line in `SHAPES`.
+`params` (a vec4, `scene.Shapes.params`) holds the shape's dimensions; its axis, placement and
+any scale fold into object_from_world. Adding a shape adds its file and its line in `SHAPES`.
 
 The world ray is taken into object space by the shape's object_from_world matrix without
 normalizing the direction, so the ray parameter t is the same world distance in both spaces.
 """
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
-from . import cube, sphere
+from . import cube, cylinder, sphere
 from .base import outward_world_normal
 
 # The registered shapes, each tested against its kind.
 SHAPES = (
     sphere,
     cube,
+    cylinder,
 )
+_BY_KIND = {shape.KIND: shape for shape in SHAPES}
+
+
+def object_bounds(kind: int, params) -> tuple[np.ndarray, np.ndarray]:
+    """Object-space box (lower, upper) of a shape of `kind` with `params`."""
+    return _BY_KIND[kind].bounds(params)
 
 
 @wp.func
-def intersect_shape(kind: int, object_from_world: wp.mat44, size: float, o_world: wp.vec3,
+def intersect_shape(kind: int, object_from_world: wp.mat44, params: wp.vec4, o_world: wp.vec3,
                     d_world: wp.vec3, t_min: float, t_max: float) -> float:
     """Nearest t in (t_min, t_max) where the world ray meets one shape, else t_max."""
     o = wp.transform_point(object_from_world, o_world)
@@ -36,12 +45,12 @@ def intersect_shape(kind: int, object_from_world: wp.mat44, size: float, o_world
     t = t_max
     for i in range(wp.static(len(SHAPES))):
         if kind == wp.static(SHAPES[i].KIND):
-            t = wp.static(SHAPES[i].intersect)(o, d, size, t_min, t_max)
+            t = wp.static(SHAPES[i].intersect)(o, d, params, t_min, t_max)
     return t
 
 
 @wp.func
-def shape_normal(kind: int, object_from_world: wp.mat44, size: float, o_world: wp.vec3,
+def shape_normal(kind: int, object_from_world: wp.mat44, params: wp.vec4, o_world: wp.vec3,
                  d_world: wp.vec3, t: float) -> wp.vec3:
     """Unit outward world normal where the world ray meets the shape at t."""
     o = wp.transform_point(object_from_world, o_world)
@@ -50,5 +59,5 @@ def shape_normal(kind: int, object_from_world: wp.mat44, size: float, o_world: w
     n = wp.vec3(0.0)
     for i in range(wp.static(len(SHAPES))):
         if kind == wp.static(SHAPES[i].KIND):
-            n = wp.static(SHAPES[i].normal)(p, size)
+            n = wp.static(SHAPES[i].normal)(p, params)
     return outward_world_normal(object_from_world, n)

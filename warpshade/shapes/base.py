@@ -1,5 +1,5 @@
-"""What every shape file shares: the choice between a ray's entry and exit, and the way a
-normal goes from object to world space."""
+"""What every shape file shares: the choice between a ray's entry and exit, the roots of the
+ray's quadratic, and the way a normal goes from object to world space."""
 from __future__ import annotations
 
 import warp as wp
@@ -15,6 +15,32 @@ def first_in_range(near: float, far: float, t_min: float, t_max: float) -> float
     elif far > t_min and far < t_max:
         t_hit = far
     return t_hit
+
+
+@wp.func
+def nearer(t_hit: float, t: float, t_min: float) -> float:
+    """t if it lies in (t_min, t_hit), else t_hit: one candidate of a shape made of parts."""
+    if t > t_min and t < t_hit:
+        return t
+    return t_hit
+
+
+@wp.func
+def quadratic_roots(a: float, b: float, c: float) -> wp.vec3:
+    """The roots of a·t² + 2b·t + c = 0 as (found, smaller, larger), found 1.0 or 0.0. Stable
+    form: q = −(b + sign(b)·√disc), t = q/a and c/q, so a = 0 (a ray along a cone's side line)
+    leaves the one root c/q = −c/2b and an infinite one."""
+    disc = b * b - a * c
+    roots = wp.vec3(0.0)
+    if disc >= 0.0:
+        q = -(b + wp.sign(b) * wp.sqrt(disc))
+        if b == 0.0:
+            q = -wp.sqrt(disc)
+        if q != 0.0:
+            t0 = q / a
+            t1 = c / q
+            roots = wp.vec3(1.0, wp.min(t0, t1), wp.max(t0, t1))
+    return roots
 
 
 @wp.func

@@ -1,7 +1,8 @@
-"""UsdGeom.Cube: the axis-aligned cube [−half, half]³ about the object origin (`size` is half
+"""UsdGeom.Cube: the axis-aligned cube [−half, half]³ about the object origin (params: half
 the edge)."""
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 from ..scene import SHAPE_CUBE
@@ -10,10 +11,17 @@ from .base import first_in_range
 KIND = SHAPE_CUBE
 
 
+def bounds(params) -> tuple[np.ndarray, np.ndarray]:
+    """Object-space box (lower, upper): the cube itself."""
+    half = params[0]
+    return np.array([-half, -half, -half]), np.array([half, half, half])
+
+
 @wp.func
-def intersect(o: wp.vec3, d: wp.vec3, half: float, t_min: float, t_max: float) -> float:
+def intersect(o: wp.vec3, d: wp.vec3, params: wp.vec4, t_min: float, t_max: float) -> float:
     """Nearest t in (t_min, t_max) where o + t·d meets the surface of [−half, half]³ (slabs),
     else t_max."""
+    half = params[0]
     t_near = -1.0e38
     t_far = 1.0e38
     for axis in range(3):
@@ -29,7 +37,7 @@ def intersect(o: wp.vec3, d: wp.vec3, half: float, t_min: float, t_max: float) -
 
 
 @wp.func
-def normal(p: wp.vec3, half: float) -> wp.vec3:
+def normal(p: wp.vec3, params: wp.vec4) -> wp.vec3:
     """Outward object-space normal of the face that the surface point p lies on (the dominant
     axis)."""
     ax = wp.abs(p[0])

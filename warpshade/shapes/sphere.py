@@ -1,36 +1,33 @@
-"""UsdGeom.Sphere: the sphere |p| = radius about the object origin (`size` is the radius)."""
+"""UsdGeom.Sphere: the sphere |p| = radius about the object origin (params: radius)."""
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
 from ..scene import SHAPE_SPHERE
-from .base import first_in_range
+from .base import first_in_range, quadratic_roots
 
 KIND = SHAPE_SPHERE
 
 
+def bounds(params) -> tuple[np.ndarray, np.ndarray]:
+    """Object-space box (lower, upper) of the sphere."""
+    r = params[0]
+    return np.array([-r, -r, -r]), np.array([r, r, r])
+
+
 @wp.func
-def intersect(o: wp.vec3, d: wp.vec3, radius: float, t_min: float, t_max: float) -> float:
+def intersect(o: wp.vec3, d: wp.vec3, params: wp.vec4, t_min: float, t_max: float) -> float:
     """Nearest t in (t_min, t_max) where o + t·d meets the sphere |p| = radius, else t_max."""
-    a = wp.dot(d, d)
-    b = wp.dot(o, d)
-    c = wp.dot(o, o) - radius * radius
-    disc = b * b - a * c
+    radius = params[0]
+    roots = quadratic_roots(wp.dot(d, d), wp.dot(o, d), wp.dot(o, o) - radius * radius)
     t_hit = t_max
-    if disc >= 0.0 and a > 0.0:
-        # Numerically stable roots: q = −(b + sign(b)·√disc), t = q/a and c/q.
-        q = -(b + wp.sign(b) * wp.sqrt(disc))
-        if b == 0.0:
-            q = -wp.sqrt(disc)
-        t0 = q / a
-        t1 = t0
-        if q != 0.0:
-            t1 = c / q
-        t_hit = first_in_range(wp.min(t0, t1), wp.max(t0, t1), t_min, t_max)
+    if roots[0] != 0.0:
+        t_hit = first_in_range(roots[1], roots[2], t_min, t_max)
     return t_hit
 
 
 @wp.func
-def normal(p: wp.vec3, radius: float) -> wp.vec3:
+def normal(p: wp.vec3, params: wp.vec4) -> wp.vec3:
     """Outward object-space normal at the surface point p (of length radius)."""
     return p

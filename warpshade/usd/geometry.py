@@ -1,4 +1,4 @@
-"""Gprims: UsdGeom.Mesh fan-triangulated into world space; Sphere and Cube kept analytic.
+"""Gprims: UsdGeom.Mesh fan-triangulated into world space (the analytic ones are `shapes`).
 
 Conventions (docs/contract.md, "Normals and sides"): triangles leave here counter-clockwise
 front-facing (leftHanded meshes and mirroring transforms are re-wound), with indexed unit
@@ -13,7 +13,6 @@ import numpy as np
 from pxr import UsdGeom
 
 from ..errors import SceneError
-from ..scene import SHAPE_CUBE, SHAPE_SPHERE
 from ..triangles import face_normals
 
 SMOOTH_SCHEMES = {"catmullClark", "loop"}
@@ -40,17 +39,8 @@ class MeshPart:
     color_index: np.ndarray = None  # (T, 3) int32 into colors
 
 
-@dataclasses.dataclass
-class ShapePart:
-    kind: int
-    world_from_object: np.ndarray  # (4, 4) float64, column convention
-    size: float                    # sphere radius or cube half edge
-    material: int
-    double_sided: bool
-    instance: int = -1
-
-
-def _fail(prim, attribute: str, message: str):
+def fail(prim, attribute: str, message: str):
+    """Raise a SceneError naming the prim, its layer and the attribute at fault."""
     raise SceneError(message, layer=_layer_of(prim), prim=str(prim.GetPath()), attribute=attribute)
 
 
@@ -85,15 +75,15 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     counts = np.asarray(counts, np.int32)
     fvi = np.asarray(fvi, np.int32)
     if len(fvi) >= 2**31 - 1:
-        _fail(prim, "faceVertexIndices", f"{len(fvi)} face-vertices is more than 2^31")
+        fail(prim, "faceVertexIndices", f"{len(fvi)} face-vertices is more than 2^31")
     if not np.all(np.isfinite(points)):
-        _fail(prim, "points", "has NaN or infinite coordinates")
+        fail(prim, "points", "has NaN or infinite coordinates")
     if np.any(counts < 0) or counts.sum(dtype=np.int64) != len(fvi):
-        _fail(prim, "faceVertexCounts", f"counts sum to {counts.sum(dtype=np.int64)} but "
+        fail(prim, "faceVertexCounts", f"counts sum to {counts.sum(dtype=np.int64)} but "
                                         f"faceVertexIndices has {len(fvi)} entries")
     if len(fvi) and (fvi.min() < 0 or fvi.max() >= len(points)):
         bad = fvi[(fvi < 0) | (fvi >= len(points))][0]
-        _fail(prim, "faceVertexIndices", f"index {bad} out of range ({len(points)} points)")
+        fail(prim, "faceVertexIndices", f"index {bad} out of range ({len(points)} points)")
 
     # Fan triangulation in face-vertex ("corner") index space: (s, s+k, s+k+1), k = 1..n-2.
     # Index arithmetic in int32: half the memory of NumPy's default on million-face meshes.
@@ -272,7 +262,7 @@ def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, di
                   f"(needs {expected}) are ignored", str(prim.GetPath()))
         return None
     if not np.all(np.isfinite(values)):
-        _fail(prim, attribute, "has NaN or infinite values")
+        fail(prim, attribute, "has NaN or infinite values")
     values = values[:expected].astype(np.float64)
     if interpolation in ("vertex", "varying"):
         return values, fvi[corners]
@@ -283,34 +273,11 @@ def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, di
     return values, np.zeros_like(corners)
 
 
-def read_shape(prim, time, world_from_object: np.ndarray, material_row: int) -> ShapePart:
-    """A UsdGeom.Sphere (radius) or Cube (size, centred) kept analytic."""
-    if prim.IsA(UsdGeom.Sphere):
-        kind, attribute = SHAPE_SPHERE, "radius"
-        size = UsdGeom.Sphere(prim).GetRadiusAttr().Get(time)
-    else:
-        kind, attribute = SHAPE_CUBE, "size"
-        size = UsdGeom.Cube(prim).GetSizeAttr().Get(time)
-        size = None if size is None else 0.5 * size
-    if size is None or not np.isfinite(size) or size <= 0:
-        _fail(prim, attribute, f"{size!r} is not a positive finite number")
-    return ShapePart(kind=kind, world_from_object=world_from_object, size=float(size),
-                     material=material_row,
-                     double_sided=bool(UsdGeom.Gprim(prim).GetDoubleSidedAttr().Get(time)))
-
-
-def shape_world_bounds(part: ShapePart) -> tuple[np.ndarray, np.ndarray]:
-    """World AABB of the shape's object-space box [-size, size]³."""
-    corners = np.array(np.meshgrid(*[[-part.size, part.size]] * 3)).reshape(3, -1).T
-    world = corners @ part.world_from_object[:3, :3].T + part.world_from_object[:3, 3]
-    return world.min(axis=0), world.max(axis=0)
-
-
 def transform_part(part, world_from_part: np.ndarray):
     """A mesh or shape part moved by a further 4×4 (instancing): points by the matrix, normals by
     its inverse transpose, winding re-wound under a mirroring matrix."""
     linear = world_from_part[:3, :3]
-    if isinstance(part, ShapePart):
+    if not isinstance(part, MeshPart):  # an analytic shape
         return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
     normals, _ = _normalize_rows((part.normals @ np.linalg.inv(linear)).astype(np.float32))
     per_corner = {"indices": part.indices, "normal_index": part.normal_index,

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import Instances, Shapes, Triangles, corners_at_first_entry
-from .geometry import shape_world_bounds
+from .shapes import shape_world_bounds
 
 
 def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=()):
@@ -123,7 +123,7 @@ def shape_arrays(parts, origin) -> Shapes:
         kind=np.array([p.kind for p, _ in parts], np.int32),
         object_from_world=np.array([np.linalg.inv(moved @ p.world_from_object)
                                     for p, _ in parts], np.float32).reshape(n, 4, 4),
-        size=np.array([p.size for p, _ in parts], np.float32),
+        params=np.array([p.params for p, _ in parts], np.float32).reshape(n, 4),
         material=np.array([p.material for p, _ in parts], np.int32),
         double_sided=np.array([int(p.double_sided) for p, _ in parts], np.int32),
         prim=np.array([i for _, i in parts], np.int32),

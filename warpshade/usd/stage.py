@@ -13,13 +13,13 @@ from ..scene import Camera, Materials, Scene
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
-from .geometry import MeshPart, read_mesh, read_shape, transform_part
+from .geometry import MeshPart, read_mesh, transform_part
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
 from .opening import first_line
 from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
+from .shapes import SHAPE_TYPES, read_shape
 
-SHAPE_TYPES = (UsdGeom.Sphere, UsdGeom.Cube)
 # A prototype used at least this often is kept once and placed per instance (two levels);
 # below it, instances are flattened into the one world-space BVH.
 TWO_LEVEL_MIN_USES = 2

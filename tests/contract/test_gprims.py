@@ -1,0 +1,125 @@
+"""Every analytic gprim against a fine tessellation of it with analytic normals (tests/
+tessellation.py, written from the schema), rendered through the library with shadows, a
+specular highlight and a floor: the same picture but for edge pixels.
+
+Tolerance: a pixel differs when any channel is off by more than PIXEL_LIMIT; at most
+EDGE_FRACTION of the pixels may differ. The 512-gon's chords lie up to 2·10⁻⁵ radii inside the
+circle, so the pixels that differ are on the silhouette and where the highlight changes fast
+near it (measured: 0 to 6 of 19 200 pixels, ≤ 0.04 %); a shape drawn wrong (a cone upside down,
+`test_the_comparison_sees_a_wrong_shape`) differs on several percent."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import UsdGeom
+
+from tests import tessellation
+from tests.stages import (bind, distant_light, new_stage, perspective_camera, phong_material,
+                          quad, render, rotation_to, set_matrix, sphere_light)
+from warpshade import SceneError
+
+W, H = 160, 120
+PIXEL_LIMIT = 0.02
+EDGE_FRACTION = 0.002
+
+
+def placement(axis_tilt=(0.3, 1.0, 0.2), stretch=(1.0, 0.8, 1.3)):
+    """A rotation and a non-uniform scale, lifted above the floor."""
+    m = rotation_to(axis_tilt) @ np.diag(list(stretch) + [1.0])
+    m[:3, 3] = (0.1, 1.2, 0.0)
+    return m
+
+
+def framed_stage(build, world_from_prim):
+    """Camera, lights (one shadowing), a floor, and `build(stage, path)`'s gprim placed by
+    `world_from_prim`."""
+    stage = new_stage()
+    look = np.eye(4)
+    look[:3, :3] = rotation_to((0.35, 0.45, 1.0))[:3, :3]
+    look[:3, 3] = np.array([0.35, 0.45, 1.0]) / np.linalg.norm([0.35, 0.45, 1.0]) * 5.0
+    look[:3, 3] += (0.0, 1.0, 0.0)
+    perspective_camera(stage, world_from_camera=look)
+    distant_light(stage, "/Sun", (0.4, 0.8, 0.5), intensity=0.5, shadow=True)
+    sphere_light(stage, "/Lamp", (-2.0, 3.0, 2.5), intensity=2.5)
+    floor = quad(stage, "/Floor", half=4.0)
+    set_matrix(floor.GetPrim(), rotation_to((0, 1, 0)))
+    material = phong_material(stage, "/M", ambient=(0.05, 0.05, 0.05), diffuse=(0.7, 0.5, 0.3),
+                              specular=(0.3, 0.3, 0.3), shininess=20.0)
+    gprim = build(stage, "/Shape")
+    set_matrix(gprim.GetPrim(), world_from_prim)
+    bind(gprim, material)
+    return stage
+
+
+def compare(analytic, mesh, world_from_prim):
+    a = render(framed_stage(analytic, world_from_prim), (W, H))
+    b = render(framed_stage(mesh, world_from_prim), (W, H))
+    return a, b, np.abs(a - b).max(axis=2) > PIXEL_LIMIT
+
+
+def gprim(type_name, **attributes):
+    """A builder of a prim of `type_name` with these attribute values."""
+    def build(stage, path):
+        prim = stage.DefinePrim(path, type_name)
+        for name, value in attributes.items():
+            prim.GetAttribute(name).Set(value)
+        return UsdGeom.Gprim(prim)
+    return build
+
+
+def cylinder(radius, height, axis):
+    return gprim("Cylinder", radius=radius, height=height, axis=axis)
+
+
+def cone(radius, height, axis):
+    return gprim("Cone", radius=radius, height=height, axis=axis)
+
+
+def cylinder_1(bottom, top, height, axis):
+    return gprim("Cylinder_1", radiusBottom=bottom, radiusTop=top, height=height, axis=axis)
+
+
+def revolution(profile, axis, caps=True):
+    return lambda stage, path: tessellation.revolution(stage, path, profile, axis, caps=caps)
+
+
+CASES = {
+    "cylinder-Z": (cylinder(0.6, 1.5, "Z"), revolution(tessellation.frustum_profile(0.6, 0.6, 1.5), "Z")),
+    "cylinder-X": (cylinder(0.5, 1.8, "X"), revolution(tessellation.frustum_profile(0.5, 0.5, 1.8), "X")),
+    "cone-Y": (cone(0.7, 1.6, "Y"), revolution(tessellation.frustum_profile(0.7, 0.0, 1.6), "Y")),
+    "cone-X": (cone(0.6, 1.4, "X"), revolution(tessellation.frustum_profile(0.6, 0.0, 1.4), "X")),
+    "cylinder_1-Z": (cylinder_1(0.8, 0.3, 1.2, "Z"),
+                     revolution(tessellation.frustum_profile(0.8, 0.3, 1.2), "Z")),
+    "cylinder_1-Y": (cylinder_1(0.25, 0.7, 1.4, "Y"),
+                     revolution(tessellation.frustum_profile(0.25, 0.7, 1.4), "Y")),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_analytic_gprim_matches_its_fine_tessellation(name):
+    analytic, mesh = CASES[name]
+    a, b, differs = compare(analytic, mesh, placement())
+    assert (a[..., 3] > 0).sum() > 0.2 * W * H  # the shape and the floor fill the view
+    fraction = differs.mean()
+    assert fraction <= EDGE_FRACTION, f"{name}: {fraction:.2%} of pixels differ"
+
+
+def test_the_comparison_sees_a_wrong_shape():
+    """A cone against the tessellation of one with its apex at −height/2."""
+    _, _, differs = compare(cone(0.7, 1.6, "Y"),
+                            revolution(tessellation.frustum_profile(0.0, 0.7, 1.6), "Y"),
+                            placement())
+    assert differs.mean() > 10 * EDGE_FRACTION
+
+
+@pytest.mark.parametrize("prim_type, attribute, value", [
+    ("Cylinder", "radius", -1.0), ("Cone", "height", 0.0), ("Cylinder_1", "radiusTop", -0.5),
+    ("Cylinder", "height", float("nan")), ("Cone", "axis", "W"),
+])
+def test_a_bad_dimension_names_the_prim_and_attribute(prim_type, attribute, value):
+    stage = new_stage()
+    perspective_camera(stage, world_from_camera=np.eye(4))
+    prim = stage.DefinePrim("/Bad", prim_type)
+    prim.GetAttribute(attribute).Set(value)
+    with pytest.raises(SceneError, match=f"/Bad.*{attribute}|{attribute}.*/Bad"):
+        render(stage, (8, 6))
