@@ -9,9 +9,11 @@ near it (measured: 0 to 6 of 19 200 pixels, ≤ 0.04 %); a shape drawn wrong (a 
 `test_the_comparison_sees_a_wrong_shape`) differs on several percent."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
-from pxr import UsdGeom
+from pxr import Gf, UsdGeom
 
 from tests import tessellation
 from tests.stages import (bind, distant_light, new_stage, perspective_camera, phong_material,
@@ -79,6 +81,14 @@ def cylinder_1(bottom, top, height, axis):
     return gprim("Cylinder_1", radiusBottom=bottom, radiusTop=top, height=height, axis=axis)
 
 
+def capsule(radius, height, axis):
+    return gprim("Capsule", radius=radius, height=height, axis=axis)
+
+
+def capsule_1(bottom, top, height, axis):
+    return gprim("Capsule_1", radiusBottom=bottom, radiusTop=top, height=height, axis=axis)
+
+
 def revolution(profile, axis, caps=True):
     return lambda stage, path: tessellation.revolution(stage, path, profile, axis, caps=caps)
 
@@ -92,6 +102,14 @@ CASES = {
                      revolution(tessellation.frustum_profile(0.8, 0.3, 1.2), "Z")),
     "cylinder_1-Y": (cylinder_1(0.25, 0.7, 1.4, "Y"),
                      revolution(tessellation.frustum_profile(0.25, 0.7, 1.4), "Y")),
+    "capsule-Z": (capsule(0.45, 1.0, "Z"),
+                  revolution(tessellation.capsule_profile(0.45, 0.45, 1.0), "Z", caps=False)),
+    "capsule-X": (capsule(0.4, 1.2, "X"),
+                  revolution(tessellation.capsule_profile(0.4, 0.4, 1.2), "X", caps=False)),
+    "capsule_1-Y": (capsule_1(0.7, 0.3, 1.0, "Y"),
+                    revolution(tessellation.capsule_profile(0.7, 0.3, 1.0), "Y", caps=False)),
+    "capsule_1-Z": (capsule_1(0.2, 0.6, 0.9, "Z"),
+                    revolution(tessellation.capsule_profile(0.2, 0.6, 0.9), "Z", caps=False)),
 }
 
 
@@ -112,9 +130,35 @@ def test_the_comparison_sees_a_wrong_shape():
     assert differs.mean() > 10 * EDGE_FRACTION
 
 
+def test_the_capsule_is_the_tangent_hull_not_a_cone_between_equators():
+    """Capsule_1 against the naive shape: hemispheres joined at their equators by a cone."""
+    bottom, top, height = 0.7, 0.3, 1.0
+    h = 0.5 * height
+    naive = ([(bottom * math.cos(a), -h + bottom * math.sin(a), math.cos(a), math.sin(a))
+              for a in np.linspace(-math.pi / 2, 0.0, 128)]
+             + [(top * math.cos(a), h + top * math.sin(a), math.cos(a), math.sin(a))
+                for a in np.linspace(0.0, math.pi / 2, 128)])
+    _, _, differs = compare(capsule_1(bottom, top, height, "Y"), revolution(naive, "Y", False),
+                            placement())
+    assert differs.mean() > 10 * EDGE_FRACTION
+
+
+def test_a_capsule_that_holds_one_sphere_in_the_other_is_the_larger_sphere():
+    """|radiusBottom − radiusTop| ≥ height: the hull is the larger sphere, at its end."""
+    def sphere(stage, path):
+        group = UsdGeom.Xform.Define(stage, path)  # placed as the capsule, its material bound
+        s = UsdGeom.Sphere.Define(stage, path + "/Ball")
+        s.CreateRadiusAttr(0.9)
+        s.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.0, 0.25))
+        return group
+    a, b, differs = compare(capsule_1(0.2, 0.9, 0.5, "Z"), sphere, placement())
+    assert differs.mean() == 0.0
+
+
 @pytest.mark.parametrize("prim_type, attribute, value", [
     ("Cylinder", "radius", -1.0), ("Cone", "height", 0.0), ("Cylinder_1", "radiusTop", -0.5),
     ("Cylinder", "height", float("nan")), ("Cone", "axis", "W"),
+    ("Capsule", "height", -1.0), ("Capsule_1", "radiusBottom", float("inf")),
 ])
 def test_a_bad_dimension_names_the_prim_and_attribute(prim_type, attribute, value):
     stage = new_stage()

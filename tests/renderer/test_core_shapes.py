@@ -71,7 +71,8 @@ def scale(x, y, z):
 
 def test_every_shape_kind_is_registered_once_with_its_interface():
     kinds = [shape.KIND for shape in shapes.SHAPES]
-    assert sorted(kinds) == sorted({scene.SHAPE_SPHERE, scene.SHAPE_CUBE, scene.SHAPE_CYLINDER})
+    assert sorted(kinds) == sorted({scene.SHAPE_SPHERE, scene.SHAPE_CUBE, scene.SHAPE_CYLINDER,
+                                    scene.SHAPE_CAPSULE})
     for shape in shapes.SHAPES:
         assert callable(shape.intersect) and callable(shape.normal) and callable(shape.bounds)
 
@@ -158,13 +159,40 @@ def test_cylinder_cone_and_frustum_hits_and_normals_in_closed_form():
                                         [0, 0, 1], frustum_side], atol=1e-6)
 
 
+def test_capsule_hits_and_normals_in_closed_form():
+    """Spheres joined by the cone tangent to both: a capsule (0.5, 0.5, 0.5) and a cone-sphere
+    (1, 0.5, 1), whose tangent line ρ·cos α + z·sin α = 0.75 (sin α = 1/4) touches the bottom
+    sphere at z = −0.75, above its equator: at z = −0.9 the surface is still that sphere."""
+    k = scene.SHAPE_CAPSULE
+    capsule, cone_sphere = (0.5, 0.5, 0.5), (1.0, 0.5, 1.0)
+    cos_a = math.sqrt(1.0 - 1.0 / 16.0)
+    t, n = trace([
+        (k, np.eye(4), capsule, (5, 0, 0), (-1, 0, 0)),          # the cylinder
+        (k, np.eye(4), capsule, (0, 0, 5), (0, 0, -1)),          # the top sphere's pole
+        (k, np.eye(4), capsule, (0.3, 0, 5), (0, 0, -1)),        # the top sphere, z = 0.9
+        (k, np.eye(4), capsule, (0.6, 0, 5), (0, 0, -1)),        # beside it: a miss
+        (k, np.eye(4), cone_sphere, (0, 0, -5), (0, 0, 1)),      # the bottom pole, z = −2
+        (k, np.eye(4), cone_sphere, (5, 0, 0), (-1, 0, 0)),      # the cone
+        (k, np.eye(4), cone_sphere, (5, 0, -1.5), (-1, 0, 0)),   # the bottom sphere
+        (k, np.eye(4), cone_sphere, (5, 0, -0.9), (-1, 0, 0)),   # the sphere above its equator
+        (k, np.eye(4), cone_sphere, (0, 0, 0), (0, 0, 1)),       # from inside: the top pole, z = 1.5
+    ])
+    rho_09 = math.sqrt(1.0 - 0.01)
+    np.testing.assert_allclose(t, [4.5, 4.0, 4.1, MISS, 3.0, 5.0 - 0.75 / cos_a,
+                                   5.0 - math.sqrt(0.75), 5.0 - rho_09, 1.5], rtol=1e-6)
+    hit = t < MISS
+    np.testing.assert_allclose(n[hit], [[1, 0, 0], [0, 0, 1], [0.6, 0, 0.8], [0, 0, -1],
+                                        [cos_a, 0, 0.25], [math.sqrt(0.75), 0, -0.5],
+                                        [rho_09, 0, 0.1], [0, 0, 1]], atol=1e-6)
+
+
 def test_shape_bounds_enclose_every_hit_under_any_transform():
     """The world box of each shape (its object box through the matrix) holds every point that
     rays from all around hit, under a random rotation, shear and scale."""
     from warpshade.usd.shapes import ShapePart, shape_world_bounds
     rng = np.random.default_rng(7)
     params = {scene.SHAPE_SPHERE: (0.7,), scene.SHAPE_CUBE: (0.5,),
-              scene.SHAPE_CYLINDER: (0.4, 0.9, 0.6)}
+              scene.SHAPE_CYLINDER: (0.4, 0.9, 0.6), scene.SHAPE_CAPSULE: (0.5, 0.2, 0.4)}
     for kind, p in params.items():
         m = np.eye(4)
         m[:3, :3] = rng.normal(size=(3, 3))

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from . import cube, cylinder, sphere
+from . import capsule, cube, cylinder, sphere
 from .base import outward_world_normal
 
 # The registered shapes, each tested against its kind.
@@ -27,6 +27,7 @@ SHAPES = (
     sphere,
     cube,
     cylinder,
+    capsule,
 )
 _BY_KIND = {shape.KIND: shape for shape in SHAPES}
 

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 from pxr import UsdGeom
 
-from ..scene import SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_SPHERE
+from ..scene import SHAPE_CAPSULE, SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_SPHERE
 from ..shapes import object_bounds
 from .geometry import fail
 
@@ -71,13 +71,36 @@ def _cylinder_1(prim, time):
     return SHAPE_CYLINDER, (bottom, top, 0.5 * _value(prim, "height", time))
 
 
-# The analytic gprim types and their readers: (kind, params) from the prim's attributes.
+def _capsule_hull(bottom: float, top: float, half: float):
+    """A capsule, or the larger sphere (moved along the spine) when it holds the other."""
+    if abs(bottom - top) >= 2.0 * half:
+        return (SHAPE_SPHERE, (bottom,), -half) if bottom > top else (SHAPE_SPHERE, (top,), half)
+    return SHAPE_CAPSULE, (bottom, top, half)
+
+
+def _capsule(prim, time):
+    r = _value(prim, "radius", time)
+    return _capsule_hull(r, r, 0.5 * _value(prim, "height", time, positive=False))
+
+
+def _capsule_1(prim, time):
+    bottom = _value(prim, "radiusBottom", time, positive=False)
+    top = _value(prim, "radiusTop", time, positive=False)
+    if bottom == 0 and top == 0:
+        fail(prim, "radiusTop", "radiusTop and radiusBottom are both 0")
+    return _capsule_hull(bottom, top, 0.5 * _value(prim, "height", time, positive=False))
+
+
+# The analytic gprim types and their readers: (kind, params) from the prim's attributes, or
+# (kind, params, offset) for a shape whose origin lies `offset` along the prim's spine.
 READERS = {
     UsdGeom.Sphere: _sphere,
     UsdGeom.Cube: _cube,
     UsdGeom.Cylinder: _cylinder,
     UsdGeom.Cone: _cone,
     UsdGeom.Cylinder_1: _cylinder_1,
+    UsdGeom.Capsule: _capsule,
+    UsdGeom.Capsule_1: _capsule_1,
 }
 SHAPE_TYPES = tuple(READERS)
 
@@ -86,14 +109,16 @@ def read_shape(prim, time, world_from_object: np.ndarray, material_row: int) -> 
     """An analytic gprim (one of SHAPE_TYPES) at its world placement. Raises SceneError naming
     the attribute for a dimension that is not a positive finite number or an unknown axis."""
     reader = next(r for t, r in READERS.items() if prim.IsA(t))
-    kind, params = reader(prim, time)
+    kind, params, *offset = reader(prim, time)
     prim_from_object = np.eye(4)
     axis_attr = prim.GetAttribute("axis")
     if axis_attr:
         axis = axis_attr.Get(time)
         if axis not in _AXES:
             fail(prim, "axis", f"{axis!r} is not X, Y or Z")
-        prim_from_object = _AXES[axis]
+        prim_from_object = _AXES[axis].copy()
+    if offset:
+        prim_from_object[:3, 3] = prim_from_object[:3, 2] * offset[0]
     return ShapePart(kind=kind, world_from_object=world_from_object @ prim_from_object,
                      params=tuple(params) + (0.0,) * (4 - len(params)), material=material_row,
                      double_sided=bool(UsdGeom.Gprim(prim).GetDoubleSidedAttr().Get(time)))
