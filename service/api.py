@@ -54,6 +54,7 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
                               "the frames.")
     app.state.settings, app.state.store = settings, store
     _install_error_handlers(app)
+    app.add_middleware(BodyLimit, limit=settings.max_json_bytes, streamed=("/v1/scenes",))
     auth = [Depends(_token_check(settings.token))]
     app.include_router(routes_scenes.router(settings, store), prefix="/v1", dependencies=auth)
     app.include_router(routes_jobs.router(settings, store, on_queued or (lambda job_id: None)),
@@ -81,6 +82,42 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
 
     app.mount("/dashboard", StaticFiles(directory=DASHBOARD), name="dashboard")
     return app
+
+
+class BodyLimit:
+    """Refuse a request body over `limit` bytes with a 413 naming the limit, before any route
+    reads it: the body is read here (at most `limit` + 1 bytes) and handed on. Paths in
+    `streamed` (uploads, which bound their own stream) pass untouched."""
+
+    def __init__(self, app, limit: int, streamed: tuple[str, ...] = ()):
+        self.app, self.limit, self.streamed = app, limit, streamed
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["path"] in self.streamed:
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers") or ()).get(b"content-length", b"")
+        too_big = declared.isdigit() and int(declared) > self.limit
+        chunks, size = [], 0
+        while not too_big:
+            message = await receive()
+            if message["type"] != "http.request":
+                chunks.append(message)
+                break
+            size += len(message.get("body", b""))
+            too_big = size > self.limit
+            chunks.append(message)
+            if not message.get("more_body", False):
+                break
+        if too_big:
+            response = JSONResponse(status_code=413, content={
+                "detail": f"body: more than this service's limit of {self.limit} bytes "
+                          "(max_json_bytes)"})
+            return await response(scope, receive, send)
+
+        async def replay():
+            return chunks.pop(0) if chunks else await receive()
+
+        return await self.app(scope, replay, send)
 
 
 def _token_check(token: str | None):

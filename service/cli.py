@@ -41,6 +41,16 @@ SERVICE_MODULES = ("fastapi", "starlette", "pydantic", "uvicorn", "sqlalchemy", 
                    "procrastinate", "httpx")
 
 
+# `serve`'s limits on what one request may ask for (ServiceSettings fields), as flags.
+LIMIT_FLAGS = (("--max-pixels", "max_pixels_per_frame"),
+               ("--max-rays-per-frame", "max_rays_per_frame"),
+               ("--max-rays-per-job", "max_rays_per_job"),
+               ("--max-scene-prims", "max_scene_prims"),
+               ("--max-scene-dependencies", "max_scene_dependencies"),
+               ("--max-json-bytes", "max_json_bytes"),
+               ("--preview-max-side", "preview_max_side"))
+
+
 def add_commands(commands) -> None:
     """Register serve, worker, submit, jobs, status, cancel, pause, resume, retry, logs,
     workers."""
@@ -65,6 +75,10 @@ def add_commands(commands) -> None:
     serve.add_argument("--max-samples", type=int,
                        default=defaults["max_samples_per_frame"].default,
                        help=help_of("max_samples_per_frame"))
+    for flag, name in LIMIT_FLAGS:
+        serve.add_argument(flag, type=int, dest=name, metavar="N",
+                           default=defaults[name].default,
+                           help=f"{help_of(name)} (default {defaults[name].default})")
     _worker_options(serve)
     serve.set_defaults(run=_serve)
 
@@ -187,7 +201,8 @@ def _serve(args) -> int:
     settings = _settings(args, host=args.host, port=args.port, workers=args.workers,
                          scene_root=Path(args.scene_root) if args.scene_root else None,
                          max_upload_bytes=int(args.max_upload_mb * (1 << 20)),
-                         max_frames=args.max_frames, max_samples_per_frame=args.max_samples)
+                         max_frames=args.max_frames, max_samples_per_frame=args.max_samples,
+                         **{name: getattr(args, name) for _, name in LIMIT_FLAGS})
     return Service(settings).run()
 
 

@@ -6,7 +6,14 @@ The render settings are a `RenderSettings`, built and checked by the settings ta
 (warpshade/settings.py) exactly as `warpshade render` builds them; the frames are a FRAMESPEC
 read by warpshade/frames.py (`101:109x2`, `1-9`, `1,5,10`), whole frames from 0. A job's
 output template takes the frame as `####` or `$F4`, as `warpshade render -o` does, or as the
-format field `{frame}`, with `{job}` and `{name}`."""
+format field `{frame}` (`{frame:04d}`: zero-padded, at most `MAX_FRAME_PAD` digits), with
+`{job}` and `{name}`; no other fields, conversions or format specs. Each frame's path is
+normalised (`a//./b` is `a/b`), so two templates that name one file collide; names starting
+with "." are the workers' temporary files and refused.
+
+The scene's assets and size are checked by service/assets.py; the work a job asks for (pixels
+a frame, rays a frame and a job) is bounded by the service's limits, each refused with a 422
+naming the limit, and the limits travel with the job (`render["limits"]`) for the workers."""
 from __future__ import annotations
 
 import dataclasses
@@ -15,10 +22,12 @@ import re
 import string
 from pathlib import Path, PurePosixPath
 
-from warpshade.errors import SettingsError
+from warpshade.errors import SceneError, SettingsError
 from warpshade.frames import frame_path, has_frame_token, parse_framespec
-from warpshade.settings import JOB_SETTINGS, RenderSettings
+from warpshade.settings import (DEFAULT_LIGHT_SAMPLES, DEFAULT_MAX_RAYS, JOB_SETTINGS,
+                                RenderSettings)
 
+from .assets import Confinement
 from .errors import InvalidRequest
 from .settings import ServiceSettings
 
@@ -29,6 +38,14 @@ SCENE_FORMATS = {"usda": (b"#usda",), "usdc": (b"PXR-USDC",), "usdz": (b"PK\x03\
                  "usd": (b"#usda", b"PXR-USDC")}
 DEFAULT_OUTPUT = "{job}/{name}.{frame:04d}.exr"
 OUTPUT_FIELDS = {"job", "name", "frame"}
+# `{frame}`'s only format spec: zero padding to 1..MAX_FRAME_PAD digits (`{frame:04d}`).
+MAX_FRAME_PAD = 9
+FRAME_SPEC = re.compile(r"(?:0[1-9]d?|d)?")
+# A frame's output path, relative to DIR/outputs: UTF-8 bytes in all and in one component.
+MAX_OUTPUT_PATH = 1024
+MAX_OUTPUT_COMPONENT = 255
+# Job ids at submit are not known yet: the length check fills in one this long.
+JOB_ID_SAMPLE = 10 ** 12
 NAME_CHARACTERS = re.compile(r"[^A-Za-z0-9._-]+")
 MAX_NAME = 100
 
@@ -47,6 +64,7 @@ class JobSpec:
     settings: RenderSettings = dataclasses.field(default_factory=RenderSettings)
     max_samples: int | None = None  # the service's width · height · spp limit at submission
     paused: bool = False       # submitted on hold: no frame runs until the job is resumed
+    limits: dict = dataclasses.field(default_factory=dict)  # what the workers enforce again
 
     @property
     def render(self) -> dict:
@@ -55,7 +73,8 @@ class JobSpec:
         the stage, and the origin time: every frame is rendered camera-relative to the camera
         at the job's first frame, as `warpshade render --frames` does (see scene_cache.py)."""
         limit = {} if self.max_samples is None else {"max_samples": self.max_samples}
-        return {**self.settings.job_values(), **limit, "origin_time": self.frames[0]}
+        limits = {"limits": self.limits} if self.limits else {}
+        return {**self.settings.job_values(), **limit, **limits, "origin_time": self.frames[0]}
 
     def output_path(self, job_id: int, frame: int) -> str:
         """The frame's output, relative to DIR/outputs (POSIX separators)."""
@@ -63,14 +82,18 @@ class JobSpec:
 
 
 def _fill(template: str, job_id: int, name: str, frame: int) -> str:
-    """An output template's fields, then its frame tokens (#### / $F4), filled in."""
-    return frame_path(template.format(job=job_id, name=name, frame=frame), frame)
+    """An output template's fields, then its frame tokens (#### / $F4), filled in, as a
+    normal POSIX path (no empty or "." components)."""
+    filled = frame_path(template.format(job=job_id, name=name, frame=frame), frame)
+    return PurePosixPath(filled).as_posix()
 
 
 def render_settings(render: dict, frame: int, threads: int = 1) -> RenderSettings:
     """The warpshade settings of one frame of a job, from the job's stored `render` (the frame
-    is the USD time code)."""
-    return RenderSettings.from_job_values(render, time=float(frame), threads=threads)
+    is the USD time code), with the job's ray limit a frame as the render's ray budget."""
+    rays = render.get("limits", {}).get("rays_per_frame", DEFAULT_MAX_RAYS)
+    return RenderSettings.from_job_values(render, time=float(frame), threads=threads,
+                                          max_rays=rays)
 
 
 def parse_frames(text: str, limit: int) -> tuple[int, ...]:
@@ -94,6 +117,7 @@ def check_render(values: dict, service: ServiceSettings) -> RenderSettings:
         if settings.resolution is not None:
             check_samples(settings.resolution, settings.spp, service.max_samples_per_frame,
                           where="")
+            check_pixels(settings.resolution, service.max_pixels_per_frame, where="")
     except SettingsError as error:
         raise InvalidRequest(error.field or "render", error.reason) from None
     return settings
@@ -110,33 +134,118 @@ def check_samples(resolution, spp: int, limit: int | None,
                             field="resolution")
 
 
-def check_output_template(template: str) -> str:
+def check_pixels(resolution, limit: int | None, where: str = " (from the stage)") -> None:
+    """A frame's width · height within the service's `limit` (SettingsError naming the
+    resolution otherwise)."""
+    width, height = resolution
+    if limit is not None and width * height > limit:
+        raise SettingsError(f"{width}x{height}{where} is {width * height} pixels, more than this "
+                            f"service's limit of {limit} (max_pixels_per_frame)",
+                            field="resolution")
+
+
+def check_frame(resolution, spp: int, render: dict) -> None:
+    """A worker's check of a frame whose resolution came from the stage: the job's sample and
+    pixel limits (SettingsError naming the resolution)."""
+    check_samples(resolution, spp, render.get("max_samples"))
+    check_pixels(resolution, render.get("limits", {}).get("pixels_per_frame"))
+
+
+def check_work(settings: RenderSettings, stage, lights: int, frames: int,
+               service: ServiceSettings) -> None:
+    """The rays a job asks for at most, W·H·spp·(1 + shadow rays per camera ray) a frame
+    (every light shadowed, `light_samples` each in physical units), within the service's
+    limits a frame and a job; the pixels of a resolution the stage gives, too. Raises
+    InvalidRequest naming the limit. A stage whose render settings do not read is left to the
+    worker (its frame fails saying why)."""
+    from pxr import Usd
+
+    from warpshade.usd import camera as cameras
+
+    try:
+        time = Usd.TimeCode(stage.GetStartTimeCode()) if stage.HasAuthoredTimeCodeRange() \
+            else Usd.TimeCode.EarliestTime()
+        found = cameras.find_render_settings(stage)
+        resolution = settings.resolution
+        if resolution is None:
+            resolution = cameras.settings_resolution(found, time) or cameras.DEFAULT_RESOLUTION
+            check_samples(resolution, settings.spp, service.max_samples_per_frame)
+            check_pixels(resolution, service.max_pixels_per_frame)
+        units = settings.light_units or cameras.settings_light_units(found, time) or "classic"
+        samples = (settings.light_samples or cameras.settings_light_samples(found, time)
+                   or DEFAULT_LIGHT_SAMPLES) if units == "physical" else 1
+    except SceneError:
+        return
+    except SettingsError as error:
+        raise InvalidRequest(error.field or "resolution", error.reason) from None
+    width, height = resolution
+    shadow_rays = max(lights, 1) * samples  # a stage without lights gets a headlight
+    per_frame = width * height * settings.spp * (1 + shadow_rays)
+    for limit, name, rays, what in (
+            (service.max_rays_per_frame, "max_rays_per_frame", per_frame, "a frame"),
+            (service.max_rays_per_job, "max_rays_per_job", per_frame * frames,
+             f"{frames} frames")):
+        if rays > limit:
+            raise InvalidRequest(
+                "frames" if what != "a frame" else "spp",
+                f"{width}x{height} at {settings.spp} spp with up to {shadow_rays} shadow rays "
+                f"per camera ray is up to {rays:.3g} rays for {what}, more than this "
+                f"service's limit of {limit:.3g} ({name})")
+
+
+def check_output_template(template: str, name: str = "scene", frames=(1,)) -> str:
     """A template for frame paths relative to DIR/outputs that cannot leave it."""
     if not isinstance(template, str) or not template:
         raise InvalidRequest("output", "is empty")
+    if any(ord(c) < 32 or ord(c) == 127 for c in template):
+        raise InvalidRequest("output", f"{template!r} holds a control character")
     try:
-        fields = {name for _, name, _, _ in string.Formatter().parse(template) if name is not None}
+        parsed = list(string.Formatter().parse(template))
     except ValueError as error:
         raise InvalidRequest("output", f"{template!r} is not a valid template ({error}); "
                                        "fields: {job}, {name}, {frame}") from None
-    # Only the bare names: "{name.__class__}" or "{frame[0]}" would reach into objects.
-    unknown = fields - OUTPUT_FIELDS
-    if unknown:
-        raise InvalidRequest("output", f"unknown field {{{sorted(unknown)[0]}}}; allowed: "
-                                       "{job}, {name}, {frame}")
-    try:
-        sample = _fill(template, 1, "scene", 1)
-    except (ValueError, TypeError) as error:
-        raise InvalidRequest("output", f"{template!r} is not a valid template ({error})") from None
+    fields = set()
+    for _, field, spec, conversion in parsed:
+        if field is None:
+            continue
+        # Only the bare names: "{name.__class__}" or "{frame[0]}" would reach into objects,
+        # "{job:{frame}}" would take a width from the frame number.
+        if field not in OUTPUT_FIELDS:
+            raise InvalidRequest("output", f"unknown field {{{field}}}; allowed: "
+                                           "{job}, {name}, {frame}")
+        if conversion is not None or (spec and field != "frame") or \
+                (field == "frame" and not FRAME_SPEC.fullmatch(spec)):
+            raise InvalidRequest("output", f"{{{field}{'!' + conversion if conversion else ''}"
+                                           f"{':' + spec if spec else ''}}} is not allowed: "
+                                           "{job} and {name} take no format, {frame} only a "
+                                           f"zero padding of 1 to {MAX_FRAME_PAD} digits "
+                                           "({frame:04d})")
+        fields.add(field)
+    if any(len(m) > MAX_FRAME_PAD for m in re.findall(r"#+", template)) or any(
+            int(d) > MAX_FRAME_PAD for d in re.findall(r"\$F(\d+)", template)):
+        raise InvalidRequest("output", f"{template!r}: a frame token pads to at most "
+                                       f"{MAX_FRAME_PAD} digits")
     if "frame" not in fields and not has_frame_token(template):
         raise InvalidRequest("output", "must contain {frame}, #### or $F4, else every frame "
                                        "writes one file")
-    path = PurePosixPath(sample)
-    if "\\" in template or path.is_absolute() or ".." in path.parts or "." in path.parts:
+    sample = _fill(template, JOB_ID_SAMPLE, name, max(frames))
+    path = PurePosixPath(template.replace("{", "").replace("}", ""))
+    if "\\" in template or path.is_absolute() or ".." in PurePosixPath(sample).parts \
+            or ".." in template.split("/"):
         raise InvalidRequest("output", f"{template!r} must stay inside the output root "
-                                       "(a relative path without '.', '..' or '\\')")
+                                       "(a relative path without '..' or '\\')")
+    if any(part.startswith(".") for part in PurePosixPath(sample).parts):
+        raise InvalidRequest("output", f"{template!r}: a name starting with '.' is reserved "
+                                       "for the workers' temporary files")
     if not sample.lower().endswith(".exr"):
         raise InvalidRequest("output", f"{template!r} must end in .exr")
+    encoded = sample.encode("utf-8", "surrogatepass")
+    if len(encoded) > MAX_OUTPUT_PATH or any(
+            len(part.encode("utf-8", "surrogatepass")) > MAX_OUTPUT_COMPONENT
+            for part in PurePosixPath(sample).parts):
+        raise InvalidRequest("output", f"a frame's path is {len(encoded)} bytes; at most "
+                                       f"{MAX_OUTPUT_PATH} in all and {MAX_OUTPUT_COMPONENT} "
+                                       "a name")
     return template
 
 
@@ -194,7 +303,19 @@ def make_spec(settings: ServiceSettings, *, scene: str, frames: str = "1", prior
     stem_of = found["scene"][1] if found.get("scene") else scene_path
     frame_list = parse_frames(frames, settings.max_frames)
     job_settings = check_render(render, settings)
-    return JobSpec(scene=scene, scene_path=scene_path, name=job_name(name, stem_of),
-                   frames=frame_list, settings=job_settings, priority=priority,
-                   output=check_output_template(output),
-                   max_samples=settings.max_samples_per_frame, paused=paused)
+    job = job_name(name, stem_of)
+    template = check_output_template(output, job, frame_list)
+    confinement = Confinement.of(settings)
+    try:
+        size, stage = confinement.check_scene(scene_path)
+    except SceneError as error:
+        raise InvalidRequest("scene", str(error)) from None
+    if stage is not None:
+        check_work(job_settings, stage, size.lights, len(frame_list), settings)
+    limits = {"pixels_per_frame": settings.max_pixels_per_frame,
+              "rays_per_frame": min(settings.max_rays_per_frame,
+                                    settings.max_rays_per_job // len(frame_list)),
+              **confinement.job_limits()}
+    return JobSpec(scene=scene, scene_path=scene_path, name=job, frames=frame_list,
+                   settings=job_settings, priority=priority, output=template,
+                   max_samples=settings.max_samples_per_frame, paused=paused, limits=limits)

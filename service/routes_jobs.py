@@ -16,12 +16,12 @@ from fastapi.responses import FileResponse, PlainTextResponse, Response
 from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt,
                       StrictStr, create_model)
 
-from warpshade import film
 from warpshade.frames import FRAMESPEC_FORMS
 from warpshade.settings import JOB_SETTINGS, MAX_SIDE, SETTINGS, Setting
 
 from . import jobs as jobspec
 from .errors import NotFound
+from .previews import preview_png
 from .routes_scenes import uploaded_scene
 from .settings import ServiceSettings
 from .store import ATTEMPT_STATES, FRAME_STATES, JOB_STATES, SUCCEEDED, JobStore, job_state
@@ -254,9 +254,10 @@ def router(settings: ServiceSettings, store: JobStore, on_queued) -> APIRouter:
     @router.get("/jobs/{job_id}/frames/{frame}/preview.png",
                 responses={200: {"content": {"image/png": {}}}})
     def preview(job_id: int, frame: int):
-        """The frame tone-mapped to 8-bit sRGB."""
-        rgba = film.read_exr(str(published(job_id, frame)))
-        return Response(film.png_bytes(film.tone_map(rgba)), media_type="image/png")
+        """The frame tone-mapped to 8-bit sRGB, box-filtered down to the service's
+        preview_max_side."""
+        return Response(preview_png(str(published(job_id, frame)), settings.preview_max_side),
+                        media_type="image/png")
 
     @router.get("/jobs/{job_id}/frames/{frame}/log", response_class=PlainTextResponse)
     def frame_log(job_id: int, frame: int):

@@ -12,7 +12,9 @@ a sequence, so that a frame's bytes do not depend on which worker rendered it, o
 other frames: the service writes exactly what `warpshade render STAGE --frames <the job's
 frames>` writes.
 
-A cached stage is dropped when its file's size or modification time changes.
+A cached stage is dropped when its file's size or modification time changes. With a
+`Confinement` (service/assets.py), a stage's dependencies are checked before it is opened and
+its composed layers and prims after, and a frame reads textures only inside the roots.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import os
 import time
 
 from warpshade import usd
+from warpshade.usd import textures
 from warpshade.api import PreparedFrame, StageRenderer
 from warpshade.settings import RenderSettings
 
@@ -45,9 +48,11 @@ class SceneCache:
         # path → ((size, mtime), the stage's renderer)
         self._entries: collections.OrderedDict[str, tuple] = collections.OrderedDict()
 
-    def prepare(self, path: str, settings: RenderSettings, origin_time: float) -> Prepared:
+    def prepare(self, path: str, settings: RenderSettings, origin_time: float,
+                confinement=None) -> Prepared:
         """The frame of `path` at `settings.time`, in the camera-relative space of
-        `origin_time`, ready to trace. Raises SceneError / SettingsError naming what is
+        `origin_time`, ready to trace, reading only what `confinement` (an
+        `assets.Confinement`) allows. Raises SceneError / SettingsError naming what is
         wrong."""
         t0 = time.perf_counter()
         stat = os.stat(path)
@@ -56,14 +61,22 @@ class SceneCache:
         opened = seen != key
         if opened:
             self._entries.pop(path, None)
+            # The walk's layers, held while the stage opens, are not read twice.
+            held = confinement.check_dependencies(path) if confinement is not None else []
+            stage = usd.open_stage(path)
+            del held
+            if confinement is not None:
+                confinement.check_stage(stage)
             # Every attempt keeps its own log: the warnings are logged at every frame.
-            renderer = StageRenderer(usd.open_stage(path), warn_once=False)
+            renderer = StageRenderer(stage, warn_once=False)
             self._entries[path] = (key, renderer)
             while len(self._entries) > self.capacity:
                 self._entries.popitem(last=False)
         self._entries.move_to_end(path)
         t1 = time.perf_counter()
-        frame = renderer.prepare(settings=settings, origin_time=origin_time)
+        allows = confinement.allows if confinement is not None else None
+        with textures.confined_to(allows):
+            frame = renderer.prepare(settings=settings, origin_time=origin_time)
         return Prepared(renderer, frame, opened,
                         {"open": t1 - t0 if opened else 0.0, "read": frame.seconds["read"],
                          "bvh": frame.seconds["build"]})

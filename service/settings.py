@@ -77,6 +77,23 @@ class ServiceSettings:
     max_frames: int = _field(10000, "most frames in one job", min=1)
     max_samples_per_frame: int = _field(1 << 28, "largest width · height · spp of one frame "
                                                  "(1 << 28: 4096x4096 at 16 spp)", min=1)
+    max_pixels_per_frame: int = _field(4096 * 4096, "largest width · height of one frame "
+                                                    "(memory: about 17 bytes a pixel)", min=1)
+    max_rays_per_frame: int = _field(4_000_000_000, "most rays one frame may trace, "
+                                                    "W·H·spp·(1 + shadow rays per camera ray) "
+                                                    "as `warpshade render --max-rays` counts "
+                                                    "them (about 10 minutes of one core)", min=1)
+    max_rays_per_job: int = _field(200_000_000_000, "most rays one job may trace, over all its "
+                                                    "frames", min=1)
+    max_scene_dependencies: int = _field(1000, "most layers and assets (textures, clips, usdz "
+                                               "members) one job's stage may use", min=1)
+    max_scene_prims: int = _field(20000, "most composed prims (instances expanded) one job's "
+                                         "stage may hold (reading costs about 1 ms a prim)",
+                                  min=1)
+    max_json_bytes: int = _field(64 << 10, "largest JSON request body", min=1)
+    preview_max_side: int = _field(1024, "longest side of a frame's preview.png (bigger frames "
+                                         "are box-filtered down, read a band at a time)",
+                                   min=16, max=16384)
     max_jobs_listed: int = _field(1000, "most jobs one GET /v1/jobs returns", min=1)
     poll_interval: float = _field(0.25, "how often an idle worker looks for work",
                                   min=0.01, max=60.0)

@@ -38,7 +38,8 @@ from warpshade import __version__, film, runtime
 from warpshade.errors import WarpshadeError
 from warpshade.render import RenderCanceled
 
-from .jobs import check_samples, render_settings
+from .assets import Confinement
+from .jobs import check_frame, render_settings
 from .scene_cache import SceneCache
 from .settings import ServiceSettings
 from .outputs import attempt_temp, fsync_dir, remove_partial_outputs, sha256_file
@@ -220,10 +221,11 @@ class Worker:
             with attempt_log.capturing_warnings():
                 prepared = self.scenes.prepare(claim.scene_path, settings,
                                                float(claim.render.get("origin_time",
-                                                                      claim.frame)))
+                                                                      claim.frame)),
+                                               Confinement.of_job(claim.render, self.settings))
                 frame = prepared.frame
                 how, scene = frame.geometry, frame.scene
-                check_samples(scene.resolution, settings.spp, claim.render.get("max_samples"))
+                check_frame(scene.resolution, settings.spp, claim.render)
                 s = prepared.seconds
                 attempt_log(f"scene {claim.scene_path} at time {claim.frame}: stage "
                             f"{'opened' if prepared.opened else 'kept'}, geometry {how} "

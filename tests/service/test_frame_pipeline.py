@@ -3,6 +3,7 @@ the same settings (and what `warpshade render --frames` writes), and a frame the
 refuses is refused with the same message by the CLI, the Python API and a worker."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -10,10 +11,12 @@ import pytest
 
 import warpshade
 from service import jobs, testing
+from service.errors import InvalidRequest
 from service.settings import ServiceSettings
 from service.store import JobStore
 from service.worker import Worker
 from warpshade.cli import main
+from warpshade.settings import DEFAULT_MAX_RAYS
 
 # Two cameras far apart, a moving one and a still one, over a quad, a sphere and a rect light.
 STAGE = """#usda 1.0
@@ -171,8 +174,21 @@ def test_a_frame_over_the_ray_budget_is_refused_alike_by_cli_api_and_worker(
     assert str(refused.value) == OVER_BUDGET
     assert not (tmp_path / "api.exr").exists()
 
-    job = submit(service, frames="1", resolution=[2500, 2000], camera="/Near", shadows=True,
-                 light_units="physical", light_samples=4096)
+    request = dict(frames="1", resolution=[2500, 2000], camera="/Near", shadows=True,
+                   light_units="physical", light_samples=4096)
+    # The API refuses it at submit, naming its own limit ...
+    with pytest.raises(InvalidRequest) as at_submit:
+        jobs.make_spec(settings.replace(max_rays_per_frame=DEFAULT_MAX_RAYS),
+                       scene="two_cameras.usda", **request)
+    assert str(at_submit.value) == (
+        "spp: 2500x2000 at 1 spp with up to 4096 shadow rays per camera ray is up to 2.05e+10 "
+        "rays for a frame, more than this service's limit of 2e+10 (max_rays_per_frame)")
+    # ... and a worker refuses a job whose frame outgrew the ray limit it carries.
+    spec = jobs.make_spec(settings.replace(max_rays_per_frame=10 ** 12,
+                                           max_rays_per_job=10 ** 12),
+                          scene="two_cameras.usda", **request)
+    job = store.create_job(dataclasses.replace(
+        spec, limits={**spec.limits, "rays_per_frame": DEFAULT_MAX_RAYS}))
     outcome = Worker(settings, store).run_one()
     assert (outcome.state, outcome.error, outcome.geometry) == ("failed", OVER_BUDGET, None)
     row = store.frame(job, 1)

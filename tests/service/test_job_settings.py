@@ -60,11 +60,17 @@ def test_a_job_carries_render_settings_and_stores_their_json(service):
     assert spec.frames == (101, 103, 105)
     assert spec.settings == RenderSettings(resolution=(32, 24), spp=4, camera="/Cam",
                                            light_units="physical")
+    limits = {"pixels_per_frame": service.max_pixels_per_frame,
+              "rays_per_frame": service.max_rays_per_frame,
+              "asset_roots": [str(service.scenes_dir), str(service.scene_root)],
+              "scene_dependencies": service.max_scene_dependencies,
+              "scene_prims": service.max_scene_prims}
     assert spec.render == {"resolution": [32, 24], "camera": "/Cam", "spp": 4,
                            "shadows": False, "seed": 0, "light_units": "physical",
-                           "max_samples": 1 << 20, "origin_time": 101}
+                           "max_samples": 1 << 20, "limits": limits, "origin_time": 101}
+    # The job's ray limit a frame is the render's ray budget at the worker.
     assert jobs.render_settings(spec.render, 103, threads=2) == spec.settings.replace(
-        time=103.0, threads=2)
+        time=103.0, threads=2, max_rays=service.max_rays_per_frame)
 
 
 @pytest.mark.parametrize("frames, expected", [

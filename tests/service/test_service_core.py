@@ -4,6 +4,7 @@ when a test calls `worker.heartbeat()` (the lease TTL is 600 s, so the heartbeat
 beats during a test)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ import warpshade
 from warpshade.film import read_exr
 from service import jobs, testing
 from service.settings import ServiceSettings
-from service.errors import Conflict
+from service.errors import Conflict, InvalidRequest
 from service.outputs import sha256_file
 from service.store import JobStore, job_state
 from service.worker import Worker
@@ -266,11 +267,11 @@ def test_an_internal_error_is_retried_within_its_budget(service, monkeypatch):
     real_prepare = worker.scenes.prepare
     calls = []
 
-    def flaky(path, settings, origin_time):
+    def flaky(path, settings, origin_time, *confinement):
         calls.append(settings.time)
         if settings.time == 1.0 or len(calls) <= 1:
             raise RuntimeError("disk hiccup")
-        return real_prepare(path, settings, origin_time)
+        return real_prepare(path, settings, origin_time, *confinement)
 
     monkeypatch.setattr(worker.scenes, "prepare", flaky)
     outcomes = service.drain(worker)
@@ -505,9 +506,18 @@ def test_a_lost_attempts_partial_files_are_removed_when_its_lease_is_swept(servi
 
 
 def test_a_stage_resolution_over_the_service_limit_fails_the_frame(tmp_path, database_url):
+    """Refused at submit (the stage's render settings say 640x640); a job submitted under a
+    larger limit is failed by the worker with the limit the job carries."""
     service = Service(tmp_path, SCENES, max_samples_per_frame=100_000,
                       database_url=database_url)
-    job = service.store.create_job(jobs.make_spec(service.settings, scene="cornell_box.usda"))
+    with pytest.raises(InvalidRequest) as refused:
+        jobs.make_spec(service.settings, scene="cornell_box.usda")
+    assert str(refused.value) == (
+        "resolution: 640x640 (from the stage) at 1 spp is 409600 samples a frame, more than "
+        "this service's limit of 100000")
+    spec = jobs.make_spec(service.settings.replace(max_samples_per_frame=1 << 20),
+                          scene="cornell_box.usda")
+    job = service.store.create_job(dataclasses.replace(spec, max_samples=100_000))
     [outcome] = service.drain()
     assert outcome.state == "failed"
     assert service.frame(job, 1).error == (

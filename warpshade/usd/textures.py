@@ -8,6 +8,8 @@ is scale · texel + bias (RGB of the float4 inputs).
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 
 import numpy as np
@@ -19,6 +21,20 @@ WRAP_MODES = {"repeat": 0, "useMetadata": 0, "clamp": 1, "mirror": 2, "black": 3
 CHANNELS = {"rgb": -1, "r": 0, "g": 1, "b": 2}
 # Largest texture side kept; bigger images are box-filtered down (memory and cache misses).
 MAX_SIDE = 4096
+# Which resolved texture paths may be read: None (any), or a predicate a host sets around a
+# read with `confined_to` (the job service keeps textures inside its scene roots). A refused
+# file is never opened and warns as a missing one does.
+_ALLOWED = contextvars.ContextVar("warpshade_texture_paths", default=None)
+
+
+@contextlib.contextmanager
+def confined_to(allows):
+    """Within the block, read only textures whose resolved path `allows(path)` accepts."""
+    token = _ALLOWED.set(allows)
+    try:
+        yield
+    finally:
+        _ALLOWED.reset(token)
 
 
 def srgb_to_linear(c: np.ndarray) -> np.ndarray:
@@ -54,7 +70,8 @@ class TextureTable:
                                      else default)
         asset = get("file", None)
         path = asset.resolvedPath if asset is not None else ""
-        if not path or not os.path.isfile(path):
+        allows = _ALLOWED.get()
+        if not path or (allows is not None and not allows(path)) or not os.path.isfile(path):
             self._diag.warn("textures whose file cannot be found use the input's value",
                             f"{material_path} ({asset.path if asset is not None else 'no file'})")
             return None
