@@ -307,5 +307,5 @@ def test_a_usdz_member_is_inside_its_package_and_may_not_reach_out(serve, folder
     refused = submit(serve, scene="packed_out.usdz")
     assert refused.status_code == 422
     assert refused.json()["detail"] == (
-        f"scene: packed_out.usdz[scene.usda]: asset @{outside}/tex.png@ {FORBIDDEN}")
+        f"scene: packed_out.usdz: asset @{outside}/tex.png@ {FORBIDDEN}")
     assert serve.wait_job(ok.json()["id"])["frames"]["succeeded"] == 1
