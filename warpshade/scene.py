@@ -16,6 +16,7 @@ SHAPE_SPHERE = 0
 SHAPE_CUBE = 1
 SHAPE_CYLINDER = 2  # a cylinder, cone or truncated cone (UsdGeom Cylinder, Cone, Cylinder_1)
 SHAPE_CAPSULE = 3   # two spheres and their tangent cone (UsdGeom Capsule, Capsule_1)
+SHAPE_PLANE = 4
 
 # Light kinds (see `lights`). Classic mode uses the first two only; physical mode (docs/contract.md,
 # "Physical light units") all five.

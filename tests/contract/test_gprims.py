@@ -89,6 +89,15 @@ def capsule_1(bottom, top, height, axis):
     return gprim("Capsule_1", radiusBottom=bottom, radiusTop=top, height=height, axis=axis)
 
 
+def plane(width, length, axis, double_sided=None):
+    attributes = {} if double_sided is None else {"doubleSided": double_sided}
+    return gprim("Plane", width=width, length=length, axis=axis, **attributes)
+
+
+def plane_mesh(width, length, axis, double_sided=True):
+    return lambda stage, path: tessellation.plane(stage, path, width, length, axis, double_sided)
+
+
 def revolution(profile, axis, caps=True):
     return lambda stage, path: tessellation.revolution(stage, path, profile, axis, caps=caps)
 
@@ -110,13 +119,20 @@ CASES = {
                     revolution(tessellation.capsule_profile(0.7, 0.3, 1.0), "Y", caps=False)),
     "capsule_1-Z": (capsule_1(0.2, 0.6, 0.9, "Z"),
                     revolution(tessellation.capsule_profile(0.2, 0.6, 0.9), "Z", caps=False)),
+    # A Plane is double-sided by default (the schema's fallback); seen from both sides.
+    "plane-Z": (plane(1.6, 0.9, "Z"), plane_mesh(1.6, 0.9, "Z")),
+    "plane-X": (plane(1.6, 0.9, "X"), plane_mesh(1.6, 0.9, "X")),
+    "plane-Y": (plane(1.6, 0.9, "Y"), plane_mesh(1.6, 0.9, "Y")),
+    "plane-Y-back": (plane(1.6, 0.9, "Y"), plane_mesh(1.6, 0.9, "Y"), (-0.3, -1.0, 0.4)),
+    "plane-Z-single-back": (plane(1.6, 0.9, "Z", double_sided=False),
+                            plane_mesh(1.6, 0.9, "Z", double_sided=False), (0.3, -1.0, -0.6)),
 }
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_analytic_gprim_matches_its_fine_tessellation(name):
-    analytic, mesh = CASES[name]
-    a, b, differs = compare(analytic, mesh, placement())
+    analytic, mesh, *tilt = CASES[name]
+    a, b, differs = compare(analytic, mesh, placement(*tilt))
     assert (a[..., 3] > 0).sum() > 0.2 * W * H  # the shape and the floor fill the view
     fraction = differs.mean()
     assert fraction <= EDGE_FRACTION, f"{name}: {fraction:.2%} of pixels differ"
@@ -158,7 +174,7 @@ def test_a_capsule_that_holds_one_sphere_in_the_other_is_the_larger_sphere():
 @pytest.mark.parametrize("prim_type, attribute, value", [
     ("Cylinder", "radius", -1.0), ("Cone", "height", 0.0), ("Cylinder_1", "radiusTop", -0.5),
     ("Cylinder", "height", float("nan")), ("Cone", "axis", "W"),
-    ("Capsule", "height", -1.0), ("Capsule_1", "radiusBottom", float("inf")),
+    ("Capsule", "height", -1.0), ("Plane", "width", 0.0), ("Capsule_1", "radiusBottom", float("inf")),
 ])
 def test_a_bad_dimension_names_the_prim_and_attribute(prim_type, attribute, value):
     stage = new_stage()

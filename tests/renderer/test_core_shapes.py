@@ -72,7 +72,7 @@ def scale(x, y, z):
 def test_every_shape_kind_is_registered_once_with_its_interface():
     kinds = [shape.KIND for shape in shapes.SHAPES]
     assert sorted(kinds) == sorted({scene.SHAPE_SPHERE, scene.SHAPE_CUBE, scene.SHAPE_CYLINDER,
-                                    scene.SHAPE_CAPSULE})
+                                    scene.SHAPE_CAPSULE, scene.SHAPE_PLANE})
     for shape in shapes.SHAPES:
         assert callable(shape.intersect) and callable(shape.normal) and callable(shape.bounds)
 
@@ -186,13 +186,30 @@ def test_capsule_hits_and_normals_in_closed_form():
                                         [rho_09, 0, 0.1], [0, 0, 1]], atol=1e-6)
 
 
+def test_plane_hits_and_normals_in_closed_form():
+    """The rectangle |x| ≤ 2, |y| ≤ 1 in z = 0, its normal +Z from either side (the sides are
+    the surface record's), missed beside it and by a ray in its plane."""
+    k = scene.SHAPE_PLANE
+    rect = (2.0, 1.0)
+    t, n = trace([
+        (k, np.eye(4), rect, (1.5, 0.5, 5), (0, 0, -1)),
+        (k, np.eye(4), rect, (1.5, 1.5, 5), (0, 0, -1)),       # beside it
+        (k, np.eye(4), rect, (0, 0, -3), (0, 0, 1)),           # from behind
+        (k, np.eye(4), rect, (-5, 0, 0), (1, 0, 0)),           # in its plane
+        (k, rotate_z(90) @ scale(1, 1, 5), rect, (0.5, 1.5, 2), (0, 0, -1)),  # turned
+    ])
+    np.testing.assert_allclose(t, [5.0, MISS, 3.0, MISS, 2.0], rtol=1e-6)
+    np.testing.assert_allclose(n[[0, 2, 4]], [[0, 0, 1]] * 3, atol=1e-6)
+
+
 def test_shape_bounds_enclose_every_hit_under_any_transform():
     """The world box of each shape (its object box through the matrix) holds every point that
     rays from all around hit, under a random rotation, shear and scale."""
     from warpshade.usd.shapes import ShapePart, shape_world_bounds
     rng = np.random.default_rng(7)
     params = {scene.SHAPE_SPHERE: (0.7,), scene.SHAPE_CUBE: (0.5,),
-              scene.SHAPE_CYLINDER: (0.4, 0.9, 0.6), scene.SHAPE_CAPSULE: (0.5, 0.2, 0.4)}
+              scene.SHAPE_CYLINDER: (0.4, 0.9, 0.6), scene.SHAPE_CAPSULE: (0.5, 0.2, 0.4),
+              scene.SHAPE_PLANE: (0.6, 0.3)}
     for kind, p in params.items():
         m = np.eye(4)
         m[:3, :3] = rng.normal(size=(3, 3))

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from . import capsule, cube, cylinder, sphere
+from . import capsule, cube, cylinder, plane, sphere
 from .base import outward_world_normal
 
 # The registered shapes, each tested against its kind.
@@ -28,6 +28,7 @@ SHAPES = (
     cube,
     cylinder,
     capsule,
+    plane,
 )
 _BY_KIND = {shape.KIND: shape for shape in SHAPES}
 

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 from pxr import UsdGeom
 
-from ..scene import SHAPE_CAPSULE, SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_SPHERE
+from ..scene import SHAPE_CAPSULE, SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_PLANE, SHAPE_SPHERE
 from ..shapes import object_bounds
 from .geometry import fail
 
@@ -91,6 +91,15 @@ def _capsule_1(prim, time):
     return _capsule_hull(bottom, top, 0.5 * _value(prim, "height", time, positive=False))
 
 
+def _plane(prim, time):
+    # width lies along object x for axis Z, along object y for X and Y (see the module's top).
+    half_width = 0.5 * _value(prim, "width", time)
+    half_length = 0.5 * _value(prim, "length", time)
+    if prim.GetAttribute("axis").Get(time) == "Z":
+        return SHAPE_PLANE, (half_width, half_length)
+    return SHAPE_PLANE, (half_length, half_width)
+
+
 # The analytic gprim types and their readers: (kind, params) from the prim's attributes, or
 # (kind, params, offset) for a shape whose origin lies `offset` along the prim's spine.
 READERS = {
@@ -101,6 +110,7 @@ READERS = {
     UsdGeom.Cylinder_1: _cylinder_1,
     UsdGeom.Capsule: _capsule,
     UsdGeom.Capsule_1: _capsule_1,
+    UsdGeom.Plane: _plane,
 }
 SHAPE_TYPES = tuple(READERS)
 
