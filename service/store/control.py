@@ -3,6 +3,8 @@ with one queued frame task per frame, canceled, paused and resumed, and retried.
 one transaction; cancel, pause and retry hold the job's row first (`locks`)."""
 from __future__ import annotations
 
+from pathlib import PurePosixPath
+
 import sqlalchemy as sa
 
 from ..errors import Conflict
@@ -41,6 +43,7 @@ class Control(Database):
                 if taken:
                     raise Conflict(f"output: {taken.output} already belongs to job "
                                    f"{taken.job_id}")
+                _check_folders(conn, outputs)
                 conn.execute(frames.insert(), [
                     {"job_id": job_id, "frame": f, "state": QUEUED, "attempt": 0, "lost": 0,
                      "failures": 0, "output": out} for f, out in zip(spec.frames, outputs)])
@@ -85,3 +88,20 @@ class Control(Database):
             conn.execute(jobs.update().where(jobs.c.id == job_id).values(
                 canceled=False, **({"finished_at": None} if count else {})))
         return count
+
+
+def _check_folders(conn, outputs: list[str]) -> None:
+    """A new frame's folder may not be another job's frame file, nor a new frame file another
+    job's folder (the render would fail at its publish). Outputs end in .exr, so a frame file
+    that is a folder of another shows as ".exr/" inside that other's path."""
+    folders = sorted({str(p) for out in outputs for p in PurePosixPath(out).parents} - {"."})
+    taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
+                         .where(frames.c.output.in_(folders)).limit(1)).first()
+    if taken:
+        raise Conflict(f"output: {taken.output} is a frame of job {taken.job_id}, not a folder")
+    new = set(outputs)
+    for row in conn.execute(sa.select(frames.c.output, frames.c.job_id)
+                            .where(sa.func.lower(frames.c.output).like("%.exr/%"))):
+        inside = next((str(p) for p in PurePosixPath(row.output).parents if str(p) in new), None)
+        if inside is not None:
+            raise Conflict(f"output: {inside} is a folder of job {row.job_id}'s frames")

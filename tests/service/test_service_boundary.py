@@ -309,3 +309,20 @@ def test_a_usdz_member_is_inside_its_package_and_may_not_reach_out(serve, folder
     assert refused.json()["detail"] == (
         f"scene: packed_out.usdz: asset @{outside}/tex.png@ {FORBIDDEN}")
     assert serve.wait_job(ok.json()["id"])["frames"]["succeeded"] == 1
+
+
+def test_a_frame_file_is_never_another_jobs_folder(serve):
+    first = submit(serve, scene="ball.usda", output="nest/{frame}.exr").json()
+    response = submit(serve, scene="ball.usda", output="nest/1.exr/{frame}.exr")
+    assert response.status_code == 409
+    assert response.json()["detail"] == (
+        f"output: nest/1.exr is a frame of job {first['id']}, not a folder")
+    second = submit(serve, scene="ball.usda", output="deep/1.exr/{frame}.exr").json()
+    response = submit(serve, scene="ball.usda", output="deep/{frame}.exr", frames="1")
+    assert response.status_code == 409
+    assert response.json()["detail"] == (
+        f"output: deep/1.exr is a folder of job {second['id']}'s frames")
+    assert submit(serve, scene="ball.usda", output="deep/{frame}.exr",
+                  frames="2").status_code == 201  # deep/2.exr: a file of its own
+    for job in (first, second):
+        serve.wait_job(job["id"])
