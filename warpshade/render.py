@@ -21,6 +21,7 @@ import warp as wp
 from . import runtime, triangles
 from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
+from .cutouts import make_visible_queries
 from .errors import WarpshadeError
 from .lights import UNBOUNDED, LightData, light_data
 from .materials import MaterialData, material_data
@@ -49,6 +50,7 @@ class KernelFeatures:
     jitter: bool    # more than one sample per pixel
     aovs: bool = False  # write depth, normal, albedo, position, primId, instanceId
     physical: bool = False  # physical light units (docs/contract.md, "Physical light units")
+    cutouts: bool = False  # some material has opacityThreshold > 0 (docs/contract.md, "Cut-outs")
 
 
 # Arbitrary output variables beside the colour (docs/contract.md, "AOVs").
@@ -78,7 +80,8 @@ def render_kernel(features: KernelFeatures):
 
 
 def _make_render_kernel(features: KernelFeatures):
-    closest_hit, occluded = make_queries(features.trace)
+    closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
+                                                 features.cutouts)
     surface_at = make_surface(features.trace, features.shade.textures)
     shade = make_shade(features.shade, occluded, features.shadows, features.physical)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
@@ -141,7 +144,8 @@ def _make_render_kernel(features: KernelFeatures):
             x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
             y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
             ray = camera_ray(cam, x_ndc, y_ndc)
-            hit = closest_hit(g, ray.origin, ray.direction, float(UNBOUNDED))
+            hit = closest_hit(g, surfaces, materials, textures, ray.origin, ray.direction,
+                              float(UNBOUNDED), offset_scene)
             if hit.found != 0:
                 surface = surface_at(g, surfaces, materials, textures, hit, ray.origin,
                                      ray.direction)
@@ -151,7 +155,7 @@ def _make_render_kernel(features: KernelFeatures):
                 light_key = int(0)
                 if wp.static(PHYSICAL):
                     light_key = int(wp.rand_init(pixel_key, s))
-                c = shade(g, materials, lights, surface, lift, light_key)
+                c = shade(g, surfaces, materials, textures, lights, surface, lift, light_key)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
                 if wp.static(AOVS):
                     # Continuous AOVs are averaged like the colour; ids come from sample 0.
@@ -176,19 +180,21 @@ def _make_render_kernel(features: KernelFeatures):
 
 
 def kernel_features(trace: TraceFeatures, specular: bool, textures: bool, shadows: bool,
-                    jitter: bool, physical: bool, aovs: bool = False) -> KernelFeatures:
+                    jitter: bool, physical: bool, aovs: bool = False,
+                    cutouts: bool = False) -> KernelFeatures:
     """The kernel for a scene of these features. Physical light units compile specular and
     shadows in (a runtime branch per light), so that they make no variants."""
     if physical:
         specular = shadows = True
     return KernelFeatures(trace=trace, shade=ShadeFeatures(specular=specular, textures=textures),
-                          shadows=shadows, jitter=jitter, aovs=aovs, physical=physical)
+                          shadows=shadows, jitter=jitter, aovs=aovs, physical=physical,
+                          cutouts=cutouts)
 
 
 def all_features() -> list[KernelFeatures]:
     """Every feature set a scene can need (for `warpshade warmup`): every geometry without
     two-level instances, with textures on triangles only; AOVs with textures or in physical
-    light units, and two-level instances, compile on first use."""
+    light units, two-level instances and cut-outs compile on first use."""
     traces = [TraceFeatures(triangles=t, shapes=s, smooth=sm)
               for t in (True, False) for s in (True, False) for sm in (False, True)
               if (t or s) and (t or not sm)]
@@ -264,12 +270,12 @@ class Renderer:
                                specular=materials.has_specular and lights.count > 0,
                                textures=self._textured(),
                                shadows=bool(lights.count and lights.shadowed.any()),
-                               jitter=spp > 1, physical=lights.physical)
+                               jitter=spp > 1, physical=lights.physical,
+                               cutouts=materials.cutouts)
 
     def _textured(self) -> bool:
-        return bool((self.scene.textures is not None and self.scene.textures.count
-                     and (self.scene.materials.texture >= 0).any())
-                    or self.scene.materials.vertex_color.any())
+        materials = self.scene.materials
+        return bool(materials.varying.any() or materials.vertex_color.any())
 
     def render(self, settings: RenderSettings, progress=None,
                features: KernelFeatures | None = None, cancel=None) -> np.ndarray:

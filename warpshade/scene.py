@@ -53,17 +53,17 @@ class Triangles:
     prim: np.ndarray
     instance: np.ndarray  # (T,) int32 PointInstancer instance index, -1 outside instancers
     flat: bool
-    uvs: np.ndarray = None       # (U, 2) float32 texture coordinates (st)
-    uv_index: np.ndarray = None  # (T, 3) int32 into uvs
+    primvars: np.ndarray = None       # (V, 4) float32 primvar values material sources read
+    primvar_index: np.ndarray = None  # (T, K, 3) int32 per primvar slot, −1 where absent
     colors: np.ndarray = None       # (C, 3) float32 displayColor values
     color_index: np.ndarray = None  # (T, 3) int32 into colors
     mesh_count: int = None  # rows [0, mesh_count) form the flat BVH; the rest are prototypes'
 
     def __post_init__(self):
-        if self.uvs is None:
-            self.uvs = np.zeros((1, 2), np.float32)
-        if self.uv_index is None:
-            self.uv_index = corners_at_first_entry(len(self.indices))
+        if self.primvars is None:
+            self.primvars = np.zeros((1, 4), np.float32)
+        if self.primvar_index is None:
+            self.primvar_index = np.zeros((len(self.indices), 0, 3), np.int32)
         if self.colors is None:
             self.colors = np.full((1, 3), 0.18, np.float32)
         if self.color_index is None:
@@ -119,37 +119,77 @@ class Instances:
         return len(self.proto)
 
 
+# The UsdPreviewSurface inputs a texture or primvar reader may drive (the columns of
+# Materials.input_value / input_source).
+INPUT_DIFFUSE, INPUT_SPECULAR, INPUT_ROUGHNESS, INPUT_METALLIC, INPUT_OPACITY = range(5)
+INPUT_COUNT = 5
+
+
 @dataclasses.dataclass
 class Materials:
     """Phong coefficients per material: ambient, diffuse, specular (M, 3) float32 (RGB) and
-    shininess (M,) float32. Index 0 is never special; every gprim names its own row."""
+    shininess (M,) float32. Index 0 is never special; every gprim names its own row.
+
+    Inputs that vary over a surface (UsdPreviewSurface, docs/contract.md "Textures"):
+    input_value (M, 5, 4) each input's value where it is constant or its source gives none;
+    input_source (M, 5) int32 the source driving it, −1 none; specular_workflow (M,) int32;
+    opacity_threshold (M,) float32 (> 0: a cut-out). A source k reads primvar slot
+    source_slot[k] (−1 none: source_fallback[k]) of the hit's triangle and, when
+    source_texture[k] ≥ 0, samples that texture at st = source_st[k] · (value.xy, 1);
+    source_channel[k] ≥ 0 reads one channel as grey.
+    """
 
     ambient: np.ndarray
     diffuse: np.ndarray
     specular: np.ndarray
     shininess: np.ndarray
-    texture: np.ndarray = None        # (M,) int32 diffuse texture index, −1 for none
-    diffuse_scale: np.ndarray = None  # (M,) float32: md = scale · texture (1 − metallic)
     vertex_color: np.ndarray = None   # (M,) int32 1: ma = md = the mesh's displayColor there
+    input_value: np.ndarray = None
+    input_source: np.ndarray = None
+    specular_workflow: np.ndarray = None
+    opacity_threshold: np.ndarray = None
+    source_texture: np.ndarray = None
+    source_slot: np.ndarray = None
+    source_channel: np.ndarray = None
+    source_fallback: np.ndarray = None
+    source_st: np.ndarray = None
 
     def __post_init__(self):
-        if self.texture is None:
-            self.texture = np.full(len(self.shininess), -1, np.int32)
-        if self.diffuse_scale is None:
-            self.diffuse_scale = np.ones(len(self.shininess), np.float32)
-        if self.vertex_color is None:
-            self.vertex_color = np.zeros(len(self.shininess), np.int32)
+        count = len(self.shininess)
+        defaults = {"vertex_color": np.zeros(count, np.int32),
+                    "input_value": np.zeros((count, INPUT_COUNT, 4), np.float32),
+                    "input_source": np.full((count, INPUT_COUNT), -1, np.int32),
+                    "specular_workflow": np.zeros(count, np.int32),
+                    "opacity_threshold": np.zeros(count, np.float32),
+                    "source_texture": np.zeros(0, np.int32),
+                    "source_slot": np.zeros(0, np.int32),
+                    "source_channel": np.zeros(0, np.int32),
+                    "source_fallback": np.zeros((0, 4), np.float32),
+                    "source_st": np.zeros((0, 2, 3), np.float32)}
+        for name, default in defaults.items():
+            if getattr(self, name) is None:
+                setattr(self, name, default)
 
     @property
     def has_specular(self) -> bool:
-        return bool(np.any(self.specular != 0.0))
+        return bool(np.any(self.specular != 0.0) or np.any(self.varying))
+
+    @property
+    def varying(self) -> np.ndarray:
+        """(M,) bool: some shading input (not opacity) comes from a source."""
+        return (self.input_source[:, :INPUT_OPACITY] >= 0).any(axis=1)
+
+    @property
+    def cutouts(self) -> bool:
+        """Some material is a cut-out (opacityThreshold > 0)."""
+        return bool(np.any(self.opacity_threshold > 0.0))
 
 
 @dataclasses.dataclass
 class Textures:
-    """Diffuse textures, all texels in one array: texture k is texels[offset[k]:][:w·h], row 0
+    """Textures, all texels in one array: texture k is texels[offset[k]:][:w·h] (RGBA), row 0
     at the top; wrap (K, 2) modes for s and t (0 repeat, 1 clamp, 2 mirror, 3 black); the
-    sample is scale · texel + bias; channel −1 uses RGB, 0/1/2 one channel as grey."""
+    sample is scale · texel + bias (K, 4)."""
 
     texels: np.ndarray
     offset: np.ndarray
@@ -158,7 +198,6 @@ class Textures:
     wrap: np.ndarray
     scale: np.ndarray
     bias: np.ndarray
-    channel: np.ndarray
 
     @property
     def count(self) -> int:

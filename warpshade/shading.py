@@ -19,7 +19,8 @@ from .accel import GeometryData
 from .lights import UNBOUNDED, LightData, LightSample, light_sampler
 from .materials import MaterialData
 from .sampling import stratified_point
-from .surface import Surface
+from .surface import Surface, SurfaceData
+from .textures import TextureData
 
 # Shadow-ray origin offset along the geometric normal (docs/contract.md, "Shadows"): a part that
 # scales with the scene, so the offset holds at any unit scale, and a part that scales with the
@@ -31,17 +32,17 @@ OFFSET_POSITION_FRACTION = 1.0e-5
 @dataclasses.dataclass(frozen=True)
 class ShadeFeatures:
     specular: bool  # some material has ms ≠ 0
-    textures: bool = False  # some material samples a diffuse texture or interpolated colours
+    textures: bool = False  # some material input comes from a texture, primvar or vertex colour
 
 
 @wp.func
-def specular_lobe(materials: MaterialData, m: int, n: wp.vec3, v: wp.vec3, l: wp.vec3,
+def specular_lobe(ms: wp.vec3, mh: float, n: wp.vec3, v: wp.vec3, l: wp.vec3,
                   n_dot_l: float, weight: wp.vec3) -> wp.vec3:
     """ms·weight·max(0, R·V)^mh with R = 2(N·L)N − L, for N·L ≥ 0 (the caller checks); 0^0 = 1
     as in C."""
     r = 2.0 * n_dot_l * n - l
-    lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), materials.shininess[m])
-    return wp.cw_mul(materials.specular[m], weight) * lobe
+    lobe = wp.pow(wp.max(0.0, wp.dot(r, v)), mh)
+    return wp.cw_mul(ms, weight) * lobe
 
 
 @wp.func
@@ -65,8 +66,8 @@ def make_light_term(features: ShadeFeatures):
         color = wp.cw_mul(surface.md, s.weight) * s.cosine
         if wp.static(SPECULAR):
             if n_dot_l >= 0.0:
-                color = color + specular_lobe(materials, surface.material, surface.n,
-                                              surface.wo, s.direction, n_dot_l, s.weight)
+                color = color + specular_lobe(surface.ms, surface.mh, surface.n, surface.wo,
+                                              s.direction, n_dot_l, s.weight)
         return color
 
     return light_term
@@ -74,13 +75,15 @@ def make_light_term(features: ShadeFeatures):
 
 def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool):
     """The lighting sum at a surface point, for the kernel's features: `occluded` is the
-    scene's any-hit query, `shadows` whether any light casts shadows, `physical` the units."""
+    scene's any-hit query (`cutouts.make_visible_queries`), `shadows` whether any light casts
+    shadows, `physical` the units."""
     light_term = make_light_term(features)
     sample_light = light_sampler(physical)
     SHADOWS, PHYSICAL = shadows, physical
 
     @wp.func
-    def shadowed(g: GeometryData, surface: Surface, lift: float, s: LightSample) -> bool:
+    def shadowed(g: GeometryData, a: SurfaceData, materials: MaterialData,
+                 textures: TextureData, surface: Surface, lift: float, s: LightSample) -> bool:
         """Whether something lies between the point and the light sample: a shadow ray lifted
         to the light's side of the surface, up to the sample's end when it is bounded."""
         side = 1.0
@@ -93,11 +96,12 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
             delta = s.end - start
             t_max = wp.length(delta)
             to_light = delta / t_max
-        return occluded(g, start, to_light, t_max)
+        return occluded(g, a, materials, textures, start, to_light, t_max, lift)
 
     @wp.func
-    def shade(g: GeometryData, materials: MaterialData, lights: LightData, surface: Surface,
-              lift: float, light_key: int) -> wp.vec3:
+    def shade(g: GeometryData, a: SurfaceData, materials: MaterialData,
+              textures: TextureData, lights: LightData, surface: Surface, lift: float,
+              light_key: int) -> wp.vec3:
         """I at `surface`; `lift` is the shadow rays' offset (`shadow_lift`), `light_key` the
         (pixel, pixel sample)'s key of the light samples' random numbers (physical units)."""
         color = wp.cw_mul(surface.ma, lights.ambient)
@@ -124,7 +128,7 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
                     # them face away, N·L < 0, and add exactly 0 either way).
                     if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
                                                     or term[2] != 0.0):
-                        if shadowed(g, surface, lift, s):
+                        if shadowed(g, a, materials, textures, surface, lift, s):
                             continue
                 color = color + term
         return color

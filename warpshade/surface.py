@@ -8,7 +8,9 @@ weighs the corners: a = u·a0 + v·a1 + (1−u−v)·a2. Normals and sides: docs
 "Normals and sides".
 
 Adding a way of reading a surface's colour (a texture, vertex colours, a primvar reader): its
-arrays in `SurfaceData` (or `MaterialData`) and its branch in `material inputs` below.
+arrays in `SurfaceData` (or `MaterialData`) and its branch in `material inputs` below. The
+UsdPreviewSurface inputs that come from textures and primvar readers are evaluated by
+`materials.preview_inputs` (the cut-out test of `cutouts` reads the same sources).
 """
 from __future__ import annotations
 
@@ -18,10 +20,10 @@ import numpy as np
 import warp as wp
 
 from .accel import HIT_SHAPE, GeometryData, Hit, TraceFeatures, device_array
-from .materials import MaterialData
+from .materials import Corners, MaterialData, Primvars, preview_inputs
 from .scene import Scene
 from .shapes import shape_normal
-from .textures import TextureData, sample_texture
+from .textures import TextureData
 
 
 @wp.struct
@@ -33,8 +35,7 @@ class SurfaceData:
     indices: wp.array(dtype=wp.int32)         # 3 per world triangle, into points
     normals: wp.array(dtype=wp.vec3)          # shading normals
     normal_index: wp.array(dtype=wp.int32)    # 3 per triangle, into normals
-    uvs: wp.array(dtype=wp.vec2)              # texture coordinates
-    uv_index: wp.array(dtype=wp.int32)        # 3 per triangle, into uvs
+    primvars: Primvars                        # what material sources read (materials.py)
     colors: wp.array(dtype=wp.vec3)           # displayColor values
     color_index: wp.array(dtype=wp.int32)     # 3 per triangle, into colors
     tri_material: wp.array(dtype=wp.int32)
@@ -54,10 +55,11 @@ class Surface:
     wo: wp.vec3        # unit direction towards the viewer (V)
     ng: wp.vec3        # unit geometric normal, on the side that is shaded
     n: wp.vec3         # unit shading normal, on the same side
-    st: wp.vec2        # texture coordinates (triangles, in kernels with textures; else 0)
     material: int
     ma: wp.vec3        # ambient coefficient at p (the material's, its texture's or colour's)
     md: wp.vec3        # diffuse coefficient at p
+    ms: wp.vec3        # specular coefficient at p
+    mh: float          # shininess at p
     prim: int          # index into Scene.prim_paths
     instance: int      # PointInstancer instance index, −1 outside instancers
 
@@ -70,8 +72,7 @@ def surface_data(scene: Scene) -> SurfaceData:
     data.indices = arr(tris.indices[:tris.mesh_count], wp.int32)
     data.normals = arr(tris.normals, wp.vec3)
     data.normal_index = arr(tris.normal_index, wp.int32)
-    data.uvs = arr(tris.uvs, wp.vec2)
-    data.uv_index = arr(tris.uv_index, wp.int32)
+    data.primvars = primvars_data(tris)
     data.colors = arr(tris.colors, wp.vec3)
     data.color_index = arr(tris.color_index, wp.int32)
     data.tri_material = arr(tris.material, wp.int32)
@@ -88,6 +89,15 @@ def surface_data(scene: Scene) -> SurfaceData:
     return data
 
 
+def primvars_data(tris) -> Primvars:
+    pv = Primvars()
+    pv.values = device_array(tris.primvars, wp.vec4)
+    pv.slots = int(tris.primvar_index.shape[1])
+    pv.index = device_array(tris.primvar_index.reshape(-1) if pv.slots
+                            else np.zeros(0, np.int32), wp.int32)
+    return pv
+
+
 @wp.func
 def interpolate(u: float, v: float, a0: Any, a1: Any, a2: Any):
     """u·a0 + v·a1 + (1−u−v)·a2: a corner attribute at barycentrics (u, v)."""
@@ -102,6 +112,18 @@ def normal_to_world(object_from_world: wp.mat44, n: wp.vec3) -> wp.vec3:
     return wp.normalize(wp.vec3(m[0, 0] * n[0] + m[1, 0] * n[1] + m[2, 0] * n[2],
                                 m[0, 1] * n[0] + m[1, 1] * n[1] + m[2, 1] * n[2],
                                 m[0, 2] * n[0] + m[1, 2] * n[1] + m[2, 2] * n[2]))
+
+
+@wp.func
+def hit_corners(hit: Hit) -> Corners:
+    """Where a hit reads primvars: a triangle's row and barycentrics, row −1 on a shape."""
+    at = Corners()
+    at.row = hit.primitive
+    if hit.kind == HIT_SHAPE:
+        at.row = -1
+    at.u = hit.u
+    at.v = hit.v
+    return at
 
 
 def make_surface(trace: TraceFeatures, textures: bool):
@@ -150,7 +172,6 @@ def make_surface(trace: TraceFeatures, textures: bool):
         s = Surface()
         s.p = origin + hit.t * direction
         s.wo = -direction
-        s.st = wp.vec2(0.0)
         row = hit.primitive
         double_sided = int(0)
         if hit.kind == HIT_SHAPE:
@@ -172,25 +193,27 @@ def make_surface(trace: TraceFeatures, textures: bool):
             s.material = a.tri_material[row]
             double_sided = a.tri_double_sided[row]
             s.prim = a.tri_prim[row]
-            if wp.static(TEXTURES):
-                b = row * 3
-                s.st = interpolate(hit.u, hit.v, a.uvs[a.uv_index[b]], a.uvs[a.uv_index[b + 1]],
-                                   a.uvs[a.uv_index[b + 2]])
         # Sides: a double-sided surface hit from behind is shaded as its front.
         if double_sided != 0 and wp.dot(direction, s.ng) > 0.0:
             s.ng = -s.ng
             s.n = -s.n
-        # Material inputs: the material's coefficients, or what its texture or the mesh's
-        # displayColor gives at the point.
+        # Material inputs: the material's coefficients, or what its textures and primvar
+        # readers or the mesh's displayColor give at the point.
         m = s.material
         s.ma = materials.ambient[m]
         s.md = materials.diffuse[m]
+        s.ms = materials.specular[m]
+        s.mh = materials.shininess[m]
         if wp.static(TEXTURES):
-            if hit.kind != HIT_SHAPE:
-                if materials.texture[m] >= 0:
-                    s.ma = sample_texture(textures, materials.texture[m], s.st)
-                    s.md = s.ma * materials.diffuse_scale[m]
-                elif materials.vertex_color[m] != 0:
+            if materials.varying[m] != 0:
+                at = hit_corners(hit)
+                c = preview_inputs(materials, textures, a.primvars, m, at)
+                s.ma = c.ma
+                s.md = c.md
+                s.ms = c.ms
+                s.mh = c.mh
+            elif hit.kind != HIT_SHAPE:
+                if materials.vertex_color[m] != 0:
                     b = row * 3
                     s.ma = interpolate(hit.u, hit.v, a.colors[a.color_index[b]],
                                        a.colors[a.color_index[b + 1]],

@@ -127,9 +127,9 @@ def test_scale_bias_and_metallic(tmp_path):
                                  metallic=0.5), (W, H))
     value, (ps, pt) = pixel_at(image, 0.75 * 3 - 1.5, 0.25 * 3 - 1.5)
     texture = 0.5 * bilinear(srgb(TEXELS.astype(float)), ps, pt) + np.array([0.1, 0.2, 0.3])
-    # md = texture · (1 − metallic); ms = 0.04·0.5 + diffuseColor(0.18)·0.5 (the authored
-    # diffuseColor, not the texture); roughness 1 → mh = 0 → specular = ms.
-    np.testing.assert_allclose(value[:3], texture * 0.5 + (0.02 + 0.09), atol=1e-5)
+    # md = texture · (1 − metallic); ms = 0.04·0.5 + texture·0.5 (diffuseColor is the texture
+    # there); roughness 1 → mh = 0 → specular = ms.
+    np.testing.assert_allclose(value[:3], texture * 0.5 + (0.02 + texture * 0.5), atol=1e-5)
 
 
 def test_missing_texture_file_falls_back_with_a_warning(tmp_path, caplog):

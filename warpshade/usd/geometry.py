@@ -33,8 +33,8 @@ class MeshPart:
     double_sided: bool
     flat: bool                # normals are the face normals
     instance: int = -1        # PointInstancer instance index, -1 outside instancers
-    uvs: np.ndarray = None       # (U, 2) float32 st, or None
-    uv_index: np.ndarray = None  # (T, 3) int32 into uvs
+    # Primvars that material sources read: slot → (values (V, 4) float32, index (T, 3) int32).
+    primvars: dict = dataclasses.field(default_factory=dict)
     colors: np.ndarray = None       # (C, 3) float32 displayColor, or None
     color_index: np.ndarray = None  # (T, 3) int32 into colors
 
@@ -61,9 +61,11 @@ def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
               subset_rows: list[tuple[np.ndarray, int]], diag,
-              uv_primvar: str | None = None, display_colors: bool = False) -> MeshPart | None:
+              primvars: dict[int, str] | None = None,
+              display_colors: bool = False) -> MeshPart | None:
     """Triangulate a UsdGeom.Mesh. `subset_rows` are (face indices, material row) pairs from
-    its materialBind GeomSubsets. Raises SceneError naming the attribute for invalid topology."""
+    its materialBind GeomSubsets; `primvars` (slot → name) the primvars its materials read.
+    Raises SceneError naming the attribute for invalid topology."""
     mesh = UsdGeom.Mesh(prim)
     points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
@@ -169,8 +171,11 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     for faces, row in subset_rows:
         faces = faces[(faces >= 0) & (faces < len(counts))]
         face_material[faces] = row
-    uvs, uv_index = _texture_coordinates(prim, time, uv_primvar, counts, fvi, face, corners,
-                                         len(points), diag)
+    read = {}
+    for slot, name in (primvars or {}).items():
+        found = _primvar_values(prim, time, name, counts, fvi, face, corners, len(points), diag)
+        if found is not None:
+            read[slot] = found
     colors, color_index = (_display_colors(prim, time, counts, fvi, face, corners, len(points),
                                            diag) if display_colors else (None, None))
     keep_tris = slice(None) if nondegenerate.all() else nondegenerate
@@ -183,7 +188,8 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
                     normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32, copy=False),
                     face_material=face_material[face][keep_tris],
                     double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat,
-                    uvs=uvs, uv_index=None if uv_index is None else uv_index[keep_tris],
+                    primvars={slot: (values, index[keep_tris])
+                              for slot, (values, index) in read.items()},
                     colors=colors,
                     color_index=None if color_index is None else color_index[keep_tris])
 
@@ -215,25 +221,27 @@ def _interpolated_index(interpolation, counts, fvi, face, corners, n_points):
     return None, None
 
 
-def _texture_coordinates(prim, time, name, counts, fvi, face, corners, n_points, diag):
-    """The st primvar a texture reads, as (values (U, 2) float32, index (T, 3)), or (None,
-    None) with a warning when it is missing or malformed."""
-    if name is None:
-        return None, None
+def _primvar_values(prim, time, name, counts, fvi, face, corners, n_points, diag):
+    """A primvar a material source reads (a number or a vector of up to 4), as (values (V, 4)
+    float32, index (T, 3)), or None with a warning when it is missing or malformed."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
     values = primvar.ComputeFlattened(time) if primvar and primvar.HasValue() else None
     if values is None:
-        diag.warn(f"textured meshes without their st primvar use the texture's first texel "
+        diag.warn(f"meshes without a primvar their material reads use the reader's fallback "
                   f"(primvars:{name})", str(prim.GetPath()))
-        return None, None
-    values = np.asarray(values, np.float32)
+        return None
+    values = np.asarray(values)
+    values = values.reshape(len(values), -1) if values.ndim >= 1 and len(values) else values
     index, needed = _interpolated_index(primvar.GetInterpolation(), counts, fvi, face, corners,
                                         n_points)
-    if values.ndim != 2 or values.shape[1] != 2 or index is None or len(values) < needed \
-            or not np.all(np.isfinite(values)):
-        diag.warn(f"malformed primvars:{name} is ignored", str(prim.GetPath()))
-        return None, None
-    return values, index.astype(np.int32)
+    if values.ndim != 2 or not 1 <= values.shape[1] <= 4 or values.dtype.kind not in "fiub" \
+            or index is None or len(values) < needed or not np.all(np.isfinite(values)):
+        diag.warn(f"malformed primvars:{name} is ignored (the reader's fallback is used)",
+                  str(prim.GetPath()))
+        return None
+    padded = np.zeros((len(values), 4), np.float32)
+    padded[:, :values.shape[1]] = values
+    return padded, index.astype(np.int32)
 
 
 def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
@@ -281,8 +289,11 @@ def transform_part(part, world_from_part: np.ndarray):
         return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
     normals, _ = _normalize_rows((part.normals @ np.linalg.inv(linear)).astype(np.float32))
     per_corner = {"indices": part.indices, "normal_index": part.normal_index,
-                  "uv_index": part.uv_index, "color_index": part.color_index}
+                  "color_index": part.color_index}
+    primvars = part.primvars
     if np.linalg.det(linear) < 0:
         per_corner = {k: None if v is None else v[:, [0, 2, 1]] for k, v in per_corner.items()}
+        primvars = {slot: (values, index[:, [0, 2, 1]])
+                    for slot, (values, index) in primvars.items()}
     return dataclasses.replace(part, points=part.points @ linear.T + world_from_part[:3, 3],
-                               normals=normals, **per_corner)
+                               normals=normals, primvars=primvars, **per_corner)

@@ -1,10 +1,14 @@
-"""Materials: UsdShade bindings resolved to the Phong coefficients (ma, md, ms, mh).
+"""Materials: UsdShade bindings resolved to the Phong coefficients (ma, md, ms, mh), and the
+material inputs that vary over a surface (textures, primvar readers) as sources the kernels
+evaluate per hit.
 
 The mapping (docs/contract.md, "Materials"):
 - ``WarpshadePhong``: inputs ambient, diffuse, specular (color3f) and shininess (float).
 - ``UsdPreviewSurface``: r = clamp(roughness, 0.05, 1), mh = 2/r⁴ − 2, ma = diffuseColor;
   specular workflow md = diffuseColor, ms = specularColor; metallic workflow
   md = diffuseColor·(1 − metallic), ms = 0.04·(1 − metallic) + diffuseColor·metallic.
+  diffuseColor, specularColor, roughness, metallic and opacity may each come from a
+  UsdUVTexture or a UsdPrimvarReader_* (`shader_graph`); opacityThreshold > 0 makes a cut-out.
 - no material (or a surface of another kind): ma = md = displayColor[0], ms = 0.
 """
 from __future__ import annotations
@@ -13,23 +17,27 @@ import numpy as np
 from pxr import UsdGeom, UsdShade
 
 from ..errors import SceneError
+from ..materials import DIELECTRIC_F0, MIN_ROUGHNESS
+from ..scene import INPUT_COUNT, INPUT_OPACITY, Materials
 from .diagnostics import Diagnostics
+from .shader_graph import (IDENTITY_2D, PrimvarReader, Unsupported, compose_2d, driver,
+                           source, value)
 from .textures import TextureTable
 
 PHONG_ID = "WarpshadePhong"
 PREVIEW_ID = "UsdPreviewSurface"
 RENDER_CONTEXT = "warpshade"  # outputs:warpshade:surface wins over outputs:surface
 
-# Roughness is clamped away from 0 so that mh = 2/r⁴ − 2 stays finite (≤ 319998).
-MIN_ROUGHNESS = 0.05
-# Reflectance at normal incidence of a dielectric in the metallic workflow.
-DIELECTRIC_F0 = 0.04
 GREY = (0.18, 0.18, 0.18)
 
 PHONG_DEFAULTS = {"ambient": (0.0, 0.0, 0.0), "diffuse": GREY, "specular": (0.0, 0.0, 0.0),
                   "shininess": 1.0}
-PREVIEW_DEFAULTS = {"diffuseColor": GREY, "specularColor": (0.0, 0.0, 0.0), "roughness": 0.5,
-                    "metallic": 0.0, "useSpecularWorkflow": 0}
+# The UsdPreviewSurface inputs a source may drive, in the order of `scene.INPUT_*`.
+PREVIEW_INPUTS = {"diffuseColor": GREY, "specularColor": (0.0, 0.0, 0.0), "roughness": 0.5,
+                  "metallic": 0.0, "opacity": 1.0}
+PREVIEW_CONSTANTS = {"useSpecularWorkflow": 0, "opacityThreshold": 0.0}
+# A texture output or primvar reader's result read as one channel (grey), −1 for all.
+CHANNELS = {"r": 0, "g": 1, "b": 2, "a": 3}
 
 
 def phong_from_preview_surface(diffuse_color, specular_color, roughness, metallic,
@@ -47,8 +55,23 @@ def phong_from_preview_surface(diffuse_color, specular_color, roughness, metalli
     return dc, md, ms, mh
 
 
+def _vec4(v) -> np.ndarray:
+    flat = np.atleast_1d(np.asarray(v, np.float64)).ravel()
+    return np.concatenate([flat, np.zeros(4)])[:4] if len(flat) > 1 else np.full(4, flat[0])
+
+
+def _as_input(v, default):
+    """A value in the form of the input's default: a float, or an RGB triple (a float read as
+    grey)."""
+    flat = np.atleast_1d(np.asarray(v, np.float64)).ravel()
+    if isinstance(default, float):
+        return float(flat[0])
+    return tuple(float(c) for c in (flat[:3] if len(flat) >= 3 else np.full(3, flat[0])))
+
+
 class MaterialTable:
-    """Rows of Phong coefficients, one per distinct material (or display colour) in the stage."""
+    """Rows of Phong coefficients, one per distinct material (or display colour) in the stage,
+    and the sources (textures, primvar readers) their inputs read."""
 
     def __init__(self, time, diagnostics: Diagnostics):
         self._time = time
@@ -56,19 +79,22 @@ class MaterialTable:
         self._rows: list[tuple] = []
         self._index: dict = {}
         self.textures = TextureTable(time, diagnostics)
-        self._texture: list[int] = []        # per row: diffuse texture index, −1 none
-        self._diffuse_scale: list[float] = []
         self._vertex_color: list[int] = []   # per row: ma = md from the mesh's displayColor
-        self.uv_primvar: dict[int, str] = {}  # row → the st primvar its texture reads
+        self._inputs: list[tuple] = []       # per row: (values (5, 4), sources (5,), workflow,
+        #                                       threshold)
+        self._sources: list[tuple] = []      # (texture, slot, channel, fallback, st rows)
+        self._source_index: dict = {}
+        self.primvar_slots: dict[str, int] = {}  # primvar name → slot, in first-use order
+        self.row_slots: dict[int, set[int]] = {}  # row → the slots its sources read
 
-    def _add(self, key, ma, md, ms, mh, texture: int = -1, diffuse_scale: float = 1.0,
-             uv_primvar: str | None = None, vertex_color: bool = False) -> int:
+    def _add(self, key, ma, md, ms, mh, vertex_color: bool = False, inputs=None,
+             slots=frozenset()) -> int:
         if key not in self._index:
             path = key[1] if key[0] == "material" else None
-            for name, value in (("ambient", ma), ("diffuse", md), ("specular", ms),
-                                ("shininess", mh)):
-                if not np.all(np.isfinite(np.asarray(value, np.float64))):
-                    raise SceneError(f"{name} {np.asarray(value).tolist()!r} is not finite",
+            for name, v in (("ambient", ma), ("diffuse", md), ("specular", ms),
+                            ("shininess", mh)):
+                if not np.all(np.isfinite(np.asarray(v, np.float64))):
+                    raise SceneError(f"{name} {np.asarray(v).tolist()!r} is not finite",
                                      prim=path)
             if mh < 0:
                 # max(0, R·V)^mh with mh < 0 is infinite where R·V = 0; no shininess is below 0.
@@ -77,11 +103,11 @@ class MaterialTable:
             self._index[key] = len(self._rows)
             self._rows.append((np.asarray(ma, np.float32), np.asarray(md, np.float32),
                                np.asarray(ms, np.float32), np.float32(mh)))
-            self._texture.append(texture)
-            self._diffuse_scale.append(diffuse_scale)
             self._vertex_color.append(int(vertex_color))
-            if uv_primvar is not None:
-                self.uv_primvar[self._index[key]] = uv_primvar
+            self._inputs.append(inputs or (np.zeros((INPUT_COUNT, 4)),
+                                           (-1,) * INPUT_COUNT, 0, 0.0))
+            if slots:
+                self.row_slots[self._index[key]] = set(slots)
         return self._index[key]
 
     def for_prim(self, prim, varying_colors: bool = True) -> int:
@@ -126,89 +152,113 @@ class MaterialTable:
         shader, _, _ = material.ComputeSurfaceSource(RENDER_CONTEXT)
         shader_id = shader.GetShaderId() if shader else None
         if shader_id == PHONG_ID:
-            v = self._inputs(material, shader, PHONG_DEFAULTS)
+            v = {name: self._constant(material, shader, name, default)
+                 for name, default in PHONG_DEFAULTS.items()}
             return self._add(key, v["ambient"], v["diffuse"], v["specular"], v["shininess"])
         if shader_id == PREVIEW_ID:
-            texture, uv = self._diffuse_texture(material, shader)
-            v = self._inputs(material, shader, PREVIEW_DEFAULTS,
-                             textured={"diffuseColor"} if texture is not None else set())
-            ma, md, ms, mh = phong_from_preview_surface(
-                v["diffuseColor"], v["specularColor"], v["roughness"], v["metallic"],
-                v["useSpecularWorkflow"])
-            if texture is None:
-                return self._add(key, ma, md, ms, mh)
-            # ma = md / (1 − metallic) = the texture; ms keeps the authored diffuseColor.
-            scale = 1.0 if int(v["useSpecularWorkflow"]) == 1 else 1.0 - float(v["metallic"])
-            return self._add(key, ma, md, ms, mh, texture=texture, diffuse_scale=scale,
-                             uv_primvar=uv)
+            return self._preview_row(key, material, shader)
         what = f"surface shader {shader_id!r}" if shader else "no surface shader"
         self._diag.warn(f"material with {what} uses displayColor instead",
                         str(material.GetPath()))
         self._index[key] = None
         return None
 
-    def _diffuse_texture(self, material, shader):
-        """(texture index, st primvar name) when diffuseColor comes from a UsdUVTexture whose
-        st comes from a UsdPrimvarReader_float2, else (None, None)."""
-        diffuse = shader.GetInput("diffuseColor")
-        if not diffuse:
-            return None, None
-        sources = diffuse.GetValueProducingAttributes()
-        if not sources or UsdShade.Utils.GetBaseNameAndType(sources[0].GetName())[1] \
-                != UsdShade.AttributeType.Output:
-            return None, None
-        texture = UsdShade.Shader(sources[0].GetPrim())
-        if texture.GetShaderId() != "UsdUVTexture":
-            return None, None
-        st = texture.GetInput("st")
-        readers = st.GetValueProducingAttributes() if st else []
-        uv = "st"
-        if readers and UsdShade.Utils.GetBaseNameAndType(readers[0].GetName())[1] \
-                == UsdShade.AttributeType.Output:
-            reader = UsdShade.Shader(readers[0].GetPrim())
-            varname = reader.GetInput("varname")
-            if varname and varname.Get(self._time):
-                uv = str(varname.Get(self._time))
-        output = UsdShade.Utils.GetBaseNameAndType(sources[0].GetName())[0]
-        index = self.textures.add(texture, output, str(material.GetPath()))
-        return (index, uv) if index is not None else (None, None)
+    def _preview_row(self, key, material, shader) -> int:
+        """A UsdPreviewSurface row: its constant coefficients, and a source per input that a
+        texture or primvar reader drives."""
+        path = str(material.GetPath())
+        values, sources, slots = {}, [], set()
+        for name, default in PREVIEW_INPUTS.items():
+            kind, v = driver(shader.GetInput(name), self._time)
+            index = -1
+            if kind == "node":
+                index, fallback = self._source(path, name, v)
+                # Where the source cannot be read: its fallback, or the input's own value.
+                v = fallback if fallback is not None else shader.GetInput(name).GetAttr().Get(
+                    self._time)
+                if index >= 0:
+                    slots.update(s for s in (self._sources[index][1],) if s >= 0)
+            values[name] = _as_input(default if v is None else v, default)
+            sources.append(index)
+        constants = {name: self._constant(material, shader, name, default)
+                     for name, default in PREVIEW_CONSTANTS.items()}
+        threshold = float(constants["opacityThreshold"])
+        opacity = float(np.ravel(values["opacity"])[0])
+        if threshold <= 0.0 and (opacity < 1.0 or sources[INPUT_OPACITY] >= 0):
+            self._diag.warn("partial opacity without opacityThreshold renders opaque (no "
+                            "transparency)", path)
+        if threshold <= 0.0:
+            sources[INPUT_OPACITY] = -1  # not a cut-out: opacity is never read
+        ma, md, ms, mh = phong_from_preview_surface(
+            values["diffuseColor"], values["specularColor"], values["roughness"],
+            values["metallic"], constants["useSpecularWorkflow"])
+        inputs = (np.stack([_vec4(values[name]) for name in PREVIEW_INPUTS]), tuple(sources),
+                  int(int(constants["useSpecularWorkflow"]) == 1), threshold)
+        return self._add(key, ma, md, ms, mh, inputs=inputs, slots=slots)
 
-    def _inputs(self, material, shader, defaults: dict, textured=frozenset()) -> dict:
-        """Resolve each input's value: interface connections are followed; an input driven by
-        another shader keeps its own authored value or the default, with a warning (unless it
-        is a texture warpshade samples: `textured`)."""
-        values = {}
-        for name, default in defaults.items():
-            value = None
-            shader_input = shader.GetInput(name)
-            if shader_input:
-                sources = shader_input.GetValueProducingAttributes()
-                attr = sources[0] if sources else None
-                if attr is not None and UsdShade.Utils.GetBaseNameAndType(attr.GetName())[1] \
-                        == UsdShade.AttributeType.Output:
-                    if name not in textured:
-                        self._diag.warn("inputs driven by shaders other than a diffuseColor "
-                                        "texture use their authored value or default",
-                                        f"{material.GetPath()} ({name})")
-                    value = shader_input.GetAttr().Get(self._time)
-                elif attr is not None:
-                    value = attr.Get(self._time)
-            values[name] = default if value is None else value
-        return values
+    def _source(self, path: str, name: str, node):
+        """(source index, fallback value or None) for the node driving input `name`; index −1
+        where it cannot be read (warned)."""
+        try:
+            found = source(node, self._time)
+        except Unsupported as unsupported:
+            self._diag.warn("inputs driven by shaders warpshade does not evaluate use their "
+                            "authored value or default", f"{path} ({name}: {unsupported})")
+            return -1, None
+        channel = CHANNELS.get(node.output, -1)
+        if isinstance(found, PrimvarReader):
+            if node.id.endswith(("_float", "_int")):
+                channel = 0  # one number: grey where a colour reads it
+            return self._add_source(-1, found, channel, IDENTITY_2D), None
+        fallback = value(node.shader.GetInput("fallback"), self._time, None)
+        added = self.textures.add(node.shader, f"{path} {name}")
+        if added is None:
+            if fallback is None:
+                return -1, None
+            return -1, _vec4(fallback)[channel] if channel >= 0 else _vec4(fallback)[:3]
+        texture, atlas_from_st = added
+        return self._add_source(texture, found.st, channel,
+                                compose_2d(atlas_from_st, found.st_from_reader)), None
 
-    def texture_arrays(self):
-        """(texture (M,) int32, diffuse_scale (M,) float32, vertex_color (M,) int32), at least
-        one row."""
-        if not self._rows:
-            return np.full(1, -1, np.int32), np.ones(1, np.float32), np.zeros(1, np.int32)
-        return (np.asarray(self._texture, np.int32),
-                np.asarray(self._diffuse_scale, np.float32),
-                np.asarray(self._vertex_color, np.int32))
+    def _add_source(self, texture: int, reader: PrimvarReader, channel: int, st_rows) -> int:
+        slot = -1
+        if reader.name:
+            slot = self.primvar_slots.setdefault(reader.name, len(self.primvar_slots))
+        key = (texture, slot, channel, reader.fallback, tuple(map(tuple, st_rows)))
+        if key not in self._source_index:
+            self._source_index[key] = len(self._sources)
+            self._sources.append(key)
+        return self._source_index[key]
 
-    def arrays(self):
-        """(ambient, diffuse, specular, shininess) as float32 arrays, at least one row."""
+    def _constant(self, material, shader, name: str, default):
+        """An input that is not evaluated per hit: its value through interfaces, or its own
+        value or default where a node drives it (warned)."""
+        kind, v = driver(shader.GetInput(name), self._time)
+        if kind == "node":
+            self._diag.warn("inputs driven by shaders warpshade does not evaluate use their "
+                            "authored value or default", f"{material.GetPath()} ({name})")
+            v = shader.GetInput(name).GetAttr().Get(self._time)
+        return default if v is None else v
+
+    def build(self) -> Materials:
+        """The Materials arrays, at least one row."""
         rows = self._rows or [(np.full(3, GREY[0], np.float32),) * 2
                               + (np.zeros(3, np.float32), np.float32(0.0))]
         ma, md, ms, mh = zip(*rows)
-        return (np.stack(ma).reshape(-1, 3), np.stack(md).reshape(-1, 3),
-                np.stack(ms).reshape(-1, 3), np.asarray(mh, np.float32))
+        inputs = self._inputs or [(np.zeros((INPUT_COUNT, 4)), (-1,) * INPUT_COUNT, 0, 0.0)]
+        values, sources, workflow, threshold = zip(*inputs)
+        texture, slot, channel, fallback, st = (zip(*self._sources) if self._sources
+                                                else ((),) * 5)
+        return Materials(
+            ambient=np.stack(ma).reshape(-1, 3), diffuse=np.stack(md).reshape(-1, 3),
+            specular=np.stack(ms).reshape(-1, 3), shininess=np.asarray(mh, np.float32),
+            vertex_color=np.asarray(self._vertex_color or [0], np.int32),
+            input_value=np.asarray(values, np.float32).reshape(-1, INPUT_COUNT, 4),
+            input_source=np.asarray(sources, np.int32).reshape(-1, INPUT_COUNT),
+            specular_workflow=np.asarray(workflow, np.int32),
+            opacity_threshold=np.asarray(threshold, np.float32),
+            source_texture=np.asarray(texture, np.int32),
+            source_slot=np.asarray(slot, np.int32),
+            source_channel=np.asarray(channel, np.int32),
+            source_fallback=np.asarray(fallback, np.float32).reshape(-1, 4),
+            source_st=np.asarray(st, np.float32).reshape(-1, 2, 3))

@@ -54,10 +54,12 @@ def instance_arrays(mesh_parts, proto_parts, instances, origin) -> Instances:
     )
 
 
-def concatenate_meshes(parts, part_prims, origin, mesh_count=None) -> Triangles:
+def concatenate_meshes(parts, part_prims, origin, mesh_count=None,
+                       primvar_slots: int = 0) -> Triangles:
     """All mesh parts' triangle attributes in one table. The first `mesh_count` parts are
     world-space meshes (their points, moved to camera-relative space, form the one flat BVH);
-    the rest are instanced prototypes, whose points live in `Instances`."""
+    the rest are instanced prototypes, whose points live in `Instances`. `primvar_slots`: how
+    many primvars material sources read (`MaterialTable.primvar_slots`)."""
     if not parts:
         return Triangles(points=np.zeros((0, 3), np.float32), indices=np.zeros((0, 3), np.int32),
                          normals=np.zeros((0, 3), np.float32),
@@ -86,16 +88,31 @@ def concatenate_meshes(parts, part_prims, origin, mesh_count=None) -> Triangles:
                              for p, i in zip(parts, part_prims)]),
         instance=np.concatenate([np.full(len(p.indices), p.instance, np.int32) for p in parts]),
         flat=all(p.flat for p in parts),
-        **_uv_arrays(parts),
+        **_color_arrays(parts),
+        **_primvar_arrays(parts, primvar_slots),
     )
 
 
-def _uv_arrays(parts) -> dict:
-    """Concatenated st and displayColor values with per-corner indices; meshes without them
-    point at a first placeholder entry."""
+def _primvar_arrays(parts, slots: int) -> dict:
+    """Concatenated primvar values with per-triangle, per-slot corner indices (−1 where a
+    mesh lacks the slot's primvar)."""
+    values = [np.zeros((1, 4), np.float32)]
+    index = np.full((sum(len(p.indices) for p in parts), slots, 3), -1, np.int32)
+    offset, first = 1, 0
+    for p in parts:
+        for slot, (v, i) in p.primvars.items():
+            values.append(v)
+            index[first:first + len(p.indices), slot] = i + offset
+            offset += len(v)
+        first += len(p.indices)
+    return {"primvars": np.concatenate(values).astype(np.float32), "primvar_index": index}
+
+
+def _color_arrays(parts) -> dict:
+    """Concatenated displayColor values with per-corner indices; meshes without them point at
+    a first placeholder entry."""
     out = {}
-    for values_name, index_name, placeholder in (("uvs", "uv_index", (0.0, 0.0)),
-                                                 ("colors", "color_index", (0.18,) * 3)):
+    for values_name, index_name, placeholder in (("colors", "color_index", (0.18,) * 3),):
         if all(getattr(p, values_name) is None for p in parts):
             out[values_name] = np.asarray([placeholder], np.float32)
             out[index_name] = corners_at_first_entry(sum(len(p.indices) for p in parts))

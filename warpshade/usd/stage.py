@@ -9,7 +9,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
 
 from ..errors import SceneError
-from ..scene import Camera, Materials, Scene
+from ..scene import Camera, Scene
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
@@ -122,17 +122,14 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     origin = np.asarray(origin, np.float64)
     camera.world_from_camera = camera.world_from_camera.copy()
     camera.world_from_camera[:3, 3] -= origin
-    ma, md, ms, mh = walk.materials.arrays()
-    texture, diffuse_scale, vertex_color = walk.materials.texture_arrays()
     return Scene(triangles=concatenate_meshes(walk.mesh_parts + walk.proto_parts,
                                               walk.part_prims + walk.proto_prims, origin,
-                                              mesh_count=len(walk.mesh_parts)),
+                                              mesh_count=len(walk.mesh_parts),
+                                              primvar_slots=len(walk.materials.primvar_slots)),
                  instances=instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
                                            origin),
                  shapes=shape_arrays(walk.shape_parts, origin),
-                 materials=Materials(ambient=ma, diffuse=md, specular=ms, shininess=mh,
-                                     texture=texture, diffuse_scale=diffuse_scale,
-                                     vertex_color=vertex_color),
+                 materials=walk.materials.build(),
                  textures=walk.materials.textures.build(),
                  lights=walk.lights.build(origin), camera=camera, resolution=resolution,
                  prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
@@ -223,11 +220,14 @@ class _Traversal:
                 subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64), r)
                            for s, r in zip(UsdShade.MaterialBindingAPI(prim)
                                            .GetMaterialBindSubsets(), subset_rows)]
-                uv = next((self.materials.uv_primvar[r] for r in [row] + [r for _, r in subsets]
-                           if r in self.materials.uv_primvar), None)
+                slots = set().union(*(self.materials.row_slots.get(r, set())
+                                      for r in [row] + [r for _, r in subsets]))
+                primvars = {slot: name for name, slot in self.materials.primvar_slots.items()
+                            if slot in slots}
                 colors = self.materials.vertex_color_row in [row] + [r for _, r in subsets] \
                     if row == self.materials.vertex_color_row or subsets else False
-                part = read_mesh(prim, self.time, world, row, subsets, self.diag, uv, colors)
+                part = read_mesh(prim, self.time, world, row, subsets, self.diag, primvars,
+                                 colors)
                 part = part if part is not None and len(part.indices) else None
             else:
                 part = read_shape(prim, self.time, world, rows[0])

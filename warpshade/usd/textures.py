@@ -1,30 +1,37 @@
-"""UsdUVTexture images for diffuseColor: read with Pillow (8-bit) or OpenEXR (float), decoded to
-linear RGB, packed into one texel array for the kernels (`warpshade.textures`).
+"""UsdUVTexture images: opened through USD's asset resolver (Ar), so files inside a `.usdz`
+package read as files beside the layer do; UDIM sets (`<UDIM>` in the file name) gathered
+into one atlas; decoded with Pillow (8-bit) or OpenEXR (float) to linear RGBA, packed into
+one texel array for the kernels (`warpshade.textures`).
 
 Conventions (docs/contract.md, "Textures"): st (0, 0) is the image's bottom-left corner; wrapS /
 wrapT repeat (the default, "useMetadata" included), clamp, mirror or black; sourceColorSpace
-"auto" decodes 8-bit images as sRGB and float images as linear, "raw" never decodes; the result
-is scale · texel + bias (RGB of the float4 inputs).
+"auto" decodes 8-bit colour as sRGB (alpha stays linear) and float images as linear, "raw"
+never decodes; the result is scale · texel + bias.
 """
 from __future__ import annotations
 
 import contextlib
 import contextvars
+import io
 import os
+import tempfile
 
 import numpy as np
-from pxr import UsdShade
+from pxr import Ar
 
 from ..scene import Textures
+from .shader_graph import IDENTITY_2D, value
 
 WRAP_MODES = {"repeat": 0, "useMetadata": 0, "clamp": 1, "mirror": 2, "black": 3}
-CHANNELS = {"rgb": -1, "r": 0, "g": 1, "b": 2}
 # Largest texture side kept; bigger images are box-filtered down (memory and cache misses).
 MAX_SIDE = 4096
 # Which resolved texture paths may be read: None (any), or a predicate a host sets around a
 # read with `confined_to` (the job service keeps textures inside its scene roots). A refused
-# file is never opened and warns as a missing one does.
+# file (a UDIM tile included) is never opened and warns as a missing one does.
 _ALLOWED = contextvars.ContextVar("warpshade_texture_paths", default=None)
+UDIM = "<UDIM>"
+# UDIM tiles 1001 + u + 10·v, u in 0..9, v in 0..9 (the range Mari and USD's resolvers use).
+UDIM_FIRST, UDIM_COLUMNS, UDIM_ROWS = 1001, 10, 10
 
 
 @contextlib.contextmanager
@@ -37,22 +44,98 @@ def confined_to(allows):
         _ALLOWED.reset(token)
 
 
+def _allowed(resolved: str) -> bool:
+    allows = _ALLOWED.get()
+    return bool(resolved) and (allows is None or allows(resolved))
+
+
 def srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def load_image(path: str, color_space: str) -> np.ndarray:
-    """(H, W, 3) float32 linear RGB, row 0 at the top. Raises OSError / ValueError."""
-    if path.lower().endswith(".exr"):
+def read_asset(resolved: str) -> bytes | None:
+    """The bytes of a resolved asset (a file, or a member of a .usdz: "pkg.usdz[tex.png]"),
+    through Ar; None if it cannot be opened."""
+    asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(resolved)) if _allowed(resolved) \
+        else None
+    return asset.GetBuffer() if asset else None
+
+
+def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np.ndarray:
+    """(H, W, 4) float32 linear RGBA, row 0 at the top (alpha 1 where the image has none).
+    Raises OSError / ValueError."""
+    data = read_asset(resolved) if data is None else data
+    if data is None:
+        raise OSError("cannot be opened")
+    if resolved.lower().rstrip("]").endswith(".exr"):
         from ..film import read_exr_channels
-        channels = read_exr_channels(path)
+        if os.path.isfile(resolved):
+            channels = read_exr_channels(resolved)
+        else:  # inside a package: OpenEXR reads files only
+            with tempfile.NamedTemporaryFile(suffix=".exr") as f:
+                f.write(data)
+                f.flush()
+                channels = read_exr_channels(f.name)
         names = [c for c in ("R", "G", "B") if c in channels] or sorted(channels)[:1]
         planes = [channels[names[min(k, len(names) - 1)]].astype(np.float32) for k in range(3)]
-        return np.stack(planes, axis=-1)
+        alpha = channels["A"].astype(np.float32) if "A" in channels else np.ones_like(planes[0])
+        return np.stack(planes + [alpha], axis=-1)
     from PIL import Image
-    with Image.open(path) as image:
-        rgb = np.asarray(image.convert("RGB"), np.float32) / 255.0
-    return srgb_to_linear(rgb).astype(np.float32) if color_space != "raw" else rgb
+    with Image.open(io.BytesIO(data)) as image:
+        rgba = np.asarray(image.convert("RGBA"), np.float32) / 255.0
+    if color_space != "raw":
+        rgba[..., :3] = srgb_to_linear(rgba[..., :3])
+    return rgba.astype(np.float32)
+
+
+def _authored_anchor(attr, time) -> str:
+    """The resolved path of the layer that authored the attribute's value: relative asset
+    paths (UDIM patterns, which Ar does not resolve) are anchored there."""
+    for spec in attr.GetPropertyStack(time):
+        if spec.HasDefaultValue() or spec.layer.GetNumTimeSamplesForPath(spec.path):
+            return spec.layer.resolvedPath or spec.layer.identifier
+    return ""
+
+
+def _resolve(path: str, anchor: str) -> str:
+    resolver = Ar.GetResolver()
+    anchor_path = Ar.ResolvedPath(anchor)
+    tries = [path] if path.startswith(("/", "./", "../")) or "://" in path else ["./" + path,
+                                                                                    path]
+    for candidate in tries:
+        resolved = resolver.Resolve(resolver.CreateIdentifier(candidate, anchor_path))
+        if resolved:
+            return str(resolved)
+    return ""
+
+
+def udim_tiles(pattern: str, anchor: str) -> dict[tuple[int, int], str]:
+    """(u, v) → resolved path of each tile of a UDIM pattern that exists."""
+    tiles = {}
+    for number in range(UDIM_FIRST, UDIM_FIRST + UDIM_COLUMNS * UDIM_ROWS):
+        resolved = _resolve(pattern.replace(UDIM, str(number)), anchor)
+        if _allowed(resolved):
+            tiles[((number - UDIM_FIRST) % UDIM_COLUMNS, (number - UDIM_FIRST) // UDIM_COLUMNS)] \
+                = resolved
+    return tiles
+
+
+def udim_atlas(tiles: dict, color_space: str) -> np.ndarray:
+    """The tiles as one image: tile (u, v) at column u, row v from the bottom, each resampled
+    (nearest texel) to the first tile's size; tiles that do not exist are black."""
+    images = {uv: load_image(path, color_space) for uv, path in sorted(tiles.items())}
+    h, w = next(iter(images.values())).shape[:2]
+    columns = max(u for u, _ in images) + 1
+    rows = max(v for _, v in images) + 1
+    atlas = np.zeros((rows * h, columns * w, 4), np.float32)
+    for (u, v), image in images.items():
+        if image.shape[:2] != (h, w):
+            ys = (np.arange(h) * image.shape[0]) // h
+            xs = (np.arange(w) * image.shape[1]) // w
+            image = image[ys][:, xs]
+        top = (rows - 1 - v) * h
+        atlas[top:top + h, u * w:(u + 1) * w] = image
+    return atlas
 
 
 class TextureTable:
@@ -62,37 +145,52 @@ class TextureTable:
         self._images: list[np.ndarray] = []
         self._index: dict = {}
 
-    def add(self, shader: UsdShade.Shader, output: str, material_path: str) -> int | None:
-        """Index of the texture a UsdUVTexture shader's `output` gives, or None (warned)."""
-        get = lambda name, default: (shader.GetInput(name).Get(self._time)  # noqa: E731
-                                     if shader.GetInput(name) and
-                                     shader.GetInput(name).Get(self._time) is not None
-                                     else default)
+    def add(self, shader, material_path: str):
+        """(texture index, atlas_from_st) for a UsdUVTexture shader, or None (warned): a
+        UDIM set's atlas_from_st maps st to the atlas (1 / columns, 1 / rows)."""
+        get = lambda name, default: value(shader.GetInput(name), self._time,  # noqa: E731
+                                          default)
         asset = get("file", None)
-        path = asset.resolvedPath if asset is not None else ""
-        allows = _ALLOWED.get()
-        if not path or (allows is not None and not allows(path)) or not os.path.isfile(path):
-            self._diag.warn("textures whose file cannot be found use the input's value",
-                            f"{material_path} ({asset.path if asset is not None else 'no file'})")
-            return None
+        authored = asset.path if asset is not None else ""
         color_space = str(get("sourceColorSpace", "auto"))
         wrap = (WRAP_MODES.get(str(get("wrapS", "repeat")), 0),
                 WRAP_MODES.get(str(get("wrapT", "repeat")), 0))
-        scale = tuple(float(v) for v in get("scale", (1, 1, 1, 1)))[:3]
-        bias = tuple(float(v) for v in get("bias", (0, 0, 0, 0)))[:3]
-        key = (path, color_space, wrap, scale, bias, CHANNELS.get(output, -1))
+        scale = tuple(float(v) for v in get("scale", (1, 1, 1, 1)))
+        bias = tuple(float(v) for v in get("bias", (0, 0, 0, 0)))
+        if UDIM in authored:
+            file_input = shader.GetInput("file")
+            producer = file_input.GetValueProducingAttributes()
+            anchor = _authored_anchor(producer[0] if producer else file_input.GetAttr(),
+                                      self._time)
+            tiles = udim_tiles(authored, anchor)
+            identity = ("udim", tuple(sorted(tiles.items())))
+        else:
+            tiles = None
+            identity = asset.resolvedPath if asset is not None else ""
+        key = (identity, color_space, wrap, scale, bias)
+        data = read_asset(identity) if tiles is None and key not in self._index else None
+        if tiles == {} or (tiles is None and key not in self._index and data is None):
+            self._diag.warn("textures whose file cannot be found use the texture's fallback "
+                            "or the input's value",
+                            f"{material_path} ({authored or 'no file'})")
+            return None
         if key not in self._index:
             try:
-                image = load_image(path, color_space)
+                image = (udim_atlas(tiles, color_space) if tiles is not None
+                         else load_image(identity, color_space, data))
             except (OSError, ValueError) as error:
-                self._diag.warn("textures that cannot be read use the input's value",
-                                f"{path} ({error})")
+                self._diag.warn("textures that cannot be read use the texture's fallback or "
+                                "the input's value", f"{authored} ({error})")
                 return None
             step = max(1, int(np.ceil(max(image.shape[:2]) / MAX_SIDE)))
             if step > 1:
                 h, w = (image.shape[0] // step) * step, (image.shape[1] // step) * step
-                image = image[:h, :w].reshape(h // step, step, w // step, step, 3).mean((1, 3))
-            self._index[key] = len(self._entries)
+                image = image[:h, :w].reshape(h // step, step, w // step, step, 4).mean((1, 3))
+            columns = max(u for u, _ in tiles) + 1 if tiles else 1
+            rows = max(v for _, v in tiles) + 1 if tiles else 1
+            self._index[key] = (len(self._entries),
+                                ((1.0 / columns, 0.0, 0.0), (0.0, 1.0 / rows, 0.0))
+                                if tiles else IDENTITY_2D)
             self._entries.append(key)
             self._images.append(np.ascontiguousarray(image, np.float32))
         return self._index[key]
@@ -101,13 +199,12 @@ class TextureTable:
         sizes = [img.shape[0] * img.shape[1] for img in self._images]
         offsets = np.cumsum([0] + sizes)[:-1]
         return Textures(
-            texels=(np.concatenate([img.reshape(-1, 3) for img in self._images])
-                    if self._images else np.zeros((0, 3), np.float32)),
+            texels=(np.concatenate([img.reshape(-1, 4) for img in self._images])
+                    if self._images else np.zeros((0, 4), np.float32)),
             offset=np.asarray(offsets, np.int32),
             width=np.asarray([img.shape[1] for img in self._images], np.int32),
             height=np.asarray([img.shape[0] for img in self._images], np.int32),
             wrap=np.asarray([e[2] for e in self._entries], np.int32).reshape(-1, 2),
-            scale=np.asarray([e[3] for e in self._entries], np.float32).reshape(-1, 3),
-            bias=np.asarray([e[4] for e in self._entries], np.float32).reshape(-1, 3),
-            channel=np.asarray([e[5] for e in self._entries], np.int32),
+            scale=np.asarray([e[3] for e in self._entries], np.float32).reshape(-1, 4),
+            bias=np.asarray([e[4] for e in self._entries], np.float32).reshape(-1, 4),
         )
