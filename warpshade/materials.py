@@ -91,7 +91,8 @@ def source_value(materials: MaterialData, textures: TextureData, pv: Primvars, k
         i1 = pv.index[b + 1]
         i2 = pv.index[b + 2]
         if i0 >= 0 and i1 >= 0 and i2 >= 0:
-            value = at.u * pv.values[i0] + at.v * pv.values[i1] + (1.0 - at.u - at.v) * pv.values[i2]
+            value = (at.u * pv.values[i0] + at.v * pv.values[i1]
+                     + (1.0 - at.u - at.v) * pv.values[i2])
     texture = materials.source_texture[k]
     if texture >= 0:
         st = wp.vec3(value[0], value[1], 1.0)

@@ -1,6 +1,7 @@
 """A hit becomes a surface record once (warpshade/surface.py): the point, its geometric and
-shading normals on the side shaded, material inputs (vertex colours, a primvar source) and ids, for world
-triangles, two-level instances of a prototype and analytic shapes, against closed forms."""
+shading normals on the side shaded, material inputs (vertex colours, a primvar source) and
+ids, for world triangles, two-level instances of a prototype and analytic shapes, against
+closed forms."""
 from __future__ import annotations
 
 import math
