@@ -13,16 +13,19 @@ opens the stage (the files may have changed since), where it also checks the lay
 stage actually composed; while a worker reads a frame, `warpshade.usd.textures` is told to
 read only textures inside the roots (`Confinement.allows`).
 
-Size: a stage's dependencies (layers + assets) and its composed prims (instances expanded) are
-bounded (`max_scene_dependencies`, `max_scene_prims`); the prim walk stops at the limit.
+Size: a stage's dependencies (layers + assets) and its composed prims (payloads included,
+instances expanded) are bounded (`max_scene_dependencies`, `max_scene_prims`). The prims are
+counted by Pcp one prim index at a time before any `Usd.Stage` is opened, stopping at the
+limit: a few KB of layers that reference each other can name 10^10 prims.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 from pathlib import Path
 
-from pxr import Ar, Tf, Usd, UsdLux, UsdUtils
+from pxr import Ar, Pcp, Sdf, Tf, Usd, UsdLux, UsdUtils
 
 from warpshade.errors import SceneError
 
@@ -120,7 +123,30 @@ class Confinement:
             raise SceneError(f"uses {count} layers and assets, more than this service's "
                              f"limit of {self.max_dependencies} (max_scene_dependencies)",
                              layer=self.shown(path))
+        if layers:
+            self._count_prims(layers[0])
         return layers
+
+    def _count_prims(self, root_layer) -> int:
+        """The composed prims under `root_layer` (payloads included, every instance expanded),
+        counted by composing one prim index at a time with Pcp, breadth first, so that a stage
+        whose references multiply (a few KB naming 10^10 prims) is refused at the limit, before
+        a `Usd.Stage` composes it all. Raises SceneError past `max_prims`."""
+        cache = Pcp.Cache(Pcp.LayerStackIdentifier(root_layer), usd=True)
+        queue, count = collections.deque([Sdf.Path.absoluteRootPath]), 0
+        while queue:
+            path = queue.popleft()
+            if path != Sdf.Path.absoluteRootPath:
+                cache.RequestPayloads([path], [])
+            index, _errors = cache.ComputePrimIndex(path)
+            for name in index.ComputePrimChildNames()[0]:
+                count += 1
+                if count > self.max_prims:
+                    raise SceneError(f"composes more than this service's limit of "
+                                     f"{self.max_prims} prims (max_scene_prims)",
+                                     layer=self.shown(root_layer.identifier))
+                queue.append(path.AppendChild(name))
+        return count
 
     def check_stage(self, stage: Usd.Stage) -> tuple[int, int]:
         """The layers an opened stage composed must lie inside the roots, and its prims be

@@ -192,6 +192,14 @@ def test_chained_uploads_are_bounded_by_the_prim_limit(serve):
     assert response.json()["detail"] == (
         f"scene: {scene}.usda: composes more than this service's limit of 60 prims "
         "(max_scene_prims)")
+    # Seven more levels name 8^9 ≈ 1.3e8 prims in 2 KB: refused at the limit, never composed
+    # whole (the request's 60 s timeout would fail the test).
+    for level in range(7):
+        scene = upload(serve, '#usda 1.0\n(defaultPrim = "G")\ndef Xform "G" {\n' + "".join(
+            f'    def "R{k}" (references = @./{scene}.usda@) {{}}\n' for k in range(8)) + "}\n")
+    response = submit(serve, scene=scene)
+    assert response.status_code == 422
+    assert response.json()["detail"].endswith("limit of 60 prims (max_scene_prims)")
 
 
 # -- output templates: documented fields, bounded paths, no shared files ----------------------
