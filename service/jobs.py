@@ -22,8 +22,11 @@ import re
 import string
 from pathlib import Path, PurePosixPath
 
+from pxr import Usd
+
 from warpshade.errors import SceneError, SettingsError
 from warpshade.frames import frame_path, has_frame_token, parse_framespec
+from warpshade.usd import camera as cameras
 from warpshade.settings import (DEFAULT_LIGHT_SAMPLES, DEFAULT_MAX_RAYS, JOB_SETTINGS,
                                 RenderSettings)
 
@@ -158,10 +161,6 @@ def check_work(settings: RenderSettings, stage, lights: int, frames: int,
     limits a frame and a job; the pixels of a resolution the stage gives, too. Raises
     InvalidRequest naming the limit. A stage whose render settings do not read is left to the
     worker (its frame fails saying why)."""
-    from pxr import Usd
-
-    from warpshade.usd import camera as cameras
-
     try:
         time = Usd.TimeCode(stage.GetStartTimeCode()) if stage.HasAuthoredTimeCodeRange() \
             else Usd.TimeCode.EarliestTime()
