@@ -103,7 +103,8 @@ class Confinement:
         refused: list[tuple[str, str]] = []
 
         def visit(layer, info):
-            paths = [info.assetPath, *info.dependencies] if info.assetPath else []
+            # A pattern (UDIM tiles, clip templates) is checked as the files it expands to.
+            paths = (list(info.dependencies) or [info.assetPath]) if info.assetPath else []
             for authored in paths:
                 resolved = Ar.GetResolver().Resolve(layer.ComputeAbsolutePath(authored))
                 if not self.allows(str(resolved)):

@@ -334,3 +334,23 @@ def test_a_frame_file_is_never_another_jobs_folder(serve):
                   frames="2").status_code == 201  # deep/2.exr: a file of its own
     for job in (first, second):
         serve.wait_job(job["id"])
+
+
+def test_udim_tiles_are_checked_as_the_files_they_name(serve, folders):
+    root, outside, _ = folders
+    for folder in (root, outside):
+        for tile in (1001, 1002):
+            Image.new("RGB", (4, 4), (0, 0, 255)).save(folder / f"udim.{tile}.png")
+    (root / "udim_in.usda").write_text(textured("./udim.<UDIM>.png"))
+    (root / "udim_out.usda").write_text(textured("../outside/udim.<UDIM>.png"))
+    (root / "udim_none.usda").write_text(textured("./nothing.<UDIM>.png"))
+    accepted = submit(serve, scene="udim_in.usda")
+    assert accepted.status_code == 201, accepted.text
+    refused = submit(serve, scene="udim_out.usda")
+    assert refused.status_code == 422
+    assert refused.json()["detail"] == (
+        f"scene: udim_out.usda: asset @../outside/udim.1001.png@ {FORBIDDEN}")
+    none = submit(serve, scene="udim_none.usda")
+    assert none.json()["detail"] == (
+        f"scene: udim_none.usda: asset @./nothing.<UDIM>.png@ {FORBIDDEN}")
+    assert serve.wait_job(accepted.json()["id"])["frames"]["succeeded"] == 1
