@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from .runtime import DEVICE
+from .round_cones import RoundConeData, RoundConeTree, intersect_piece
 from .scene import Scene
 from .shapes import intersect_shape
 from .wide_bvh import WideBvh, WideHit, wide_any, wide_hit
@@ -51,11 +52,13 @@ class GeometryData:
     instance_mesh: wp.array(dtype=wp.uint64)         # its prototype's wp.Mesh
     instance_object_from_world: wp.array(dtype=wp.mat44)
     instance_tri_base: wp.array(dtype=wp.int32)      # first attribute row of its prototype
+    round_cones: RoundConeData                       # Points and BasisCurves (round_cones.py)
 
 
 # What a hit is on (Hit.kind).
 HIT_TRIANGLE = 0
 HIT_SHAPE = 1
+HIT_ROUND_CONE = 2
 
 
 @wp.struct
@@ -63,7 +66,7 @@ class Hit:
     found: int
     t: float
     kind: int          # HIT_TRIANGLE or HIT_SHAPE
-    primitive: int     # a triangle's attribute row (`Triangles`), a shape's index (`Shapes`)
+    primitive: int     # a triangle's attribute row (`Triangles`), a shape's or round cone's index
     instance: int      # the two-level instance of a prototype's triangle, −1 for world geometry
     u: float           # barycentrics (wp.mesh_eval_position's): p = u·p0 + v·p1 + (1−u−v)·p2
     v: float
@@ -77,6 +80,7 @@ class TraceFeatures:
     shapes: bool
     smooth: bool  # some triangles carry interpolated normals
     instances: bool = False  # two-level instanced prototype meshes
+    round_cones: bool = False  # Points and BasisCurves
 
 
 class Geometry:
@@ -88,6 +92,7 @@ class Geometry:
         self.meshes: list[wp.Mesh] = []
         self._indices_host = None
         self._points_host = None
+        self._round_cones = RoundConeTree()
         self.update(scene)
 
     def update(self, scene: Scene) -> str:
@@ -98,7 +103,9 @@ class Geometry:
         has_instances = instances is not None and instances.count > 0
         features = TraceFeatures(triangles=tris.mesh_count > 0, shapes=shapes.count > 0,
                                  smooth=tris.count > 0 and not tris.flat,
-                                 instances=has_instances)
+                                 instances=has_instances,
+                                 round_cones=scene.round_cones is not None
+                                 and scene.round_cones.count > 0)
         data = self.data
         arr = device_array
         flat_indices = tris.indices[:tris.mesh_count]
@@ -123,6 +130,8 @@ class Geometry:
         data.shape_object_from_world = arr(shapes.object_from_world, wp.mat44)
         data.shape_params = arr(shapes.params, wp.vec4)
         self._update_instances(instances if has_instances else None)
+        self._round_cones.update(scene.round_cones)
+        data.round_cones = self._round_cones.data
         self.features = features
         return action
 
@@ -281,6 +290,7 @@ def mesh_occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: f
 def make_queries(features: TraceFeatures):
     """Build (closest_hit, occluded) Warp functions specialised for `features`."""
     TRIANGLES, SHAPES, INSTANCES = features.triangles, features.shapes, features.instances
+    ROUND_CONES = features.round_cones
 
     @wp.func
     def triangle_hit(row: int, instance: int, t: float, u: float, v: float) -> Hit:
@@ -328,6 +338,17 @@ def make_queries(features: TraceFeatures):
                     hit.kind = HIT_SHAPE
                     hit.primitive = index
                     hit.instance = -1
+        if wp.static(ROUND_CONES):
+            query = wp.bvh_query_ray(g.round_cones.bvh, origin, direction)
+            index = int(0)
+            while wp.bvh_query_next(query, index, hit.t):
+                t = intersect_piece(g.round_cones, index, origin, direction, 0.0, hit.t)
+                if t < hit.t:
+                    hit.found = 1
+                    hit.t = t
+                    hit.kind = HIT_ROUND_CONE
+                    hit.primitive = index
+                    hit.instance = -1
         return hit
 
     @wp.func
@@ -350,6 +371,12 @@ def make_queries(features: TraceFeatures):
             while wp.bvh_query_next(query, index, t_max):
                 if intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
                                    g.shape_params[index], origin, direction, 0.0, t_max) < t_max:
+                    return True
+        if wp.static(ROUND_CONES):
+            query = wp.bvh_query_ray(g.round_cones.bvh, origin, direction)
+            index = int(0)
+            while wp.bvh_query_next(query, index, t_max):
+                if intersect_piece(g.round_cones, index, origin, direction, 0.0, t_max) < t_max:
                     return True
         return False
 

@@ -99,6 +99,44 @@ class Shapes:
 
 
 @dataclasses.dataclass
+class RoundCones:
+    """Points and curve pieces (see `round_cones`), camera-relative world space: end centres
+    p0, p1 (N, 3) float32 and radii r0, r1 (N,) float32 (a point has p1 = p0, r1 = r0, and
+    may share their arrays); displayColor at each end c0, c1 (N, 3) float32; material, prim,
+    instance (N,) int32 as for `Shapes`."""
+
+    p0: np.ndarray
+    p1: np.ndarray
+    r0: np.ndarray
+    r1: np.ndarray
+    c0: np.ndarray
+    c1: np.ndarray
+    material: np.ndarray
+    prim: np.ndarray
+    instance: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.r0)
+
+    @classmethod
+    def empty(cls) -> "RoundCones":
+        v, s, i = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int32)
+        return cls(p0=v, p1=v, r0=s, r1=s, c0=v, c1=v, material=i, prim=i, instance=i)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """World boxes (N, 3) lower, upper, one float32 step outward so that rounding never
+        cuts a silhouette."""
+        lower = self.p0 - self.r0[:, None]
+        upper = self.p0 + self.r0[:, None]
+        if self.p1 is not self.p0:
+            np.minimum(lower, self.p1 - self.r1[:, None], out=lower)
+            np.maximum(upper, self.p1 + self.r1[:, None], out=upper)
+        return (np.nextafter(lower, np.float32(-np.inf)),
+                np.nextafter(upper, np.float32(np.inf)))
+
+
+@dataclasses.dataclass
 class Instances:
     """Two-level instancing: prototype meshes kept once (points (P_k, 3) and local indices
     (T_k, 3) per prototype k, their triangle attributes at rows tri_base[k] + face of
@@ -290,6 +328,7 @@ class Scene:
     time: float
     textures: Textures = None
     instances: Instances = None
+    round_cones: RoundCones = None  # Points and BasisCurves
     notes: list[str] = dataclasses.field(default_factory=list)  # what was decided for the user
 
     @property

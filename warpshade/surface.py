@@ -19,8 +19,10 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from .accel import HIT_SHAPE, GeometryData, Hit, TraceFeatures, device_array
+from .accel import (HIT_ROUND_CONE, HIT_SHAPE, HIT_TRIANGLE, GeometryData, Hit, TraceFeatures,
+                    device_array)
 from .materials import Corners, MaterialData, Primvars, preview_inputs
+from .round_cones import piece_color, piece_normal, piece_parameter
 from .scene import Scene
 from .shapes import shape_normal
 from .textures import TextureData
@@ -116,10 +118,11 @@ def normal_to_world(object_from_world: wp.mat44, n: wp.vec3) -> wp.vec3:
 
 @wp.func
 def hit_corners(hit: Hit) -> Corners:
-    """Where a hit reads primvars: a triangle's row and barycentrics, row −1 on a shape."""
+    """Where a hit reads primvars: a triangle's row and barycentrics, row −1 on a shape or a
+    round cone."""
     at = Corners()
     at.row = hit.primitive
-    if hit.kind == HIT_SHAPE:
+    if hit.kind != HIT_TRIANGLE:
         at.row = -1
     at.u = hit.u
     at.v = hit.v
@@ -129,7 +132,7 @@ def hit_corners(hit: Hit) -> Corners:
 def make_surface(trace: TraceFeatures, textures: bool):
     """The Warp function turning a closest hit into its `Surface`, for the kernel's features."""
     TRIANGLES, SHAPES, SMOOTH = trace.triangles, trace.shapes, trace.smooth
-    INSTANCES, TEXTURES = trace.instances, textures
+    INSTANCES, TEXTURES, ROUND_CONES = trace.instances, textures, trace.round_cones
 
     @wp.func
     def world_triangle(a: SurfaceData, row: int, u: float, v: float, s: Surface) -> Surface:
@@ -174,6 +177,7 @@ def make_surface(trace: TraceFeatures, textures: bool):
         s.wo = -direction
         row = hit.primitive
         double_sided = int(0)
+        along = float(0.0)  # where a round cone's hit lies between its ends
         if hit.kind == HIT_SHAPE:
             if wp.static(SHAPES):
                 s.ng = shape_normal(g.shape_kind[row], g.shape_object_from_world[row],
@@ -183,6 +187,15 @@ def make_surface(trace: TraceFeatures, textures: bool):
                 double_sided = a.shape_double_sided[row]
                 s.prim = a.shape_prim[row]
                 s.instance = a.shape_instance[row]
+        elif hit.kind == HIT_ROUND_CONE:
+            if wp.static(ROUND_CONES):
+                c = g.round_cones
+                along = piece_parameter(c, row, s.p)
+                s.ng = piece_normal(c, row, s.p, along)
+                s.n = s.ng
+                s.material = c.material[row]
+                s.prim = c.prim[row]
+                s.instance = c.instance[row]
         else:
             if wp.static(INSTANCES):
                 if hit.instance >= 0:
@@ -212,13 +225,17 @@ def make_surface(trace: TraceFeatures, textures: bool):
                 s.md = c.md
                 s.ms = c.ms
                 s.mh = c.mh
-            elif hit.kind != HIT_SHAPE:
+            elif hit.kind == HIT_TRIANGLE:
                 if materials.vertex_color[m] != 0:
                     b = row * 3
                     s.ma = interpolate(hit.u, hit.v, a.colors[a.color_index[b]],
                                        a.colors[a.color_index[b + 1]],
                                        a.colors[a.color_index[b + 2]])
                     s.md = s.ma
+        if wp.static(ROUND_CONES):
+            if hit.kind == HIT_ROUND_CONE and materials.vertex_color[m] != 0:
+                s.ma = piece_color(g.round_cones, row, along)
+                s.md = s.ma
         return s
 
     return surface_at

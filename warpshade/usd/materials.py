@@ -29,6 +29,8 @@ PREVIEW_ID = "UsdPreviewSurface"
 RENDER_CONTEXT = "warpshade"  # outputs:warpshade:surface wins over outputs:surface
 
 GREY = (0.18, 0.18, 0.18)
+# Gprims whose displayColor may vary over them (the others take its first value).
+VARYING_COLORS = (UsdGeom.Mesh, UsdGeom.Points, UsdGeom.BasisCurves)
 
 PHONG_DEFAULTS = {"ambient": (0.0, 0.0, 0.0), "diffuse": GREY, "specular": (0.0, 0.0, 0.0),
                   "shininess": 1.0}
@@ -132,11 +134,15 @@ class MaterialTable:
             primvar = gprim.GetDisplayColorPrimvar()
             values = primvar.ComputeFlattened(self._time)
             if values is not None and len(values) > 0:
-                if (varying and len(values) > 1 and prim.IsA(UsdGeom.Mesh)
+                if (varying and len(values) > 1 and any(prim.IsA(t) for t in VARYING_COLORS)
                         and primvar.GetInterpolation() != UsdGeom.Tokens.constant):
                     return self.vertex_color_row
                 color = tuple(float(c) for c in values[0])
         return self._add(("displayColor", color), color, color, (0.0, 0.0, 0.0), 0.0)
+
+    def interpolates_display_color(self, row: int) -> bool:
+        """Whether row's ma = md come from the gprim's interpolated displayColor."""
+        return bool(self._vertex_color[row])
 
     @property
     def vertex_color_row(self) -> int:

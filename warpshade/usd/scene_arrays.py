@@ -10,9 +10,10 @@ from ..scene import Instances, Shapes, Triangles, corners_at_first_entry
 from .shapes import shape_world_bounds
 
 
-def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=()):
-    lows = [p.points.min(axis=0) for p in mesh_parts]
-    highs = [p.points.max(axis=0) for p in mesh_parts]
+def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=(), boxes=()):
+    """(lower, upper) over every part; `boxes` are further (lower, upper) pairs."""
+    lows = [p.points.min(axis=0) for p in mesh_parts] + [low for low, _ in boxes]
+    highs = [p.points.max(axis=0) for p in mesh_parts] + [high for _, high in boxes]
     for low, high in _instance_bounds(proto_parts, instances):
         lows.append(low)
         highs.append(high)

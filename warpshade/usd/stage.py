@@ -13,13 +13,18 @@ from ..scene import Camera, Scene
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
 from .diagnostics import Diagnostics, log
+from .curves import read_basis_curves
 from .geometry import MeshPart, read_mesh, transform_part
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
 from .opening import first_line
+from .points import read_points
+from .round_cones import move_part, pack
 from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
 from .shapes import SHAPE_TYPES, read_shape
 
+# Gprims drawn as round cones (round_cones.py), with their readers.
+ROUND_CONE_READERS = ((UsdGeom.Points, read_points), (UsdGeom.BasisCurves, read_basis_curves))
 # A prototype used at least this often is kept once and placed per instance (two levels);
 # below it, instances are flattened into the one world-space BVH.
 TWO_LEVEL_MIN_USES = 2
@@ -86,12 +91,13 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     diag = Diagnostics()
     walk = _Traversal(stage, time, settings, diag)
     walk.visit(stage.GetPseudoRoot())
-    if not walk.mesh_parts and not walk.shape_parts and not walk.instances:
-        raise SceneError("no renderable geometry (Mesh, Sphere or Cube) at time "
+    if not walk.mesh_parts and not walk.shape_parts and not walk.instances \
+            and not walk.round_parts:
+        raise SceneError("no renderable geometry (Mesh, Sphere, Cube, Points, BasisCurves) at time "
                          f"{_time_text(time)}", layer=layer)
 
     lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
-                                 walk.instances)
+                                 walk.instances, [p.bounds() for p, _ in walk.round_parts])
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
@@ -129,6 +135,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                  instances=instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
                                            origin),
                  shapes=shape_arrays(walk.shape_parts, origin),
+                 round_cones=pack(walk.round_parts, origin),
                  materials=walk.materials.build(),
                  textures=walk.materials.textures.build(),
                  lights=walk.lights.build(origin), camera=camera, resolution=resolution,
@@ -152,6 +159,7 @@ class _Traversal:
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
         self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
+        self.round_parts = []  # (RoundConePart, prim index): Points and BasisCurves
         self.cameras, self.settings_prims = [], []
         self._read_parts: dict = {}
         self._prim_index: dict[str, int] = {}
@@ -191,6 +199,8 @@ class _Traversal:
             iterator.PruneChildren()  # prototypes render only through the instancer
         elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
             self._gprim(prim, to_world, instance)
+        elif any(prim.IsA(t) for t, _ in ROUND_CONE_READERS):
+            self._round_cones(prim, to_world, instance)
         elif prim.IsA(UsdGeom.Gprim):
             self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
                            str(prim.GetPath()))
@@ -250,16 +260,35 @@ class _Traversal:
         if to_world is not None:
             part = transform_part(part, to_world)
         part = dataclasses.replace(part, instance=instance)
-        path = str(prim.GetPath())
-        if path not in self._prim_index:  # instances of one prototype share its primId
-            self._prim_index[path] = len(self.prim_paths)
-            self.prim_paths.append(path)
-        index = self._prim_index[path]
+        index = self._prim_id(str(prim.GetPath()))
         if isinstance(part, MeshPart):
             self.mesh_parts.append(part)
             self.part_prims.append(index)
         else:
             self.shape_parts.append((part, index))
+
+    def _prim_id(self, path: str) -> int:
+        """The gprim's index into prim_paths (instances of one prototype share it)."""
+        if path not in self._prim_index:
+            self._prim_index[path] = len(self.prim_paths)
+            self.prim_paths.append(path)
+        return self._prim_index[path]
+
+    def _round_cones(self, prim, to_world, instance: int) -> None:
+        """A Points or BasisCurves prim: read once at its own placement, moved per instance."""
+        row = self.materials.for_prim(prim)
+        key = ("round cones", str(prim.GetPath()), row)
+        if key not in self._read_parts:
+            read = next(r for t, r in ROUND_CONE_READERS if prim.IsA(t))
+            self._read_parts[key] = read(prim, self.time, self.world(prim), row,
+                                         self.materials.interpolates_display_color(row), self.diag)
+        part = self._read_parts[key]
+        if part is None:
+            return
+        if to_world is not None:
+            part = move_part(part, to_world)
+        part = dataclasses.replace(part, instance=instance)
+        self.round_parts.append((part, self._prim_id(str(prim.GetPath()))))
 
     def _instancer(self, prim, to_world) -> None:
         """Flatten a UsdGeom.PointInstancer: every visible instance of every prototype."""
