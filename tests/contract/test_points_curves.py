@@ -108,7 +108,8 @@ def test_linear_tube_silhouette_and_shading_in_closed_form():
     np.testing.assert_array_equal(image[..., 3] > 0, inside)
     body = (np.abs(y) < r) & (np.abs(x) < 1.5)
     s = (x + 1.5) / 3.0
-    expected = np.sqrt(np.clip(1.0 - (y / r) ** 2, 0.0, 1.0))[..., None] * np.stack([1 - s, 0 * s, s], axis=-1)
+    lit = np.sqrt(np.clip(1.0 - (y / r) ** 2, 0.0, 1.0))[..., None]
+    expected = lit * np.stack([1 - s, 0 * s, s], axis=-1)
     np.testing.assert_allclose(image[..., :3][body], expected[body], atol=2e-4)
 
 

@@ -128,7 +128,8 @@ class CurveLayout:
             return self.vertex(values)
         if interpolation in ("varying", "faceVarying"):
             return self.varying(values)
-        row = values[self.curve] if interpolation == "uniform" else values[np.zeros_like(self.curve)]
+        per_curve = self.curve if interpolation == "uniform" else np.zeros_like(self.curve)
+        row = values[per_curve]
         return np.repeat(row[:, None, :], len(self.parameters()), axis=1)
 
 

@@ -93,7 +93,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     walk.visit(stage.GetPseudoRoot())
     if not walk.mesh_parts and not walk.shape_parts and not walk.instances \
             and not walk.round_parts:
-        raise SceneError("no renderable geometry (Mesh, Sphere, Cube, Points, BasisCurves) at time "
+        raise SceneError("no renderable geometry (no gprim to draw) at time "
                          f"{_time_text(time)}", layer=layer)
 
     lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
