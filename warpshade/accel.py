@@ -305,6 +305,13 @@ def make_queries(features: TraceFeatures):
         return hit
 
     @wp.func
+    def analytic_hit(kind: int, primitive: int, t: float) -> Hit:
+        """A hit on a shape or a round cone: world geometry, no barycentrics."""
+        hit = triangle_hit(primitive, -1, t, 0.0, 0.0)
+        hit.kind = kind
+        return hit
+
+    @wp.func
     def closest_hit(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> Hit:
         """Closest surface along the ray in (0, t_max); hit.found = 0 if none."""
         hit = Hit()
@@ -333,22 +340,14 @@ def make_queries(features: TraceFeatures):
                 t = intersect_shape(g.shape_kind[index], g.shape_object_from_world[index],
                                     g.shape_params[index], origin, direction, 0.0, hit.t)
                 if t < hit.t:
-                    hit.found = 1
-                    hit.t = t
-                    hit.kind = HIT_SHAPE
-                    hit.primitive = index
-                    hit.instance = -1
+                    hit = analytic_hit(HIT_SHAPE, index, t)
         if wp.static(ROUND_CONES):
             query = wp.bvh_query_ray(g.round_cones.bvh, origin, direction)
             index = int(0)
             while wp.bvh_query_next(query, index, hit.t):
                 t = intersect_piece(g.round_cones, index, origin, direction, 0.0, hit.t)
                 if t < hit.t:
-                    hit.found = 1
-                    hit.t = t
-                    hit.kind = HIT_ROUND_CONE
-                    hit.primitive = index
-                    hit.instance = -1
+                    hit = analytic_hit(HIT_ROUND_CONE, index, t)
         return hit
 
     @wp.func

@@ -243,3 +243,42 @@ def test_widths_count_mismatch_skips_the_prim_with_one_warning(caplog):
     x, y = ortho_pixel_points(W, H)
     np.testing.assert_array_equal(image[..., 3] > 0, (np.abs(x) < 1) & (np.abs(y) < 1))
     np.testing.assert_allclose(image[H // 2, W // 2, :3], 0.18, rtol=1e-5)
+
+
+def _instanced_points_stage(instanced: bool):
+    """Two coloured points placed by a PointInstancer at three positions and scales, or the
+    same six points authored in one Points prim."""
+    centres = np.array([(0.0, 0.0, 0.0), (0.4, 0.1, 0.0)])
+    widths = np.array([0.3, 0.5])
+    colors = [(1.0, 0.2, 0.2), (0.2, 0.3, 1.0)]
+    offsets = np.array([(-1.2, 0.2, 0.0), (0.0, -0.4, 0.3), (1.1, 0.3, -0.2)])
+    scales = np.array([1.0, 1.6, 0.6])
+    stage = new_stage()
+
+    def points(path, p, w, c):
+        prim = UsdGeom.Points.Define(stage, path)
+        prim.CreatePointsAttr([Gf.Vec3f(*x) for x in p])
+        prim.CreateWidthsAttr([float(x) for x in w])
+        prim.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set([Gf.Vec3f(*x) for x in c])
+
+    if instanced:
+        instancer = UsdGeom.PointInstancer.Define(stage, "/Instancer")
+        points("/Instancer/Proto", centres, widths, colors)
+        instancer.CreatePrototypesRel().SetTargets(["/Instancer/Proto"])
+        instancer.CreateProtoIndicesAttr([0, 0, 0])
+        instancer.CreatePositionsAttr([Gf.Vec3f(*o) for o in offsets])
+        instancer.CreateScalesAttr([Gf.Vec3f(float(s)) for s in scales])
+    else:
+        points("/Flat", [o + s * c for o, s in zip(offsets, scales) for c in centres],
+               [s * w for s in scales for w in widths], colors * 3)
+    distant_light(stage, "/Sun", (0.3, 0.5, 1.0), shadow=True)
+    ortho_camera(stage)
+    return stage
+
+
+def test_points_in_a_point_instancer_are_moved_and_scaled_per_instance():
+    instanced = render(_instanced_points_stage(True), (W, H))
+    flat = render(_instanced_points_stage(False), (W, H))
+    # The same spheres to float32 rounding of their centres.
+    np.testing.assert_allclose(instanced, flat, atol=1e-4)
+    assert 0.05 < flat[..., 3].mean() < 0.5
