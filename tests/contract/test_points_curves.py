@@ -1,7 +1,8 @@
 """Points and BasisCurves (docs/contract.md, "Points and curves"): Points render as the same
 spheres authored as Sphere prims; a linear curve is a round tube whose silhouette and shading
-have a closed form in an orthographic view; cubic bases are evaluated where their known
-formulas put them; unauthored widths are 1; broken prims are skipped with one warning."""
+have a closed form in an orthographic view, and a tapered one renders as a chain of Capsule_1
+prims; cubic bases are evaluated where their known formulas put them; unauthored widths are 1;
+broken prims are skipped with one warning."""
 from __future__ import annotations
 
 import logging
@@ -11,7 +12,7 @@ import pytest
 from pxr import Gf, UsdGeom, Vt
 
 from tests.stages import (distant_light, dome_light, new_stage, ortho_camera, ortho_pixel_points,
-                          perspective_camera, quad, render, set_matrix)
+                          perspective_camera, quad, render, rotation_to, set_matrix)
 from warpshade.usd.curves import PIECES_PER_CUBIC_SEGMENT, read_basis_curves
 from warpshade.usd.diagnostics import Diagnostics
 
@@ -282,3 +283,44 @@ def test_points_in_a_point_instancer_are_moved_and_scaled_per_instance():
     # The same spheres to float32 rounding of their centres.
     np.testing.assert_allclose(instanced, flat, atol=1e-4)
     assert 0.05 < flat[..., 3].mean() < 0.5
+
+
+def _chain_stage(as_curve: bool):
+    """A tapered linear curve of two segments, or the same as two Capsule_1 prims (radiusBottom
+    at the segment's start, radiusTop at its end, the Z axis turned along it)."""
+    vertices = np.array([(-1.2, -0.3, 0.0), (0.3, 0.2, 0.1), (0.8, 1.0, -0.2)])
+    radii = np.array([0.25, 0.15, 0.225])
+    stage = new_stage()
+    if as_curve:
+        curve = UsdGeom.BasisCurves.Define(stage, "/Chain")
+        curve.CreateTypeAttr("linear")
+        curve.CreatePointsAttr([Gf.Vec3f(*v) for v in vertices])
+        curve.CreateCurveVertexCountsAttr([3])
+        curve.CreateWidthsAttr([float(2 * r) for r in radii])
+        curve.CreateDisplayColorPrimvar().Set([Gf.Vec3f(0.8, 0.5, 0.2)])
+    else:
+        for k in range(2):
+            axis = vertices[k + 1] - vertices[k]
+            capsule = UsdGeom.Capsule_1.Define(stage, f"/Chain{k}")
+            m = rotation_to(axis)
+            m[:3, 3] = 0.5 * (vertices[k] + vertices[k + 1])
+            set_matrix(capsule.GetPrim(), m)
+            capsule.CreateHeightAttr(float(np.linalg.norm(axis)))
+            capsule.CreateRadiusBottomAttr(float(radii[k]))
+            capsule.CreateRadiusTopAttr(float(radii[k + 1]))
+            capsule.CreateDisplayColorPrimvar().Set([Gf.Vec3f(0.8, 0.5, 0.2)])
+    quad(stage, "/Ground", half=3.0, z=-1.0)
+    _lit(stage)
+    _camera(stage)
+    return stage
+
+
+def test_linear_curve_renders_as_a_chain_of_capsules():
+    """Equivalence with Capsule_1 prims: the same tapered tube, normals and shadow."""
+    curve = render(_chain_stage(True), (W, H))
+    capsules = render(_chain_stage(False), (W, H))
+    np.testing.assert_array_equal(curve[..., 3], capsules[..., 3])
+    difference = np.abs(curve - capsules).max(axis=-1)  # two intersection codes, float32
+    assert difference.max() < 1e-3, difference.max()
+    assert np.mean(difference > 1e-4) < 0.01, np.mean(difference > 1e-4)
+    assert 0.02 < (curve[..., 3] * (curve[..., 0] > 0.3)).mean()  # the tube is in view
