@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .accel import HIT_SHAPE, GeometryData, Hit
+from .accel import HIT_ROUND_CONE, HIT_SHAPE, GeometryData, Hit
 from .materials import MaterialData, opacity_at
 from .surface import SurfaceData, hit_corners
 from .textures import TextureData
@@ -28,12 +28,14 @@ def make_visible_queries(closest_hit, occluded, cutouts: bool):
     CUTOUTS = cutouts
 
     @wp.func
-    def cut_away(a: SurfaceData, materials: MaterialData, textures: TextureData,
-                 hit: Hit) -> bool:
+    def cut_away(g: GeometryData, a: SurfaceData, materials: MaterialData,
+                 textures: TextureData, hit: Hit) -> bool:
         """Whether the hit lies where its material's opacity is below its threshold."""
         m = int(0)
         if hit.kind == HIT_SHAPE:
             m = a.shape_material[hit.primitive]
+        elif hit.kind == HIT_ROUND_CONE:
+            m = g.round_cones.material[hit.primitive]
         else:
             m = a.tri_material[hit.primitive]
         threshold = materials.opacity_threshold[m]
@@ -51,7 +53,7 @@ def make_visible_queries(closest_hit, occluded, cutouts: bool):
         if wp.static(CUTOUTS):
             travelled = float(0.0)
             layers = int(0)
-            while hit.found != 0 and cut_away(a, materials, textures, hit):
+            while hit.found != 0 and cut_away(g, a, materials, textures, hit):
                 layers += 1
                 travelled = travelled + hit.t + step
                 if layers > MAX_LAYERS or travelled >= t_max:

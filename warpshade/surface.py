@@ -189,13 +189,13 @@ def make_surface(trace: TraceFeatures, textures: bool):
                 s.instance = a.shape_instance[row]
         elif hit.kind == HIT_ROUND_CONE:
             if wp.static(ROUND_CONES):
-                c = g.round_cones
-                along = piece_parameter(c, row, s.p)
-                s.ng = piece_normal(c, row, s.p, along)
+                cones = g.round_cones
+                along = piece_parameter(cones, row, s.p)
+                s.ng = piece_normal(cones, row, s.p, along)
                 s.n = s.ng
-                s.material = c.material[row]
-                s.prim = c.prim[row]
-                s.instance = c.instance[row]
+                s.material = cones.material[row]
+                s.prim = cones.prim[row]
+                s.instance = cones.instance[row]
         else:
             if wp.static(INSTANCES):
                 if hit.instance >= 0:

@@ -324,3 +324,27 @@ def test_linear_curve_renders_as_a_chain_of_capsules():
     assert difference.max() < 1e-3, difference.max()
     assert np.mean(difference > 1e-4) < 0.01, np.mean(difference > 1e-4)
     assert 0.02 < (curve[..., 3] * (curve[..., 0] > 0.3)).mean()  # the tube is in view
+
+
+def test_cut_out_points_are_not_there_for_camera_or_shadow_rays():
+    """A material with opacity below its opacityThreshold removes the points: the image is the
+    ground alone, unshadowed."""
+    from pxr import Sdf, UsdShade
+
+    def stage_with(points: bool):
+        stage = _spheres_stage(True)
+        if points:
+            material = UsdShade.Material.Define(stage, "/Cut")
+            shader = UsdShade.Shader.Define(stage, "/Cut/Preview")
+            shader.CreateIdAttr("UsdPreviewSurface")
+            shader.CreateInput("opacity", Sdf.ValueTypeNames.Float).Set(0.2)
+            shader.CreateInput("opacityThreshold", Sdf.ValueTypeNames.Float).Set(0.5)
+            material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+            UsdShade.MaterialBindingAPI.Apply(
+                stage.GetPrimAtPath("/World/Points")).Bind(material)
+        else:
+            stage.RemovePrim("/World/Points")
+        return stage
+
+    np.testing.assert_array_equal(render(stage_with(True), (W, H)),
+                                  render(stage_with(False), (W, H)))
