@@ -48,6 +48,9 @@ class Confinement:
     roots: tuple[Path, ...]
     max_dependencies: int
     max_prims: int
+    # Inside a root but never read: the service's own folder (outputs, database) when the
+    # scene root holds it; roots[0], the upload store inside it, stays readable.
+    excluded: tuple[Path, ...] = ()
 
     @classmethod
     def of(cls, settings) -> "Confinement":
@@ -55,7 +58,8 @@ class Confinement:
         roots = [Path(os.path.realpath(settings.scenes_dir))]
         if settings.scene_root is not None:
             roots.append(Path(os.path.realpath(settings.scene_root)))
-        return cls(tuple(roots), settings.max_scene_dependencies, settings.max_scene_prims)
+        return cls(tuple(roots), settings.max_scene_dependencies, settings.max_scene_prims,
+                   (Path(os.path.realpath(settings.data_dir)),))
 
     @classmethod
     def of_job(cls, render: dict, settings) -> "Confinement":
@@ -66,11 +70,13 @@ class Confinement:
         if "asset_roots" not in limits:
             return cls.of(settings)
         return cls(tuple(Path(p) for p in limits["asset_roots"]),
-                   limits["scene_dependencies"], limits["scene_prims"])
+                   limits["scene_dependencies"], limits["scene_prims"],
+                   tuple(Path(p) for p in limits.get("asset_excluded", ())))
 
     def job_limits(self) -> dict:
         """What `of_job` reads back, as JSON."""
         return {"asset_roots": [str(root) for root in self.roots],
+                "asset_excluded": [str(path) for path in self.excluded],
                 "scene_dependencies": self.max_dependencies, "scene_prims": self.max_prims}
 
     def allows(self, resolved: str) -> bool:
@@ -82,7 +88,10 @@ class Confinement:
         while Ar.IsPackageRelativePath(outer):
             outer = Ar.SplitPackageRelativePathOuter(outer)[0]
         real = Path(os.path.realpath(outer))
-        return any(real == root or root in real.parents for root in self.roots)
+        inside = lambda folder: real == folder or folder in real.parents  # noqa: E731
+        if any(map(inside, self.excluded)) and not inside(self.roots[0]):
+            return False
+        return any(map(inside, self.roots))
 
     def shown(self, path: str) -> str:
         """A layer's path as a message shows it: relative to the root it lies in."""

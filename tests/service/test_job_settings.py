@@ -63,6 +63,7 @@ def test_a_job_carries_render_settings_and_stores_their_json(service):
     limits = {"pixels_per_frame": service.max_pixels_per_frame,
               "rays_per_frame": service.max_rays_per_frame,
               "asset_roots": [str(service.scenes_dir), str(service.scene_root)],
+              "asset_excluded": [str(service.data_dir)],
               "scene_dependencies": service.max_scene_dependencies,
               "scene_prims": service.max_scene_prims}
     assert spec.render == {"resolution": [32, 24], "camera": "/Cam", "spp": 4,

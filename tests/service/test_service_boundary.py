@@ -354,3 +354,24 @@ def test_udim_tiles_are_checked_as_the_files_they_name(serve, folders):
     assert none.json()["detail"] == (
         f"scene: udim_none.usda: asset @./nothing.<UDIM>.png@ {FORBIDDEN}")
     assert serve.wait_job(accepted.json()["id"])["frames"]["succeeded"] == 1
+
+
+def test_a_scene_root_holding_the_data_folder_never_reads_outputs(tmp_path):
+    """--scene-root above --data: other jobs' frames and the database stay unreadable, the
+    upload store readable."""
+    from service.assets import Confinement
+    from service.settings import ServiceSettings
+
+    settings = ServiceSettings(data_dir=tmp_path / "data", scene_root=tmp_path)
+    for folder in (settings.scenes_dir, settings.outputs_dir / "1"):
+        folder.mkdir(parents=True)
+    (settings.outputs_dir / "1" / "frame.0001.exr").write_bytes(b"frame")
+    (tmp_path / "scene.usda").write_text(textured("./data/outputs/1/frame.0001.exr"))
+    confinement = Confinement.of(settings)
+    with pytest.raises(Exception) as refused:
+        confinement.check_dependencies(str(tmp_path / "scene.usda"))
+    assert str(refused.value) == (
+        f"scene.usda: asset @./data/outputs/1/frame.0001.exr@ {FORBIDDEN}")
+    assert not confinement.allows(str(settings.data_dir / "jobs.sqlite"))
+    assert confinement.allows(str(settings.scenes_dir / "x.usda"))
+    assert confinement.allows(str(tmp_path / "scene.usda"))
