@@ -348,3 +348,20 @@ def test_cut_out_points_are_not_there_for_camera_or_shadow_rays():
 
     np.testing.assert_array_equal(render(stage_with(True), (W, H)),
                                   render(stage_with(False), (W, H)))
+
+
+def test_inconsistent_curves_are_skipped_with_one_warning_per_kind():
+    stage = new_stage()
+    diag = Diagnostics()
+    cases = {"/Short": ("cubic", [3], 3), "/Sum": ("linear", [4], 3),
+             "/Sum2": ("linear", [2, 2], 3)}
+    for path, (kind, counts, n) in cases.items():
+        curve = UsdGeom.BasisCurves.Define(stage, path)
+        curve.CreateTypeAttr(kind)
+        curve.CreatePointsAttr([Gf.Vec3f(k, 0, 0) for k in range(n)])
+        curve.CreateCurveVertexCountsAttr(counts)
+        assert read_basis_curves(curve.GetPrim(), 0.0, np.eye(4), 0, False, diag) is None
+    assert diag.lines() == [
+        "BasisCurves with curves too short for their type, basis and wrap are skipped: /Short",
+        "BasisCurves whose curveVertexCounts do not sum to their finite points are skipped: "
+        "/Sum, /Sum2"]

@@ -71,13 +71,13 @@ def move_part(part: RoundConePart, world_from_part: np.ndarray) -> RoundConePart
 def interpolated(primvar_name: str, values, interpolation: str, counts: dict, path: str, diag,
                  what: str):
     """`values` as a float64 array when its length is what `interpolation` needs
-    (`counts[interpolation]`), else None with the warning `what` names."""
+    (`counts[interpolation]`) and they are finite, else None with the warning `what` (one
+    line for all prims of the kind: the counts are in the contract, not in the line)."""
     needed = counts.get(interpolation)
     array = None if values is None else np.asarray(values, np.float64)
     if needed is None or array is None or len(array) != needed or not np.all(np.isfinite(array)):
-        have = "none" if array is None else len(array)
-        diag.warn(f"{what} ({primvar_name}: {have} values for {interpolation} interpolation, "
-                  f"needs {needed if needed is not None else 'another interpolation'})", path)
+        diag.warn(f"{what} ({primvar_name}: a count that does not fit its interpolation, or "
+                  "non-finite values)", path)
         return None
     return array
 
