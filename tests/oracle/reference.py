@@ -13,9 +13,10 @@ Conventions (stated once, used throughout)
   ``orientation = "rightHanded"``, clockwise for ``"leftHanded"``, outward for spheres and cubes;
   they are object-space normals taken to world space by the inverse transpose, so a mirroring
   transform does not turn a surface inside out.
-- Everything is brute force: every ray is tested against every triangle, sphere and cube
-  (triangles in chunks, all rays at once), nothing is accelerated or approximated. Spheres and
-  cubes are intersected exactly in object space, never tessellated.
+- Everything is brute force: every ray is tested against every triangle and analytic gprim
+  (triangles in chunks, all rays at once), nothing is accelerated or approximated. Spheres,
+  cubes and the gprims of ``reference_gprims`` are intersected exactly in object space, never
+  tessellated.
 
 Resolutions of points the contract leaves open are marked ``Contract reading:`` where they are made.
 """
@@ -29,6 +30,8 @@ from collections import defaultdict
 
 import numpy as np
 from pxr import Usd, UsdGeom, UsdLux, UsdRender, UsdShade
+
+import reference_gprims
 
 # --- Named constants of the model (docs/contract.md) -------------------------------------------
 
@@ -124,15 +127,16 @@ class _Triangles:
 @dataclasses.dataclass(frozen=True)
 class _Quadric:
     """A ``Sphere`` (``half_extent`` = radius) or ``Cube`` (``half_extent`` = size / 2), centred
-    on its object-space origin."""
+    on its object-space origin, or one of `reference_gprims.KINDS` (``parts``: its parts)."""
 
     path: str
-    kind: str  # "sphere" or "cube"
+    kind: str  # "sphere", "cube", or a reference_gprims kind
     half_extent: float
     world_from_object: np.ndarray
     object_from_world: np.ndarray
     double_sided: bool
     surface: int
+    parts: dict | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -514,15 +518,21 @@ def _mesh_triangles(mesh: UsdGeom.Mesh, time, surfaces: _SurfaceTable, log: _War
 def _quadric(gprim, kind: str, time, surfaces: _SurfaceTable) -> _Quadric:
     prim = gprim.GetPrim()
     path = str(prim.GetPath())
+    parts, half_extent = None, 0.0
+
+    def fail(attribute, value):
+        raise ReferenceSceneError(f"{path}.{attribute}: not a valid dimension, got {value}")
+
     if kind == "sphere":
         half_extent = float(gprim.GetRadiusAttr().Get(time))
         attribute = "radius"
-    else:
+    elif kind == "cube":
         half_extent = 0.5 * float(gprim.GetSizeAttr().Get(time))
         attribute = "size"
-    if not half_extent > 0:
-        authored = prim.GetAttribute(attribute).Get(time)
-        raise ReferenceSceneError(f"{path}.{attribute}: must be positive, got {authored}")
+    else:
+        parts = reference_gprims.read(prim, kind, time, fail)
+    if parts is None and not half_extent > 0:
+        fail(attribute, prim.GetAttribute(attribute).Get(time))
     world_from_object = np.array(gprim.ComputeLocalToWorldTransform(time), dtype=np.float64)
     _normal_matrix(world_from_object, path)  # rejects singular transforms
     return _Quadric(
@@ -533,11 +543,14 @@ def _quadric(gprim, kind: str, time, surfaces: _SurfaceTable) -> _Quadric:
         object_from_world=np.linalg.inv(world_from_object),
         double_sided=bool(gprim.GetDoubleSidedAttr().Get(time)),
         surface=surfaces.index(prim, _display_color(gprim, time)),
+        parts=parts,
     )
 
 
 def _quadric_corners(quadric: _Quadric) -> np.ndarray:
     """World positions of the 8 corners of the object-space bounding box."""
+    if quadric.parts is not None:
+        return _transform_points(reference_gprims.corners(quadric.parts), quadric.world_from_object)
     h = quadric.half_extent
     corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
     return _transform_points(corners, quadric.world_from_object)
@@ -694,6 +707,9 @@ def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog,
                 quadrics.append(_quadric(UsdGeom.Sphere(prim), "sphere", time, surfaces))
             elif prim.IsA(UsdGeom.Cube):
                 quadrics.append(_quadric(UsdGeom.Cube(prim), "cube", time, surfaces))
+            elif reference_gprims.kind_of(prim):
+                quadrics.append(_quadric(UsdGeom.Gprim(prim), reference_gprims.kind_of(prim),
+                                         time, surfaces))
             else:
                 log.add(f"gprims of unsupported type {prim.GetTypeName()} not rendered", path)
 
@@ -848,6 +864,9 @@ def _quadric_hit(quadric: _Quadric, origins, directions, t_range):
     o = _transform_points(origins, quadric.object_from_world)
     d = directions @ quadric.object_from_world[:3, :3]
     h = quadric.half_extent
+    if quadric.parts is not None:
+        t = reference_gprims.part_hits(quadric.parts, o, d)
+        return np.where((t > t_min) & (t < t_max), t, np.inf).min(axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         if quadric.kind == "sphere":
             # |o + t d|^2 = r^2, roots by the numerically stable form.
@@ -960,7 +979,15 @@ def _hit_normals(scene: _Scene, hit: _Hit, origins, directions):
         if not on_quadric.any():
             continue
         p_object = _transform_points(points[on_quadric], quadric.object_from_world)
-        if quadric.kind == "sphere":
+        if quadric.parts is not None:
+            # The part the ray met first (the same closed forms as the hit).
+            o = _transform_points(origins[on_quadric], quadric.object_from_world)
+            d = directions[on_quadric] @ quadric.object_from_world[:3, :3]
+            t = reference_gprims.part_hits(quadric.parts, o, d)
+            first = np.argmin(np.where(t > 0, t, np.inf), axis=0)
+            owner = np.array(reference_gprims.part_owner(quadric.parts))[first]
+            normal_object = reference_gprims.part_normals(quadric.parts, owner, p_object)
+        elif quadric.kind == "sphere":
             normal_object = p_object / quadric.half_extent
         else:
             # The cube face hit is the axis where the point reaches the box's half extent.

@@ -1,8 +1,8 @@
 """Seeded random USD stages for acceptance tests: scenes warpshade has never seen.
 
 ``random_scene(seed, path, shadows=...)`` writes a Y-up ``.usda`` stage built only from what
-docs/contract.md covers, small enough (at most ``MAX_TRIANGLES`` fan triangles; Spheres and
-Cubes are analytic) for the brute-force NumPy reference to render 64 x 48 in seconds.
+docs/contract.md covers, small enough (at most ``MAX_TRIANGLES`` fan triangles; Spheres,
+Cubes and the other analytic gprims are not tessellated) for the brute-force NumPy reference to render 64 x 48 in seconds.
 
 - The same arguments always write the same file.
 - ``shadows`` changes nothing but the ``UsdLux.ShadowAPI`` opinions: every random draw is made
@@ -29,7 +29,10 @@ Objects (6-8, in a disc of radius 1.5, centres 0.35-1.3 above the ground, so the
 on screen and cast shadows onto the ground)
     Each seed has one of each of the first five, then 1-3 drawn from all seven:
 
-    - ``analytic``: a ``Sphere`` (radius 0.35-0.6) or a ``Cube`` (size 0.6-1.0);
+    - ``analytic``: a ``Sphere`` (radius 0.35-0.6), a ``Cube`` (size 0.6-1.0), or a
+      ``Cylinder``, ``Cone``, ``Cylinder_1``, ``Capsule``, ``Capsule_1`` or ``Plane`` on a
+      random axis (``ANALYTIC_DIMENSIONS``; a Plane single-sided 30 % of the time): the
+      seed's ``ANALYTIC_OBJECTS[seed % 8]``, so any 8 consecutive seeds hold every kind;
     - ``mesh_normals``: a box, icosahedron, n-gon prism or torus with authored normals:
       ``primvars:normals`` with ``vertex``, ``faceVarying`` or ``uniform`` interpolation, or
       the plain ``normals`` attribute; sometimes not unit length; under a random
@@ -91,6 +94,8 @@ BACKDROP_HEIGHT = 7.0
 MAX_TRIANGLES = 500
 
 MATERIAL_KINDS = ("phong", "preview_specular", "preview_metallic", "display")
+ANALYTIC_OBJECTS = ("sphere", "cube", "cylinder", "cone", "cylinder_1", "capsule", "capsule_1",
+                    "plane")
 CORE_OBJECTS = ("analytic", "mesh_normals", "mesh_smooth", "mesh_flat", "panel")
 EXTRA_OBJECTS = ("sphere", "cube", "mesh_normals", "mesh_smooth", "mesh_flat",
                  "panel_away", "panel_double")
@@ -136,7 +141,7 @@ def random_scene(seed: int, path: str, *, shadows: bool, width: int = 64, height
     slots = [_ground(stage, rng)]
     if rng.random() < 0.85:
         slots.append(_backdrop(stage, rng, azimuth))
-    slots += _objects(stage, rng, azimuth)
+    slots += _objects(stage, rng, azimuth, ANALYTIC_OBJECTS[seed % len(ANALYTIC_OBJECTS)])
     _materials(stage, rng, slots)
     _lights(stage, rng, azimuth, shadows)
 
@@ -381,7 +386,7 @@ def _backdrop(stage: Usd.Stage, rng: random.Random, azimuth: float) -> Slot:
     return Slot(mesh.GetPrim(), mesh.GetPrim())
 
 
-def _objects(stage: Usd.Stage, rng: random.Random, azimuth: float) -> list:
+def _objects(stage: Usd.Stage, rng: random.Random, azimuth: float, analytic: str) -> list:
     kinds = list(CORE_OBJECTS) + [rng.choice(EXTRA_OBJECTS) for _ in range(rng.randint(1, 3))]
     rng.shuffle(kinds)
     UsdGeom.Xform.Define(stage, "/World/Objects")
@@ -389,7 +394,7 @@ def _objects(stage: Usd.Stage, rng: random.Random, azimuth: float) -> list:
     slots = []
     for i, kind in enumerate(kinds):
         if kind == "analytic":
-            kind = rng.choice(("sphere", "cube"))
+            kind = analytic
         elif kind == "panel":
             kind = rng.choice(("panel_away", "panel_double"))
         root_path = f"/World/Objects/Obj{i}_{kind}"
@@ -398,6 +403,30 @@ def _objects(stage: Usd.Stage, rng: random.Random, azimuth: float) -> list:
         else:
             slots.append(_solid_object(stage, rng, root_path, kind, state))
     return slots
+
+
+# Dimension ranges of the other analytic gprims: attribute -> (low, high).
+ANALYTIC_DIMENSIONS = {
+    "cylinder": {"radius": (0.25, 0.45), "height": (0.6, 1.1)},
+    "cone": {"radius": (0.3, 0.55), "height": (0.7, 1.2)},
+    "cylinder_1": {"radiusBottom": (0.0, 0.5), "radiusTop": (0.1, 0.5), "height": (0.6, 1.1)},
+    "capsule": {"radius": (0.2, 0.4), "height": (0.3, 0.8)},
+    "capsule_1": {"radiusBottom": (0.15, 0.45), "radiusTop": (0.05, 0.35), "height": (0.1, 0.7)},
+    "plane": {"width": (0.8, 1.4), "length": (0.6, 1.2)},
+}
+
+
+def _analytic(stage: Usd.Stage, rng: random.Random, path: str, kind: str):
+    """A Cylinder, Cone, Cylinder_1, Capsule, Capsule_1 or Plane on a random axis (a Plane
+    sometimes single-sided: its fallback is double-sided)."""
+    type_name = kind.capitalize() if "_" not in kind else kind.split("_")[0].capitalize() + "_1"
+    prim = stage.DefinePrim(path, type_name)
+    for name, (low, high) in ANALYTIC_DIMENSIONS[kind].items():
+        prim.GetAttribute(name).Set(_u(rng, low, high))
+    prim.GetAttribute("axis").Set(rng.choice(("X", "Y", "Z")))
+    if kind == "plane" and rng.random() < 0.3:
+        prim.GetAttribute("doubleSided").Set(False)
+    return UsdGeom.Gprim(prim)
 
 
 def _nest(stage: Usd.Stage, rng: random.Random, root_path: str, center: tuple) -> str:
@@ -424,6 +453,8 @@ def _solid_object(stage: Usd.Stage, rng: random.Random, root_path: str, kind: st
         gprim = UsdGeom.Cube.Define(stage, path)
         gprim.CreateSizeAttr(size)
         gprim.CreateExtentAttr([Gf.Vec3f(-size / 2), Gf.Vec3f(size / 2)])
+    elif kind in ANALYTIC_OBJECTS:
+        gprim = _analytic(stage, rng, path, kind)
     else:
         gprim = _solid_mesh(stage, rng, path, kind, state)
     if rng.random() < 0.25:

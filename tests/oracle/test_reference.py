@@ -19,6 +19,7 @@ import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 from reference import ReferenceSceneError, render_reference
+import tessellation
 
 TIGHT = {"rtol": 1e-12, "atol": 1e-12}
 CAMERA = "/Camera"
@@ -1033,3 +1034,32 @@ def test_scene_errors_name_the_prim():
     _mesh(stage, "/Broken", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [4], [0, 1, 2])
     with pytest.raises(ReferenceSceneError, match="/Broken.faceVertexCounts"):
         render_reference(stage, 2, 2, CAMERA)
+
+
+# Coarse enough for brute force (a 96-gon, 24 rings a sphere): the chords lie up to 5·10⁻⁴
+# radii inside the circle, so more edge pixels differ than in tests/contract/test_gprims.py
+# (measured: cone 1.6 %, frustum 0.9 %, capsules ≤ 0.04 %; a cone upside down: 22 %).
+COARSE_EDGE_FRACTION = 0.025
+
+
+@pytest.mark.parametrize("name, profile, caps", [
+    ("cone-X", lambda: tessellation.frustum_profile(0.6, 0.0, 1.4), True),
+    ("cylinder_1-Y", lambda: tessellation.frustum_profile(0.25, 0.7, 1.4), True),
+    ("capsule_1-Y", lambda: tessellation.capsule_profile(0.7, 0.3, 1.0, rings=24), False),
+    ("capsule-X", lambda: tessellation.capsule_profile(0.4, 0.4, 1.2, rings=24), False),
+    ("plane-Y-back", None, None),
+])
+def test_analytic_gprims_match_their_tessellation_in_the_reference(name, profile, caps):
+    """The reference's own Cylinder, Cone, Capsule, _1 forms and Plane (reference_gprims.py)
+    against its rendering of their tessellations (tests/tessellation.py)."""
+    from contract.test_gprims import CASES, PIXEL_LIMIT, framed_stage, placement
+    analytic, mesh, *tilt = CASES[name]
+    if profile is not None:
+        axis = name.split("-")[1]
+        mesh = lambda stage, path: tessellation.revolution(stage, path, profile(), axis,  # noqa: E731
+                                                           segments=96, caps=caps)
+    images = [render_reference(framed_stage(build, placement(*tilt)), 80, 60, "/Cam")
+              for build in (analytic, mesh)]
+    assert images[0][..., 3].mean() > 0.3
+    differs = np.abs(images[0] - images[1]).max(axis=2) > PIXEL_LIMIT
+    assert differs.mean() <= COARSE_EDGE_FRACTION, f"{differs.mean():.2%}"
