@@ -255,3 +255,22 @@ def test_an_unreadable_texture_uses_its_authored_fallback(tmp_path):
     bind(lit_quad(reference), preview_material(reference, "/M", diffuseColor=(0.3, 0.6, 0.1),
                                                roughness=1.0))
     np.testing.assert_allclose(render(stage, RES), render(reference, RES), atol=1e-6)
+
+
+def test_a_shape_reads_its_primvar_once_through_a_reader():
+    def stage_with(reader):
+        stage = new_stage()
+        ortho_camera(stage)
+        distant_light(stage, "/Key", (0.3, 0.2, 1.0))
+        ball = UsdGeom.Sphere.Define(stage, "/Ball")
+        ball.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([Gf.Vec3f(0.2, 0.5, 0.7)])
+        if reader:
+            material, shader = surface(stage, roughness=0.4)
+            shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(
+                primvar_reader(stage, "/M/Color", "float3", "displayColor"))
+        else:
+            material = preview_material(stage, "/M", diffuseColor=(0.2, 0.5, 0.7), roughness=0.4)
+        bind(ball, material)
+        return stage
+    np.testing.assert_allclose(render(stage_with(True), RES), render(stage_with(False), RES),
+                               atol=1e-6)

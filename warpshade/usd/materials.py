@@ -88,9 +88,12 @@ class MaterialTable:
         self._source_index: dict = {}
         self.primvar_slots: dict[str, int] = {}  # primvar name → slot, in first-use order
         self.row_slots: dict[int, set[int]] = {}  # row → the slots its sources read
+        self._preview: dict[int, tuple] = {}  # UsdPreviewSurface row → what made it
 
     def _add(self, key, ma, md, ms, mh, vertex_color: bool = False, inputs=None,
              slots=frozenset()) -> int:
+        """The row of `key`, added with these coefficients (ambient, diffuse, specular,
+        shininess) when new."""
         if key not in self._index:
             path = key[1] if key[0] == "material" else None
             for name, v in (("ambient", ma), ("diffuse", md), ("specular", ms),
@@ -173,7 +176,7 @@ class MaterialTable:
         """A UsdPreviewSurface row: its constant coefficients, and a source per input that a
         texture or primvar reader drives."""
         path = str(material.GetPath())
-        values, sources, slots = {}, [], set()
+        values, sources = {}, []
         for name, default in PREVIEW_INPUTS.items():
             kind, v = driver(shader.GetInput(name), self._time)
             index = -1
@@ -182,8 +185,6 @@ class MaterialTable:
                 # Where the source cannot be read: its fallback, or the input's own value.
                 v = fallback if fallback is not None else shader.GetInput(name).GetAttr().Get(
                     self._time)
-                if index >= 0:
-                    slots.update(s for s in (self._sources[index][1],) if s >= 0)
             values[name] = _as_input(default if v is None else v, default)
             sources.append(index)
         constants = {name: self._constant(material, shader, name, default)
@@ -195,12 +196,46 @@ class MaterialTable:
                             "transparency)", path)
         if threshold <= 0.0:
             sources[INPUT_OPACITY] = -1  # not a cut-out: opacity is never read
+        return self._add_preview(key, values, sources,
+                                 int(int(constants["useSpecularWorkflow"]) == 1), threshold)
+
+    def _add_preview(self, key, values: dict, sources: list, workflow: int,
+                     threshold: float) -> int:
         ma, md, ms, mh = phong_from_preview_surface(
             values["diffuseColor"], values["specularColor"], values["roughness"],
-            values["metallic"], constants["useSpecularWorkflow"])
+            values["metallic"], workflow)
         inputs = (np.stack([_vec4(values[name]) for name in PREVIEW_INPUTS]), tuple(sources),
-                  int(int(constants["useSpecularWorkflow"]) == 1), threshold)
-        return self._add(key, ma, md, ms, mh, inputs=inputs, slots=slots)
+                  workflow, threshold)
+        slots = {self._sources[k][1] for k in sources if k >= 0 and self._sources[k][1] >= 0}
+        row = self._add(key, ma, md, ms, mh, inputs=inputs, slots=slots)
+        self._preview[row] = (key, values, sources, workflow, threshold)
+        return row
+
+    def without_corners(self, row: int, prim) -> int:
+        """The row for a gprim without per-corner primvars (an analytic shape): its material's
+        primvar readers read the prim's primvar once (its first value, any interpolation),
+        else their fallback, as constants."""
+        if row not in self._preview:
+            return row
+        key, values, sources, workflow, threshold = self._preview[row]
+        names = {slot: name for name, slot in self.primvar_slots.items()}
+        values, sources, changed = dict(values), list(sources), []
+        for i, (name, default) in enumerate(PREVIEW_INPUTS.items()):
+            k = sources[i]
+            if k < 0 or self._sources[k][0] >= 0 or self._sources[k][1] < 0:
+                continue  # constant, a texture (sampled at its st fallback), or no primvar
+            _, slot, channel, fallback, _ = self._sources[k]
+            primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(names[slot])
+            found = primvar.ComputeFlattened(self._time) if primvar and primvar.HasValue() \
+                else None
+            v = _vec4(found[0]) if found is not None and len(found) else np.asarray(fallback)
+            values[name] = _as_input(v[channel] if channel >= 0 else v, default)
+            sources[i] = -1
+            changed.append((name, values[name]))
+        if not changed:
+            return row
+        return self._add_preview(key + ("constant primvars", tuple(changed)), values, sources,
+                                 workflow, threshold)
 
     def _source(self, path: str, name: str, node):
         """(source index, fallback value or None) for the node driving input `name`; index −1

@@ -248,7 +248,8 @@ class _Traversal:
         """The material rows of a gprim and of its materialBind subsets, resolved on
         `binding_prim` (the same prim, or an instance proxy that may carry its own bindings)."""
         if not prim.IsA(UsdGeom.Mesh):
-            return (self.materials.for_prim(binding_prim, varying_colors=False),)
+            return (self.materials.without_corners(
+                self.materials.for_prim(binding_prim, varying_colors=False), binding_prim),)
         subsets = UsdShade.MaterialBindingAPI(binding_prim).GetMaterialBindSubsets()
         return (self.materials.for_prim(binding_prim),
                 *(self.materials.for_prim(s.GetPrim()) for s in subsets))
