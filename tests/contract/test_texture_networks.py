@@ -127,8 +127,16 @@ def test_udim_tiles_equal_one_atlas_with_st_remapped(tmp_path):
     bind(lit_quad(reference), diffuse_textured(reference, str(tmp_path / "atlas.png"),
                                                wrapS=(Sdf.ValueTypeNames.Token, "clamp"),
                                                wrapT=(Sdf.ValueTypeNames.Token, "clamp")))
-    np.testing.assert_allclose(render(Usd.Stage.Open(str(tmp_path / "udim.usda")), RES),
-                               render(reference, RES), atol=1e-6)
+    udim = render(Usd.Stage.Open(str(tmp_path / "udim.usda")), RES)
+    np.testing.assert_allclose(udim, render(reference, RES), atol=1e-6)
+    # Packaged: the tiles are found inside the .usdz.
+    package = tmp_path / "packed" / "udim.usdz"
+    package.parent.mkdir()
+    assert UsdUtils.CreateNewUsdzPackage(Sdf.AssetPath(str(tmp_path / "udim.usda")),
+                                         str(package))
+    for tile in ("tile.1001.png", "tile.1002.png"):
+        (tmp_path / tile).unlink()  # only the package holds them now
+    np.testing.assert_array_equal(render(Usd.Stage.Open(str(package)), RES), udim)
 
 
 def test_a_file_connected_to_the_material_interface_is_the_interface_value(tmp_path):

@@ -88,32 +88,34 @@ def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np
     return rgba.astype(np.float32)
 
 
-def _authored_anchor(attr, time) -> str:
-    """The resolved path of the layer that authored the attribute's value: relative asset
-    paths (UDIM patterns, which Ar does not resolve) are anchored there."""
+def _authored_layer(attr, time):
+    """The layer that authored the attribute's value (relative asset paths — UDIM patterns,
+    which Ar does not resolve — are anchored there), or None."""
     for spec in attr.GetPropertyStack(time):
         if spec.HasDefaultValue() or spec.layer.GetNumTimeSamplesForPath(spec.path):
-            return spec.layer.resolvedPath or spec.layer.identifier
-    return ""
+            return spec.layer
+    return None
 
 
-def _resolve(path: str, anchor: str) -> str:
-    resolver = Ar.GetResolver()
-    anchor_path = Ar.ResolvedPath(anchor)
+def _resolve(path: str, layer) -> str:
+    """A relative path resolved beside `layer` (inside its package for a layer in a .usdz),
+    then as a search path; "" when neither exists."""
     tries = [path] if path.startswith(("/", "./", "../")) or "://" in path else ["./" + path,
                                                                                     path]
     for candidate in tries:
-        resolved = resolver.Resolve(resolver.CreateIdentifier(candidate, anchor_path))
+        identifier = layer.ComputeAbsolutePath(candidate) if layer is not None else candidate
+        resolved = Ar.GetResolver().Resolve(identifier)
         if resolved:
             return str(resolved)
     return ""
 
 
-def udim_tiles(pattern: str, anchor: str) -> dict[tuple[int, int], str]:
-    """(u, v) → resolved path of each tile of a UDIM pattern that exists."""
+def udim_tiles(pattern: str, layer) -> dict[tuple[int, int], str]:
+    """(u, v) → resolved path of each tile of a UDIM pattern (authored in `layer`) that
+    exists."""
     tiles = {}
     for number in range(UDIM_FIRST, UDIM_FIRST + UDIM_COLUMNS * UDIM_ROWS):
-        resolved = _resolve(pattern.replace(UDIM, str(number)), anchor)
+        resolved = _resolve(pattern.replace(UDIM, str(number)), layer)
         if _allowed(resolved):
             tiles[((number - UDIM_FIRST) % UDIM_COLUMNS, (number - UDIM_FIRST) // UDIM_COLUMNS)] \
                 = resolved
@@ -160,9 +162,9 @@ class TextureTable:
         if UDIM in authored:
             file_input = shader.GetInput("file")
             producer = file_input.GetValueProducingAttributes()
-            anchor = _authored_anchor(producer[0] if producer else file_input.GetAttr(),
-                                      self._time)
-            tiles = udim_tiles(authored, anchor)
+            layer = _authored_layer(producer[0] if producer else file_input.GetAttr(),
+                                    self._time)
+            tiles = udim_tiles(authored, layer)
             identity = ("udim", tuple(sorted(tiles.items())))
         else:
             tiles = None
