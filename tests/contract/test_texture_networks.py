@@ -282,3 +282,26 @@ def test_a_shape_reads_its_primvar_once_through_a_reader():
         return stage
     np.testing.assert_allclose(render(stage_with(True), RES), render(stage_with(False), RES),
                                atol=1e-6)
+
+
+def test_inputs_through_node_graph_outputs_and_nested_interfaces(tmp_path):
+    """diffuseColor ← a NodeGraph's output ← its texture, whose file ← the NodeGraph's input ←
+    the Material's input (two interface levels)."""
+    file = str(save(TEXELS, tmp_path / "checker.png"))
+    stage = new_stage()
+    material, shader = surface(stage, roughness=1.0)
+    graph = UsdShade.NodeGraph.Define(stage, "/M/Graph")
+    _, rgb = texture(stage, "/M/Graph/Tex", None)
+    graph_file = graph.CreateInput("file", Sdf.ValueTypeNames.Asset)
+    UsdShade.Shader(stage.GetPrimAtPath("/M/Graph/Tex")).CreateInput(
+        "file", Sdf.ValueTypeNames.Asset).ConnectToSource(graph_file)
+    public = material.CreateInput("file", Sdf.ValueTypeNames.Asset)
+    public.Set(file)
+    graph_file.ConnectToSource(public)
+    out = graph.CreateOutput("color", Sdf.ValueTypeNames.Color3f)
+    out.ConnectToSource(rgb)
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(out)
+    bind(lit_quad(stage), material)
+    reference = new_stage()
+    bind(lit_quad(reference), diffuse_textured(reference, file))
+    np.testing.assert_array_equal(render(stage, RES), render(reference, RES))
