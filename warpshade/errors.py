@@ -22,6 +22,7 @@ class SceneError(WarpshadeError):
         parts = [p for p in (layer, where) if p]
         super().__init__(": ".join(parts + [message]))
         self.layer, self.prim, self.attribute = layer, prim, attribute
+        self.where, self.reason = where, message  # "/Prim.attribute" and what is wrong there
 
 
 class SettingsError(WarpshadeError):

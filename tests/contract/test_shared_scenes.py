@@ -1,5 +1,6 @@
-"""Every root layer of the public scenes in ../shared/scenes renders to an EXR, or fails with one
-line that names what is unsupported: never a traceback, never a hang, never a partial file."""
+"""Every root layer of the public scenes in ../shared/scenes renders to an EXR (an empty one, A = 0,
+for the stages with nothing to draw), warning in one line about what it does not model: never a
+traceback, never a hang, never a partial file."""
 from __future__ import annotations
 
 import json
@@ -26,12 +27,15 @@ def roots():
             for root in entry["roots"]]
 
 
-# Roots that cannot render in this model, and the reason their one-line error must give.
-EXPECTED_ERRORS = {
-    "intent_vfx_teapots/scenes/teapotScene_camera.usd": "no renderable geometry",
-    "luxtest_usdlux/usd/dome.usda": "no renderable geometry",
-    "luxtest_usdlux/usd/visibleRect.usda": "no renderable geometry",
-    "luxtest_usdlux/usd/iesTest.usda": "/Render/Settings.camera: no prim at /cameras/camera1",
+# Roots with nothing to draw (only lights, a camera, value clips): an empty frame, A = 0.
+EMPTY = {
+    "intent_vfx_teapots/scenes/teapotScene_camera.usd",
+    "luxtest_usdlux/usd/dome.usda",
+    "luxtest_usdlux/usd/visibleRect.usda",
+}
+# Roots whose frame comes with a warning that must be there (a fallback the user must know of).
+EXPECTED_WARNINGS = {
+    "luxtest_usdlux/usd/iesTest.usda": "/Render/Settings.camera names /cameras/camera1, no prim",
 }
 
 
@@ -43,22 +47,26 @@ def test_the_shared_scenes_are_there():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("root", roots())
-def test_shared_root_renders_or_fails_cleanly(root, tmp_path):
+def test_shared_root_renders(root, tmp_path):
     out = tmp_path / "frame.exr"
     proc = subprocess.run(
         [sys.executable, "-m", "warpshade.cli", "render", str(SCENES / root), "-o", str(out),
          "--res", "64x48", "-q"], capture_output=True, text=True, timeout=TIMEOUT_S)
     assert "Traceback" not in proc.stderr
-    ours = [line for line in proc.stderr.splitlines() if line.startswith("warpshade:")]
-    if root in EXPECTED_ERRORS:
-        assert proc.returncode == 1
-        errors = [line for line in ours if line.startswith("warpshade: error:")]
-        assert len(errors) == 1 and EXPECTED_ERRORS[root] in errors[0], proc.stderr
-        assert not out.exists()
+    assert "Warning: in" not in proc.stderr  # USD's diagnostics come as our one-liners
+    assert proc.returncode == 0, proc.stderr
+    warnings = [line for line in proc.stderr.splitlines()
+                if line.startswith("warpshade: warning:")]
+    image = read_exr(str(out))
+    assert image.shape == (48, 64, 4)
+    assert np.isfinite(image).all()
+    assert set(np.unique(image[..., 3])) <= {0.0, 1.0}
+    assert os.listdir(tmp_path) == ["frame.exr"]
+    if root in EMPTY:
+        np.testing.assert_array_equal(image, np.zeros((48, 64, 4), np.float32))
+        assert any("nothing to draw" in line for line in warnings), proc.stderr
     else:
-        assert proc.returncode == 0, proc.stderr
-        image = read_exr(str(out))
-        assert image.shape == (48, 64, 4)
-        assert np.isfinite(image).all()
-        assert set(np.unique(image[..., 3])) <= {0.0, 1.0}
-        assert os.listdir(tmp_path) == ["frame.exr"]
+        assert image[..., 3].any(), "no geometry was hit"
+        assert not any("nothing to draw" in line for line in warnings), proc.stderr
+    if root in EXPECTED_WARNINGS:
+        assert any(EXPECTED_WARNINGS[root] in line for line in warnings), proc.stderr

@@ -441,7 +441,9 @@ def _mesh_triangles(mesh: UsdGeom.Mesh, time, surfaces: _SurfaceTable, log: _War
     ng = _normalize(area_normals @ normal_from_object)
 
     # Shading normals at the three corners, in object space.
-    values, interpolation, attribute = _authored_normals(mesh, time)
+    # Authored normals are for polygonal meshes: a subdivision scheme ignores them (as USD).
+    values, interpolation, attribute = (_authored_normals(mesh, time) if scheme == "none"
+                                        else (None, None, None))
     if values is not None:
         if interpolation == UsdGeom.Tokens.constant:
             lookup = np.zeros_like(tri_point)

@@ -36,7 +36,8 @@ on screen and cast shadows onto the ground)
     - ``mesh_normals``: a box, icosahedron, n-gon prism or torus with authored normals:
       ``primvars:normals`` with ``vertex``, ``faceVarying`` or ``uniform`` interpolation, or
       the plain ``normals`` attribute; sometimes not unit length; under a random
-      subdivisionScheme (authored normals win);
+      subdivisionScheme (``none`` uses them; a subdivision scheme ignores them: smooth
+      cage normals, or flat for ``bilinear``);
     - ``mesh_smooth``: no normals, ``catmullClark`` authored or by fallback (``loop`` on the
       all-triangle icosahedron): smooth cage normals;
     - ``mesh_flat``: no normals, ``none`` or ``bilinear``: flat; the n-gon prism half the time;

@@ -493,7 +493,7 @@ def test_shadow_ray_leaves_on_the_side_of_the_light():
     # must start below the quad, and then nothing blocks it.
     stage = Usd.Stage.CreateInMemory()
     _ortho_camera(stage, 1.0, 1.0)
-    plane = _quad(stage, "/Plane", half=2.0)
+    plane = _quad(stage, "/Plane", half=2.0, subdivisionScheme="none")
     primvar = UsdGeom.PrimvarsAPI(plane).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray, "constant")
     primvar.Set([Gf.Vec3f(1.0, 0.0, 0.1)])
     l = _unit((1.0, 0.0, -0.05))
@@ -659,10 +659,10 @@ def test_authored_normals_interpolate_barycentrically(interpolation, attribute):
     corners = _stored([(-0.9, -0.8, 0.0), (0.95, -0.7, 0.0), (0.1, 0.9, 0.0)])
     corner_normals = _stored([(0.4, 0.1, 1.0), (-0.2, 0.5, 2.0), (0.1, -0.6, 0.7)])
     if interpolation == "faceVarying":
-        mesh = _mesh(stage, "/Tri", corners, [3], [1, 2, 0])
+        mesh = _mesh(stage, "/Tri", corners, [3], [1, 2, 0], subdivisionScheme="none")
         authored = corner_normals[[1, 2, 0]]
     else:
-        mesh = _mesh(stage, "/Tri", corners, [3], [0, 1, 2])
+        mesh = _mesh(stage, "/Tri", corners, [3], [0, 1, 2], subdivisionScheme="none")
         authored = corner_normals
     values = [Gf.Vec3f(*n) for n in authored]
     if attribute == "primvars:normals":
@@ -699,7 +699,7 @@ def test_per_face_and_constant_normals_use_inverse_transpose(interpolation):
     # Object normal (1, 0, 1) under scale (2, 1, 4) becomes (1/2, 0, 1/4) in world space.
     stage = Usd.Stage.CreateInMemory()
     _ortho_camera(stage, 1.0, 1.0)
-    mesh = _quad(stage, "/Plane", half=1.0)
+    mesh = _quad(stage, "/Plane", half=1.0, subdivisionScheme="none")
     mesh.AddScaleOp().Set(Gf.Vec3f(2.0, 1.0, 4.0))
     primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray, interpolation)
     primvar.Set([Gf.Vec3f(1.0, 0.0, 1.0)])
@@ -711,7 +711,7 @@ def test_per_face_and_constant_normals_use_inverse_transpose(interpolation):
 def test_indexed_normals_primvar_is_flattened():
     stage = Usd.Stage.CreateInMemory()
     _ortho_camera(stage, 1.0, 1.0)
-    mesh = _quad(stage, "/Plane", half=2.0)
+    mesh = _quad(stage, "/Plane", half=2.0, subdivisionScheme="none")
     primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray, "vertex")
     primvar.Set([Gf.Vec3f(1.0, 0.0, 0.0), Gf.Vec3f(0.0, 1.0, 1.0)])
     primvar.SetIndices([1, 1, 1, 1])

@@ -95,10 +95,13 @@ def test_not_a_usd_file(tmp_path):
     bad(tmp_path, other, expect="not a USD file")
 
 
-def test_no_geometry(tmp_path):
+def test_no_geometry_writes_an_empty_frame_and_says_so(tmp_path, capsys):
     empty = tmp_path / "empty.usda"
     empty.write_text('#usda 1.0\ndef Xform "World" {}\n')
-    bad(tmp_path, empty, expect="no renderable geometry")
+    out = tmp_path / "o.exr"
+    assert main(["render", str(empty), "-o", str(out), "--res", "8x6"]) == 0
+    assert "nothing to draw at time earliest: the frame is empty" in capsys.readouterr().err
+    np.testing.assert_array_equal(read_exr(str(out)), np.zeros((6, 8, 4), np.float32))
 
 
 @pytest.mark.parametrize("res", ["0x10", "10", "axb", "99999x10", "-5x5"])
@@ -111,11 +114,16 @@ def test_unknown_camera_path(tmp_path):
     bad(tmp_path, DEMO, "--camera", "/World/Ground", expect="not a Camera")
 
 
-def test_bad_topology_names_prim_and_attribute(tmp_path):
+def test_bad_topology_is_skipped_naming_prim_and_attribute(tmp_path, capsys):
     broken = tmp_path / "broken.usda"
     broken.write_text('#usda 1.0\ndef Mesh "Tri" {\n point3f[] points = [(0,0,0), (1,0,0), (0,1,0)]\n'
                       ' int[] faceVertexCounts = [3]\n int[] faceVertexIndices = [0, 1, 7]\n}\n')
-    bad(tmp_path, broken, expect="/Tri.faceVertexIndices: index 7 out of range")
+    out = tmp_path / "o.exr"
+    assert main(["render", str(broken), "-o", str(out), "--res", "8x6"]) == 0
+    err = capsys.readouterr().err
+    assert ("gprims with inconsistent data are skipped: /Tri.faceVertexIndices (index 7 out of "
+            "range (3 points))") in err
+    assert read_exr(str(out))[..., 3].max() == 0.0
 
 
 def test_bad_camera_attribute_names_it(tmp_path):

@@ -667,3 +667,17 @@ def test_block_after_is_checked(tmp_path):
 
     with pytest.raises(SettingsError, match=r"^block_after: -1 is outside 0\.\.1000$"):
         ServiceSettings(data_dir=tmp_path, block_after=-1)
+
+
+def test_a_stage_with_nothing_to_draw_publishes_an_empty_frame(tmp_path, database_url):
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    (scenes / "lights_only.usda").write_text(
+        '#usda 1.0\ndef DistantLight "Sun" {}\ndef Camera "Cam" {}\n')
+    service = Service(tmp_path, scenes, database_url=database_url)
+    job = service.submit(scene="lights_only.usda", resolution=[16, 12])
+    [outcome] = service.drain()
+    assert (outcome.state, service.job_state(job)) == ("succeeded", "succeeded")
+    np.testing.assert_array_equal(read_exr(str(service.output(job, 1))),
+                                  np.zeros((12, 16, 4), np.float32))
+    service.store.close()

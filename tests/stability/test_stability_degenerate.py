@@ -1,5 +1,5 @@
-"""Degenerate input: each case renders with a warning or fails with a SceneError naming the prim
-and attribute (docs/stability.md, "Degenerate input")."""
+"""Degenerate input: each case renders with a warning (a broken gprim is skipped, naming the prim
+and attribute) or fails with a SceneError naming them (docs/stability.md, "Degenerate input")."""
 from __future__ import annotations
 
 import logging
@@ -46,20 +46,32 @@ def test_duplicate_vertices_render_like_shared_ones():
     np.testing.assert_allclose(render(split, (W, H)), render(shared, (W, H)), atol=1e-6)
 
 
+def skipped(stage, caplog, expect: str) -> np.ndarray:
+    """Render `stage` with a quad /Visible beside the broken gprim: the broken one is skipped
+    with the one warning `expect`, the quad renders as alone."""
+    quad(stage, "/Visible", half=0.5)
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(stage, (W, H))
+    lines = [r.message for r in caplog.records if "inconsistent data" in r.message]
+    assert lines == [f"gprims with inconsistent data are skipped: {expect}"]
+    alone = lit_stage()
+    quad(alone, "/Visible", half=0.5)
+    np.testing.assert_array_equal(image, render(alone, (W, H)))
+    return image
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
-def test_non_finite_points_are_a_scene_error(bad):
+def test_non_finite_points_skip_the_gprim(bad, caplog):
     stage = lit_stage()
     mesh(stage, "/Tri", [(0, 0, 0), (1, 0, 0), (0, bad, 0)], [3], [0, 1, 2])
-    with pytest.raises(warpshade.SceneError, match="/Tri.points: has NaN or infinite"):
-        render(stage, (W, H))
+    skipped(stage, caplog, "/Tri.points (has NaN or infinite coordinates)")
 
 
-def test_non_finite_normals_are_a_scene_error():
+def test_non_finite_normals_skip_the_gprim(caplog):
     stage = lit_stage()
-    q = quad(stage, "/Q")
+    q = quad(stage, "/Q", z=-1.0)
     q.CreateNormalsAttr([Gf.Vec3f(0, 0, float("nan"))] * 4)
-    with pytest.raises(warpshade.SceneError, match="/Q.normals: has NaN or infinite"):
-        render(stage, (W, H))
+    skipped(stage, caplog, "/Q.normals (has NaN or infinite values)")
 
 
 def test_zero_length_normals_fall_back_to_the_face_normal(caplog):
@@ -89,28 +101,38 @@ def test_non_invertible_transform_skips_the_gprim_with_a_warning(caplog):
     assert 0 < image[..., 3].sum() < W * H / 4
 
 
-def test_empty_stage_and_stage_without_geometry():
+def test_empty_stage_and_stage_without_geometry_render_an_empty_frame(caplog):
+    empty = np.zeros((4, 4, 4), np.float32)
     stage = new_stage()
-    with pytest.raises(warpshade.SceneError, match="no renderable geometry"):
-        warpshade.render_stage(stage, warpshade.RenderSettings(resolution=(4, 4)))
+    result = warpshade.render_stage(stage, warpshade.RenderSettings(resolution=(4, 4)))
+    np.testing.assert_array_equal(result.image, empty)
+    assert "nothing to draw at time earliest: the frame is empty" in result.warnings
     stage = lit_stage()
     UsdGeom.Xform.Define(stage, "/Empty")
-    with pytest.raises(warpshade.SceneError, match="no renderable geometry"):
-        render(stage, (4, 4))
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        np.testing.assert_array_equal(render(stage, (4, 4)), empty)
+    assert [r.message for r in caplog.records if "nothing to draw" in r.message] == [
+        "nothing to draw at time earliest: the frame is empty"]
 
 
-def test_bad_topology_is_a_scene_error_naming_the_attribute():
+@pytest.mark.parametrize("counts, indices, expect", [
+    ([3, 3], [0, 1, 2], "/M.faceVertexCounts (counts sum to 6 but faceVertexIndices has 3 "
+                        "entries)"),
+    ([3], [0, 1, -1], "/M.faceVertexIndices (index -1 out of range (3 points))")])
+def test_bad_topology_skips_the_gprim_naming_the_attribute(counts, indices, expect, caplog):
     stage = lit_stage()
     m = UsdGeom.Mesh.Define(stage, "/M")
     m.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0)])
-    m.CreateFaceVertexCountsAttr([3, 3])
-    m.CreateFaceVertexIndicesAttr([0, 1, 2])
-    with pytest.raises(warpshade.SceneError, match="/M.faceVertexCounts: counts sum to 6"):
-        render(stage, (W, H))
-    m.CreateFaceVertexCountsAttr([3])
-    m.CreateFaceVertexIndicesAttr([0, 1, -1])
-    with pytest.raises(warpshade.SceneError, match="/M.faceVertexIndices: index -1 out of range"):
-        render(stage, (W, H))
+    m.CreateFaceVertexCountsAttr(counts)
+    m.CreateFaceVertexIndicesAttr(indices)
+    skipped(stage, caplog, expect)
+
+
+def test_bad_sphere_radius_skips_the_sphere(caplog):
+    stage = lit_stage()
+    UsdGeom.Sphere.Define(stage, "/Ball").CreateRadiusAttr(-1.0)
+    skipped(stage, caplog, "/Ball.radius (-1.0 is not a positive finite number)")
 
 
 def test_bad_camera_values_are_scene_errors():

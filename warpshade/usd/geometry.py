@@ -135,8 +135,17 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     if not np.all(nondegenerate):
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
 
-    authored = _authored_normals(prim, mesh, time, counts, fvi, face, corners, len(points), diag)
-    if authored is None and mesh.GetSubdivisionSchemeAttr().Get(time) in SMOOTH_SCHEMES:
+    # Authored normals are for polygonal meshes (subdivisionScheme "none"): a subdivision
+    # surface defines its own, so USD ignores them there, and so do we.
+    scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
+    authored = None
+    if scheme == UsdGeom.Tokens.none:
+        authored = _authored_normals(prim, mesh, time, counts, fvi, face, corners, len(points),
+                                     diag)
+    elif _has_authored_normals(prim, mesh):
+        diag.warn("authored normals on subdivision surfaces are ignored (USD: normals are for "
+                  "subdivisionScheme none)", str(prim.GetPath()))
+    if authored is None and scheme in SMOOTH_SCHEMES:
         # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
         # triangles' cross products, front-wound) to each of its vertices.
         o0, o1, o2 = (points[fvi[c]] for c in (c0, c1, c2))
@@ -244,6 +253,11 @@ def _primvar_values(prim, time, name, counts, fvi, face, corners, n_points, diag
     return padded, index.astype(np.int32)
 
 
+def _has_authored_normals(prim, mesh) -> bool:
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
+    return bool(primvar and primvar.HasAuthoredValue()) or mesh.GetNormalsAttr().HasAuthoredValue()
+
+
 def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
     """Authored normals as (object-space values (Q, 3), index (T, 3) per triangle corner), or
     None. primvars:normals wins over the normals attribute."""
@@ -266,8 +280,9 @@ def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, di
     expected = {"vertex": n_points, "varying": n_points, "faceVarying": len(fvi),
                 "uniform": len(counts), "constant": 1}.get(interpolation)
     if expected is None or len(values) < expected:
+        needs = "an unknown interpolation" if expected is None else f"needs {expected}"
         diag.warn(f"{attribute} with {len(values)} values for {interpolation} interpolation "
-                  f"(needs {expected}) are ignored", str(prim.GetPath()))
+                  f"({needs}) are ignored", str(prim.GetPath()))
         return None
     if not np.all(np.isfinite(values)):
         fail(prim, attribute, "has NaN or infinite values")

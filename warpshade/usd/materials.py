@@ -166,7 +166,8 @@ class MaterialTable:
             return self._add(key, v["ambient"], v["diffuse"], v["specular"], v["shininess"])
         if shader_id == PREVIEW_ID:
             return self._preview_row(key, material, shader)
-        what = f"surface shader {shader_id!r}" if shader else "no surface shader"
+        what = (f"surface shader {shader_id or 'without an id'}" if shader
+                else "no surface shader")
         self._diag.warn(f"material with {what} uses displayColor instead",
                         str(material.GetPath()))
         self._index[key] = None

@@ -1,5 +1,6 @@
 """Opening a stage: its root layer, an optional session layer over it, variant selections
-authored in that session layer; USD's own errors as one line naming the file."""
+authored in that session layer; USD's own errors as one line naming the file, its warnings
+(composition, asset resolution) as one-line warnings."""
 from __future__ import annotations
 
 import os
@@ -7,6 +8,7 @@ import os
 from pxr import Sdf, Tf, Usd
 
 from ..errors import SceneError
+from .diagnostics import log, usd_diagnostics
 
 
 def open_stage(path: str, session_layer: str | None = None,
@@ -14,11 +16,14 @@ def open_stage(path: str, session_layer: str | None = None,
     """Open a USD layer as a stage, with an optional session layer file over it and variant
     selections (prim path, variant set, variant) authored in the session layer. Raises
     SceneError naming the file, prim, variant set or variant on any failure."""
-    stage = _open(path, session_layer)
-    if variants:
-        with Usd.EditContext(stage, stage.GetSessionLayer()):
-            for prim_path, set_name, value in variants:
-                select_variant(stage, prim_path, set_name, value)
+    with usd_diagnostics() as usd_warnings:  # composition and asset resolution
+        stage = _open(path, session_layer)
+        if variants:
+            with Usd.EditContext(stage, stage.GetSessionLayer()):
+                for prim_path, set_name, value in variants:
+                    select_variant(stage, prim_path, set_name, value)
+    for line in usd_warnings:
+        log.warning(line)
     return stage
 
 

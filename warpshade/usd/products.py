@@ -62,7 +62,7 @@ def read_products(render_settings, time, diag) -> list[Product]:
             output = SOURCE_NAMES.get(source or "")
             if output is None:
                 diag.warn("RenderVars whose sourceName warpshade does not produce are skipped",
-                          f"{var_path} ({source!r})")
+                          f"{var_path} ({source or 'no sourceName'})")
                 continue
             if output != "color" and output not in aovs:
                 aovs.append(output)

@@ -21,6 +21,8 @@ def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=(), boxes=()
         low, high = shape_world_bounds(part)
         lows.append(low)
         highs.append(high)
+    if not lows:  # nothing to draw: an empty box at the origin
+        return np.zeros(3), np.zeros(3)
     return np.min(lows, axis=0), np.max(highs, axis=0)
 
 

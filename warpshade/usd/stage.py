@@ -12,7 +12,7 @@ from ..errors import SceneError
 from ..scene import Camera, Scene
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
-from .diagnostics import Diagnostics, log
+from .diagnostics import Diagnostics, log, usd_diagnostics
 from .curves import read_basis_curves
 from .geometry import MeshPart, read_mesh, transform_part
 from .lights import LightCollector, is_light
@@ -74,10 +74,12 @@ def load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool
     so that static geometry stays bit-identical while the camera moves). With
     `log_warnings=False` the warnings are only kept in `Scene.notes` (a sequence logs each once)."""
     try:
-        scene = _load_scene(stage, settings, camera_relative, origin)
+        with usd_diagnostics() as usd_warnings:  # value reads, late composition
+            scene = _load_scene(stage, settings, camera_relative, origin)
     except Tf.ErrorException as error:
         raise SceneError(f"USD error: {first_line(error)}",
                          layer=stage.GetRootLayer().identifier) from None
+    scene.notes.extend(usd_warnings)
     if log_warnings:
         for line in scene.notes:
             log.warning(line)
@@ -93,8 +95,8 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
     walk.visit(stage.GetPseudoRoot())
     if not walk.mesh_parts and not walk.shape_parts and not walk.instances \
             and not walk.round_parts:
-        raise SceneError("no renderable geometry (no gprim to draw) at time "
-                         f"{_time_text(time)}", layer=layer)
+        # An empty frame (A = 0 everywhere), as husk and usdrecord render one.
+        diag.warn(f"nothing to draw at time {_time_text(time)}: the frame is empty")
 
     lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
                                  walk.instances, [p.bounds() for p, _ in walk.round_parts])
@@ -225,7 +227,16 @@ class _Traversal:
                 self.diag.warn("gprims with a non-invertible (zero-scale) transform are skipped",
                                key[0])
                 part = None
-            elif prim.IsA(UsdGeom.Mesh):
+            else:
+                part = self._read_gprim(prim, world, rows)
+            self._read_parts[key] = part
+        return self._read_parts[key]
+
+    def _read_gprim(self, prim, world, rows):
+        """The gprim's part, or None (skipped with one warning naming it and the attribute)
+        when its data is inconsistent."""
+        try:
+            if prim.IsA(UsdGeom.Mesh):
                 row, subset_rows = rows[0], rows[1:]
                 subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64), r)
                            for s, r in zip(UsdShade.MaterialBindingAPI(prim)
@@ -238,11 +249,12 @@ class _Traversal:
                     if row == self.materials.vertex_color_row or subsets else False
                 part = read_mesh(prim, self.time, world, row, subsets, self.diag, primvars,
                                  colors)
-                part = part if part is not None and len(part.indices) else None
-            else:
-                part = read_shape(prim, self.time, world, rows[0])
-            self._read_parts[key] = part
-        return self._read_parts[key]
+                return part if part is not None and len(part.indices) else None
+            return read_shape(prim, self.time, world, rows[0])
+        except SceneError as error:
+            self.diag.warn("gprims with inconsistent data are skipped",
+                           f"{error.where} ({error.reason})")
+            return None
 
     def _material_rows(self, prim, binding_prim) -> tuple[int, ...]:
         """The material rows of a gprim and of its materialBind subsets, resolved on
@@ -301,15 +313,20 @@ class _Traversal:
         if not prototypes or indices is None or len(indices) == 0:
             return
         indices = np.asarray(indices, np.int64)
+        skipped = "PointInstancers with inconsistent data are skipped"
         if indices.min() < 0 or indices.max() >= len(prototypes):
-            raise SceneError(f"index {int(indices.max())} out of range ({len(prototypes)} "
-                             "prototypes)", prim=path, attribute="protoIndices")
+            bad = int(indices[(indices < 0) | (indices >= len(prototypes))][0])
+            self.diag.warn(skipped, f"{path}.protoIndices (index {bad} out of range, "
+                                    f"{len(prototypes)} prototypes)")
+            return
         transforms = instancer.ComputeInstanceTransformsAtTime(
             self.time, self.time, UsdGeom.PointInstancer.IncludeProtoXform,
             UsdGeom.PointInstancer.IgnoreMask)
         if len(transforms) != len(indices):
-            raise SceneError(f"{len(transforms)} instance transforms for {len(indices)} "
-                             "protoIndices", prim=path, attribute="positions")
+            positions = instancer.GetPositionsAttr().Get(self.time)
+            self.diag.warn(skipped, f"{path}.positions ({len(positions or [])} positions for "
+                                    f"{len(indices)} protoIndices)")
+            return
         mask = instancer.ComputeMaskAtTime(self.time)
         instancer_world = self.world(prim) if to_world is None else to_world @ self.world(prim)
         proto_from_world = [np.linalg.inv(self.world(p)) if p else None for p in prototypes]
@@ -415,7 +432,13 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
         return read(resolve_camera(stage, settings.camera), "--camera")
     path = cameras.settings_camera_path(render_settings)
     if path:
-        return read(path, f"{render_settings.GetPath()}.camera")
+        prim = stage.GetPrimAtPath(path)
+        if prim and prim.IsA(UsdGeom.Camera):
+            return read(path, f"{render_settings.GetPath()}.camera")
+        # A render settings prim naming no camera: as if it named none.
+        what = f"a {prim.GetTypeName() or 'typeless prim'}" if prim else "no prim"
+        diag.warn(f"{render_settings.GetPath()}.camera names {path}, {what}; the stage is "
+                  "rendered as if it named no camera")
     if camera_prims:
         chosen = str(camera_prims[0].GetPath())
         if len(camera_prims) > 1:

@@ -1,0 +1,173 @@
+"""Broken parts do not stop the frame (docs/contract.md, "Broken parts and USD's diagnostics"):
+a gprim or PointInstancer with inconsistent data is skipped with one warning naming it, a stage
+with nothing to draw renders an empty frame, USD's own diagnostics become one-line warnings.
+And subdivision surfaces ignore authored normals ("Normals and sides")."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from pxr import Gf, Sdf, UsdGeom, UsdRender
+
+import warpshade
+from stages import distant_light, mesh, new_stage, perspective_camera, quad, render
+from warpshade.cli import main
+from warpshade.film import read_exr
+
+W, H = 48, 36
+
+
+def lit_stage():
+    stage = new_stage()
+    world_from_camera = np.eye(4)
+    world_from_camera[:3, 3] = (0.0, 0.0, 6.0)
+    perspective_camera(stage, world_from_camera=world_from_camera)
+    distant_light(stage, "/Sun", (0.3, 0.4, 1.0))
+    return stage
+
+
+def warnings_of(caplog, word: str) -> list[str]:
+    return [r.message for r in caplog.records if word in r.message]
+
+
+def instancer(stage, path="/Inst", positions=None):
+    inst = UsdGeom.PointInstancer.Define(stage, path)
+    UsdGeom.Sphere.Define(stage, path + "/Protos/Ball").CreateRadiusAttr(0.4)
+    inst.CreatePrototypesRel().AddTarget(path + "/Protos")
+    inst.CreateProtoIndicesAttr([0, 0, 0])
+    if positions is not None:
+        inst.CreatePositionsAttr([Gf.Vec3f(*p) for p in positions])
+    return inst
+
+
+@pytest.mark.parametrize("positions, detail", [
+    (None, "0 positions for 3 protoIndices"),
+    ([(-1, 0, 0), (1, 0, 0)], "2 positions for 3 protoIndices")])
+def test_a_malformed_point_instancer_is_skipped_and_the_rest_renders(positions, detail, caplog):
+    broken, without = lit_stage(), lit_stage()
+    for stage in (broken, without):
+        quad(stage, "/Floor", half=1.5, z=-0.5)
+        instancer(stage, "/Good", [(-1, 1, 0), (0, 1, 0), (1, 1, 0)])
+    instancer(broken, "/Bad", positions)
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(broken, (W, H))
+    assert warnings_of(caplog, "PointInstancers") == [
+        f"PointInstancers with inconsistent data are skipped: /Bad.positions ({detail})"]
+    np.testing.assert_array_equal(image, render(without, (W, H)))
+    assert image[..., 3].sum() > 0.2 * W * H  # the floor and the good instances are there
+
+
+def test_proto_indices_out_of_range_skip_the_instancer(caplog):
+    broken, without = lit_stage(), lit_stage()
+    quad(broken, "/Floor")
+    quad(without, "/Floor")
+    instancer(broken, "/Bad", [(0, 0, 1)] * 3).CreateProtoIndicesAttr([0, 2, 0])
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(broken, (W, H))
+    assert warnings_of(caplog, "PointInstancers") == [
+        "PointInstancers with inconsistent data are skipped: /Bad.protoIndices (index 2 out of "
+        "range, 1 prototypes)"]
+    np.testing.assert_array_equal(image, render(without, (W, H)))
+
+
+def test_only_lights_and_a_camera_render_an_empty_frame(caplog):
+    stage = lit_stage()
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        result = warpshade.render_stage(stage, warpshade.RenderSettings(resolution=(W, H),
+                                                                         aovs=("depth",)))
+    np.testing.assert_array_equal(result.image, np.zeros((H, W, 4), np.float32))
+    np.testing.assert_array_equal(result.aovs["depth"], np.zeros((H, W), np.float32))
+    assert warnings_of(caplog, "nothing to draw") == [
+        "nothing to draw at time earliest: the frame is empty"]
+
+
+def test_every_gprim_broken_is_an_empty_frame_with_both_warnings(caplog):
+    stage = lit_stage()
+    mesh(stage, "/Tri", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [3], [0, 1, 5])
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(stage, (W, H))
+    assert image.max() == 0.0
+    assert len(warnings_of(caplog, "inconsistent data")) == 1
+    assert len(warnings_of(caplog, "nothing to draw")) == 1
+
+
+def test_a_settings_camera_that_is_missing_falls_back_with_a_warning(caplog):
+    named, unnamed = lit_stage(), lit_stage()
+    for stage in (named, unnamed):
+        quad(stage, "/Floor")
+        settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+        settings.CreateResolutionAttr(Gf.Vec2i(W, H))
+    named.GetPrimAtPath("/Render/Settings").CreateRelationship("camera").AddTarget("/No/Cam")
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = warpshade.render_stage(named).image
+    assert warnings_of(caplog, "/Render/Settings.camera") == [
+        "/Render/Settings.camera names /No/Cam, no prim; the stage is rendered as if it named "
+        "no camera"]
+    np.testing.assert_array_equal(image, warpshade.render_stage(unnamed).image)
+
+
+def test_usd_diagnostics_become_one_line_warnings(tmp_path, capfd):
+    """A reference to a missing file (composition) and a PointInstancer read without
+    positions (a warning USD posts while we read): one line each, no raw Tf output."""
+    root = tmp_path / "root.usda"
+    refs = "".join(f'def Xform "Ref{k}" (references = @missing{k}.usda@) {{}}\n' for k in range(3))
+    root.write_text('#usda 1.0\n' + refs + 'def Sphere "Ball" {}\n'
+                    'def PointInstancer "Inst" {\n  rel prototypes = </Inst/P>\n'
+                    '  int[] protoIndices = [0]\n  def Sphere "P" {}\n}\n')
+    out = tmp_path / "o.exr"
+    assert main(["render", str(root), "-o", str(out), "--res", "16x12"]) == 0
+    err = capfd.readouterr().err
+    assert "Warning: in" not in err and "pxr" not in err and "0x" not in err
+    usd = [line for line in err.splitlines() if line.startswith("warpshade: warning: USD: ")]
+    assert len(usd) == 2, err
+    assert "Could not open asset @missing" in usd[0]
+    assert usd[0].endswith("(+2 more like it)")
+    assert usd[1] == "warpshade: warning: USD: /Inst -- no positions"
+    assert "None" not in err
+    assert read_exr(str(out))[..., 3].max() == 1.0  # the ball
+
+
+def tent(stage, path, scheme, normals=None):
+    """A two-quad tent (a crease along x = 0), with optional authored vertex normals."""
+    points = [(-1, -1, 0), (0, -1, 0.6), (1, -1, 0), (1, 1, 0), (0, 1, 0.6), (-1, 1, 0)]
+    m = mesh(stage, path, points, [4, 4], [0, 1, 4, 5, 1, 2, 3, 4], subdivisionScheme=scheme)
+    if normals is not None:
+        pv = UsdGeom.PrimvarsAPI(m).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray,
+                                                  UsdGeom.Tokens.vertex)
+        pv.Set([Gf.Vec3f(*n) for n in normals])
+    m.AddRotateXOp().Set(-30.0)
+    return m
+
+
+SKEWED = [(0.6, 0.0, 0.8)] * 6  # normals no cage would give
+
+
+@pytest.mark.parametrize("scheme", ["catmullClark", "loop", "bilinear"])
+def test_subdivision_surfaces_ignore_authored_normals(scheme, caplog):
+    authored, plain = lit_stage(), lit_stage()
+    tent(authored, "/Tent", scheme, SKEWED)
+    tent(plain, "/Tent", scheme)
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(authored, (W, H))
+    assert warnings_of(caplog, "authored normals") == [
+        "authored normals on subdivision surfaces are ignored (USD: normals are for "
+        "subdivisionScheme none): /Tent"]
+    np.testing.assert_array_equal(image, render(plain, (W, H)))
+
+
+def test_polygonal_meshes_keep_their_authored_normals():
+    authored, plain = lit_stage(), lit_stage()
+    tent(authored, "/Tent", "none", SKEWED)
+    tent(plain, "/Tent", "none")
+    a, p = render(authored, (W, H)), render(plain, (W, H))
+    assert np.abs(a - p).max() > 0.03  # the skewed normals show
+    # Lit by the sun along (0.3, 0.4, 1) with the constant normal (0.6, 0, 0.8) turned by the
+    # tent's −30° about x: md·Is·(N·L) with md 0.18, Is 1, where the tent covers the pixel.
+    angle = np.radians(-30.0)
+    rot = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)],
+                    [0, np.sin(angle), np.cos(angle)]])
+    n = rot @ np.array([0.6, 0.0, 0.8])
+    sun = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
+    hit = a[..., 3] > 0
+    np.testing.assert_allclose(a[..., 0][hit], 0.18 * max(0.0, n @ sun), rtol=1e-5)
