@@ -4,6 +4,7 @@ Pixel (i, j), row 0 at the top, sub-pixel position (sx, sy) in [0, 1)²:
 ndc x = 2(i + sx)/W − 1, y = 1 − 2(j + sy)/H. Perspective: direction
 (x·hAperture/2/f, y·vAperture/2/f, −1) from the camera origin; orthographic: direction (0, 0, −1)
 from (x·hAperture/20, y·vAperture/20, 0). Then the camera's world transform; unit direction.
+The ray's valid range (t_min, t_max) is where clippingRange and clippingPlanes let it see.
 
 On the host: the kernel's `CameraData`, and the camera's matrices as OpenEXR headers carry them
 (`camera_matrices`, written by `film.exr_attributes`).
@@ -13,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .lights import UNBOUNDED
+from .runtime import DEVICE
 from .scene import Camera, Scene
 
 # USD gives orthographic apertures in tenths of a scene unit.
@@ -27,12 +30,17 @@ class CameraData:
     center_x: float     # the window's centre (the aperture offsets), in the same measure
     center_y: float
     orthographic: int
+    near: float         # clippingRange, depths along the view axis (camera space)
+    far: float
+    planes: wp.array(dtype=wp.vec4)  # clippingPlanes (camera space), usually none
 
 
 @wp.struct
 class Ray:
     origin: wp.vec3
     direction: wp.vec3  # unit length
+    t_min: float        # the valid range along the ray: hits at t_min ≤ t < t_max count
+    t_max: float
 
 
 @wp.func
@@ -46,8 +54,26 @@ def camera_ray(cam: CameraData, x_ndc: float, y_ndc: float) -> Ray:
         origin = wp.vec3(0.0, 0.0, 0.0)
         direction = wp.vec3(x_ndc * cam.half_width + cam.center_x,
                             y_ndc * cam.half_height + cam.center_y, -1.0)
+    world_direction = wp.transform_vector(cam.world_from_camera, direction)
     ray.origin = wp.transform_point(cam.world_from_camera, origin)
-    ray.direction = wp.normalize(wp.transform_vector(cam.world_from_camera, direction))
+    ray.direction = wp.normalize(world_direction)
+    # Clipping: the camera-space point origin + s·direction is at depth s (direction.z = −1),
+    # and at t = s·|world direction| along the unit world ray.
+    scale = wp.length(world_direction)
+    ray.t_min = cam.near * scale
+    ray.t_max = cam.far * scale
+    for k in range(cam.planes.shape[0]):
+        # Plane k keeps f(s) = (n·origin + d) + s·(n·direction) ≥ 0: a half-line in s.
+        plane = cam.planes[k]
+        n = wp.vec3(plane[0], plane[1], plane[2])
+        at_origin = wp.dot(n, origin) + plane[3]
+        slope = wp.dot(n, direction)
+        if slope > 0.0:
+            ray.t_min = wp.max(ray.t_min, -at_origin / slope * scale)
+        elif slope < 0.0:
+            ray.t_max = wp.min(ray.t_max, -at_origin / slope * scale)
+        elif at_origin < 0.0:
+            ray.t_max = 0.0  # parallel to the plane, on its clipped side
     return ray
 
 
@@ -60,6 +86,11 @@ def camera_data(camera: Camera) -> CameraData:
     data.center_x = camera.horizontal_aperture_offset * scale
     data.center_y = camera.vertical_aperture_offset * scale
     data.orthographic = int(camera.orthographic)
+    near, far = camera.clipping_range
+    data.near = near
+    data.far = min(far, UNBOUNDED)  # an infinite far plane: the renderer's unbounded ray
+    data.planes = wp.array(np.asarray(camera.clipping_planes, np.float32).reshape(-1, 4),
+                           dtype=wp.vec4, device=DEVICE)
     return data
 
 

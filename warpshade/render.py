@@ -23,7 +23,7 @@ from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_
 from .camera import CameraData, camera_data, camera_ray
 from .cutouts import make_visible_queries
 from .errors import WarpshadeError
-from .lights import UNBOUNDED, LightData, light_data
+from .lights import LightData, light_data
 from .materials import MaterialData, material_data
 from .runtime import DEVICE
 from .sampling import stratification, stratified_point
@@ -145,7 +145,14 @@ def _make_render_kernel(features: KernelFeatures):
             y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
             ray = camera_ray(cam, x_ndc, y_ndc)
             hit = closest_hit(g, surfaces, materials, textures, ray.origin, ray.direction,
-                              float(UNBOUNDED), offset_scene)
+                              ray.t_max, offset_scene)
+            if hit.found != 0 and hit.t < ray.t_min:
+                # Near clipping: the closest surface from the near limit on (only such rays
+                # trace twice, so an unclipped frame keeps its hits bit for bit).
+                hit = closest_hit(g, surfaces, materials, textures,
+                                  ray.origin + ray.t_min * ray.direction, ray.direction,
+                                  ray.t_max - ray.t_min, offset_scene)
+                hit.t = hit.t + ray.t_min
             if hit.found != 0:
                 surface = surface_at(g, surfaces, materials, textures, hit, ray.origin,
                                      ray.direction)

@@ -312,6 +312,11 @@ class Camera:
     orthographic: bool = False
     horizontal_aperture_offset: float = 0.0
     vertical_aperture_offset: float = 0.0
+    # Camera rays see depths (along the view axis, camera space) in [near, far], and points
+    # where every clipping plane (a, b, c, d) has a·x + b·y + c·z + d ≥ 0 (camera space).
+    clipping_range: tuple[float, float] = (0.0, float("inf"))
+    clipping_planes: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros((0, 4), np.float32))
 
 
 @dataclasses.dataclass

@@ -178,7 +178,32 @@ def read_camera(stage, path: str, time, world_from_camera: np.ndarray, source: s
                   focal_length=values["focalLength"],
                   orthographic=cam.GetProjectionAttr().Get(time) == UsdGeom.Tokens.orthographic,
                   horizontal_aperture_offset=values["horizontalApertureOffset"],
-                  vertical_aperture_offset=values["verticalApertureOffset"])
+                  vertical_aperture_offset=values["verticalApertureOffset"],
+                  clipping_range=_clipping_range(cam, time, layer, path),
+                  clipping_planes=_clipping_planes(cam, time, layer, path))
+
+
+def _clipping_range(cam, time, layer, path) -> tuple[float, float]:
+    """clippingRange (near, far) as it resolves (USD's fallback (1, 1000000) included).
+    Raises SceneError naming the attribute unless 0 ≤ near < far (far may be infinite)."""
+    value = cam.GetClippingRangeAttr().Get(time)
+    near, far = (float(v) for v in value) if value is not None else (1.0, 1.0e6)
+    if not (math.isfinite(near) and 0.0 <= near < far) or math.isnan(far):
+        raise SceneError(f"({near:g}, {far:g}) is not a range 0 ≤ near < far", layer=layer,
+                         prim=path, attribute="clippingRange")
+    return near, far
+
+
+def _clipping_planes(cam, time, layer, path) -> np.ndarray:
+    """clippingPlanes as (K, 4) float32 camera-space planes (a, b, c, d), keeping the points
+    with a·x + b·y + c·z + d ≥ 0. Raises SceneError naming the attribute for a non-finite
+    value."""
+    value = cam.GetClippingPlanesAttr().Get(time)
+    planes = np.asarray(value if value is not None else [], np.float64).reshape(-1, 4)
+    if not np.isfinite(planes).all():
+        raise SceneError("has NaN or infinite values", layer=layer, prim=path,
+                         attribute="clippingPlanes")
+    return planes.astype(np.float32)
 
 
 def framing_camera(lower, upper, resolution, up_axis: str) -> Camera:
