@@ -9,6 +9,7 @@ near it (measured: 0 to 6 of 19 200 pixels, ≤ 0.04 %); a shape drawn wrong (a 
 `test_the_comparison_sees_a_wrong_shape`) differs on several percent."""
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -18,7 +19,6 @@ from pxr import Gf, UsdGeom
 from tests import tessellation
 from tests.stages import (bind, distant_light, new_stage, perspective_camera, phong_material,
                           quad, render, rotation_to, set_matrix, sphere_light)
-from warpshade import SceneError
 
 W, H = 160, 120
 PIXEL_LIMIT = 0.02
@@ -176,10 +176,16 @@ def test_a_capsule_that_holds_one_sphere_in_the_other_is_the_larger_sphere():
     ("Cylinder", "height", float("nan")), ("Cone", "axis", "W"),
     ("Capsule", "height", -1.0), ("Plane", "width", 0.0), ("Capsule_1", "radiusBottom", float("inf")),
 ])
-def test_a_bad_dimension_names_the_prim_and_attribute(prim_type, attribute, value):
+def test_a_bad_dimension_skips_the_gprim_naming_the_prim_and_attribute(prim_type, attribute,
+                                                                       value, caplog):
+    """A broken gprim is skipped with one warning (docs/contract.md, "Broken parts")."""
     stage = new_stage()
     perspective_camera(stage, world_from_camera=np.eye(4))
     prim = stage.DefinePrim("/Bad", prim_type)
     prim.GetAttribute(attribute).Set(value)
-    with pytest.raises(SceneError, match=f"/Bad.*{attribute}|{attribute}.*/Bad"):
-        render(stage, (8, 6))
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(stage, (8, 6))
+    skipped = [r.message for r in caplog.records if "inconsistent data" in r.message]
+    assert len(skipped) == 1
+    assert skipped[0].startswith(f"gprims with inconsistent data are skipped: /Bad.{attribute} (")
+    assert image.max() == 0.0
