@@ -31,6 +31,15 @@ def warnings_of(caplog, word: str) -> list[str]:
     return [r.message for r in caplog.records if word in r.message]
 
 
+def assert_renders_as(stage, simpler, caplog, word: str, warning: str) -> np.ndarray:
+    """`stage` renders as `simpler` does, with `warning` the one line that contains `word`."""
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(stage, (W, H))
+    assert warnings_of(caplog, word) == [warning]
+    np.testing.assert_array_equal(image, render(simpler, (W, H)))
+    return image
+
+
 def instancer(stage, path="/Inst", positions=None):
     inst = UsdGeom.PointInstancer.Define(stage, path)
     UsdGeom.Sphere.Define(stage, path + "/Protos/Ball").CreateRadiusAttr(0.4)
@@ -50,11 +59,9 @@ def test_a_malformed_point_instancer_is_skipped_and_the_rest_renders(positions, 
         quad(stage, "/Floor", half=1.5, z=-0.5)
         instancer(stage, "/Good", [(-1, 1, 0), (0, 1, 0), (1, 1, 0)])
     instancer(broken, "/Bad", positions)
-    with caplog.at_level(logging.WARNING, logger="warpshade"):
-        image = render(broken, (W, H))
-    assert warnings_of(caplog, "PointInstancers") == [
-        f"PointInstancers with inconsistent data are skipped: /Bad.positions ({detail})"]
-    np.testing.assert_array_equal(image, render(without, (W, H)))
+    image = assert_renders_as(
+        broken, without, caplog, "PointInstancers",
+        f"PointInstancers with inconsistent data are skipped: /Bad.positions ({detail})")
     assert image[..., 3].sum() > 0.2 * W * H  # the floor and the good instances are there
 
 
@@ -63,12 +70,9 @@ def test_proto_indices_out_of_range_skip_the_instancer(caplog):
     quad(broken, "/Floor")
     quad(without, "/Floor")
     instancer(broken, "/Bad", [(0, 0, 1)] * 3).CreateProtoIndicesAttr([0, 2, 0])
-    with caplog.at_level(logging.WARNING, logger="warpshade"):
-        image = render(broken, (W, H))
-    assert warnings_of(caplog, "PointInstancers") == [
-        "PointInstancers with inconsistent data are skipped: /Bad.protoIndices (index 2 out of "
-        "range, 1 prototypes)"]
-    np.testing.assert_array_equal(image, render(without, (W, H)))
+    assert_renders_as(broken, without, caplog, "PointInstancers",
+                      "PointInstancers with inconsistent data are skipped: /Bad.protoIndices "
+                      "(index 2 out of range, 1 prototypes)")
 
 
 def test_only_lights_and_a_camera_render_an_empty_frame(caplog):
@@ -148,12 +152,9 @@ def test_subdivision_surfaces_ignore_authored_normals(scheme, caplog):
     authored, plain = lit_stage(), lit_stage()
     tent(authored, "/Tent", scheme, SKEWED)
     tent(plain, "/Tent", scheme)
-    with caplog.at_level(logging.WARNING, logger="warpshade"):
-        image = render(authored, (W, H))
-    assert warnings_of(caplog, "authored normals") == [
-        "authored normals on subdivision surfaces are ignored (USD: normals are for "
-        "subdivisionScheme none): /Tent"]
-    np.testing.assert_array_equal(image, render(plain, (W, H)))
+    assert_renders_as(authored, plain, caplog, "authored normals",
+                      "authored normals on subdivision surfaces are ignored (USD: normals are "
+                      "for subdivisionScheme none): /Tent")
 
 
 def test_polygonal_meshes_keep_their_authored_normals():
