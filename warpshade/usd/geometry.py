@@ -62,12 +62,17 @@ def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
               subset_rows: list[tuple[np.ndarray, int]], diag,
               primvars: dict[int, str] | None = None,
-              display_colors: bool = False) -> MeshPart | None:
+              display_colors: bool = False, posed=None) -> MeshPart | None:
     """Triangulate a UsdGeom.Mesh. `subset_rows` are (face indices, material row) pairs from
-    its materialBind GeomSubsets; `primvars` (slot → name) the primvars its materials read.
-    Raises SceneError naming the attribute for invalid topology."""
+    its materialBind GeomSubsets; `primvars` (slot → name) the primvars its materials read;
+    `posed` a skinned mesh's points and normals at `time` (`skinning.Posed`), used instead of
+    its authored ones. Raises SceneError naming the attribute for invalid topology."""
     mesh = UsdGeom.Mesh(prim)
-    points = mesh.GetPointsAttr().Get(time)
+    posed_normals = None
+    if posed is not None and posed.points is not None:
+        points, posed_normals = posed.points, posed.normals
+    else:
+        points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
     fvi = mesh.GetFaceVertexIndicesAttr().Get(time)
     if points is None or len(points) == 0 or counts is None or len(counts) == 0 or fvi is None:
@@ -141,7 +146,7 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     authored = None
     if scheme == UsdGeom.Tokens.none:
         authored = _authored_normals(prim, mesh, time, counts, fvi, face, corners, len(points),
-                                     diag)
+                                     posed_normals, diag)
     elif _has_authored_normals(prim, mesh):
         diag.warn("authored normals on subdivision surfaces are ignored (USD: normals are for "
                   "subdivisionScheme none)", str(prim.GetPath()))
@@ -258,16 +263,18 @@ def _has_authored_normals(prim, mesh) -> bool:
     return bool(primvar and primvar.HasAuthoredValue()) or mesh.GetNormalsAttr().HasAuthoredValue()
 
 
-def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, diag):
+def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, posed, diag):
     """Authored normals as (object-space values (Q, 3), index (T, 3) per triangle corner), or
-    None. primvars:normals wins over the normals attribute."""
+    None. primvars:normals wins over the normals attribute; `posed` replaces the latter's
+    values (a skinned mesh's)."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
     if primvar and primvar.HasAuthoredValue():
         values, interpolation, attribute = (primvar.ComputeFlattened(time),
                                             primvar.GetInterpolation(), "primvars:normals")
     elif mesh.GetNormalsAttr().HasAuthoredValue():
-        values, interpolation, attribute = (mesh.GetNormalsAttr().Get(time),
-                                            mesh.GetNormalsInterpolation(), "normals")
+        values, interpolation, attribute = (
+            mesh.GetNormalsAttr().Get(time) if posed is None else posed,
+            mesh.GetNormalsInterpolation(), "normals")
     else:
         return None
     if values is None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade, UsdSkel
 
 from ..errors import SceneError
 from ..scene import Camera, Scene
@@ -22,6 +22,7 @@ from .points import read_points
 from .round_cones import move_part, pack
 from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
 from .shapes import SHAPE_TYPES, read_shape
+from .skinning import Skinning
 
 # Gprims drawn as round cones (round_cones.py), with their readers.
 ROUND_CONE_READERS = ((UsdGeom.Points, read_points), (UsdGeom.BasisCurves, read_basis_curves))
@@ -160,6 +161,7 @@ class _Traversal:
         self.xforms = UsdGeom.XformCache(time)
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
+        self.skinning: Skinning | None = None  # made at the first SkelRoot
         self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
         self.round_parts = []  # (RoundConePart, prim index): Points and BasisCurves
         self.cameras, self.settings_prims = [], []
@@ -194,6 +196,10 @@ class _Traversal:
             if imageable.ComputePurpose() not in self.purposes:
                 iterator.PruneChildren()  # so is a guide or proxy purpose
                 return
+        if prim.IsA(UsdSkel.Root):
+            if self.skinning is None:
+                self.skinning = Skinning(self.time, self.xforms, self.diag)
+            self.skinning.add_root(prim)  # its skinned meshes are posed as they are read
         if prim.IsInstance() and to_world is None and self._native_instance(prim):
             iterator.PruneChildren()  # drawn by two levels
         elif prim.IsA(UsdGeom.PointInstancer):
@@ -237,6 +243,9 @@ class _Traversal:
         when its data is inconsistent."""
         try:
             if prim.IsA(UsdGeom.Mesh):
+                posed = self.skinning.pose(prim, world) if self.skinning else None
+                if posed is not None:
+                    world = posed.world_from_object
                 row, subset_rows = rows[0], rows[1:]
                 subsets = [(np.asarray(s.GetIndicesAttr().Get(self.time) or [], np.int64), r)
                            for s, r in zip(UsdShade.MaterialBindingAPI(prim)
@@ -248,7 +257,7 @@ class _Traversal:
                 colors = self.materials.vertex_color_row in [row] + [r for _, r in subsets] \
                     if row == self.materials.vertex_color_row or subsets else False
                 part = read_mesh(prim, self.time, world, row, subsets, self.diag, primvars,
-                                 colors)
+                                 colors, posed)
                 return part if part is not None and len(part.indices) else None
             return read_shape(prim, self.time, world, rows[0])
         except SceneError as error:
