@@ -189,3 +189,47 @@ def test_a_bad_dimension_skips_the_gprim_naming_the_prim_and_attribute(prim_type
     assert len(skipped) == 1
     assert skipped[0].startswith(f"gprims with inconsistent data are skipped: /Bad.{attribute} (")
     assert image.max() == 0.0
+
+
+def tet_cube(stage, path, left_handed=False):
+    """A TetMesh of the unit cube cut into five tetrahedra (a central one and four corners),
+    each ordered to positive volume (reversed for leftHanded): its surface is the cube's 12
+    triangles, its 8 inner faces shared."""
+    corners = np.array([[x, y, z] for z in (-0.5, 0.5) for y in (-0.5, 0.5)
+                        for x in (-0.5, 0.5)])
+    tets = []
+    for tet in ((0, 3, 5, 6), (1, 0, 3, 5), (2, 0, 3, 6), (4, 0, 5, 6), (7, 3, 5, 6)):
+        p = corners[list(tet)]
+        volume = np.linalg.det(p[1:] - p[0])
+        if (volume < 0) != left_handed:
+            tet = (tet[0], tet[2], tet[1], tet[3])
+        tets.append(Gf.Vec4i(*tet))
+    mesh = UsdGeom.TetMesh.Define(stage, path)
+    mesh.CreatePointsAttr([Gf.Vec3f(*p) for p in corners])
+    mesh.CreateTetVertexIndicesAttr(tets)
+    if left_handed:
+        mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    return mesh
+
+
+@pytest.mark.parametrize("left_handed", [False, True])
+def test_a_tet_mesh_is_drawn_by_its_surface_faces(left_handed):
+    """A TetMesh cube against the analytic Cube: the same flat faces (edge pixels apart)."""
+    a, b, differs = compare(lambda stage, path: tet_cube(stage, path, left_handed),
+                            gprim("Cube", size=1.0), placement())
+    assert (a[..., 3] > 0).sum() > 0.2 * W * H
+    assert differs.mean() <= EDGE_FRACTION, f"{differs.mean():.2%}"
+
+
+def test_gprims_not_drawn_give_one_warning_per_type_naming_the_prims():
+    from pxr import UsdVol
+    import warpshade
+    stage = new_stage()
+    UsdGeom.NurbsPatch.Define(stage, "/PatchA")
+    UsdGeom.NurbsPatch.Define(stage, "/PatchB")
+    UsdVol.Volume.Define(stage, "/Fog")
+    UsdGeom.Sphere.Define(stage, "/Ball")
+    result = warpshade.render_stage(stage, warpshade.RenderSettings(resolution=(8, 6)))
+    unsupported = [w for w in result.warnings if w.startswith("unsupported prim type")]
+    assert unsupported == ["unsupported prim type NurbsPatch is not rendered: /PatchA, /PatchB",
+                           "unsupported prim type Volume is not rendered: /Fog"]

@@ -23,6 +23,7 @@ from .round_cones import move_part, pack
 from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
 from .shapes import SHAPE_TYPES, read_shape
 from .skinning import Skinning
+from .tet_meshes import read_tet_mesh
 
 # Gprims drawn as round cones (round_cones.py), with their readers.
 ROUND_CONE_READERS = ((UsdGeom.Points, read_points), (UsdGeom.BasisCurves, read_basis_curves))
@@ -205,7 +206,8 @@ class _Traversal:
         elif prim.IsA(UsdGeom.PointInstancer):
             self._instancer(prim, to_world)
             iterator.PruneChildren()  # prototypes render only through the instancer
-        elif prim.IsA(UsdGeom.Mesh) or any(prim.IsA(t) for t in SHAPE_TYPES):
+        elif prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.TetMesh) \
+                or any(prim.IsA(t) for t in SHAPE_TYPES):
             self._gprim(prim, to_world, instance)
         elif any(prim.IsA(t) for t, _ in ROUND_CONE_READERS):
             self._round_cones(prim, to_world, instance)
@@ -259,6 +261,8 @@ class _Traversal:
                 part = read_mesh(prim, self.time, world, row, subsets, self.diag, primvars,
                                  colors, posed)
                 return part if part is not None and len(part.indices) else None
+            if prim.IsA(UsdGeom.TetMesh):
+                return read_tet_mesh(prim, self.time, world, rows[0], self.diag)
             return read_shape(prim, self.time, world, rows[0])
         except SceneError as error:
             self.diag.warn("gprims with inconsistent data are skipped",
