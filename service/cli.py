@@ -208,7 +208,7 @@ def _serve(args) -> int:
 
 def _worker(args) -> int:
     server = _service("server")
-    worker = _service("worker").Worker(_settings(args))
+    worker = _service("worker").Worker(_settings(args), isolated=True)
     server.stop_on_signals(worker.stop)
     if args.parent_pid:
         server.exit_with_parent(args.parent_pid, worker.stop)

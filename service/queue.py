@@ -74,6 +74,7 @@ def make_app(db_url: str) -> procrastinate.App:
         log.info("job %s frame %s attempt %s: %s%s", outcome.job_id, outcome.frame,
                  outcome.attempt, outcome.state,
                  f" ({outcome.error})" if outcome.error else "")
+        worker.wait_after(outcome)
         return outcome.state
 
     return app

@@ -2,6 +2,7 @@
 DIR/scenes/<sha256>.<ext>, for jobs to name by its id."""
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import tempfile
@@ -48,19 +49,33 @@ def router(settings: ServiceSettings, store: JobStore) -> APIRouter:
             raise HTTPException(413, f"body: {declared} bytes is more than the upload limit "
                                      f"of {limit} bytes")
         digest, size, head = hashlib.sha256(), 0, b""
-        fd, tmp = tempfile.mkstemp(prefix=".upload.", dir=settings.scenes_dir)
+        chunks = request.stream()
+        tmp = None
         try:
-            with os.fdopen(fd, "wb") as f:
-                async for chunk in request.stream():
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=".upload.", dir=settings.scenes_dir)
+                with os.fdopen(fd, "wb") as f:
+                    async for chunk in chunks:
+                        size += len(chunk)
+                        if size > limit:
+                            raise HTTPException(413, "body: more than the upload limit of "
+                                                     f"{limit} bytes")
+                        if len(head) < 16:
+                            head += chunk[:16 - len(head)]
+                        digest.update(chunk)
+                        f.write(chunk)
+                    await run_in_threadpool(_flush, f)
+            except OSError as error:
+                if error.errno not in (errno.ENOSPC, errno.EDQUOT):
+                    raise
+                # Read the rest of the body (as far as the limit), so that the client gets
+                # the answer rather than a reset connection.
+                async for chunk in chunks:
                     size += len(chunk)
                     if size > limit:
-                        raise HTTPException(413, f"body: more than the upload limit of {limit} "
-                                                 "bytes")
-                    if len(head) < 16:
-                        head += chunk[:16 - len(head)]
-                    digest.update(chunk)
-                    f.write(chunk)
-                await run_in_threadpool(_flush, f)
+                        break
+                raise HTTPException(507, "body: the service's scene store is out of space "
+                                         f"({error.strerror}); try again later") from None
             if size == 0:
                 raise InvalidRequest("body", "is empty: send the USD file as the request body")
             magics = jobspec.SCENE_FORMATS[fmt]
@@ -70,7 +85,7 @@ def router(settings: ServiceSettings, store: JobStore) -> APIRouter:
             scene_id = digest.hexdigest()
             os.replace(tmp, settings.scenes_dir / f"{scene_id}.{fmt}")
         except BaseException:
-            if os.path.exists(tmp):
+            if tmp is not None and os.path.exists(tmp):
                 os.unlink(tmp)
             raise
         await run_in_threadpool(store.add_scene, scene_id, filename, fmt, size)

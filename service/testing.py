@@ -7,11 +7,14 @@ starts) reaches its schema through the URL's ``options=-csearch_path=...``.
 Where PostgreSQL cannot be reached the PostgreSQL tests are skipped, except in CI
 (``CI=true``), where they fail: CI must never pass on SQLite alone.
 
+`full_volume` mounts a small tmpfs and fills it (a full output disk, or upload store).
+
 `launch_chromium` starts the headless browser of the dashboard's test and screenshot.
 """
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 import secrets
 import urllib.parse
@@ -131,6 +134,34 @@ def database_url(kind: str):
         yield url
     finally:
         db.drop_schema(url)
+
+
+# -- a full disk -------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def full_volume(folder, size: str = "1m"):
+    """`folder` (created) on a tmpfs of `size`, filled to its last byte; yields a function
+    that frees the space. Yields None where mounting is refused (not root, not Linux): the
+    test then injects the error instead. Unmounted after."""
+    import pathlib
+    import subprocess
+
+    folder = pathlib.Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs",
+                              str(folder)], capture_output=True).returncode == 0
+    if not mounted:
+        yield None
+        return
+    filler = folder / "filler"
+    try:
+        with open(filler, "wb", buffering=0) as f:
+            with contextlib.suppress(OSError):  # ENOSPC: full (tmpfs allocates pages)
+                while True:
+                    f.write(b"\0" * 4096)
+        yield filler.unlink
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=True)
 
 
 # -- a headless browser, for the dashboard ---------------------------------------------------

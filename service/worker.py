@@ -5,12 +5,13 @@ One frame, `Worker.run_one()`:
    `lease_ttl` seconds and the frame's next attempt number.
 2. Heartbeat on a thread every `lease_ttl / 3`: each renewal is fenced by the attempt number,
    so when it changes nothing (the job was canceled, or the lease was swept while this process
-   was stopped) the render's cancel flag is set and it stops before its next tile (tiles in
-   flight finish): cancel takes effect within one heartbeat.
-3. Render through the scene cache's `warpshade.StageRenderer`, the frame pipeline of
-   `warpshade render` (the stage and BVHs are kept between frames of one scene).
-4. Fenced publish: write the EXR to a temporary file beside the final path, fsync it, read it
-   back, hash it; commit "succeeded" with its size and sha256 `WHERE attempt = this attempt`;
+   was stopped) the render's stop flag is set: an isolated worker kills its render process at
+   once, in any phase (reading the stage, inside a tile), so cancel takes effect within one
+   heartbeat; an in-process render stops before its next tile.
+3. Render (`render_process.render_frame`) through the scene cache's `warpshade.StageRenderer`,
+   the frame pipeline of `warpshade render` (the stage and BVHs are kept between frames of one
+   scene), into a temporary file beside the final path: fsynced, read back, hashed.
+4. Fenced publish: commit "succeeded" with its size and sha256 `WHERE attempt = this attempt`;
    only if that commit changed the row rename the file into place and fsync the folder.
    A stale worker's commit changes nothing, and it deletes its file: it never replaces the
    current attempt's frame.
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import logging
 import os
 import platform
@@ -32,17 +34,14 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
-
-from warpshade import __version__, film, runtime
+from warpshade import __version__, runtime
 from warpshade.errors import WarpshadeError
 from warpshade.render import RenderCanceled
 
 from .assets import Confinement
-from .jobs import check_frame, render_settings
-from .scene_cache import SceneCache
+from .render_process import ChildError, FrameTask, InlineRender, RenderProcess
 from .settings import ServiceSettings
-from .outputs import attempt_temp, fsync_dir, remove_partial_outputs, sha256_file
+from .outputs import attempt_temp, fsync_dir, remove_partial_outputs
 from .store import Claim, JobStore, log_stamp, open_store
 
 log = logging.getLogger("warpshade.service")
@@ -51,7 +50,8 @@ log = logging.getLogger("warpshade.service")
 @dataclasses.dataclass(frozen=True)
 class Outcome:
     """What became of one claimed frame: succeeded, failed, queued (retry), released,
-    superseded (lease lost or job canceled: nothing published)."""
+    deferred (an environment error: handed back at no cost), superseded (lease lost or job
+    canceled: nothing published)."""
 
     job_id: int
     frame: int
@@ -63,8 +63,8 @@ class Outcome:
 
 
 class AttemptLog:
-    """The per-attempt log: timestamped lines, stored with the attempt and served by the API.
-    Also collects warpshade's warnings while installed as a logging handler."""
+    """The per-attempt log: timestamped lines, stored with the attempt and served by the API
+    (the render adds warpshade's warnings to it)."""
 
     def __init__(self):
         self.lines: list[str] = []
@@ -78,27 +78,6 @@ class AttemptLog:
     def text(self) -> str:
         with self._lock:
             return "\n".join(self.lines) + ("\n" if self.lines else "")
-
-    @contextlib.contextmanager
-    def capturing_warnings(self):
-        handler = _LogHandler(self)
-        logger = logging.getLogger("warpshade")
-        logger.addHandler(handler)
-        try:
-            yield
-        finally:
-            logger.removeHandler(handler)
-
-
-class _LogHandler(logging.Handler):
-    def __init__(self, attempt_log: AttemptLog):
-        super().__init__(logging.WARNING)
-        self.attempt_log = attempt_log
-
-    def emit(self, record):
-        if record.name.startswith("warpshade.service"):
-            return  # the worker's own messages are written to the attempt log directly
-        self.attempt_log(f"warning: {record.getMessage()}")
 
 
 class _Current:
@@ -138,22 +117,33 @@ class _Heartbeat(threading.Thread):
 class Worker:
     """Renders frames from the store. `run_one()` does one frame (or nothing) and returns;
     `run()` loops until `stop()`. `on_progress(claim, done_rows, total_rows)` is called
-    between tiles (tests use it to act at a known point of a render)."""
+    between tiles (tests use it to act at a known point of a render).
+
+    `isolated` (what `warpshade worker` and `serve` run): each frame renders in a render
+    process of this worker's, killed at once when the frame is taken away or the worker stops
+    (`render_process`). Otherwise frames render in this process (the steppable tests), and
+    stop before their next tile."""
 
     def __init__(self, settings: ServiceSettings, store: JobStore | None = None, *,
-                 worker_id: str | None = None, on_progress=None):
+                 worker_id: str | None = None, on_progress=None, isolated: bool = False):
         self.settings = settings
         self.store = store or open_store(settings)
         self.host = socket.gethostname()
         self.pid = os.getpid()
         self.id = worker_id or f"{self.host}-{self.pid}-{secrets.token_hex(3)}"
-        self.scenes = SceneCache()
+        self.renderer = RenderProcess() if isolated else InlineRender()
         self.on_progress = on_progress
+        self._backoff = 0.0  # seconds to wait after an environment error (0: none)
         self._stopping = threading.Event()
         self._current: _Current | None = None
         self._last_beat = 0.0
         self.capabilities = capabilities(settings)
         self.store.register_worker(self.id, self.host, self.pid, self.capabilities)
+
+    @property
+    def scenes(self):
+        """The scene cache of a worker that renders in its own process (not `isolated`)."""
+        return self.renderer.scenes
 
     # -- one frame ----------------------------------------------------------------------
 
@@ -215,56 +205,45 @@ class Worker:
             if self.on_progress is not None:
                 self.on_progress(claim, done, total)
 
-        how = None
         try:
-            settings = render_settings(claim.render, claim.frame, self.settings.render_threads)
-            with attempt_log.capturing_warnings():
-                prepared = self.scenes.prepare(claim.scene_path, settings,
-                                               float(claim.render.get("origin_time",
-                                                                      claim.frame)),
-                                               Confinement.of_job(claim.render, self.settings))
-                frame = prepared.frame
-                how, scene = frame.geometry, frame.scene
-                check_frame(scene.resolution, settings.spp, claim.render)
-                s = prepared.seconds
-                attempt_log(f"scene {claim.scene_path} at time {claim.frame}: stage "
-                            f"{'opened' if prepared.opened else 'kept'}, geometry {how} "
-                            f"(open {s['open']:.3f}s, read {s['read']:.3f}s, "
-                            f"bvh {s['bvh']:.3f}s)")
-                result = prepared.renderer.trace(frame, progress=progress, cancel=current)
-            image, rays, trace_seconds = result.image, result.rays, result.seconds["trace"]
-            width, height = scene.resolution
-            attempt_log(f"rendered {width}x{height} at {settings.spp} spp, camera "
-                        f"{scene.camera.path}, trace {trace_seconds:.3f}s")
-            final.parent.mkdir(parents=True, exist_ok=True)
-            # Temporary file beside the final path, written as `warpshade render` writes the
-            # frame (atomically, fsynced).
-            result.write_exr(str(tmp))
-            check = film.read_exr(str(tmp))
-            if check.shape != image.shape or not np.array_equal(check, image, equal_nan=True):
-                raise OSError(f"{tmp}: the EXR read back differs from the rendered image")
-            size, digest = sha256_file(tmp)
+            task = FrameTask(claim.scene_path, claim.render, claim.frame,
+                             float(claim.render.get("origin_time", claim.frame)),
+                             self.settings.render_threads, str(tmp),
+                             Confinement.of_job(claim.render, self.settings))
+            rendered = self.renderer.render(task, attempt_log, progress, current)
         except RenderCanceled:
-            _remove(tmp)
+            remove_partial_outputs(final, claim.attempt)
             if self._stopping.is_set() and not lost.is_set():
                 attempt_log("worker stopping: frame handed back to the queue")
                 self.store.release(claim, attempt_log.text())
-                return outcome("released", geometry=how)
+                return outcome("released")
             attempt_log("render stopped: nothing published")
             self.store.end_superseded(claim, attempt_log.text())
-            return outcome("superseded", geometry=how)
+            return outcome("superseded")
         except WarpshadeError as error:  # the scene or its settings: the same every time
             _remove(tmp)
             attempt_log(f"error: {error}")
             state = self.store.fail(claim, str(error), attempt_log.text(), retryable=False)
-            return outcome(state or "superseded", error=str(error), geometry=how)
-        except Exception as error:  # noqa: BLE001 - an internal error: retried within budget
-            _remove(tmp)
-            message = f"internal error: {type(error).__name__}: {error}"
+            return outcome(state or "superseded", error=str(error))
+        except Exception as error:  # noqa: BLE001 - internal or environmental: see below
+            remove_partial_outputs(final, claim.attempt)
+            kind, text, trace = _describe(error)
+            if environmental(error):
+                # The output volume is full or failing: not the job's fault. The frame goes
+                # back to the queue at no cost and this worker waits before its next claim.
+                message = f"environment error: {kind}: {text}"
+                attempt_log(f"{message}; the frame goes back to the queue, at no cost to "
+                            "its retries, until the output volume recovers")
+                state = "deferred" if self.store.release(
+                    claim, attempt_log.text(), error=message) else "superseded"
+                return outcome(state, error=message)
+            message = f"internal error: {kind}: {text}"
             attempt_log(message)
-            attempt_log(traceback.format_exc().rstrip())
+            attempt_log(trace)
             state = self.store.fail(claim, message, attempt_log.text(), retryable=True)
-            return outcome(state or "superseded", error=message, geometry=how)
+            return outcome(state or "superseded", error=message)
+        how, size, digest = rendered.geometry, rendered.size, rendered.sha256
+        rays, trace_seconds = rendered.rays, rendered.trace_seconds
 
         heartbeat.stop()
         seconds = time.perf_counter() - start
@@ -304,6 +283,7 @@ class Worker:
                     log.info("job %s frame %s attempt %s: %s%s", outcome.job_id, outcome.frame,
                              outcome.attempt, outcome.state,
                              f" ({outcome.error})" if outcome.error else "")
+                    self.wait_after(outcome)
                     continue
                 now = time.monotonic()
                 if now - self._last_beat >= self.settings.heartbeat_interval:
@@ -311,8 +291,25 @@ class Worker:
                     self._advise(self.store.worker_idle)
                 self._stopping.wait(self.settings.poll_interval)
         finally:
-            self._advise(self.store.worker_stopped)
+            self.close()
             log.info("worker %s stopped", self.id)
+
+    def wait_after(self, outcome: Outcome) -> None:
+        """After a frame deferred for an environment error (the output volume full or
+        failing), wait before the next claim: `ENV_BACKOFF` seconds, doubling up to
+        `ENV_BACKOFF_MAX` while the errors go on; any other outcome resets the wait."""
+        if outcome.state != "deferred":
+            self._backoff = 0.0
+            return
+        self._backoff = min(max(self._backoff * 2, ENV_BACKOFF), ENV_BACKOFF_MAX)
+        log.warning("worker %s: %s; next claim in %.0fs", self.id, outcome.error,
+                    self._backoff)
+        self._stopping.wait(self._backoff)
+
+    def close(self) -> None:
+        """End the render process (if any) and mark the worker stopped."""
+        self.renderer.close()
+        self._advise(self.store.worker_stopped)
 
     def _advise(self, update) -> None:
         """Update the worker's own row (advisory: what GET /v1/workers shows); a failure is
@@ -323,8 +320,8 @@ class Worker:
             log.warning("worker %s: could not update its worker record: %s", self.id, error)
 
     def stop(self) -> None:
-        """Ask the loop to end; a frame being rendered stops at its next tile and goes back
-        to the queue without using up its retries."""
+        """Ask the loop to end; a frame being rendered stops (isolated: at once; else at its
+        next tile) and goes back to the queue without using up its retries."""
         self._stopping.set()
 
 
@@ -347,6 +344,29 @@ def capabilities(settings: ServiceSettings) -> dict:
             "memory_bytes": memory, "warpshade": __version__, "warp": warp.__version__,
             "usd": ".".join(str(v) for v in Usd.GetVersion()),
             "python": platform.python_version()}
+
+
+# Errors of the machine, not of the job: the output volume full, over quota, read-only or
+# failing. OpenEXR reports them as a RuntimeError whose text ends with the C library's message.
+ENVIRONMENT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS)
+# A worker whose frame hit one waits this long before its next claim, doubling up to the max.
+ENV_BACKOFF = 1.0
+ENV_BACKOFF_MAX = 30.0
+
+
+def environmental(error: BaseException) -> bool:
+    """Whether `error` is the machine's (ENVIRONMENT_ERRNOS), by errno or by its message."""
+    if isinstance(error, OSError) and error.errno is not None:
+        return error.errno in ENVIRONMENT_ERRNOS
+    text = str(error)
+    return any(os.strerror(code) in text for code in ENVIRONMENT_ERRNOS)
+
+
+def _describe(error: BaseException) -> tuple[str, str, str]:
+    """(type name, message, traceback) of an error raised here or in the render process."""
+    if isinstance(error, ChildError):
+        return error.type_name, str(error), error.trace
+    return type(error).__name__, str(error), traceback.format_exc().rstrip()
 
 
 def _remove(path: Path) -> None:

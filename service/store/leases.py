@@ -237,17 +237,22 @@ class Leases(Database):
         log.warning("%s", message)
         return message
 
-    def release(self, claim: Claim, log: str) -> bool:
-        """A worker that stops (SIGTERM) hands its frame back; this costs no retry budget."""
+    def release(self, claim: Claim, log: str, error: str | None = None) -> bool:
+        """Hand the frame back to the queue at no cost to its retry budget or its worker's
+        record: a worker that stops (SIGTERM), or, with `error`, one whose environment failed
+        (the output volume full or failing: not the job's fault). The error stays on the
+        frame until an attempt succeeds."""
         with self._write() as conn:
             now = self._now(conn)
+            values = dict(state=QUEUED, worker_id=None, lease_expires=None)
+            if error is not None:
+                values["error"] = error
             ok = conn.execute(frames.update().where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
-                frames.c.state == RUNNING).values(
-                state=QUEUED, worker_id=None, lease_expires=None)).rowcount == 1
+                frames.c.state == RUNNING).values(**values)).rowcount == 1
             conn.execute(self._attempt(claim).values(
                 state="released" if ok else self._superseded_state(conn, claim),
-                finished_at=now, log=log))
+                finished_at=now, error=error, log=log))
         return ok
 
     def end_superseded(self, claim: Claim, log: str) -> None:

@@ -681,3 +681,44 @@ def test_a_stage_with_nothing_to_draw_publishes_an_empty_frame(tmp_path, databas
     np.testing.assert_array_equal(read_exr(str(service.output(job, 1))),
                                   np.zeros((12, 16, 4), np.float32))
     service.store.close()
+
+
+# -- the machine's errors: a full output volume -----------------------------------------------
+
+@pytest.fixture
+def full_outputs(service, monkeypatch):
+    """DIR/outputs full (a filled tmpfs where mounting is allowed, else the EXR write failing
+    as OpenEXR fails on a full disk); yields a function that makes room."""
+    with testing.full_volume(service.settings.outputs_dir) as free:
+        if free is None:
+            def full(path, *args, **kwargs):
+                raise RuntimeError(f'Failed to write pixel data to image file "{path}". No '
+                                   'space left on device.')
+            monkeypatch.setattr(warpshade.film, "write_exr", full)
+            free = monkeypatch.undo
+        yield free
+
+
+def test_a_full_output_volume_defers_the_frame_without_blocking_until_space_is_back(
+        service, full_outputs, tmp_path):
+    job = service.submit(frames="1")
+    worker = service.worker(worker_id="worker-a")
+    settings = service.settings
+    for attempt in range(1, settings.block_after + settings.max_retries + 2):
+        outcome = worker.run_one()
+        assert (outcome.attempt, outcome.state) == (attempt, "deferred"), outcome
+        assert "No space left on device" in outcome.error
+        row = service.frame(job, 1)
+        assert (row.state, row.failures, row.lost) == ("queued", 0, 0)
+        assert row.error.startswith("environment error: ")
+    assert [w["blocked_jobs"] for w in service.store.list_workers(TTL)] == [[]]
+    assert service.store.fail_unclaimable(TTL) == []
+    assert {a.state for a in service.attempts(job, 1)} == {"released"}
+    assert "at no cost to its retries" in service.attempts(job, 1)[0].log
+    full_outputs()  # space is back: the same worker renders the frame
+    outcome = worker.run_one()
+    assert outcome.state == "succeeded"
+    assert service.output(job, 1).read_bytes() == direct_render(
+        tmp_path, SCENES / "cornell_box.usda", 1).read_bytes()
+    assert service.frame(job, 1).error is None
+    assert leftovers(service.output(job, 1).parent) == []

@@ -1,0 +1,153 @@
+"""Faults a real `warpshade serve` survives (issue 14), on SQLite and PostgreSQL: a cancel takes
+effect within two heartbeats in every phase of a render, reading a heavy stage and inside a
+heavy physical tile included (the worker kills its render process); a full output volume
+defers frames at no cost (no retry used, no worker blocked) until space is back, and a full
+scene store answers uploads with 507. Lease TTL 2 s (heartbeat 0.67 s).
+
+The disk is made full for real: a small tmpfs mounted on DIR/outputs and DIR/scenes, filled
+(root only; elsewhere these tests skip, and test_service_core's steppable test injects the
+error instead). The latencies are printed (`pytest -s`)."""
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from service import testing
+from test_service_process import (HEARTBEAT, MARGIN, SCENES, DirectRenders, Serve,
+                                  check_outputs, wait_until)
+
+pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
+
+
+@pytest.fixture(params=testing.DATABASES)
+def database_url(request):
+    yield from testing.database_url(request.param)
+
+
+@pytest.fixture
+def serve(tmp_path, database_url):
+    started = []
+
+    def start(**kw) -> Serve:
+        server = Serve(tmp_path / "data", database_url=database_url, **kw)
+        started.append(server)
+        return server
+
+    yield start
+    for server in started:
+        if server.proc.poll() is None:
+            server.stop()
+
+
+def heavy_stage(path: Path, spheres: int) -> Path:
+    """A stage of `spheres` small spheres on a grid, a camera and a distant light: reading it
+    takes about 0.5 ms a sphere on one core."""
+    lines = ['#usda 1.0', '(', '    defaultPrim = "World"', '    upAxis = "Y"', ')',
+             'def Xform "World"', '{', '    def Camera "Camera"', '    {',
+             '        double3 xformOp:translate = (0, 0, 40)',
+             '        uniform token[] xformOpOrder = ["xformOp:translate"]', '    }',
+             '    def DistantLight "Sun"', '    {', '        float inputs:intensity = 1', '    }']
+    for i in range(spheres):
+        lines += [f'    def Sphere "S{i}"', '    {', '        double radius = 0.2',
+                  f'        double3 xformOp:translate = ({i % 100 - 50}, {i // 100 % 100 - 50}, '
+                  f'{-(i // 10000)})',
+                  '        uniform token[] xformOpOrder = ["xformOp:translate"]', '    }']
+    path.write_text("\n".join(lines + ["}"]) + "\n")
+    return path
+
+
+def cancel_when(server: Serve, job_id: int, ready, what: str) -> tuple[float, str]:
+    """Once `ready(frame, log)` holds for frame 1 of the job (its log as stored by the last
+    heartbeat), cancel the job; wait for the attempt to stop. Returns (seconds from the cancel
+    request to the attempt's end, its log)."""
+    def running():
+        frame = server.frame(job_id, 1)
+        return frame["state"] == "running" and ready(frame, server.client.log(job_id, 1))
+    wait_until(running, 120, what)
+    canceled_at = time.time()
+    assert server.client.action(job_id, "cancel")["state"] == "canceled"
+
+    def stopped():
+        [attempt] = server.frame(job_id, 1)["attempts"]
+        return attempt["finished_at"] and attempt
+    attempt = wait_until(stopped, 30, "the render to stop")
+    assert attempt["state"] == "stopped"
+    return attempt["finished_at"] - canceled_at, server.client.log(job_id, 1)
+
+
+@pytest.mark.slow
+def test_cancel_takes_effect_within_two_heartbeats_while_reading_and_inside_a_tile(
+        serve, tmp_path):
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    heavy_stage(scenes / "heavy.usda", 30_000)  # about 15 s of reading
+    (scenes / "cornell_box.usda").write_bytes((SCENES / "cornell_box.usda").read_bytes())
+    server = serve(workers=1, extra=("--scene-root", str(scenes)))
+
+    # 1. Reading a heavy stage: the log says the read began, and nothing after it.
+    job = server.client.submit(scene="heavy.usda", frames="1", resolution=[32, 24])["id"]
+    reading, log = cancel_when(server, job, lambda f, log: "reading " in log,
+                               "the worker to read the stage")
+    assert "reading " in log and "stage opened" not in log, log
+    assert "nothing published" in log
+
+    # 2. Inside a heavy physical tile: 2048 x 16 rows at 32 spp and 256 light samples (about
+    #    10 s a tile on one core); traced rows stay 0 until the first tile ends.
+    job = server.client.submit(scene="cornell_box.usda", frames="1", resolution=[2048, 32],
+                               spp=32, light_units="physical", light_samples=256)["id"]
+    in_tile, log = cancel_when(
+        server, job, lambda f, log: "stage opened" in log and not f["progress"],
+        "the first tile to start")
+    assert server.frame(job, 1)["progress"] in (0, None), log
+    print(f"\ncancel took effect {reading:.2f}s after the request while reading a stage of "
+          f"30000 spheres, {in_tile:.2f}s inside a physical tile (heartbeat {HEARTBEAT:.2f}s)")
+    for delay in (reading, in_tile):
+        assert delay <= 2 * HEARTBEAT + MARGIN
+    assert not list((server.data / "outputs").rglob("*.exr"))  # nothing published, no temps
+    # The worker goes on: its next frame starts a fresh render process. (The header names
+    # the copy of the stage, so the pixels are compared.)
+    job = server.client.submit(scene="cornell_box.usda", frames="1", resolution=[32, 24])
+    check_outputs(server, server.wait_job(job["id"]), DirectRenders(tmp_path / "direct"),
+                  "cornell_box.usda", [1], same_bytes=False, resolution=[32, 24])
+
+
+@pytest.mark.slow
+def test_a_full_disk_defers_frames_until_space_is_back_and_uploads_get_507(serve, tmp_path):
+    data = tmp_path / "data"
+    with testing.full_volume(data / "outputs") as free_outputs, \
+            testing.full_volume(data / "scenes") as free_scenes:
+        if free_outputs is None or free_scenes is None:
+            pytest.skip("mounting a tmpfs needs root (test_service_core injects the error)")
+        server = serve(workers=1)
+        upload = b"#usda 1.0\n" + b"\n" * 200_000
+        response = server.client.http.request("POST", "/v1/scenes", params={"filename": "a.usda"},
+                                          content=upload)
+        assert response.status_code == 507, response.text
+        assert response.json()["detail"].startswith("body: the service's scene store is out "
+                                                    "of space (No space left on device)")
+        assert not [p for p in (data / "scenes").iterdir() if p.name != "filler"]
+
+        job = server.client.submit(scene="cornell_box.usda", frames="1",
+                                   resolution=[32, 24])["id"]
+
+        def deferred_twice():
+            frame = server.frame(job, 1)
+            done = [a for a in frame["attempts"] if a["finished_at"]]
+            return len(done) >= 2 and frame["state"] == "queued" and frame
+        frame = wait_until(deferred_twice, 60, "two attempts deferred by the full disk")
+        assert "No space left on device" in frame["error"], frame
+        assert {a["state"] for a in frame["attempts"] if a["finished_at"]} == {"released"}
+        assert all(w["blocked_jobs"] == [] for w in server.client.workers())
+
+        free_outputs()
+        free_scenes()
+        finished = server.wait_job(job, timeout=60)  # the worker's wait is at most 30 s
+        check_outputs(server, finished, DirectRenders(tmp_path / "direct"), "cornell_box.usda",
+                      [1], same_bytes=True, resolution=[32, 24])
+        assert server.frame(job, 1)["error"] is None
+        assert server.client.http.request("POST", "/v1/scenes", params={"filename": "a.usda"},
+                                     content=upload).status_code == 201
+        server.stop()
