@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+import time
 
 import procrastinate
 import psycopg
@@ -39,6 +40,9 @@ log = logging.getLogger("warpshade.service")
 QUEUE = "warpshade-frames"
 TASK = "warpshade.advance_frame"
 _SCHEMA_LOCK = 0x77617271  # "warq": any number, the same in every process
+# A procrastinate worker that ran this long before its connection was lost reconnects at
+# once; sooner, after a back-off that grows (a database that keeps going away).
+HEALTHY_RUN = 60.0
 
 
 def conninfo(db_url: str) -> str:
@@ -155,42 +159,65 @@ class Dispatcher:
 
 def run_worker(worker) -> None:
     """Run `worker` (a `service.worker.Worker`) as a procrastinate worker until its `stop()`:
-    one task at a time; a frame being rendered then stops at its next tile and goes back to
-    the queue (released, as a polling worker's does)."""
+    one task at a time; a frame being rendered then stops and goes back to the queue
+    (released, as a polling worker's does). A lost database connection ends procrastinate's
+    worker: it is started again, after a back-off while the database stays away
+    (`worker.Backoff`), so the process never exits for it."""
+    from .worker import Backoff
+
     settings = worker.settings
     db_url = settings.db_url
     heartbeat_interval, stalled_after = settings.heartbeat_interval, settings.lease_ttl
     poll_interval, stop_requested = settings.poll_interval, worker._stopping
-    ensure_schema(db_url)
-    app = make_app(db_url)
+    running: dict = {}  # "now": (loop, task) of the procrastinate worker running now
+
+    def watch():
+        stop_requested.wait()
+        if (now := running.get("now")) is not None:
+            now[0].call_soon_threadsafe(now[1].cancel)
+    threading.Thread(target=watch, name="stop-watch", daemon=True).start()
+
+    def beat():  # the store's worker row stays fresh while idle, too
+        while not stop_requested.wait(heartbeat_interval):
+            worker._advise(worker.store.worker_heartbeat)
+    threading.Thread(target=beat, name="worker-beat", daemon=True).start()
 
     async def main():
-        async with app.open_async():
-            running = asyncio.create_task(app.run_worker_async(
-                queues=[QUEUE], concurrency=1, name=worker.id, wait=True,
-                additional_context={"warpshade_worker": worker},
-                install_signal_handlers=False, delete_jobs="successful",
-                update_heartbeat_interval=heartbeat_interval,
-                stalled_worker_timeout=max(stalled_after, 3 * heartbeat_interval),
-                fetch_job_polling_interval=max(poll_interval, 1.0), listen_notify=True))
-            loop = asyncio.get_running_loop()
+        running["now"] = (asyncio.get_running_loop(), asyncio.current_task())
+        if stop_requested.is_set():
+            return
+        try:
+            ensure_schema(db_url)
+            app = make_app(db_url)
+            async with app.open_async():
+                await app.run_worker_async(
+                    queues=[QUEUE], concurrency=1, name=worker.id, wait=True,
+                    additional_context={"warpshade_worker": worker},
+                    install_signal_handlers=False, delete_jobs="successful",
+                    update_heartbeat_interval=heartbeat_interval,
+                    stalled_worker_timeout=max(stalled_after, 3 * heartbeat_interval),
+                    fetch_job_polling_interval=max(poll_interval, 1.0), listen_notify=True)
+        except asyncio.CancelledError:
+            pass  # stop() was called
+        finally:
+            running.clear()
 
-            def watch():
-                stop_requested.wait()
-                loop.call_soon_threadsafe(running.cancel)
-            threading.Thread(target=watch, name="stop-watch", daemon=True).start()
-
-            def beat():  # the store's worker row stays fresh while idle, too
-                while not stop_requested.wait(heartbeat_interval):
-                    worker._advise(worker.store.worker_heartbeat)
-            threading.Thread(target=beat, name="worker-beat", daemon=True).start()
-            try:
-                await running
-            except asyncio.CancelledError:
-                pass
-
+    backoff = Backoff(1.0)
     try:
-        asyncio.run(main())
+        while not stop_requested.is_set():
+            started = time.monotonic()
+            try:
+                asyncio.run(main())
+                error = None
+            except Exception as raised:  # noqa: BLE001 - the database went away: reconnect
+                error = raised
+            if stop_requested.is_set():
+                break
+            # procrastinate's worker ends by itself when one of its side tasks (its heartbeat,
+            # its listener) fails: that too is a lost connection.
+            if time.monotonic() - started > HEALTHY_RUN:
+                backoff.reset()
+            backoff.wait(stop_requested, f"procrastinate worker {worker.id}", error or
+                         ConnectionError("procrastinate's worker stopped (see its log)"))
     finally:
-        worker._advise(worker.store.worker_stopped)
-
+        worker.close()

@@ -30,6 +30,7 @@ def router(settings: ServiceSettings, store: JobStore) -> APIRouter:
     router = APIRouter(tags=["scenes"])
 
     @router.post("/scenes", status_code=201, response_model=SceneView,
+                 responses={507: {"description": "the scene store is out of space"}},
                  openapi_extra={"requestBody": {"required": True, "content": {
                      "application/octet-stream": {"schema": {"type": "string",
                                                              "format": "binary"}}}}})

@@ -7,6 +7,8 @@ starts) reaches its schema through the URL's ``options=-csearch_path=...``.
 Where PostgreSQL cannot be reached the PostgreSQL tests are skipped, except in CI
 (``CI=true``), where they fail: CI must never pass on SQLite alone.
 
+`PrivatePostgres` is a server of a test's own, to stop and start (an outage).
+
 `full_volume` mounts a small tmpfs and fills it (a full output disk, or upload store).
 
 `launch_chromium` starts the headless browser of the dashboard's test and screenshot.
@@ -134,6 +136,78 @@ def database_url(kind: str):
         yield url
     finally:
         db.drop_schema(url)
+
+
+# -- a private PostgreSQL server, for outages ------------------------------------------------
+
+POSTGRES_BINS = "/usr/lib/postgresql"  # Debian's packages: /usr/lib/postgresql/<major>/bin
+
+
+class PrivatePostgres:
+    """A PostgreSQL server of the test's own (initdb into a new temporary folder, trust
+    authentication, a free loopback port), which a test may stop and start again to make an
+    outage without touching the shared server. Run as the ``postgres`` user when the test
+    runs as root. `url` reaches its ``postgres`` database; `close()` stops it and removes its
+    folder. Skips the calling test where no server binaries are installed."""
+
+    __test__ = False
+
+    def __init__(self):
+        import glob
+        import pathlib
+        import shutil
+        import tempfile
+
+        import pytest
+
+        found = sorted(glob.glob(f"{POSTGRES_BINS}/*/bin/pg_ctl"))
+        if not found:
+            pytest.skip(f"no PostgreSQL server binaries under {POSTGRES_BINS}")
+        self.bin = pathlib.Path(found[-1]).parent
+        # Not under pytest's tmp_path: the postgres user must reach it.
+        self.folder = pathlib.Path(tempfile.mkdtemp(prefix="warpshade-pg-"))
+        if os.geteuid() == 0:
+            shutil.chown(self.folder, "postgres", "postgres")
+        self.port = _free_port()
+        self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
+        self._run("initdb", "-D", str(self.folder / "db"), "-U", "postgres", "-A", "trust",
+                  "--no-sync")
+        self.start()
+
+    def _run(self, tool: str, *args: str) -> None:
+        import subprocess
+
+        command = [str(self.bin / tool), *args]
+        if os.geteuid() == 0:
+            command = ["runuser", "-u", "postgres", "--", *command]
+        done = subprocess.run(command, capture_output=True, text=True, cwd="/")
+        if done.returncode != 0:
+            raise RuntimeError(f"{tool} exited {done.returncode}: {done.stderr.strip()}")
+
+    def start(self) -> None:
+        self._run("pg_ctl", "-D", str(self.folder / "db"), "-w", "-l",
+                  str(self.folder / "server.log"), "-o",
+                  f"-p {self.port} -k {self.folder} -c listen_addresses=127.0.0.1 "
+                  "-c fsync=off", "start")
+
+    def stop(self) -> None:
+        """Stop now: open connections are cut (``-m immediate``), as a crash would."""
+        self._run("pg_ctl", "-D", str(self.folder / "db"), "-w", "-m", "immediate", "stop")
+
+    def close(self) -> None:
+        import shutil
+
+        with contextlib.suppress(RuntimeError):  # already stopped
+            self.stop()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 # -- a full disk -------------------------------------------------------------------------------

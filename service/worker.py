@@ -271,14 +271,15 @@ class Worker:
         """Render frames until `stop()`; when idle, look for work every `poll_interval` and
         keep the worker row's heartbeat fresh."""
         log.info("worker %s started (data %s)", self.id, self.settings.data_dir)
+        backoff = Backoff(self.settings.poll_interval)
         try:
             while not self._stopping.is_set():
                 try:
                     outcome = self.run_one()
                 except Exception as error:  # noqa: BLE001 - the database was busy or gone
-                    log.warning("worker %s: %s: %s; retrying", self.id,
-                                type(error).__name__, error)
-                    outcome = None
+                    backoff.wait(self._stopping, f"worker {self.id}", error)
+                    continue
+                backoff.reset()
                 if outcome is not None:
                     log.info("job %s frame %s attempt %s: %s%s", outcome.job_id, outcome.frame,
                              outcome.attempt, outcome.state,
@@ -346,6 +347,27 @@ def capabilities(settings: ServiceSettings) -> dict:
             "python": platform.python_version()}
 
 
+class Backoff:
+    """Waits after a failure (the database busy or gone) that double from `first` up to
+    `DB_BACKOFF_MAX` while the failures go on: a worker never exits for one, and reconnects
+    when the database is back (`reset()` after a success)."""
+
+    def __init__(self, first: float):
+        self.first, self.seconds = first, 0.0
+
+    def wait(self, stop: threading.Event, who: str, error: BaseException) -> None:
+        self.seconds = min(max(self.seconds * 2, self.first), DB_BACKOFF_MAX)
+        log.warning("%s: %s: %s; retrying in %.1fs", who, type(error).__name__,
+                    str(error).strip().splitlines()[0] if str(error).strip() else "",
+                    self.seconds)
+        stop.wait(self.seconds)
+
+    def reset(self) -> None:
+        self.seconds = 0.0
+
+
+# The longest wait between two tries of a worker whose database is gone.
+DB_BACKOFF_MAX = 10.0
 # Errors of the machine, not of the job: the output volume full, over quota, read-only or
 # failing. OpenEXR reports them as a RuntimeError whose text ends with the C library's message.
 ENVIRONMENT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS)

@@ -2,7 +2,9 @@
 effect within two heartbeats in every phase of a render, reading a heavy stage and inside a
 heavy physical tile included (the worker kills its render process); a full output volume
 defers frames at no cost (no retry used, no worker blocked) until space is back, and a full
-scene store answers uploads with 507. Lease TTL 2 s (heartbeat 0.67 s).
+scene store answers uploads with 507; a standalone `warpshade worker` outlives a PostgreSQL
+outage (a server of the test's own, stopped and started) and renders after it, with either
+queue. Lease TTL 2 s (heartbeat 0.67 s).
 
 The disk is made full for real: a small tmpfs mounted on DIR/outputs and DIR/scenes, filled
 (root only; elsewhere these tests skip, and test_service_core's steppable test injects the
@@ -10,13 +12,16 @@ error instead). The latencies are printed (`pytest -s`)."""
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from service import testing
-from test_service_process import (HEARTBEAT, MARGIN, SCENES, DirectRenders, Serve,
+from service.client import ServiceUnavailable
+from test_service_process import (HEARTBEAT, LEASE_TTL, MARGIN, SCENES, DirectRenders, Serve,
                                   check_outputs, wait_until)
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
@@ -151,3 +156,74 @@ def test_a_full_disk_defers_frames_until_space_is_back_and_uploads_get_507(serve
         assert server.client.http.request("POST", "/v1/scenes", params={"filename": "a.usda"},
                                      content=upload).status_code == 201
         server.stop()
+
+
+# -- the database goes away ------------------------------------------------------------------
+
+# How long the database stays away once the worker noticed: past psycopg's pool timeout
+# (30 s), after which procrastinate's own worker gives up, for the procrastinate queue.
+OUTAGE = {"procrastinate": 40.0, "poll": 5.0}
+
+
+@pytest.fixture
+def private_pg():
+    server = testing.PrivatePostgres()
+    yield server
+    server.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("queue", ["procrastinate", "poll"])
+def test_a_standalone_worker_outlives_a_database_outage_and_renders_after_it(
+        private_pg, tmp_path, queue):
+    """`warpshade worker` (the README's second machine) against a PostgreSQL server of the
+    test's own that is stopped (connections cut) and started again: the worker waits and
+    reconnects, never exits, and renders the job submitted after the outage."""
+    extra = ("--queue", queue)
+    server = Serve(tmp_path / "data", workers=0, database_url=private_pg.url, extra=extra)
+    log_path = tmp_path / "worker.log"
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(tmp_path / "data"),
+         "--db", private_pg.url, "--lease-ttl", str(LEASE_TTL), *extra],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=open(log_path, "w"),
+        env=server.env, start_new_session=True)
+    direct = DirectRenders(tmp_path / "direct")
+    try:
+        [worker_id] = wait_until(lambda: [w["id"] for w in server.live_workers()], 90,
+                                 "the worker to register")
+        job = server.client.submit(scene="cornell_box.usda", frames="1", resolution=[32, 24])
+        server.wait_job(job["id"])
+
+        private_pg.stop()
+        # The outage lasts OUTAGE seconds from when the worker first notices it (a claim or
+        # its idle heartbeat fails).
+        wait_until(lambda: "OperationalError" in log_path.read_text(), 30,
+                   "the worker to notice the outage")
+        deadline = time.monotonic() + OUTAGE[queue]
+        while time.monotonic() < deadline:
+            assert worker.poll() is None, log_path.read_text()
+            time.sleep(0.1)
+        private_pg.start()
+
+        def submitted():  # the API's first request after the outage may find a dead connection
+            try:
+                return server.client.submit(scene="cornell_box.usda", frames="1-2",
+                                            resolution=[32, 24])
+            except ServiceUnavailable:
+                return None
+        after = wait_until(submitted, 60, "the API to answer again")
+        check_outputs(server, server.wait_job(after["id"], timeout=90), direct,
+                      "cornell_box.usda", [1, 2], same_bytes=True, resolution=[32, 24])
+        assert {server.frame(after["id"], f)["attempts"][-1]["worker"] for f in (1, 2)} == {
+            worker_id}
+        assert worker.poll() is None, log_path.read_text()
+    finally:
+        if worker.poll() is None:
+            worker.send_signal(signal.SIGTERM)
+            try:
+                worker.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait()
+        server.stop()
+    assert worker.returncode == 0, log_path.read_text()
