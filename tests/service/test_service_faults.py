@@ -23,28 +23,9 @@ from service import testing
 from service.client import ServiceUnavailable
 from test_service_process import (HEARTBEAT, LEASE_TTL, MARGIN, SCENES, DirectRenders, Serve,
                                   check_outputs, wait_until)
+from test_service_process import database_url, serve  # noqa: F401 - the fixtures
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
-
-
-@pytest.fixture(params=testing.DATABASES)
-def database_url(request):
-    yield from testing.database_url(request.param)
-
-
-@pytest.fixture
-def serve(tmp_path, database_url):
-    started = []
-
-    def start(**kw) -> Serve:
-        server = Serve(tmp_path / "data", database_url=database_url, **kw)
-        started.append(server)
-        return server
-
-    yield start
-    for server in started:
-        if server.proc.poll() is None:
-            server.stop()
 
 
 def heavy_stage(path: Path, spheres: int) -> Path:
