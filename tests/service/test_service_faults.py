@@ -69,7 +69,7 @@ def test_cancel_takes_effect_within_two_heartbeats_while_reading_and_inside_a_ti
         serve, tmp_path):
     scenes = tmp_path / "scenes"
     scenes.mkdir()
-    heavy_stage(scenes / "heavy.usda", 30_000)  # about 15 s of reading
+    heavy_stage(scenes / "heavy.usda", 19_000)  # about 10 s of reading (under max_scene_prims)
     (scenes / "cornell_box.usda").write_bytes((SCENES / "cornell_box.usda").read_bytes())
     server = serve(workers=1, extra=("--scene-root", str(scenes)))
 
@@ -89,7 +89,7 @@ def test_cancel_takes_effect_within_two_heartbeats_while_reading_and_inside_a_ti
         "the first tile to start")
     assert server.frame(job, 1)["progress"] in (0, None), log
     print(f"\ncancel took effect {reading:.2f}s after the request while reading a stage of "
-          f"30000 spheres, {in_tile:.2f}s inside a physical tile (heartbeat {HEARTBEAT:.2f}s)")
+          f"19000 spheres, {in_tile:.2f}s inside a physical tile (heartbeat {HEARTBEAT:.2f}s)")
     for delay in (reading, in_tile):
         assert delay <= 2 * HEARTBEAT + MARGIN
     assert not list((server.data / "outputs").rglob("*.exr"))  # nothing published, no temps
