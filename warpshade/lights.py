@@ -16,9 +16,16 @@ lights are sampled on an nx × ny stratified grid (`Lights.samples` per point):
 - point (treatAsPoint): E = I·max(0, N·L)/d²;
 - sphere: uniform in the solid angle Ω of the cap seen from the point, E_i = L·max(0, N·ω)·Ω;
 - rect, disk: uniform in area A, E_i = L·max(0, N·ω)·max(0, −ω·n_light)·A/r²;
+- cylinder: uniform in its (length, angle) parameters, E_i = L·max(0, N·ω)·max(0, −ω·n_q)·J/r²,
+  J the area the parameter square maps to at the sample (exact under any affine transform);
 - distant: uniform in the cone's solid angle Ω, E_i = L·max(0, N·ω)·Ω (angle 0: E = E⊥·N·L).
 The sample's weight is then E_i/(π·samples): its share of the light's average, as the radiance
 a white Lambertian surface reflects (the cosine is in E_i already).
+
+Gated lights, in both units (docs/contract.md, "Light shaping"): a light's `gate` says what
+multiplies its samples' weight besides: the half-space its emitter faces (classic rect and disk
+lights, point lights at their centre) and UsdLux.ShapingAPI's cone and focus. A scene without
+them compiles the samplers without the gate (`light_sampler(physical, gated=False)`).
 
 Adding a light type: its sampling here (a branch of the sampler of each units it is read in)
 and its reading in `warpshade.usd.lights`.
@@ -32,7 +39,8 @@ import warp as wp
 
 from .runtime import DEVICE
 from .sampling import stratification
-from .scene import LIGHT_DISTANT, LIGHT_POINT, LIGHT_RECT, LIGHT_SPHERE, Lights
+from .scene import (GATE_SHAPING, GATE_SIDE, LIGHT_CYLINDER, LIGHT_DISTANT, LIGHT_POINT,
+                    LIGHT_RECT, LIGHT_SPHERE, Lights)
 
 # Shadow rays towards a distant light are unbounded.
 UNBOUNDED = 1.0e30
@@ -47,12 +55,18 @@ class LightData:
     intensity: wp.array(dtype=wp.vec3)   # Is per channel (physical: I, E⊥ or L, see scene.Lights)
     shadowed: wp.array(dtype=wp.int32)
     ambient: wp.vec3                     # Ia per channel
-    axis_u: wp.array(dtype=wp.vec3)      # rect edge / disk semi-axis / distant tangent
-    axis_v: wp.array(dtype=wp.vec3)
+    axis_u: wp.array(dtype=wp.vec3)      # rect edge / disk semi-axis / distant tangent /
+                                         # cylinder length vector
+    axis_v: wp.array(dtype=wp.vec3)      # (cylinder: radial semi-axis along local Y)
+    axis_w: wp.array(dtype=wp.vec3)      # cylinder: radial semi-axis along local Z
     normal: wp.array(dtype=wp.vec3)      # rect, disk: unit emission direction
     size: wp.array(dtype=wp.float32)     # sphere radius; distant 1 − cos(angle/2); rect, disk area
     samples: wp.array(dtype=wp.int32)    # light samples per shaded point (classic: 1)
     strata: wp.array(dtype=wp.int32)     # nx of the samples' nx × ny grid
+    gate: wp.array(dtype=wp.int32)       # GATE_SIDE | GATE_SHAPING bits, 0 for none
+    axis: wp.array(dtype=wp.vec3)        # the unit emission axis (world −Z) the gate measures
+    shaping: wp.array(dtype=wp.vec3)     # (θ_cutoff, θ_smoothStart, focus), radians
+    focus_tint: wp.array(dtype=wp.vec3)
 
 
 @wp.struct
@@ -161,6 +175,25 @@ def sample_physical(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
             b = wp.dot(s.direction, to_centre)
             t = b - wp.sqrt(wp.max(0.0, r2 - (d2 - b * b)))
             s.end = p + t * s.direction
+    elif kind == LIGHT_CYLINDER:
+        # The side surface q = c + (u1 − ½)·a + cos φ·b + sin φ·w, φ = 2π·u2 (world length
+        # vector a, radial semi-axes b, w), weighted by the area J = |∂q/∂u1 × ∂q/∂u2| the unit
+        # square maps to there: E_i = L·cosθ·cosθ'·J/r², cosθ' at the light (outward only).
+        phi = float(TWO_PI) * u2
+        radial = wp.cos(phi) * lights.axis_v[k] + wp.sin(phi) * lights.axis_w[k]
+        tangent = float(TWO_PI) * (wp.cos(phi) * lights.axis_w[k]
+                                   - wp.sin(phi) * lights.axis_v[k])
+        q = centre + (u1 - 0.5) * lights.axis_u[k] + radial
+        outward = wp.cross(tangent, lights.axis_u[k])
+        if wp.dot(outward, radial) < 0.0:
+            outward = -outward  # a mirroring transform
+        w = q - p
+        r2 = wp.dot(w, w)
+        s.direction = w / wp.sqrt(r2)
+        s.end = q
+        # |outward| = J; −ω·outward = cosθ'·J.
+        cos_light_area = wp.max(0.0, -wp.dot(s.direction, outward))
+        e = lights.intensity[k] * (wp.max(0.0, wp.dot(n, s.direction)) * cos_light_area / r2)
     else:
         # Rect (u1, u2 across the edges) or disk (radius √u1, angle 2π·u2), uniform in area.
         if kind == LIGHT_RECT:
@@ -183,9 +216,66 @@ def sample_physical(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
     return s
 
 
-def light_sampler(physical: bool):
+@wp.func
+def _smoothstep(edge0: float, edge1: float, x: float) -> float:
+    """GLSL's smoothstep; a step at edge1 (0 up to it, 1 beyond) when the edges meet."""
+    if edge1 <= edge0:
+        if x > edge1:
+            return 1.0
+        return 0.0
+    t = wp.clamp((x - edge0) / (edge1 - edge0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@wp.func
+def emission_gate(lights: LightData, k: int, p: wp.vec3, s: LightSample) -> wp.vec3:
+    """What multiplies light k's sample `s` at world point p (docs/contract.md, "Light
+    shaping"), per channel: 0 behind a one-sided emitter's plane (GATE_SIDE); UsdLux.ShapingAPI's
+    focus tint and cone (GATE_SHAPING), of the emission direction −ω's angle θ off the axis:
+    lerp(focusTint, 1, |cos θ|^focus) · (1 − smoothstep(θ_smoothStart, θ_cutoff, θ))."""
+    gate = lights.gate[k]
+    axis = lights.axis[k]
+    factor = wp.vec3(1.0)
+    if (gate & GATE_SIDE) != 0:
+        if wp.dot(p - lights.vector[k], axis) <= 0.0:
+            return wp.vec3(0.0)
+    if (gate & GATE_SHAPING) != 0:
+        shaping = lights.shaping[k]
+        cos_off = wp.clamp(-wp.dot(s.direction, axis), -1.0, 1.0)
+        focus = shaping[2]
+        if focus > 0.0:
+            ff = wp.pow(wp.abs(cos_off), focus)
+            tint = lights.focus_tint[k]
+            factor = tint + ff * (wp.vec3(1.0) - tint)
+        factor = factor * (1.0 - _smoothstep(shaping[1], shaping[0], wp.acos(cos_off)))
+    return factor
+
+
+@wp.func
+def sample_classic_gated(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
+                         u: wp.vec2) -> LightSample:
+    """`sample_classic` times the light's `emission_gate`."""
+    s = sample_classic(lights, k, p, n, u)
+    if lights.gate[k] != 0:
+        s.weight = wp.cw_mul(s.weight, emission_gate(lights, k, p, s))
+    return s
+
+
+@wp.func
+def sample_physical_gated(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
+                          u: wp.vec2) -> LightSample:
+    """`sample_physical` times the light's `emission_gate`."""
+    s = sample_physical(lights, k, p, n, u)
+    if lights.gate[k] != 0:
+        s.weight = wp.cw_mul(s.weight, emission_gate(lights, k, p, s))
+    return s
+
+
+def light_sampler(physical: bool, gated: bool = False):
     """The sampler of the units in effect (classic delta lights, or physical samples), one
-    signature: (lights, k, p, n, u) -> LightSample."""
+    signature: (lights, k, p, n, u) -> LightSample; `gated` when some light has a gate."""
+    if gated:
+        return sample_physical_gated if physical else sample_classic_gated
     return sample_physical if physical else sample_classic
 
 
@@ -199,11 +289,16 @@ def light_data(lights: Lights) -> LightData:
     data.ambient = wp.vec3(*[float(c) for c in lights.ambient])
     data.axis_u = wp.array(lights.axis_u, dtype=wp.vec3, device=DEVICE)
     data.axis_v = wp.array(lights.axis_v, dtype=wp.vec3, device=DEVICE)
+    data.axis_w = wp.array(lights.axis_w, dtype=wp.vec3, device=DEVICE)
     data.normal = wp.array(lights.normal, dtype=wp.vec3, device=DEVICE)
     data.size = wp.array(lights.size, dtype=wp.float32, device=DEVICE)
     # Classic lights are delta lights: one sample each, whatever `samples` holds.
     samples = lights.samples if lights.physical else np.ones(lights.count, np.int32)
     data.samples = wp.array(samples, dtype=wp.int32, device=DEVICE)
+    data.gate = wp.array(lights.gate, dtype=wp.int32, device=DEVICE)
+    data.axis = wp.array(lights.axis, dtype=wp.vec3, device=DEVICE)
+    data.shaping = wp.array(lights.shaping, dtype=wp.vec3, device=DEVICE)
+    data.focus_tint = wp.array(lights.focus_tint, dtype=wp.vec3, device=DEVICE)
     data.strata = wp.array([stratification(int(c))[0] for c in samples], dtype=wp.int32,
                            device=DEVICE)
     return data

@@ -188,12 +188,14 @@ def _make_render_kernel(features: KernelFeatures):
 
 def kernel_features(trace: TraceFeatures, specular: bool, textures: bool, shadows: bool,
                     jitter: bool, physical: bool, aovs: bool = False,
-                    cutouts: bool = False) -> KernelFeatures:
+                    cutouts: bool = False, gated: bool = False) -> KernelFeatures:
     """The kernel for a scene of these features. Physical light units compile specular and
-    shadows in (a runtime branch per light), so that they make no variants."""
+    shadows in (a runtime branch per light), so that they make no variants. Gated lights
+    (one-sided classic emitters, ShapingAPI) are rare: they compile on first use."""
     if physical:
         specular = shadows = True
-    return KernelFeatures(trace=trace, shade=ShadeFeatures(specular=specular, textures=textures),
+    return KernelFeatures(trace=trace, shade=ShadeFeatures(specular=specular, textures=textures,
+                                                           gated=gated),
                           shadows=shadows, jitter=jitter, aovs=aovs, physical=physical,
                           cutouts=cutouts)
 
@@ -278,7 +280,7 @@ class Renderer:
                                textures=self._textured(),
                                shadows=bool(lights.count and lights.shadowed.any()),
                                jitter=spp > 1, physical=lights.physical,
-                               cutouts=materials.cutouts)
+                               cutouts=materials.cutouts, gated=lights.gated)
 
     def _textured(self) -> bool:
         materials = self.scene.materials

@@ -19,12 +19,17 @@ SHAPE_CAPSULE = 3   # two spheres and their tangent cone (UsdGeom Capsule, Capsu
 SHAPE_PLANE = 4
 
 # Light kinds (see `lights`). Classic mode uses the first two only; physical mode (docs/contract.md,
-# "Physical light units") all five.
+# "Physical light units") all six.
 LIGHT_POINT = 0
 LIGHT_DISTANT = 1
 LIGHT_SPHERE = 2
 LIGHT_RECT = 3
 LIGHT_DISK = 4
+LIGHT_CYLINDER = 5
+# What gates a light's samples (`Lights.gate` bits; docs/contract.md, "Light shaping"): the
+# half-space a one-sided emitter faces (classic rect and disk lights), UsdLux.ShapingAPI.
+GATE_SIDE = 1
+GATE_SHAPING = 2
 
 
 def corners_at_first_entry(count: int) -> np.ndarray:
@@ -255,12 +260,18 @@ class Lights:
     (after normalize). The physical arrays, zero in classic mode:
     axis_u, axis_v (K, 3): a rect's world edge vectors (width, height); a disk's world
         semi-axes (radius along local X, Y); a distant light's unit tangents (L, u, v
-        orthonormal);
+        orthonormal); a cylinder's world length vector (local X) and radial semi-axis (local Y);
+    axis_w (K, 3): a cylinder's radial semi-axis along local Z;
     normal (K, 3): the unit direction a rect or disk emits along (its world −Z side);
     size (K,): a sphere's world radius; a distant light's cos(angle/2); a rect's or disk's world
         area;
     samples (K,) int32: light samples per shaded point (1 for point and angle-0 distant
         lights; `light_samples`, the setting in effect, for the others).
+    Gates, in both units (docs/contract.md, "Light shaping"):
+    gate (K,) int32: GATE_SIDE | GATE_SHAPING bits, 0 where nothing gates the light;
+    axis (K, 3): the unit world direction the light emits along (its −Z axis);
+    shaping (K, 3): θ_cutoff, θ_smoothStart (radians) and focus of ShapingAPI;
+    focus_tint (K, 3).
     """
 
     kind: np.ndarray
@@ -276,12 +287,19 @@ class Lights:
     size: np.ndarray = None
     samples: np.ndarray = None
     light_samples: int = 1
+    axis_w: np.ndarray = None
+    gate: np.ndarray = None
+    axis: np.ndarray = None
+    shaping: np.ndarray = None
+    focus_tint: np.ndarray = None
 
     def __post_init__(self):
         count = len(self.kind)
-        for name in ("axis_u", "axis_v", "normal"):
+        for name in ("axis_u", "axis_v", "axis_w", "normal", "axis", "shaping", "focus_tint"):
             if getattr(self, name) is None:
                 setattr(self, name, np.zeros((count, 3), np.float32))
+        if self.gate is None:
+            self.gate = np.zeros(count, np.int32)
         if self.size is None:
             self.size = np.zeros(count, np.float32)
         if self.samples is None:
@@ -290,6 +308,11 @@ class Lights:
     @property
     def count(self) -> int:
         return len(self.kind)
+
+    @property
+    def gated(self) -> bool:
+        """Whether some light's samples are gated (the kernels then compile the gate in)."""
+        return bool(self.gate.any())
 
     @property
     def shadow_rays(self) -> int:

@@ -33,6 +33,7 @@ OFFSET_POSITION_FRACTION = 1.0e-5
 class ShadeFeatures:
     specular: bool  # some material has ms ≠ 0
     textures: bool = False  # some material input comes from a texture, primvar or vertex colour
+    gated: bool = False     # some light is gated (one-sided classic emitters, ShapingAPI)
 
 
 @wp.func
@@ -78,7 +79,7 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
     scene's any-hit query (`cutouts.make_visible_queries`), `shadows` whether any light casts
     shadows, `physical` the units."""
     light_term = make_light_term(features)
-    sample_light = light_sampler(physical)
+    sample_light = light_sampler(physical, features.gated)
     SHADOWS, PHYSICAL = shadows, physical
 
     @wp.func

@@ -176,11 +176,11 @@ def test_other_light_types_are_warned_about_and_ignored(caplog):
     from pxr import UsdLux
 
     def setup(stage, q):
-        UsdLux.RectLight.Define(stage, "/Rect").CreateIntensityAttr(100.0)
+        UsdLux.PortalLight.Define(stage, "/Portal").CreateIntensityAttr(100.0)
     with caplog.at_level(logging.WARNING, logger="warpshade"):
         value = flat_quad_value(setup)
     np.testing.assert_allclose(value, 0.18 * 0.8, rtol=1e-5)
-    assert any("RectLight" in r.message and "/Rect" in r.message for r in caplog.records)
+    assert any("PortalLight" in r.message and "/Portal" in r.message for r in caplog.records)
 
 
 def test_invisible_lights_contribute_nothing():

@@ -352,8 +352,9 @@ def test_stage_render_settings_choose_physical_units_and_flags_override_them():
                                                      light_samples=64))
     assert not np.array_equal(from_stage, render(stage, (W, H), light_units="physical",
                                                  light_samples=16))
-    # A DiskLight is not in the classic model: the stage gets the classic headlight (Is = 1).
-    np.testing.assert_allclose(render(stage, (W, H), light_units="classic")[..., :3], 1.0)
+    # In classic units the DiskLight is a point light at its centre (Is = L, no falloff).
+    np.testing.assert_array_equal(render(stage, (W, H), light_units="classic"),
+                                  render(light_over_floor("sphere"), (W, H)))
 
 
 def test_classic_is_the_default_and_unchanged_by_the_new_settings():
@@ -408,16 +409,16 @@ def test_bad_light_attributes_name_the_prim_and_attribute(kind, attrs, message):
 def test_what_physical_units_do_not_model_is_warned_once_per_kind():
     stage = light_over_floor("disk", **{"inputs:radius": 0.5, "inputs:diffuse": 0.5})
     prim = stage.GetPrimAtPath("/Light")
-    UsdLux.ShapingAPI.Apply(prim).CreateShapingConeAngleAttr(30.0)
+    UsdLux.ShapingAPI.Apply(prim).CreateShapingIesFileAttr("profile.ies")
     UsdLux.LightAPI(prim).GetFiltersRel().AddTarget("/Filter")
-    UsdLux.CylinderLight.Define(stage, "/Tube")
+    UsdLux.PortalLight.Define(stage, "/Portal")
     notes = usd.load_scene(stage, warpshade.RenderSettings(camera="/Cam",
                                                            light_units="physical")).notes
     assert set(notes) == {
-        "light shaping (ShapingAPI cone, focus, IES) is ignored: /Light",
+        "light IES profiles (ShapingAPI ies:file) are ignored: /Light",
         "light diffuse and specular multipliers are ignored: /Light",
         "light filters are ignored: /Light",
-        "light type CylinderLight is not in the model, ignored: /Tube"}
+        "light type PortalLight is not in the model, ignored: /Portal"}
 
 
 def test_cli_flags_and_header(tmp_path, capsys):
@@ -571,8 +572,7 @@ def test_every_luxtest_root_renders_in_physical_units_with_soft_shadows(root, tm
     assert code == 0
     image = read_exr(str(out))
     assert np.isfinite(image).all() and image[..., 3].any()
-    if root != "usd/cylinder.usda":  # CylinderLight: not in the model, warned, black
-        assert image[..., :3].max() > 0.01
+    assert image[..., :3].max() > 0.01
 
 
 # --- against the float64 reference ----------------------------------------------------------------

@@ -142,13 +142,15 @@ class _Quadric:
 @dataclasses.dataclass(frozen=True)
 class _Light:
     """A point light (``position``) or a distant light (``direction`` = unit L), with
-    ``radiance`` Is = color * intensity * 2^exposure per channel."""
+    ``radiance`` Is = color * intensity * 2^exposure per channel; ``side`` (unit): a classic
+    rect or disk light lights only points P with (P - position).side > 0."""
 
     path: str
     radiance: np.ndarray
     shadowed: bool
     position: np.ndarray | None = None
     direction: np.ndarray | None = None
+    side: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -684,6 +686,17 @@ def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog,
                 world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
                 lights.append(_Light(path, _light_radiance(light_api, time), _casts_shadows(prim, time, shadows_all),
                                      position=world_from_light[3, :3].astype(np.float64)))
+            elif any(prim.IsA(t) for t in (UsdLux.RectLight, UsdLux.DiskLight, UsdLux.CylinderLight)):
+                # Classic: a point light at the centre; a rect or disk lights only the side its
+                # local -Z points to (the half-space beyond its XY plane).
+                world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
+                side = None
+                if not prim.IsA(UsdLux.CylinderLight):
+                    side = _normalize(np.cross(world_from_light[0, :3], world_from_light[1, :3]))
+                    if np.dot(side, -world_from_light[2, :3]) < 0:
+                        side = -side
+                lights.append(_Light(path, _light_radiance(light_api, time), _casts_shadows(prim, time, shadows_all),
+                                     position=world_from_light[3, :3].astype(np.float64), side=side))
             elif prim.IsA(UsdLux.DistantLight):
                 world_from_light = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time))
                 # The light shines along its local -Z, so L is its world +Z axis (row 2, row-vector).
@@ -1051,6 +1064,8 @@ def _shade(scene: _Scene, origins, directions, hit: _Hit) -> np.ndarray:
         specular[n_dot_l < 0] = 0.0
 
         lit = facing_viewer.copy()
+        if light.side is not None:
+            lit &= _dot(points - light.position, light.side) > 0
         if light.shadowed:
             # Shadow ray from P pushed along Ng to the light's side, to the light (or unbounded).
             side = np.where(_dot(ng, light_vector) >= 0, 1.0, -1.0)

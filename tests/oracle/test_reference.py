@@ -356,7 +356,7 @@ def test_unsupported_light_warns_and_adds_nothing():
     stage = Usd.Stage.CreateInMemory()
     _ortho_camera(stage, 1.0, 1.0)
     _quad(stage, "/Plane")
-    rect = UsdLux.RectLight.Define(stage, "/Panel")
+    rect = UsdLux.PortalLight.Define(stage, "/Panel")
     rect.CreateIntensityAttr(10.0)
     rect.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.0, 2.0))
     with pytest.warns(UserWarning, match="/Panel"):

@@ -2,9 +2,11 @@
 "Physical light units").
 
 Classic mode (the default):
-- SphereLight → a point light at its world position (radius ignored).
+- SphereLight, CylinderLight → a point light at its world position (sizes ignored).
+- RectLight, DiskLight → a point light at its centre lighting only the half-space its local −Z
+  axis points into (the side it emits to).
 - DistantLight → L is the light's world +Z axis (it shines along its local −Z).
-- DomeLight → adds to the ambient intensity Ia.
+- DomeLight → adds to the ambient intensity Ia (times its texture's mean, `dome`).
 - Is = color · intensity · 2^exposure, no distance falloff. Other light types: warned, ignored.
 
 Physical mode: the emitted radiance L = color · intensity · 2^exposure (· the blackbody colour of
@@ -12,10 +14,12 @@ colorTemperature when enabled), divided by the light's world area when `normaliz
 - SphereLight → a sphere of world radius r (point light of intensity I = L·π·r² with
   treatAsPoint, or radius 0);
 - RectLight, DiskLight → one-sided emitters along their local −Z (world edges / semi-axes);
+- CylinderLight → its side surface (local X axis, no caps), emitting outwards;
 - DistantLight → a cone of half-angle angle/2 around its +Z axis, of radiance L, or of
   irradiance L on a facing surface when normalized;
 - DomeLight → Ia as in classic mode.
 Shadows: ShadowAPI applied with inputs:shadow:enable true, or every light when asked.
+UsdLux.ShapingAPI (cone, softness, focus) gates any light in both units (`shaping`).
 
 USD matrices are row-vector; the `world_from_light` handed to `LightCollector.add` is already the
 column-convention 4×4 (``p_world = M @ [p, 1]``).
@@ -29,9 +33,12 @@ import numpy as np
 from pxr import UsdLux
 
 from ..errors import SceneError
-from ..scene import LIGHT_DISK, LIGHT_DISTANT, LIGHT_POINT, LIGHT_RECT, LIGHT_SPHERE, Lights
+from ..scene import (GATE_SHAPING, GATE_SIDE, LIGHT_CYLINDER, LIGHT_DISK, LIGHT_DISTANT,
+                     LIGHT_POINT, LIGHT_RECT, LIGHT_SPHERE, Lights)
 from ..settings import DEFAULT_LIGHT_SAMPLES
 from .diagnostics import Diagnostics
+from .dome import dome_texture_mean
+from .shaping import NO_SHAPING, read_shaping
 
 DOME_TYPES = {"DomeLight", "DomeLight_1"}
 
@@ -51,6 +58,9 @@ PHYSICAL_HEADLIGHT_IRRADIANCE = np.pi
 # Relative difference of a sphere light's three world axis scales above which the sphere is
 # said to be stretched (it is rendered as a sphere of their geometric mean).
 SCALE_TOLERANCE = 1e-6
+# Points over a cylinder light's circumference at which its world area is summed (the integrand
+# is smooth and periodic: the sum converges exponentially, exact for a round cross-section).
+CYLINDER_AREA_POINTS = 1024
 
 
 def light_intensity(light: UsdLux.LightAPI, time, diag: Diagnostics,
@@ -124,6 +134,7 @@ class LightCollector:
         self.light_samples = 1
         self.kind, self.vector, self.intensity, self.shadowed, self.paths = [], [], [], [], []
         self.axis_u, self.axis_v, self.normal, self.size, self.samples = [], [], [], [], []
+        self.axis_w, self.gate, self.axis, self.shaping, self.focus_tint = [], [], [], [], []
         self.ambient = np.zeros(3, np.float64)
 
     def add(self, prim, world_from_light: np.ndarray) -> None:
@@ -141,7 +152,13 @@ class LightCollector:
         self._pending = []
 
     def _append(self, prim, kind, vector, intensity, axis_u=(0, 0, 0), axis_v=(0, 0, 0),
-                normal=(0, 0, 0), size=0.0, samples=1, path=None) -> None:
+                normal=(0, 0, 0), size=0.0, samples=1, path=None, axis_w=(0, 0, 0), gate=0,
+                axis=(0, 0, 0)) -> None:
+        self.axis_w.append(np.asarray(axis_w, np.float64))
+        self.gate.append(int(gate))
+        self.axis.append(np.asarray(axis, np.float64))
+        self.shaping.append(np.asarray(NO_SHAPING, np.float64))
+        self.focus_tint.append(np.zeros(3, np.float64))
         self.kind.append(kind)
         self.vector.append(np.asarray(vector, np.float64))
         self.intensity.append(np.asarray(intensity, np.float64))
@@ -157,11 +174,9 @@ class LightCollector:
         self.paths.append(path or str(prim.GetPath()))
 
     def _dome(self, prim, is_) -> None:
-        texture = prim.GetAttribute("inputs:texture:file")
-        if texture and texture.Get(self._time):
-            self._diag.warn("dome light textures are ignored (uniform ambient)",
-                            str(prim.GetPath()))
-        self.ambient += is_
+        """Ia += Is, times the solid-angle mean of the dome's texture when it has one."""
+        mean = dome_texture_mean(prim, self._time, self._diag)
+        self.ambient += is_ if mean is None else is_ * mean
 
     def _add(self, prim, world_from_light: np.ndarray, samples: int) -> None:
         """One light prim in the units in effect: its type's reader in `READERS`."""
@@ -184,7 +199,26 @@ class LightCollector:
                 self._diag.warn("lights with a degenerate (zero-scale) transform are ignored",
                                 path)
                 return
+        count = len(self.kind)
         reader(self, prim, light, value, world_from_light, samples)
+        if len(self.kind) > count:
+            self._shape(prim, world_from_light)
+
+    def _shape(self, prim, world_from_light) -> None:
+        """ShapingAPI on the light just appended: the gate's cone and focus about its emission
+        axis (`warpshade.usd.shaping`)."""
+        shaping = read_shaping(prim, self._time, self._diag)
+        if shaping is None:
+            return
+        (cutoff, start, focus), tint = shaping
+        if not self.axis[-1].any():
+            axis = world_from_light[:3, :3] @ [0.0, 0.0, -1.0]
+            if not np.linalg.norm(axis) > 0:
+                return  # a degenerate transform: no axis (the light is warned about)
+            self.axis[-1] = _unit(axis)
+        self.gate[-1] |= GATE_SHAPING
+        self.shaping[-1] = np.array([cutoff, start, focus])
+        self.focus_tint[-1] = tint
 
     def _sphere(self, prim, light, value, world_from_light, samples) -> None:
         """Classic: a point light at the sphere's centre, Is = `value` (the radius ignored).
@@ -220,12 +254,59 @@ class LightCollector:
                      samples=samples)
 
     def _rect(self, prim, light, value, world_from_light, samples) -> None:
-        """Physical: a one-sided rectangle of radiance `value` (see `_area`)."""
+        """Classic: a point light at its centre lighting its −Z side (`_one_sided_point`).
+        Physical: a one-sided rectangle of radiance `value` (see `_area`)."""
+        if not self.physical:
+            self._one_sided_point(prim, value, world_from_light)
+            return
         self._area(prim, "RectLight", light, value, world_from_light, samples)
 
     def _disk(self, prim, light, value, world_from_light, samples) -> None:
-        """Physical: a one-sided disk of radiance `value` (see `_area`)."""
+        """Classic: as a rect. Physical: a one-sided disk of radiance `value` (see `_area`)."""
+        if not self.physical:
+            self._one_sided_point(prim, value, world_from_light)
+            return
         self._area(prim, "DiskLight", light, value, world_from_light, samples)
+
+    def _one_sided_point(self, prim, value, world_from_light) -> None:
+        """Classic rect and disk lights: a point light of Is = `value` at the centre, lighting
+        only the half-space the light's local −Z axis points into (bounded by its XY plane)."""
+        linear = world_from_light[:3, :3]
+        normal = np.cross(linear[:, 0], linear[:, 1])
+        down = linear @ [0.0, 0.0, -1.0]
+        if not np.linalg.norm(normal) > 0:
+            self._diag.warn("rect and disk lights with a degenerate transform are ignored",
+                            str(prim.GetPath()))
+            return
+        normal = _unit(normal if np.dot(normal, down) >= 0 else -normal)
+        self._append(prim, LIGHT_POINT, world_from_light[:3, 3], value, gate=GATE_SIDE,
+                     axis=normal)
+
+    def _cylinder(self, prim, light, value, world_from_light, samples) -> None:
+        """Classic: a point light at its centre, Is = `value`. Physical: the side surface of
+        radiance `value` around its local X axis (length, radius), emitting outwards; the
+        area that `normalize` divides by is summed over the circumference."""
+        centre = world_from_light[:3, 3]
+        if not self.physical:
+            self._append(prim, LIGHT_POINT, centre, value)
+            return
+        cylinder = UsdLux.CylinderLight(prim)
+        length = _finite(prim, cylinder.GetLengthAttr(), self._time, minimum=0.0)
+        radius = _finite(prim, cylinder.GetRadiusAttr(), self._time, minimum=0.0)
+        linear = world_from_light[:3, :3]
+        axis = linear @ [length, 0.0, 0.0]
+        radial_v, radial_w = linear @ [0.0, radius, 0.0], linear @ [0.0, 0.0, radius]
+        phi = 2.0 * np.pi * (np.arange(CYLINDER_AREA_POINTS) + 0.5) / CYLINDER_AREA_POINTS
+        tangents = 2.0 * np.pi * (np.cos(phi)[:, None] * radial_w
+                                  - np.sin(phi)[:, None] * radial_v)
+        area = float(np.linalg.norm(np.cross(tangents, axis), axis=1).mean())
+        if not area > 0:
+            self._diag.warn("cylinder lights of zero area deliver no light, ignored",
+                            str(prim.GetPath()))
+            return
+        radiance = value / area if self._normalize(light) else value
+        self._append(prim, LIGHT_CYLINDER, centre, self._clamp(prim, radiance), axis_u=axis,
+                     axis_v=radial_v, axis_w=radial_w, size=area, samples=samples)
 
     def _area(self, prim, type_name, light, radiance, world_from_light, samples) -> None:
         """A rect or disk light: world edge vectors or semi-axes, emitting along local −Z."""
@@ -305,12 +386,6 @@ class LightCollector:
     def _warn_unmodelled(self, prim, light: UsdLux.LightAPI) -> None:
         """What physical mode does not model, once per kind."""
         path = str(prim.GetPath())
-        if prim.HasAPI(UsdLux.ShapingAPI):
-            shaping = UsdLux.ShapingAPI(prim)
-            attrs = (shaping.GetShapingConeAngleAttr(), shaping.GetShapingFocusAttr(),
-                     shaping.GetShapingIesFileAttr())
-            if any(a.HasAuthoredValue() for a in attrs):
-                self._diag.warn("light shaping (ShapingAPI cone, focus, IES) is ignored", path)
         for attr in (light.GetDiffuseAttr(), light.GetSpecularAttr()):
             value = attr.Get(self._time)
             if value is not None and value != 1.0:
@@ -364,6 +439,11 @@ class LightCollector:
             size=np.asarray(self.size, np.float32),
             samples=np.asarray(self.samples, np.int32),
             light_samples=self.light_samples,
+            axis_w=rows(self.axis_w),
+            gate=np.asarray(self.gate, np.int32),
+            axis=rows(self.axis),
+            shaping=rows(self.shaping),
+            focus_tint=rows(self.focus_tint),
         )
 
 
@@ -373,6 +453,7 @@ class LightCollector:
 READERS = {
     "SphereLight": (LightCollector._sphere, ("classic", "physical")),
     "DistantLight": (LightCollector._distant, ("classic", "physical")),
-    "RectLight": (LightCollector._rect, ("physical",)),
-    "DiskLight": (LightCollector._disk, ("physical",)),
+    "RectLight": (LightCollector._rect, ("classic", "physical")),
+    "DiskLight": (LightCollector._disk, ("classic", "physical")),
+    "CylinderLight": (LightCollector._cylinder, ("classic", "physical")),
 }
