@@ -3,9 +3,10 @@ $WARPSHADE_SHARED_SCENES) in classic and in physical light units, every light ca
 
     .venv/bin/python scripts/physical_lights.py [--size 240] [--spp 4] [--light-samples 16]
 
-Top row classic (Is, no falloff; RectLight and DiskLight are not in that model, so those stages
-get the headlight), bottom row physical (inverse square, sizes, soft shadows of the small tilted
-card). One frame per scene, chosen where the light is largest.
+Top row classic (Is, no falloff; rect, disk and cylinder lights are point lights at their centre,
+rect and disk lighting only their −Z side), bottom row physical (inverse square, sizes, soft
+shadows of the small tilted card). One frame per scene, chosen where the light is largest, and a
+ShapingAPI spot (cone 45°, softness 0.5) in both units.
 """
 from __future__ import annotations
 
@@ -26,9 +27,12 @@ SCENES = Path(os.environ.get("WARPSHADE_SHARED_SCENES", ROOT.parent / "shared" /
 import warpshade  # noqa: E402
 from warpshade.film import tone_map  # noqa: E402
 
-# (root layer, frame, caption): radius 0.5, width 2, radius 0.5, angle 80°.
+# (root layer, frame, caption): radius 0.5, width 2, radius 0.5, radius 0.5, angle 80°, and
+# the sphere light's ShapingAPI cone of 45°, softness 0.5.
 PANELS = [("sphere", 10, "SphereLight r = 0.5"), ("rect", 10, "RectLight 2 × 2"),
-          ("disk", 10, "DiskLight r = 0.5"), ("distant", 15, "DistantLight angle 80°")]
+          ("disk", 10, "DiskLight r = 0.5"), ("cylinder", 10, "CylinderLight r = 0.5"),
+          ("distant", 15, "DistantLight angle 80°"),
+          ("sphere", 28, "SphereLight, ShapingAPI\ncone 45°, softness 0.5")]
 
 
 def main(argv=None) -> int:

@@ -24,8 +24,9 @@ a white Lambertian surface reflects (the cosine is in E_i already).
 
 Gated lights, in both units (docs/contract.md, "Light shaping"): a light's `gate` says what
 multiplies its samples' weight besides: the half-space its emitter faces (classic rect and disk
-lights, point lights at their centre) and UsdLux.ShapingAPI's cone and focus. A scene without
-them compiles the samplers without the gate (`light_sampler(physical, gated=False)`).
+lights, point lights at their centre) and UsdLux.ShapingAPI's cone and focus
+(`emission_gate`, which the shading loop applies; a scene without gated lights compiles
+without it).
 
 Adding a light type: its sampling here (a branch of the sampler of each units it is read in)
 and its reading in `warpshade.usd.lights`.
@@ -251,31 +252,10 @@ def emission_gate(lights: LightData, k: int, p: wp.vec3, s: LightSample) -> wp.v
     return factor
 
 
-@wp.func
-def sample_classic_gated(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
-                         u: wp.vec2) -> LightSample:
-    """`sample_classic` times the light's `emission_gate`."""
-    s = sample_classic(lights, k, p, n, u)
-    if lights.gate[k] != 0:
-        s.weight = wp.cw_mul(s.weight, emission_gate(lights, k, p, s))
-    return s
-
-
-@wp.func
-def sample_physical_gated(lights: LightData, k: int, p: wp.vec3, n: wp.vec3,
-                          u: wp.vec2) -> LightSample:
-    """`sample_physical` times the light's `emission_gate`."""
-    s = sample_physical(lights, k, p, n, u)
-    if lights.gate[k] != 0:
-        s.weight = wp.cw_mul(s.weight, emission_gate(lights, k, p, s))
-    return s
-
-
-def light_sampler(physical: bool, gated: bool = False):
+def light_sampler(physical: bool):
     """The sampler of the units in effect (classic delta lights, or physical samples), one
-    signature: (lights, k, p, n, u) -> LightSample; `gated` when some light has a gate."""
-    if gated:
-        return sample_physical_gated if physical else sample_classic_gated
+    signature: (lights, k, p, n, u) -> LightSample. The shading loop applies `emission_gate`
+    to the samples of gated lights."""
     return sample_physical if physical else sample_classic
 
 

@@ -7,7 +7,8 @@ applies) adding, per RGB channel,
 unless a shadow ray finds something between the point and the light. Diffuse and specular are 0
 where V·N < 0; specular is also 0 where L·N < 0. In classic units a light is one sample of
 W = Is, c = max(0, N·L); in physical units (docs/contract.md, "Physical light units") sample i
-brings W = E_i/(π·samples), c = 1 (the irradiance E_i holds the receiver's cosine).
+brings W = E_i/(π·samples), c = 1 (the irradiance E_i holds the receiver's cosine). A gated
+light's W is multiplied by its `lights.emission_gate` (one-sided classic emitters, ShapingAPI).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import dataclasses
 import warp as wp
 
 from .accel import GeometryData
-from .lights import UNBOUNDED, LightData, LightSample, light_sampler
+from .lights import UNBOUNDED, LightData, LightSample, emission_gate, light_sampler
 from .materials import MaterialData
 from .sampling import stratified_point
 from .surface import Surface, SurfaceData
@@ -79,8 +80,8 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
     scene's any-hit query (`cutouts.make_visible_queries`), `shadows` whether any light casts
     shadows, `physical` the units."""
     light_term = make_light_term(features)
-    sample_light = light_sampler(physical, features.gated)
-    SHADOWS, PHYSICAL = shadows, physical
+    sample_light = light_sampler(physical)
+    SHADOWS, PHYSICAL, GATED = shadows, physical, features.gated
 
     @wp.func
     def shadowed(g: GeometryData, a: SurfaceData, materials: MaterialData,
@@ -123,6 +124,11 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
                     y = wp.randf(rng)
                     u = stratified_point(i, nx, ny, x, y)
                 s = sample_light(lights, k, surface.p, surface.n, u)
+                if wp.static(GATED):
+                    # One-sided classic emitters and ShapingAPI (docs/contract.md, "Light
+                    # shaping").
+                    if lights.gate[k] != 0:
+                        s.weight = wp.cw_mul(s.weight, emission_gate(lights, k, surface.p, s))
                 term = light_term(materials, surface, s)
                 if wp.static(SHADOWS):
                     # Only a sample that would add something needs a shadow ray (about half of

@@ -25,7 +25,9 @@ USD matrices are row-vector; the `world_from_light` handed to `LightCollector.ad
 column-convention 4×4 (``p_world = M @ [p, 1]``).
 
 Each UsdLux type has one reader (`READERS`, at the end) that maps it onto the model in either
-units; adding a light type adds its reader there and its sampling in `warpshade.lights`.
+units; adding a light type adds its reader there and its sampling in `warpshade.lights`. (Over
+400 lines for that reason: every light type reads in one place, in both units; what applies to
+any light, ShapingAPI, and the dome's texture are in `shaping` and `dome`.)
 """
 from __future__ import annotations
 
