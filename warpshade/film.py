@@ -7,6 +7,7 @@ fsynced, then renamed into place, so an interrupted render never leaves a partia
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import struct
 import tempfile
@@ -19,7 +20,7 @@ from . import __version__
 from .camera import camera_matrices
 from .errors import WarpshadeError
 from .scene import Scene
-from .settings import RenderSettings
+from .settings import ID_AOVS, RenderSettings
 
 
 @contextlib.contextmanager
@@ -55,7 +56,8 @@ def atomic_path(path: str):
 # AOV channel names, as OpenEXR and compositors expect them.
 AOV_CHANNELS = {"depth": ("Z",), "normal": ("N.x", "N.y", "N.z"),
                 "albedo": ("albedo.R", "albedo.G", "albedo.B"), "position": ("P.x", "P.y", "P.z"),
-                "primId": ("primId",), "instanceId": ("instanceId",)}
+                "primId": ("primId",), "instanceId": ("instanceId",),
+                "semantic": ("semantic",)}
 
 
 def aov_channels(aovs: dict, half: set[str] = frozenset()) -> dict:
@@ -63,7 +65,7 @@ def aov_channels(aovs: dict, half: set[str] = frozenset()) -> dict:
     `half` (ids are always float32: float16 holds integers exactly only up to 2048)."""
     channels = {}
     for name, array in aovs.items():
-        dtype = np.float16 if name in half and "Id" not in name else np.float32
+        dtype = np.float16 if name in half and name not in ID_AOVS else np.float32
         planes = array[..., None] if array.ndim == 2 else array
         for k, channel in enumerate(AOV_CHANNELS[name]):
             channels[channel] = np.ascontiguousarray(planes[..., k], dtype=dtype)
@@ -75,10 +77,14 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
     stage, camera, time and sampling that made it. Nothing that varies between runs (no
     timings), so the same command writes the same bytes."""
     world_to_camera, world_to_ndc = camera_matrices(scene)
-    units = {}
+    extra = {}
+    if scene.semantics is not None and "semantic" in settings.aovs:
+        # The semantic AOV's index → label table (docs/contract.md, "AOVs").
+        extra = {"warpshade:semanticTaxonomy": scene.semantics.taxonomy,
+                 "warpshade:semanticLabels": json.dumps(list(scene.semantics.labels))}
     if scene.lights.physical:  # classic headers stay as they were
-        units = {"warpshade:lightUnits": "physical",
-                 "warpshade:lightSamples": str(scene.lights.light_samples)}
+        extra.update({"warpshade:lightUnits": "physical",
+                      "warpshade:lightSamples": str(scene.lights.light_samples)})
     return {
         "worldToCamera": world_to_camera,
         "worldToNDC": world_to_ndc,
@@ -90,7 +96,7 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
         "warpshade:sampler": settings.sampler,
         "warpshade:seed": str(settings.seed),
         "warpshade:shadows": "all" if settings.shadows else "ShadowAPI",
-        **units,
+        **extra,
     }
 
 

@@ -356,4 +356,7 @@ class Renderer:
                 "primId": aov.prim.numpy().reshape(shape),
                 "instanceId": aov.instance.numpy().reshape(shape),
             }
+            if self.scene.semantics is not None:
+                # The label index of each pixel's gprim (docs/contract.md, "AOVs").
+                self.aovs["semantic"] = self.scene.semantics.of_prims(self.aovs["primId"])
         return image.numpy().reshape(height, width, 4)

@@ -357,6 +357,7 @@ class Scene:
     textures: Textures = None
     instances: Instances = None
     round_cones: RoundCones = None  # Points and BasisCurves
+    semantics: object = None  # usd.semantics.Semantics, when the semantic AOV is asked for
     notes: list[str] = dataclasses.field(default_factory=list)  # what was decided for the user
 
     @property

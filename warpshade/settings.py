@@ -32,7 +32,9 @@ DEFAULT_MAX_RAYS = 20_000_000_000
 DEFAULT_TILE_ROWS = 16
 SAMPLERS = ("stratified", "random")
 PURPOSES = ("default", "render", "proxy", "guide")
-AOVS = ("depth", "normal", "albedo", "position", "primId", "instanceId")
+AOVS = ("depth", "normal", "albedo", "position", "primId", "instanceId", "semantic")
+# AOVs that hold indices: always float32 (float16 holds integers exactly only up to 2048).
+ID_AOVS = ("primId", "instanceId", "semantic")
 # Light units (docs/contract.md): "classic" is the contract's Is with no falloff; "physical" is
 # the irradiance UsdLux lights deliver ("Physical light units").
 LIGHT_UNITS = ("classic", "physical")
@@ -118,10 +120,13 @@ class RenderSettings:
         flag="--purposes", metavar="LIST", choices=PURPOSES, low=1)
     aovs: tuple[str, ...] = _setting(
         (), "names", "outputs beside the colour: depth, normal, albedo, position, primId, "
-        "instanceId", flag="--aov", metavar="NAME[:half]", choices=AOVS)
+        "instanceId, semantic", flag="--aov", metavar="NAME[:half]", choices=AOVS)
     half_aovs: tuple[str, ...] = _setting(
         (), "names", "those of the AOVs written as half floats (ids stay float32)",
         choices=AOVS)
+    semantic_taxonomy: str = _setting(
+        "class", "text", "the UsdSemantics.LabelsAPI taxonomy the semantic AOV reads",
+        flag="--semantic-taxonomy", metavar="NAME")
     default_light: bool = _setting(True, "bool", "light a stage that has no lights with a "
                                    "headlight", flag="--no-default-light")
     light_units: str | None = _setting(

@@ -18,7 +18,7 @@ SOURCE_NAMES = {
     "normal": "normal", "N": "normal",
     "albedo": "albedo", "diffuseColor": "albedo",
     "position": "position", "P": "position",
-    "primId": "primId", "instanceId": "instanceId",
+    "primId": "primId", "instanceId": "instanceId", "semantic": "semantic",
 }
 HALF_TYPES = {"half", "half2", "half3", "half4", "color3h", "color4h", "normal3h", "point3h"}
 

@@ -21,6 +21,7 @@ from .opening import first_line
 from .points import read_points
 from .round_cones import move_part, pack
 from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
+from .semantics import SemanticLabels
 from .shapes import SHAPE_TYPES, read_shape
 from .skinning import Skinning
 from .tet_meshes import read_tet_mesh
@@ -145,6 +146,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                  lights=walk.lights.build(origin), camera=camera, resolution=resolution,
                  prim_paths=walk.prim_paths, bounds=(lower - origin, upper - origin),
                  origin=origin, time=None if time.IsEarliestTime() else time.GetValue(),
+                 semantics=walk.semantics.build(len(walk.prim_paths)),
                  notes=diag.lines())
 
 
@@ -163,6 +165,7 @@ class _Traversal:
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
         self.skinning: Skinning | None = None  # made at the first SkelRoot
+        self.semantics = SemanticLabels(settings, time, diag)  # read if the AOV is asked for
         self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
         self.round_parts = []  # (RoundConePart, prim index): Points and BasisCurves
         self.cameras, self.settings_prims = [], []
@@ -286,18 +289,21 @@ class _Traversal:
         if to_world is not None:
             part = transform_part(part, to_world)
         part = dataclasses.replace(part, instance=instance)
-        index = self._prim_id(str(prim.GetPath()))
+        index = self._prim_id(prim)
         if isinstance(part, MeshPart):
             self.mesh_parts.append(part)
             self.part_prims.append(index)
         else:
             self.shape_parts.append((part, index))
 
-    def _prim_id(self, path: str) -> int:
-        """The gprim's index into prim_paths (instances of one prototype share it)."""
+    def _prim_id(self, prim, drawn_as=None) -> int:
+        """The gprim's index into prim_paths (instances of one prototype share it); its
+        semantic label is read on `drawn_as` (an instance proxy of it) when given."""
+        path = str(prim.GetPath())
         if path not in self._prim_index:
             self._prim_index[path] = len(self.prim_paths)
             self.prim_paths.append(path)
+        self.semantics.note(self._prim_index[path], drawn_as or prim)
         return self._prim_index[path]
 
     def _round_cones(self, prim, to_world, instance: int) -> None:
@@ -314,7 +320,7 @@ class _Traversal:
         if to_world is not None:
             part = move_part(part, to_world)
         part = dataclasses.replace(part, instance=instance)
-        self.round_parts.append((part, self._prim_id(str(prim.GetPath()))))
+        self.round_parts.append((part, self._prim_id(prim)))
 
     def _instancer(self, prim, to_world) -> None:
         """Flatten a UsdGeom.PointInstancer: every visible instance of every prototype."""
@@ -390,15 +396,12 @@ class _Traversal:
         part = self._read(prim, binding_prim)
         if part is None:
             return
-        path = str(prim.GetPath())
-        key = (path, self._material_rows(prim, binding_prim or prim))
+        index = self._prim_id(prim, binding_prim)
+        key = (str(prim.GetPath()), self._material_rows(prim, binding_prim or prim))
         if key not in self._proto_index:  # one prototype per mesh and material assignment
             self._proto_index[key] = len(self.proto_parts)
             self.proto_parts.append(part)
-            if path not in self._prim_index:
-                self._prim_index[path] = len(self.prim_paths)
-                self.prim_paths.append(path)
-            self.proto_prims.append(self._prim_index[path])
+            self.proto_prims.append(index)
         self.instances.append((self._proto_index[key], world_from_stage, instance))
 
     def _native_instance(self, prim) -> bool:
