@@ -34,8 +34,10 @@ def latlong_mean(texels: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _file_mean(path: str, mtime: float, size: int) -> np.ndarray:
-    return latlong_mean(load_image(path, "auto"))
+def _file_mean(resolved: str, mtime: float, size: int) -> np.ndarray:
+    """The mean of a resolved image (a file, or a .usdz member), cached while the file (the
+    package) keeps its time and size."""
+    return latlong_mean(load_image(resolved, "auto")[..., :3])
 
 
 def dome_texture_mean(prim, time, diag) -> np.ndarray | None:
@@ -51,13 +53,13 @@ def dome_texture_mean(prim, time, diag) -> np.ndarray | None:
     if layout not in LATLONG_FORMATS:
         diag.warn(f"dome light textures of format {layout} are ignored (uniform ambient)", path)
         return None
-    resolved = asset.resolvedPath
-    if not resolved or not os.path.isfile(resolved):
+    resolved = asset.resolvedPath  # through Ar: a file, or a member of a .usdz package
+    if not resolved:
         diag.warn("dome light textures that cannot be found are ignored (uniform ambient)",
                   f"{path} ({asset.path})")
         return None
     try:
-        stat = os.stat(resolved)
+        stat = os.stat(resolved.split("[", 1)[0])
         return _file_mean(resolved, stat.st_mtime, stat.st_size)
     except (OSError, ValueError) as error:
         diag.warn("dome light textures that cannot be read are ignored (uniform ambient)",
