@@ -3,10 +3,13 @@ routes_jobs.py, routes_workers.py), typed request models that reject unknown fie
 errors as one line naming the field:
 ``{"detail": "resolution: 16384x16384 at 64 spp is 17179869184 samples a frame, ..."}``.
 
-OpenAPI is served at /openapi.json (and /docs), Prometheus metrics at /metrics, the web
-dashboard at / (static files from service/dashboard/ that use only the /v1 API). When the
-settings carry a token, every /v1 route and /metrics require ``Authorization: Bearer
-<token>``; /healthz and the dashboard's static files never do.
+OpenAPI is served at /openapi.json (no /docs: no page of scripts from elsewhere), declaring
+every error it answers (api_errors.py), Prometheus metrics at /metrics, the web dashboard at
+/ (static files from service/dashboard/ that use only the /v1 API), and /healthz, which
+checks the job store (200, or 503 saying what is wrong). When the settings carry a token,
+every /v1 route and /metrics require ``Authorization: Bearer <token>``; /healthz and the
+dashboard's static files never do. Without one, only loopback hosts and the service's own
+pages are answered (same_origin.py).
 """
 from __future__ import annotations
 
@@ -14,19 +17,19 @@ import hmac
 from pathlib import Path
 
 from fastapi import Depends, FastAPI, HTTPException
-from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from warpshade import __version__
 
-from . import metrics, routes_jobs, routes_scenes, routes_workers
-from .errors import Conflict, InvalidRequest, NotFound
+from . import api_errors, metrics, routes_jobs, routes_scenes, routes_workers
+from .api_errors import EVERY_ROUTE, RETRY_AFTER
 from .routes_jobs import format_log  # noqa: F401 - public: the text of a frame's log
+from .same_origin import SameOrigin
 from .settings import ServiceSettings
-from .store import JobStore, open_store
+from .store import JobStore, open_store, store_unavailable
 
 DASHBOARD = Path(__file__).with_name("dashboard")
 # The dashboard runs only its own script and styles, talks only to this server, and shows
@@ -38,6 +41,7 @@ DASHBOARD_POLICY = ("default-src 'self'; img-src 'self' blob:; object-src 'none'
 class Health(BaseModel):
     ok: bool
     version: str
+    detail: str | None = Field(None, description="what is wrong with the job store (503)")
 
 
 # -- the app --------------------------------------------------------------------------------
@@ -49,29 +53,45 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
     settings.scenes_dir.mkdir(parents=True, exist_ok=True)
     settings.outputs_dir.mkdir(parents=True, exist_ok=True)
     store = store or open_store(settings)
-    app = FastAPI(title="warpshade", version=__version__,
+    app = FastAPI(title="warpshade", version=__version__, docs_url=None, redoc_url=None,
                   description="Render USD stages to EXR frames: submit jobs, watch them, fetch "
                               "the frames.")
     app.state.settings, app.state.store = settings, store
-    _install_error_handlers(app)
+    api_errors.install(app)
     app.add_middleware(BodyLimit, limit=settings.max_json_bytes, streamed=("/v1/scenes",))
+    if settings.token is None:  # outermost: refused before any body is read
+        app.add_middleware(SameOrigin)
     auth = [Depends(_token_check(settings.token))]
-    app.include_router(routes_scenes.router(settings, store), prefix="/v1", dependencies=auth)
-    app.include_router(routes_jobs.router(settings, store, on_queued or (lambda job_id: None)),
-                       prefix="/v1", dependencies=auth)
-    app.include_router(routes_workers.router(settings, store), prefix="/v1", dependencies=auth)
+    for routes in (routes_scenes.router(settings, store),
+                   routes_jobs.router(settings, store, on_queued or (lambda job_id: None)),
+                   routes_workers.router(settings, store)):
+        app.include_router(routes, prefix="/v1", dependencies=auth, responses=EVERY_ROUTE)
 
     @app.get("/metrics", response_class=PlainTextResponse, tags=["health"],
-             dependencies=auth, responses={200: {"content": {"text/plain": {}}}})
+             dependencies=auth, responses={200: {"content": {"text/plain": {}}}, **{
+                 s: EVERY_ROUTE[s] for s in (401, 403, 503)}})
     def metrics_route():
         """Prometheus metrics (text format 0.0.4): queue depth, frames by state, render
         seconds histogram, rays per second, workers alive. Needs the token when one is set."""
         return PlainTextResponse(metrics.render(store, settings.lease_ttl),
                                  media_type="text/plain; version=0.0.4; charset=utf-8")
 
-    @app.get("/healthz", response_model=Health, tags=["health"])
-    def healthz() -> Health:
-        store.frame_counts([])  # the store answers
+    @app.get("/healthz", response_model=Health, response_model_exclude_none=True,
+             tags=["health"], responses={
+        403: EVERY_ROUTE[403], 503: {"model": Health, "description": "the job store cannot "
+                                                                     "serve"}})
+    def healthz():
+        """200 when the job store answers, is migrated, and (SQLite) is the file serve
+        opened and passes its quick_check; else 503 saying why."""
+        try:
+            store.check_health()
+        except Exception as error:  # noqa: BLE001 - classified; anything else is raised
+            reason = store_unavailable(error)
+            if reason is None:
+                raise
+            return JSONResponse(status_code=503, headers={"Retry-After": str(RETRY_AFTER)},
+                                content=Health(ok=False, version=__version__,
+                                               detail=f"job store: {reason}").model_dump())
         return Health(ok=True, version=__version__)
 
     @app.get("/", response_class=FileResponse, include_in_schema=False)
@@ -135,41 +155,3 @@ def _token_check(token: str | None):
                                 headers={"WWW-Authenticate": "Bearer"})
 
     return check
-
-
-def _install_error_handlers(app: FastAPI) -> None:
-    @app.exception_handler(RequestValidationError)
-    async def invalid(_request, error: RequestValidationError):
-        problems = []
-        status = 422
-        for item in error.errors():
-            loc = [str(p) for p in item.get("loc", ())]
-            kind = item.get("type", "")
-            if kind == "json_invalid":
-                status = 400
-                problems.append(("body", f"malformed JSON ({item.get('ctx', {}).get('error', item['msg'])}"
-                                         f" at position {loc[-1] if len(loc) > 1 else '?'})"))
-                continue
-            where = loc[1:] if loc and loc[0] in ("body", "query", "path", "header") else loc
-            field = ".".join(where) if where else (loc[0] if loc else "body")
-            message = "unknown field" if kind == "extra_forbidden" else item["msg"]
-            if kind == "model_attributes_type":
-                field, message = "body", "must be a JSON object"
-            problems.append((field, message))
-        first = problems[0] if problems else ("body", "invalid request")
-        return JSONResponse(status_code=status, content={
-            "detail": f"{first[0]}: {first[1]}",
-            "errors": [{"field": f, "message": m} for f, m in problems]})
-
-    @app.exception_handler(InvalidRequest)
-    async def invalid_field(_request, error: InvalidRequest):
-        return JSONResponse(status_code=422, content={
-            "detail": str(error), "errors": [{"field": error.field, "message": error.reason}]})
-
-    @app.exception_handler(NotFound)
-    async def not_found(_request, error: NotFound):
-        return JSONResponse(status_code=404, content={"detail": str(error)})
-
-    @app.exception_handler(Conflict)
-    async def conflict(_request, error: Conflict):
-        return JSONResponse(status_code=409, content={"detail": str(error)})

@@ -1,6 +1,11 @@
 """The API's jobs: submit (POST /v1/jobs), list, inspect, cancel, pause, resume, retry, and
 each frame's state, attempts, EXR, preview and log.
 
+A submit with an ``Idempotency-Key`` header creates its job once: a retry of the same
+request under the key (after a timeout, a 503) answers 200 with the job the first created.
+Path ids are bounded (job ids 1.., frames 0.., both up to 2^31 - 1, what either database
+holds): beyond, a 422 naming the field.
+
 The request model's render fields are generated from the settings table
 (warpshade/settings.py, the rows a job carries), so that POST /v1/jobs takes exactly what
 `warpshade submit` and `warpshade render` take, with the same defaults and bounds, and answers
@@ -8,10 +13,14 @@ a value out of bounds with a 422 naming the field.
 """
 from __future__ import annotations
 
+import errno
+import hashlib
+import json
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Header, Query
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, PlainTextResponse, Response
 from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt,
                       StrictStr, create_model)
@@ -20,7 +29,8 @@ from warpshade.frames import FRAMESPEC_FORMS
 from warpshade.settings import JOB_SETTINGS, MAX_SIDE, SETTINGS, Setting
 
 from . import jobs as jobspec
-from .errors import NotFound
+from .api_errors import BY_ID, CONFLICTS, SUBMIT, WRITES
+from .errors import InvalidRequest, NotFound
 from .previews import preview_png
 from .routes_scenes import uploaded_scene
 from .settings import ServiceSettings
@@ -28,6 +38,17 @@ from .store import ATTEMPT_STATES, FRAME_STATES, JOB_STATES, SUCCEEDED, JobStore
 
 # Longest text a request field takes (a scene path, a camera path).
 MAX_TEXT = 4096
+# Text fields take no control characters (a NUL is no path and no PostgreSQL text).
+NO_CONTROL = r"^[^\x00-\x1f\x7f]*$"
+# Ids as both databases store them (32-bit INTEGER).
+MAX_ID = 2 ** 31 - 1
+JobId = Annotated[int, PathParam(ge=1, le=MAX_ID, description="a job's id")]
+FrameNumber = Annotated[int, PathParam(ge=0, le=MAX_ID, description="a frame of the job")]
+IdempotencyKey = Annotated[Optional[str], Header(
+    alias="Idempotency-Key", min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$",
+    description="any printable ASCII text, e.g. a UUID: a retry of the same request under "
+                "the same key returns the job the first created (200) instead of "
+                "another; another request under a used key is a 409")]
 
 
 # -- request and response models ------------------------------------------------------------
@@ -45,7 +66,8 @@ def setting_field(row: Setting) -> tuple[object, object]:
     elif row.kind == "bool":
         annotation = StrictBool
     elif row.kind == "text":
-        annotation = Annotated[StrictStr, Field(min_length=1, max_length=MAX_TEXT)]
+        annotation = Annotated[StrictStr, Field(min_length=1, max_length=MAX_TEXT,
+                                                pattern=NO_CONTROL)]
     elif row.kind == "choice":
         annotation = Literal[row.choices]
     elif row.kind == "names":
@@ -64,17 +86,18 @@ def setting_field(row: Setting) -> tuple[object, object]:
 JobRequest = create_model(
     "JobRequest", __config__=ConfigDict(extra="forbid"),
     __doc__="A render job: one scene, a frame list, the settings every frame shares.",
-    scene=(StrictStr, Field(min_length=1, max_length=MAX_TEXT, description=(
+    scene=(StrictStr, Field(min_length=1, max_length=MAX_TEXT, pattern=NO_CONTROL, description=(
         "an uploaded scene id (POST /v1/scenes) or a path relative to the server's "
         "--scene-root"))),
-    frames=(StrictStr, Field("1", max_length=1000, description=(
+    frames=(StrictStr, Field("1", max_length=1000, pattern=NO_CONTROL, description=(
         f"whole frames (USD time codes) from 0, a FRAMESPEC: {FRAMESPEC_FORMS}"))),
     **{name: setting_field(SETTINGS[name]) for name in JOB_SETTINGS},
     priority=(StrictInt, Field(0, ge=-1000, le=1000, description=(
         "higher first; equal priorities first come first"))),
-    name=(Optional[StrictStr], Field(None, max_length=200, description=(
+    name=(Optional[StrictStr], Field(None, max_length=200, pattern=NO_CONTROL, description=(
         "output file name; default: the scene's stem"))),
-    output=(StrictStr, Field(jobspec.DEFAULT_OUTPUT, max_length=1000, description=(
+    output=(StrictStr, Field(jobspec.DEFAULT_OUTPUT, max_length=1000, pattern=NO_CONTROL,
+                             description=(
         "frame path template under DIR/outputs: the frame as #### or $F4 (as for "
         "`warpshade render -o`) or {frame}; also {job} and {name}"))),
     paused=(StrictBool, Field(False, description=(
@@ -179,58 +202,75 @@ def router(settings: ServiceSettings, store: JobStore, on_queued) -> APIRouter:
         job = store.job(job_id)
         return view(job, store.frame_counts([job_id]).get(job_id, {}), detail=True)
 
-    @router.post("/jobs", status_code=201, response_model=JobView)
-    def submit(request: JobRequest) -> JobView:
+    @router.post("/jobs", status_code=201, response_model=JobView, responses={
+        **SUBMIT, **WRITES, 200: {"model": JobView, "description": (
+            "the job this Idempotency-Key's first submit created")}})
+    def submit(request: JobRequest, response: Response,
+               idempotency_key: IdempotencyKey = None) -> JobView:
         """Queue a job: one frame task per frame, rendered by the workers."""
-        spec = jobspec.make_spec(settings, **request.model_dump(),
-                                 uploaded=lambda i: uploaded_scene(settings, store, i))
-        job_id = store.create_job(spec)
-        on_queued(job_id)
+        values = request.model_dump()
+        try:
+            spec = jobspec.make_spec(settings, **values,
+                                     uploaded=lambda i: uploaded_scene(settings, store, i))
+        except OSError as error:  # the scene's path, looked up under the scene root
+            if error.errno != errno.ENAMETOOLONG:
+                raise
+            raise InvalidRequest("scene", f"a name in the path is longer than the file "
+                                          f"system takes ({error.strerror})") from None
+        fingerprint = hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()
+        job_id, created = store.submit_job(spec, idempotency_key, fingerprint)
+        if created:
+            on_queued(job_id)
+        else:
+            response.status_code = 200
         return job_view(job_id)
 
     @router.get("/jobs", response_model=JobList)
     def list_jobs(state: Annotated[Literal[JOB_STATES] | None, Query()] = None,  # type: ignore
-                  limit: Annotated[int, Query(ge=1)] = 100) -> JobList:
+                  limit: Annotated[int, Query(ge=1, le=MAX_ID)] = 100) -> JobList:
         """Jobs, newest first, with frame counts by state."""
         listed = store.list_jobs(min(limit, settings.max_jobs_listed), state)
         return JobList(jobs=[view(job, counts) for job, counts in listed])
 
-    @router.get("/jobs/{job_id}", response_model=JobView)
-    def get_job(job_id: int) -> JobView:
+    @router.get("/jobs/{job_id}", response_model=JobView, responses=BY_ID)
+    def get_job(job_id: JobId) -> JobView:
         """A job's state, frame counts, outputs (path, size, sha256) and frame errors."""
         return job_view(job_id)
 
-    @router.post("/jobs/{job_id}/cancel", response_model=JobView)
-    def cancel(job_id: int) -> JobView:
-        """Cancel queued frames at once and running ones within one worker heartbeat."""
+    @router.post("/jobs/{job_id}/cancel", response_model=JobView, responses={**BY_ID, **WRITES})
+    def cancel(job_id: JobId) -> JobView:
+        """Cancel queued frames at once and running ones within one worker heartbeat; a
+        finished job (succeeded or failed) stays as it is."""
         store.cancel(job_id)
         return job_view(job_id)
 
-    @router.post("/jobs/{job_id}/pause", response_model=JobView)
-    def pause(job_id: int) -> JobView:
+    @router.post("/jobs/{job_id}/pause", response_model=JobView,
+                 responses={**BY_ID, **WRITES, **CONFLICTS})
+    def pause(job_id: JobId) -> JobView:
         """Claim no more frames of the job (running frames finish)."""
         store.set_paused(job_id, True)
         return job_view(job_id)
 
-    @router.post("/jobs/{job_id}/resume", response_model=JobView)
-    def resume(job_id: int) -> JobView:
+    @router.post("/jobs/{job_id}/resume", response_model=JobView,
+                 responses={**BY_ID, **WRITES, **CONFLICTS})
+    def resume(job_id: JobId) -> JobView:
         store.set_paused(job_id, False)
         on_queued(job_id)
         return job_view(job_id)
 
-    @router.post("/jobs/{job_id}/retry", response_model=JobView)
-    def retry(job_id: int) -> JobView:
+    @router.post("/jobs/{job_id}/retry", response_model=JobView, responses={**BY_ID, **WRITES})
+    def retry(job_id: JobId) -> JobView:
         """Queue failed and canceled frames again (fresh retry budgets; lifts a cancel)."""
         store.retry(job_id)
         on_queued(job_id)
         return job_view(job_id)
 
-    @router.get("/jobs/{job_id}/frames", response_model=FrameList)
-    def frames(job_id: int) -> FrameList:
+    @router.get("/jobs/{job_id}/frames", response_model=FrameList, responses=BY_ID)
+    def frames(job_id: JobId) -> FrameList:
         return FrameList(frames=[_frame_view(f) for f in store.frames_of(job_id)])
 
-    @router.get("/jobs/{job_id}/frames/{frame}", response_model=FrameDetail)
-    def frame(job_id: int, frame: int) -> FrameDetail:
+    @router.get("/jobs/{job_id}/frames/{frame}", response_model=FrameDetail, responses=BY_ID)
+    def frame(job_id: JobId, frame: FrameNumber) -> FrameDetail:
         """One frame with every attempt (worker, outcome, times, error)."""
         row = store.frame(job_id, frame)
         return FrameDetail(**_frame_view(row).model_dump(), attempts=[
@@ -246,21 +286,22 @@ def router(settings: ServiceSettings, store: JobStore, on_queued) -> APIRouter:
         return path
 
     @router.get("/jobs/{job_id}/frames/{frame}/image.exr", response_class=FileResponse,
-                responses={200: {"content": {"image/x-exr": {}}}})
-    def image(job_id: int, frame: int):
+                responses={200: {"content": {"image/x-exr": {}}}, **BY_ID})
+    def image(job_id: JobId, frame: FrameNumber):
         """The frame's EXR: float32 R, G, B, A."""
         return FileResponse(published(job_id, frame), media_type="image/x-exr")
 
     @router.get("/jobs/{job_id}/frames/{frame}/preview.png",
-                responses={200: {"content": {"image/png": {}}}})
-    def preview(job_id: int, frame: int):
+                responses={200: {"content": {"image/png": {}}}, **BY_ID})
+    def preview(job_id: JobId, frame: FrameNumber):
         """The frame tone-mapped to 8-bit sRGB, box-filtered down to the service's
         preview_max_side."""
         return Response(preview_png(str(published(job_id, frame)), settings.preview_max_side),
                         media_type="image/png")
 
-    @router.get("/jobs/{job_id}/frames/{frame}/log", response_class=PlainTextResponse)
-    def frame_log(job_id: int, frame: int):
+    @router.get("/jobs/{job_id}/frames/{frame}/log", response_class=PlainTextResponse,
+                responses=BY_ID)
+    def frame_log(job_id: JobId, frame: FrameNumber):
         """Every attempt's log, oldest first."""
         row = store.frame(job_id, frame)
         return PlainTextResponse(format_log(row, store.attempts_of(row.id)))

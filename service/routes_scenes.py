@@ -14,6 +14,7 @@ from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from . import jobs as jobspec
+from .api_errors import UPLOAD, WRITES
 from .errors import InvalidRequest
 from .settings import ServiceSettings
 from .store import JobStore
@@ -30,12 +31,12 @@ def router(settings: ServiceSettings, store: JobStore) -> APIRouter:
     router = APIRouter(tags=["scenes"])
 
     @router.post("/scenes", status_code=201, response_model=SceneView,
-                 responses={507: {"description": "the scene store is out of space"}},
-                 openapi_extra={"requestBody": {"required": True, "content": {
+                 responses={**UPLOAD, **WRITES}, openapi_extra={"requestBody": {
+                     "required": True, "content": {
                      "application/octet-stream": {"schema": {"type": "string",
                                                              "format": "binary"}}}}})
     async def upload_scene(request: Request, filename: Annotated[str, Query(
-            min_length=1, max_length=255,
+            min_length=1, max_length=255, pattern=r"^[^\x00-\x1f\x7f]+$",
             description="the file's name; its extension (.usda, .usdc, .usdz, .usd) says "
                         "the format")]) -> SceneView:
         """Upload a USD file as the raw request body. Stored once per content

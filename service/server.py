@@ -10,11 +10,19 @@
   SIGTERM when this process ends, even when it is SIGKILLed (Linux: PR_SET_PDEATHSIG; else
   they notice their parent is gone), and hand their frames back.
 
+- One `serve` per data folder: it holds ``DIR/serve.lock`` (an flock, released when the
+  process ends however it ends); a second is refused naming the first's pid.
+- When the job store's SQLite file is deleted or replaced under it, the API answers 503
+  naming the file (the store checks its file at every transaction), and the sweeper stops
+  the local workers and starts none until `serve` is restarted: nothing accepted after that
+  moment would survive it.
+- The listening socket has TCP_NODELAY, which the connections it accepts inherit: an answer
+  written in two parts (headers, body) goes out at once, not after the client's delayed ACK.
+
 On start, `DIR/serve.json` records the URL and pid, for scripts and tests.
 """
 from __future__ import annotations
 
-import ipaddress
 import json
 import logging
 import os
@@ -30,8 +38,9 @@ import uvicorn
 from warpshade.errors import WarpshadeError
 
 from .api import create_app
+from .same_origin import is_loopback
 from .settings import ServiceSettings, redact_url
-from .store import open_store
+from .store import StoreGone, open_store, store_unavailable
 from .outputs import remove_partial_outputs
 
 log = logging.getLogger("warpshade.service")
@@ -43,22 +52,23 @@ RESTART_MAX = 30.0
 STOP_GRACE = 10.0
 
 
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 class Service:
     def __init__(self, settings: ServiceSettings):
         if not is_loopback(settings.host) and not settings.token:
             raise WarpshadeError(f"--host {settings.host}: refusing to serve a non-loopback "
                                  "address without a token (set WARPSHADE_TOKEN)")
         self.settings = settings
+        self._lock = lock_data_dir(settings.data_dir)
         self.store = open_store(settings)
+        try:  # a damaged database is refused here, not found by the first request
+            self.store.check_health()
+        except Exception as error:  # noqa: BLE001 - classified; anything else is raised
+            reason = store_unavailable(error)
+            if reason is None:
+                raise
+            raise WarpshadeError(f"--db {redact_url(settings.db_url)}: the job store cannot "
+                                 f"serve: {reason}") from None
+        self._store_gone = False
         self.dispatcher = None
         if settings.queue == "procrastinate":
             from .queue import Dispatcher
@@ -119,6 +129,7 @@ class Service:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             sock.bind((host, port))
         except OSError as error:
@@ -154,6 +165,12 @@ class Service:
                     for job_id, frame, reason in self.store.check_outputs(
                             settings.outputs_dir, grace=settings.lease_ttl):
                         log.warning("job %s frame %s: %s; re-queued", job_id, frame, reason)
+            except StoreGone as error:
+                if not self._store_gone:
+                    log.error("%s; stopping the workers", error)
+                    self._store_gone = True
+                    threading.Thread(target=self._stop_workers, name="stop-workers",
+                                     daemon=True).start()
             except Exception as error:  # noqa: BLE001 - a busy database: the next sweep retries
                 log.warning("sweep failed: %s: %s", type(error).__name__, error)
 
@@ -183,7 +200,8 @@ class Service:
         while not self._stop.is_set():
             with self._workers_lock:
                 for i, proc in enumerate(self._workers):
-                    if self._stop.is_set() or (proc is not None and proc.poll() is None):
+                    if self._stop.is_set() or self._store_gone or (
+                            proc is not None and proc.poll() is None):
                         continue
                     if proc is not None:
                         quick = time.monotonic() - started[i] < RESTART_MAX
@@ -209,6 +227,27 @@ class Service:
                     log.warning("worker process %s did not stop; killing it", proc.pid)
                     proc.kill()
                     proc.wait()
+
+
+def lock_data_dir(data_dir):
+    """Hold DIR/serve.lock for as long as this process lives (an flock, released by the
+    kernel however the process ends). Raises WarpshadeError naming the holder's pid when
+    another `serve` holds it."""
+    import fcntl
+
+    data_dir.mkdir(parents=True, exist_ok=True)
+    path = data_dir / "serve.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited (O_CLOEXEC)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise WarpshadeError(f"--data {data_dir}: another `warpshade serve` (pid {holder}) is "
+                             "using it; stop it first, or give this one another --data") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    return fd
 
 
 def stop_on_signals(stop, signals=(signal.SIGTERM, signal.SIGINT)) -> None:

@@ -11,6 +11,8 @@ from pathlib import Path
 from warpshade.errors import SettingsError
 
 DEFAULT_PORT = 8470
+# Shortest bearer token serve takes: guessing one over the network stays out of reach.
+MIN_TOKEN_LENGTH = 16
 QUEUES = ("poll", "procrastinate")
 
 
@@ -59,7 +61,8 @@ class ServiceSettings:
                                     "has not renewed the lease for this long", min=0.5,
                               max=86400.0)
     token: str | None = _field(None, "bearer token required on every /v1 request when set "
-                                     "(WARPSHADE_TOKEN)")
+                                     f"(WARPSHADE_TOKEN; at least {MIN_TOKEN_LENGTH} "
+                                     "characters)")
     scene_root: Path | None = _field(None, "folder whose USD files jobs may name by path; "
                                            "none: only uploaded scenes")
     render_threads: int = _field(1, "threads per render in one worker (1: run one worker "
@@ -113,6 +116,10 @@ class ServiceSettings:
                 bounds = f"{low if low is not None else '-inf'}..{high if high is not None else 'inf'}"
                 raise SettingsError(f"{f.name}: {value!r} is outside {bounds}")
         object.__setattr__(self, "data_dir", Path(self.data_dir).absolute())
+        if self.token is not None and len(self.token) < MIN_TOKEN_LENGTH:
+            raise SettingsError(f"token: {len(self.token)} characters is too short to guess "
+                                f"at; use at least {MIN_TOKEN_LENGTH} (e.g. `openssl rand "
+                                "-hex 16`)")
         if self.database_url is not None:
             url = normalize_url(self.database_url)
             if not url.startswith(("sqlite", "postgresql")):

@@ -218,7 +218,7 @@ function barText(counts) {
 
 async function act(jobId, action) {
   try {
-    await api("POST", `v1/jobs/${jobId}/${action}`);
+    await api("POST", `v1/jobs/${jobId}/${action}`, { json: {} });
     await refresh();
   } catch (error) {
     showProblem(error);

@@ -11,7 +11,8 @@ workers and `serve`'s sweeper hold; its parts, one module each:
 - `locks`: the lock order every transaction keeps;
 - `leases`: claim, renew, publish, fail, release (the frame's state machine, fenced);
 - `sweeps`: expired leases, frames no live worker may claim, published files checked;
-- `control`: scenes and jobs as the API changes them (submit, cancel, pause, retry);
+- `control`: scenes and jobs as the API changes them (submit, once per Idempotency-Key,
+  cancel, pause, retry);
 - `registry`: the worker registry; `queries`: what the API and GET /metrics read.
 """
 from __future__ import annotations
@@ -23,19 +24,21 @@ import sqlalchemy as sa
 from ..outputs import sha256_file
 from ..settings import redact_url
 from .control import Control
+from .database import StoreGone, store_unavailable
 from .leases import Claim, Leases, log_stamp, next_frame_query
 from .queries import Queries, job_state
 from .schema import (ATTEMPT_STATES, CANCELED, FAILED, FRAME_STATES, JOB_STATES, QUEUED,
-                     RUNNING, SUCCEEDED, attempts, frames, jobs, metadata, renders, scenes,
-                     worker_failures, workers)
+                     RUNNING, SUCCEEDED, attempts, frames, idempotency_keys, jobs, metadata,
+                     renders, scenes, worker_failures, workers)
 from .sweeps import QUOTED_ERROR, Swept, Sweeps
 from .registry import WorkerRegistry
 
 __all__ = [
     "ATTEMPT_STATES", "CANCELED", "FAILED", "FRAME_STATES", "JOB_STATES", "QUEUED",
-    "QUOTED_ERROR", "RUNNING", "SUCCEEDED", "Claim", "JobStore", "Swept", "attempts",
-    "frames", "job_state", "jobs", "log_stamp", "metadata", "next_frame_query", "open_store",
-    "renders", "scenes", "sha256_file", "worker_failures", "workers",
+    "QUOTED_ERROR", "RUNNING", "SUCCEEDED", "Claim", "JobStore", "StoreGone", "Swept",
+    "attempts", "frames", "idempotency_keys", "job_state", "jobs", "log_stamp", "metadata",
+    "next_frame_query", "open_store", "renders", "scenes", "sha256_file", "store_unavailable",
+    "worker_failures", "workers",
 ]
 
 
@@ -60,7 +63,7 @@ def open_store(settings) -> JobStore:
     try:
         return JobStore(settings.db_url, max_lost=settings.max_lost,
                         max_retries=settings.max_retries, block_after=settings.block_after)
-    except (sa.exc.OperationalError, sa.exc.ProgrammingError, ValueError) as error:
+    except (sa.exc.DatabaseError, ValueError) as error:  # unreachable, damaged, too new
         reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
         raise WarpshadeError(f"--db {redact_url(settings.db_url)}: cannot open the job "
                              f"store: {reason}") from None

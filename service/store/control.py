@@ -1,6 +1,7 @@
 """Job control, what the API writes: scenes uploaded (content-addressed), jobs submitted
-with one queued frame task per frame, canceled, paused and resumed, and retried. Each is
-one transaction; cancel, pause and retry hold the job's row first (`locks`)."""
+with one queued frame task per frame (once per Idempotency-Key), canceled, paused and
+resumed, and retried. Each is one transaction; cancel, pause and retry hold the job's row
+first (`locks`)."""
 from __future__ import annotations
 
 from pathlib import PurePosixPath
@@ -10,7 +11,7 @@ import sqlalchemy as sa
 from ..errors import Conflict
 from .database import Database
 from .locks import locked_job
-from .schema import CANCELED, FAILED, QUEUED, RUNNING, frames, jobs, scenes
+from .schema import CANCELED, FAILED, QUEUED, RUNNING, frames, idempotency_keys, jobs, scenes
 
 
 class Control(Database):
@@ -29,14 +30,29 @@ class Control(Database):
     def create_job(self, spec) -> int:
         """Insert a job (a `jobs.JobSpec`) and one queued task per frame; returns the job id.
         Raises Conflict when a frame's output path belongs to another job."""
+        return self.submit_job(spec)[0]
+
+    def submit_job(self, spec, key: str | None = None,
+                   request_sha256: str | None = None) -> tuple[int, bool]:
+        """`create_job` once per idempotency `key`: (job id, True) when this call created
+        the job; (the job the key's first submit created, False) when the key is known with
+        the same `request_sha256`. Raises Conflict for a known key with another request, or
+        for outputs another job owns."""
         try:
             with self._write() as conn:
+                known = self._job_of_key(conn, key, request_sha256)
+                if known is not None:
+                    return known, False
                 now = self._now(conn)
                 job_id = conn.execute(jobs.insert().values(
                     name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
                     render=spec.render, output=spec.output, priority=spec.priority,
                     paused=spec.paused, canceled=False,
                     created_at=now)).inserted_primary_key[0]
+                if key is not None:  # first, so a concurrent twin waits here, then fails
+                    conn.execute(idempotency_keys.insert().values(
+                        key=key, job_id=job_id, request_sha256=request_sha256,
+                        created_at=now))
                 outputs = [spec.output_path(job_id, f) for f in spec.frames]
                 taken = conn.execute(sa.select(frames.c.output, frames.c.job_id)
                                      .where(frames.c.output.in_(outputs)).limit(1)).first()
@@ -48,17 +64,40 @@ class Control(Database):
                     {"job_id": job_id, "frame": f, "state": QUEUED, "attempt": 0, "lost": 0,
                      "failures": 0, "output": out} for f, out in zip(spec.frames, outputs)])
         except sa.exc.IntegrityError:
+            if key is not None:  # the same key, committed by a concurrent submit (PostgreSQL)
+                with self._read() as conn:
+                    known = self._job_of_key(conn, key, request_sha256)
+                if known is not None:
+                    return known, False
             # Two jobs naming the same outputs, submitted at the same moment (PostgreSQL:
             # neither saw the other's uncommitted frames): the unique index refused one.
             raise Conflict("output: another job submitted at the same time owns these "
                            "outputs") from None
-        return job_id
+        return job_id, True
+
+    @staticmethod
+    def _job_of_key(conn, key: str | None, request_sha256: str | None) -> int | None:
+        if key is None:
+            return None
+        row = conn.execute(sa.select(idempotency_keys).where(
+            idempotency_keys.c.key == key)).first()
+        if row is None:
+            return None
+        if row.request_sha256 != request_sha256:
+            raise Conflict(f"Idempotency-Key: {key!r} was used for job {row.job_id}, "
+                           "submitted with another request")
+        return row.job_id
 
     def cancel(self, job_id: int) -> None:
         """Cancel every queued and running frame; a running render stops at its worker's next
-        heartbeat (the renewal finds the frame no longer running under its attempt)."""
+        heartbeat (the renewal finds the frame no longer running under its attempt). A job
+        with no frame queued or running (it succeeded or failed) is left as it is."""
         with self._write() as conn:
             locked_job(conn, job_id)
+            active = conn.execute(sa.select(sa.func.count()).where(
+                frames.c.job_id == job_id, frames.c.state.in_([QUEUED, RUNNING]))).scalar()
+            if active == 0:
+                return
             now = self._now(conn)
             conn.execute(jobs.update().where(jobs.c.id == job_id)
                          .values(canceled=True, finished_at=now))

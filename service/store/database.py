@@ -21,6 +21,7 @@ transaction that processes opening the same database at once take in turn.
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -28,8 +29,33 @@ from typing import Callable
 import sqlalchemy as sa
 from sqlalchemy import event
 
+from warpshade.errors import WarpshadeError
+
 from ..settings import normalize_url, redact_url
 from . import migrations
+
+
+class StoreGone(WarpshadeError):
+    """The store's SQLite file was deleted or replaced while the store was open: whatever
+    is written now would go to a file nobody reads again, so nothing is."""
+
+
+def store_unavailable(error: Exception) -> str | None:
+    """One line saying why the store cannot answer now (a lost connection, a locked or
+    corrupt database, its file gone), or None when `error` is not about the store's state
+    (a bug, a constraint)."""
+    if isinstance(error, StoreGone):
+        return str(error)
+    if isinstance(error, (sa.exc.IntegrityError, sa.exc.ProgrammingError, sa.exc.DataError,
+                          sa.exc.NotSupportedError)):
+        return None
+    if isinstance(error, (sa.exc.DBAPIError, sa.exc.DisconnectionError, sa.exc.TimeoutError)):
+        reason = str(getattr(error, "orig", None) or error).strip()
+        reason = reason.splitlines()[0] if reason else type(error).__name__
+        if type(error) is sa.exc.DatabaseError:  # SQLite: "file is not a database", ...
+            reason += " (the database file is damaged: restore it from a backup)"
+        return reason
+    return None
 
 
 class Database:
@@ -44,15 +70,20 @@ class Database:
         # The database's clock on PostgreSQL (unless a test gives a fake one); else ours.
         self.db_clock = clock is None and self.postgresql
         self.clock = clock or time.time
+        self.file: Path | None = None  # SQLite's database file, watched (`check_file`)
+        self._identity = None
         if self.sqlite:
             database = sa.engine.make_url(url).database
-            if database and database != ":memory:":
-                Path(database).parent.mkdir(parents=True, exist_ok=True)
+            if database and database != ":memory:" and not database.startswith("file:"):
+                self.file = Path(database).absolute()
+                self.file.parent.mkdir(parents=True, exist_ok=True)
             # A generous busy timeout: writers queue on SQLite's one write lock.
             self.engine = sa.create_engine(url, connect_args={"timeout": 60,
                                                               "check_same_thread": False})
             self._sqlite_transactions(self.engine)
             self._migrate()
+            if self.file is not None:
+                self._identity = _identity(self.file)
         elif self.postgresql:
             self.engine = sa.create_engine(url, pool_pre_ping=True, pool_size=4,
                                            max_overflow=8, pool_recycle=1800)
@@ -133,11 +164,42 @@ class Database:
             immediate = connection.get_execution_options().get("write", False)
             connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
+    def check_file(self) -> None:
+        """Raise StoreGone when SQLite's file is no longer the one this store opened (deleted,
+        or replaced by another file): its pooled connections would go on writing to the
+        unlinked file, lost at stop, and new ones would create an empty database."""
+        if self._identity is not None and _identity(self.file) != self._identity:
+            raise StoreGone(f"{self.file} was deleted or replaced while the service ran; "
+                            "nothing is accepted until `warpshade serve` is restarted on it")
+
+    def check_health(self) -> None:
+        """Raise what a store that cannot serve raises: the file gone or replaced, the
+        database unreachable, damaged (SQLite's quick_check) or not migrated."""
+        with self._read() as conn:
+            if self.sqlite:
+                verdict = conn.exec_driver_sql("PRAGMA quick_check(1)").scalar()
+                if verdict != "ok":
+                    found = " ".join(verdict.split())
+                    raise sa.exc.DatabaseError("PRAGMA quick_check", None, Exception(
+                        f"database disk image is malformed (quick_check: {found})"))
+            conn.execute(sa.select(sa.func.max(migrations.schema_migrations.c.version)))
+
     def _write(self):
+        self.check_file()
         return self.engine.execution_options(write=True).begin()
 
     def _read(self):
+        self.check_file()
         return self.engine.begin()
 
     def close(self) -> None:
         self.engine.dispose()
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of a file, None when it is gone."""
+    try:
+        stat = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return stat.st_dev, stat.st_ino

@@ -123,6 +123,16 @@ worker_failures = sa.Table(
     sa.Index("worker_failures_by_job", "job_id"),
 )
 
+# POST /v1/jobs's Idempotency-Key: the job a key's first submit created, and the sha256 of
+# that request, so a retry of it returns the job and another request under the key is a 409.
+idempotency_keys = sa.Table(
+    "idempotency_keys", metadata,
+    sa.Column("key", sa.String(200), primary_key=True),
+    sa.Column("job_id", sa.Integer, sa.ForeignKey("jobs.id"), nullable=False),
+    sa.Column("request_sha256", sa.String(64), nullable=False),
+    sa.Column("created_at", sa.Float, nullable=False),
+)
+
 # Which migrations a database has had: one row per version, in the same transaction as the
 # change. applied_at is NULL for versions found in a database made before they were recorded.
 schema_migrations = sa.Table(

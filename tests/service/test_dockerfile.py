@@ -203,7 +203,7 @@ def test_the_health_check_command_passes_against_a_live_api_and_fails_without_on
 
     command = health_check()
     assert command[:2] == ["python", "-c"]
-    server = LiveServer(ServiceSettings(data_dir=tmp_path / "data", token="secret"))
+    server = LiveServer(ServiceSettings(data_dir=tmp_path / "data", token="secret-secret-secret"))
     try:
         port = server.url.rsplit(":", 1)[1]
         code = command[2].replace(f":{DEFAULT_PORT}/", f":{port}/")

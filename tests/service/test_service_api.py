@@ -47,8 +47,11 @@ class LiveServer:
             assert self.thread.is_alive() and time.monotonic() < deadline, "server did not start"
             time.sleep(0.01)
         token = settings.token
+        # Without a token, a state-changing request must be JSON or octet-stream (a body-less
+        # POST such as a cancel says JSON).
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.http = httpx.Client(base_url=self.url, timeout=30,
-                                 headers={"Authorization": f"Bearer {token}"} if token else {})
+                                 headers={"Content-Type": "application/json", **headers})
 
     def close(self):
         self.http.close()
@@ -66,7 +69,8 @@ class LiveServer:
         return outcomes
 
     def upload(self, data: bytes, filename="scene.usda") -> httpx.Response:
-        return self.http.post("/v1/scenes", params={"filename": filename}, content=data)
+        return self.http.post("/v1/scenes", params={"filename": filename}, content=data,
+                              headers={"Content-Type": "application/octet-stream"})
 
     def submit(self, **job) -> httpx.Response:
         job.setdefault("resolution", [32, 24])
@@ -175,6 +179,10 @@ def test_pause_resume_cancel_retry(live):
     retried = post("retry").json()
     assert (retried["state"], retried["frames"]["queued"]) == ("queued", 2)
     assert len(live.drain()) == 2
+    assert live.http.get(f"/v1/jobs/{job}").json()["state"] == "succeeded"
+    # A finished job stays as it is: its outputs are there, nothing is left to cancel.
+    done = live.http.get(f"/v1/jobs/{job}").json()
+    assert post("cancel").json() == done
     assert live.http.get(f"/v1/jobs/{job}").json()["state"] == "succeeded"
 
 
@@ -343,11 +351,78 @@ def test_unknown_jobs_and_frames_are_404(live):
         404, f"job {job}: frame 1 has no image (queued)")
 
 
+ID_ROUTES = [("GET", "/v1/jobs/{job}"), ("POST", "/v1/jobs/{job}/cancel"),
+             ("POST", "/v1/jobs/{job}/pause"), ("POST", "/v1/jobs/{job}/resume"),
+             ("POST", "/v1/jobs/{job}/retry"), ("GET", "/v1/jobs/{job}/frames"),
+             ("GET", "/v1/jobs/{job}/frames/{frame}"),
+             ("GET", "/v1/jobs/{job}/frames/{frame}/image.exr"),
+             ("GET", "/v1/jobs/{job}/frames/{frame}/preview.png"),
+             ("GET", "/v1/jobs/{job}/frames/{frame}/log")]
+
+
+@pytest.mark.parametrize("job, frame, field", [
+    (2 ** 63, 1, "job_id"), (2 ** 31, 1, "job_id"), (0, 1, "job_id"),
+    (1, 2 ** 64, "frame"), (1, -1, "frame")])
+def test_ids_out_of_what_the_database_holds_are_a_422_on_every_route(live, job, frame, field):
+    live.submit(scene="cornell_box.usda", frames="1")
+    for method, route in ID_ROUTES:
+        if field == "frame" and "{frame}" not in route:
+            continue
+        answer = live.http.request(method, route.format(job=job, frame=frame), json={})
+        assert answer.status_code == 422, (route, answer.text)
+        assert answer.json()["detail"].startswith(f"{field}: Input should be "), answer.json()
+
+
+def test_names_the_file_system_or_the_database_cannot_hold_are_a_422(live):
+    nul = live.upload(CORNELL.read_bytes(), "a\x00b.usda")
+    assert (nul.status_code, nul.json()["errors"][0]["field"]) == (422, "filename")
+    assert list((live.settings.data_dir / "scenes").iterdir()) == []  # no file without its row
+    for field, value in (("scene", "x" * 256 + ".usda"), ("scene", "a\x00.usda"),
+                         ("name", "a\x00b"), ("camera", "/Cam\x00")):
+        answer = live.submit(**{"scene": "cornell_box.usda", field: value})
+        assert answer.status_code == 422, answer.text
+        assert answer.json()["detail"].startswith(f"{field}: "), answer.json()
+    assert live.http.get("/v1/jobs").json()["jobs"] == []
+
+
+def test_every_error_the_api_answers_is_declared_as_the_body_it_is(live):
+    schema = live.http.get("/openapi.json").json()
+    assert "HTTPValidationError" not in schema["components"]["schemas"]
+    error = schema["components"]["schemas"]["Error"]
+    assert set(error["properties"]) == {"detail", "errors"} and error["required"] == ["detail"]
+    for path, operations in schema["paths"].items():
+        for method, operation in operations.items():
+            declared = operation["responses"]
+            if path.startswith("/v1/"):
+                assert {"401", "403", "422", "503"} <= set(declared), (method, path)
+            if "{job_id}" in path:
+                assert "404" in declared, (method, path)
+            if method == "post" and path.startswith("/v1/"):
+                assert "415" in declared, (method, path)
+            for status, response in declared.items():
+                if status[0] in "45":
+                    body = response["content"]["application/json"]["schema"]
+                    assert body["$ref"] in ("#/components/schemas/Error",
+                                            "#/components/schemas/Health"), (method, path)
+    upload = schema["paths"]["/v1/scenes"]["post"]["responses"]
+    assert {"413", "507"} <= set(upload)
+    assert {"400", "409"} <= set(schema["paths"]["/v1/jobs"]["post"]["responses"])
+    # What a 422 is, as served.
+    answer = live.submit(scene="cornell_box.usda", spp=0, priority="high")
+    assert answer.status_code == 422
+    assert answer.json() == {"detail": "spp: Input should be greater than or equal to 1",
+                             "errors": [
+                                 {"field": "spp",
+                                  "message": "Input should be greater than or equal to 1"},
+                                 {"field": "priority",
+                                  "message": "Input should be a valid integer"}]}
+
+
 # -- token, OpenAPI, health -----------------------------------------------------------------
 
 def test_a_token_is_required_when_set(tmp_path):
     server = LiveServer(ServiceSettings(data_dir=tmp_path / "d", scene_root=SCENES,
-                                        token="s3cret"))
+                                        token="s3cret-s3cret-s3cret"))
     try:
         anonymous = httpx.get(f"{server.url}/v1/jobs")
         assert anonymous.status_code == 401
@@ -379,7 +454,7 @@ def test_openapi_is_served_and_requests_reject_unknown_fields(live):
     assert set(request["properties"]) == {"scene", "frames", "resolution", "spp", "camera",
                                           "shadows", "priority", "seed", "name", "output",
                                           "light_units", "light_samples", "paused"}
-    assert live.http.get("/docs").status_code == 200
+    assert live.http.get("/docs").status_code == 404  # no page of scripts from a CDN
     assert json.loads(live.http.get("/healthz").text)["ok"] is True
 
 
@@ -436,7 +511,7 @@ def test_metrics_queue_frames_render_seconds_rays_and_workers(live):
 
 def test_metrics_need_the_token_when_one_is_set(tmp_path):
     server = LiveServer(ServiceSettings(data_dir=tmp_path / "d", scene_root=SCENES,
-                                        token="s3cret"))
+                                        token="s3cret-s3cret-s3cret"))
     try:
         assert httpx.get(f"{server.url}/metrics").status_code == 401
         assert server.http.get("/metrics").status_code == 200

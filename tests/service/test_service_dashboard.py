@@ -207,3 +207,63 @@ def test_submit_watch_preview_and_cancel_in_a_browser(tmp_path, browser):
     finally:
         page.close()
         server.stop()
+
+
+def test_without_a_token_the_dashboard_acts_and_other_pages_cannot(tmp_path, browser):
+    """The same-origin rules of a serve without a token (service/same_origin.py): the
+    dashboard's requests (JSON, its own Origin) are answered; a page of another origin that
+    posts a form or a text/plain upload to the API changes nothing."""
+    import http.server
+    import threading
+
+    from playwright.sync_api import expect
+
+    expect.set_options(timeout=EXPECT_MS)
+    server = Serve(tmp_path / "data", workers=0)
+    job = server.client.submit(scene="cornell_box.usda", frames="1-2", resolution=[8, 8],
+                               paused=True)["id"]
+    attack = (f'<form method="POST" action="{server.url}/v1/jobs/{job}/cancel" '
+              'enctype="text/plain"><input name="x" value="1"></form><script>'
+              f'fetch("{server.url}/v1/scenes?filename=a.usda", {{method: "POST", '
+              'mode: "no-cors", headers: {"Content-Type": "text/plain"}, '
+              'body: "#usda 1.0\\n"}).finally(() => document.forms[0].submit());</script>')
+
+    class Page(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(attack.encode())
+
+        def log_message(self, *args):
+            pass
+
+    other = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    page = browser.new_page(viewport=VIEWPORT)
+    try:
+        page.goto(f"http://127.0.0.1:{other.server_address[1]}/")
+        page.wait_for_url(f"{server.url}/v1/jobs/{job}/cancel")  # the form went, refused
+        assert "is not this service" in page.content()
+        assert server.client.job(job)["state"] == "paused"
+        assert list((server.data / "scenes").iterdir()) == []
+
+        page.goto(f"{server.url}/")
+        expect(page.locator("#status")).to_contain_text("live · updated")
+        row = page.locator(f'#jobs tr[data-job="{job}"]')
+        row.locator('button[data-action="resume"]').click()
+        expect(row.locator(".badge")).to_have_text("queued")
+        row.locator('button[data-action="cancel"]').click()
+        expect(row.locator(".badge")).to_have_text("canceled")
+        form = page.locator("#submit-form")
+        form.locator("[name=scene]").fill("cornell_box.usda")
+        form.locator("[name=frames]").fill("1")
+        form.locator("[name=paused]").check()
+        form.locator("button[type=submit]").click()
+        expect(page.locator("#submit-message")).to_have_text(
+            f"job {job + 1} submitted on hold: 1 frames")
+        assert server.client.job(job)["state"] == "canceled"
+    finally:
+        page.close()
+        other.shutdown()
+        server.stop()

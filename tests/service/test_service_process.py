@@ -482,8 +482,8 @@ def test_command_line_bad_input_and_a_corrupt_upload(serve, tmp_path):
     assert str(server.data / "outputs" / str(ok_id) / "showcase.0002.exr") in status.stdout
     logs = server.cli("logs", ok_id, 2)
     assert logs.returncode == 0 and f"job {ok_id} frame 2 attempt 1: succeeded" in logs.stdout
-    canceled = server.cli("cancel", ok_id)
-    assert canceled.stdout.strip() == f"job {ok_id}: canceled"
+    canceled = server.cli("cancel", ok_id)  # a finished job stays as it is
+    assert canceled.stdout.strip() == f"job {ok_id}: succeeded"
     held = server.cli("submit", "cornell_box.usda", "--frames", "3", "--res", "32x24",
                       "--name", "held", "--paused")
     assert held.returncode == 0 and "paused: 1 frames of held" in held.stderr, held.stderr
@@ -564,7 +564,7 @@ def test_the_token_and_refusing_an_open_address_without_one(serve, tmp_path):
     assert refused.stderr.strip() == ("warpshade: error: --host 0.0.0.0: refusing to serve a "
                                       "non-loopback address without a token (set "
                                       "WARPSHADE_TOKEN)")
-    server = serve(workers=1, env={"WARPSHADE_TOKEN": "let-me-in"})
+    server = serve(workers=1, env={"WARPSHADE_TOKEN": "let-me-in-let-me-in"})
     anonymous = server.cli("jobs", env={"WARPSHADE_TOKEN": ""})
     assert anonymous.returncode == 1
     assert "Authorization: a bearer token is required" in anonymous.stderr

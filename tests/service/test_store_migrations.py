@@ -11,7 +11,7 @@ import sqlalchemy as sa
 
 from service import testing
 from service.store import JobStore, open_store
-from service.store.migrations import LATEST, MIGRATIONS, recorded_version
+from service.store.migrations import LATEST, LEGACY_MARKS, MIGRATIONS, recorded_version
 from service.store.schema import schema_migrations
 from service.settings import ServiceSettings
 from warpshade.errors import WarpshadeError
@@ -90,16 +90,18 @@ def fresh_schema(new_url) -> dict:
 
 def test_the_migrations_are_numbered_one_per_change():
     assert [(m.version, m.name) for m in MIGRATIONS] == [
-        (1, "initial"), (2, "renders"), (3, "worker_failures"), (4, "worker_capabilities")]
-    assert LATEST == 4
+        (1, "initial"), (2, "renders"), (3, "worker_failures"), (4, "worker_capabilities"),
+        (5, "idempotency_keys")]
+    assert LATEST == 5
 
 
 def test_a_fresh_database_is_recorded_at_the_latest_version(new_url):
     url = new_url("fresh")
     JobStore(url, clock=lambda: NOW).close()
     assert versions(url) == [(m.version, m.name, True) for m in MIGRATIONS]
-    assert sorted(reflected(url)) == ["attempts", "frames", "jobs", "renders", "scenes",
-                                      "schema_migrations", "worker_failures", "workers"]
+    assert sorted(reflected(url)) == ["attempts", "frames", "idempotency_keys", "jobs",
+                                      "renders", "scenes", "schema_migrations",
+                                      "worker_failures", "workers"]
 
 
 @pytest.mark.parametrize("version", range(1, LATEST + 1))
@@ -121,7 +123,8 @@ def test_a_database_at_any_version_migrated_step_by_step_equals_a_fresh_one(new_
     assert versions(url) == [(m.version, m.name, True) for m in MIGRATIONS]
 
 
-@pytest.mark.parametrize("version", range(1, LATEST + 1))
+# Only the versions of LEGACY_MARKS were ever left unrecorded.
+@pytest.mark.parametrize("version", range(1, len(LEGACY_MARKS) + 1))
 def test_a_database_made_before_versions_were_recorded_is_found_at_its_version(
         new_url, version):
     url = new_url(f"legacy{version}")
@@ -212,7 +215,9 @@ def test_a_database_made_by_the_store_before_versions_opens_and_keeps_its_jobs(n
             conn.exec_driver_sql(statement)
     engine.dispose()
     store = JobStore(url, clock=lambda: NOW)
-    assert versions(url) == [(m.version, m.name, False) for m in MIGRATIONS]
+    # Found at the last legacy version; what came after applied now.
+    assert versions(url) == [(m.version, m.name, m.version > len(LEGACY_MARKS))
+                             for m in MIGRATIONS]
     assert reflected(url) == fresh_schema(new_url)
     job = store.job(1)
     assert (job.name, job.render, job.priority, job.paused) == ("old", {"spp": 4}, 5, False)
