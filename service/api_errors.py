@@ -25,6 +25,10 @@ from .store import store_unavailable
 log = logging.getLogger("warpshade.service")
 # Seconds a client waits before retrying a 503: a database restart or a failover.
 RETRY_AFTER = 2
+# The pattern of text fields that take no control characters (a NUL is no path and no
+# PostgreSQL text), and what a 422 says of a value that has one.
+NO_CONTROL = r"^[^\x00-\x1f\x7f]*$"
+NO_CONTROL_MESSAGE = "holds a control character"
 
 
 class ErrorItem(BaseModel):
@@ -101,6 +105,8 @@ def install(app: FastAPI) -> None:
             where = loc[1:] if loc and loc[0] in ("body", "query", "path", "header") else loc
             field = ".".join(where) if where else (loc[0] if loc else "body")
             message = "unknown field" if kind == "extra_forbidden" else item["msg"]
+            if kind == "string_pattern_mismatch" and item.get("ctx", {}).get("pattern") == NO_CONTROL:
+                message = NO_CONTROL_MESSAGE
             if kind == "model_attributes_type":
                 field, message = "body", "must be a JSON object"
             problems.append((field, message))

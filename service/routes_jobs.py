@@ -29,7 +29,7 @@ from warpshade.frames import FRAMESPEC_FORMS
 from warpshade.settings import JOB_SETTINGS, MAX_SIDE, SETTINGS, Setting
 
 from . import jobs as jobspec
-from .api_errors import BY_ID, CONFLICTS, SUBMIT, WRITES
+from .api_errors import BY_ID, CONFLICTS, NO_CONTROL, SUBMIT, WRITES
 from .errors import InvalidRequest, NotFound
 from .previews import preview_png
 from .routes_scenes import uploaded_scene
@@ -38,8 +38,6 @@ from .store import ATTEMPT_STATES, FRAME_STATES, JOB_STATES, SUCCEEDED, JobStore
 
 # Longest text a request field takes (a scene path, a camera path).
 MAX_TEXT = 4096
-# Text fields take no control characters (a NUL is no path and no PostgreSQL text).
-NO_CONTROL = r"^[^\x00-\x1f\x7f]*$"
 # Ids as both databases store them (32-bit INTEGER).
 MAX_ID = 2 ** 31 - 1
 JobId = Annotated[int, PathParam(ge=1, le=MAX_ID, description="a job's id")]
@@ -96,8 +94,7 @@ JobRequest = create_model(
         "higher first; equal priorities first come first"))),
     name=(Optional[StrictStr], Field(None, max_length=200, pattern=NO_CONTROL, description=(
         "output file name; default: the scene's stem"))),
-    output=(StrictStr, Field(jobspec.DEFAULT_OUTPUT, max_length=1000, pattern=NO_CONTROL,
-                             description=(
+    output=(StrictStr, Field(jobspec.DEFAULT_OUTPUT, max_length=1000, description=(
         "frame path template under DIR/outputs: the frame as #### or $F4 (as for "
         "`warpshade render -o`) or {frame}; also {job} and {name}"))),
     paused=(StrictBool, Field(False, description=(

@@ -14,7 +14,7 @@ from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from . import jobs as jobspec
-from .api_errors import UPLOAD, WRITES
+from .api_errors import NO_CONTROL, UPLOAD, WRITES
 from .errors import InvalidRequest
 from .settings import ServiceSettings
 from .store import JobStore
@@ -36,7 +36,7 @@ def router(settings: ServiceSettings, store: JobStore) -> APIRouter:
                      "application/octet-stream": {"schema": {"type": "string",
                                                              "format": "binary"}}}}})
     async def upload_scene(request: Request, filename: Annotated[str, Query(
-            min_length=1, max_length=255, pattern=r"^[^\x00-\x1f\x7f]+$",
+            min_length=1, max_length=255, pattern=NO_CONTROL,
             description="the file's name; its extension (.usda, .usdc, .usdz, .usd) says "
                         "the format")]) -> SceneView:
         """Upload a USD file as the raw request body. Stored once per content

@@ -375,7 +375,7 @@ def test_ids_out_of_what_the_database_holds_are_a_422_on_every_route(live, job, 
 
 def test_names_the_file_system_or_the_database_cannot_hold_are_a_422(live):
     nul = live.upload(CORNELL.read_bytes(), "a\x00b.usda")
-    assert (nul.status_code, nul.json()["errors"][0]["field"]) == (422, "filename")
+    assert (nul.status_code, nul.json()["detail"]) == (422, "filename: holds a control character")
     assert list((live.settings.data_dir / "scenes").iterdir()) == []  # no file without its row
     for field, value in (("scene", "x" * 256 + ".usda"), ("scene", "a\x00.usda"),
                          ("name", "a\x00b"), ("camera", "/Cam\x00")):

@@ -99,7 +99,10 @@ def serve(request, tmp_path_factory, folders):
 
 
 def post(serve, path, **kwargs) -> httpx.Response:
-    return httpx.post(serve.url + path, timeout=60, **kwargs)
+    # Without a token a state-changing request says JSON or octet-stream (same_origin.py).
+    kind = "application/octet-stream" if "content" in kwargs else "application/json"
+    headers = {"Content-Type": kind, **kwargs.pop("headers", {})}
+    return httpx.post(serve.url + path, timeout=60, headers=headers, **kwargs)
 
 
 def submit(serve, **job) -> httpx.Response:
