@@ -14,13 +14,14 @@ from __future__ import annotations
 import errno
 import logging
 
+import sqlalchemy as sa
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from .errors import Conflict, InvalidRequest, NotFound
-from .store import store_unavailable
+from .store import StoreGone, store_unavailable
 
 log = logging.getLogger("warpshade.service")
 # Seconds a client waits before retrying a 503: a database restart or a failover.
@@ -133,6 +134,9 @@ def install(app: FastAPI) -> None:
         raise error
 
     async def store_error(_request, error: Exception):
+        if isinstance(error, sa.exc.DataError):  # a value past what a column holds
+            reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
+            return error_response(422, f"body: the job store cannot hold a value ({reason})")
         reason = store_unavailable(error)
         if reason is None:  # a bug, not the database's state: the server error it is
             raise error
@@ -154,12 +158,4 @@ def unavailable(reason: str) -> JSONResponse:
     return error_response(503, f"job store: {reason}", headers={"Retry-After": str(RETRY_AFTER)})
 
 
-def _store_errors() -> tuple[type, ...]:
-    import sqlalchemy as sa
-
-    from .store import StoreGone
-
-    return (sa.exc.DBAPIError, sa.exc.DisconnectionError, sa.exc.TimeoutError, StoreGone)
-
-
-STORE_ERRORS = _store_errors()
+STORE_ERRORS = (sa.exc.DBAPIError, sa.exc.DisconnectionError, sa.exc.TimeoutError, StoreGone)

@@ -72,7 +72,8 @@ class Client:
                                          "running? --server / WARPSHADE_SERVER)") from None
             if response.status_code == 503 and not last:
                 retry_after = response.headers.get("retry-after", "")
-                time.sleep(min(float(retry_after), MAX_WAIT) if retry_after.isdigit() else wait)
+                time.sleep(min(max(float(retry_after), wait), MAX_WAIT)
+                           if retry_after.isdigit() else wait)
                 wait = min(wait * 2, MAX_WAIT)
                 continue
             break
