@@ -7,11 +7,10 @@ responses each kind of route declares, and the handlers that make them.
 - the job store unreachable, its file gone or replaced, its file corrupt: 503 with
   ``Retry-After`` (a retried submit with the same ``Idempotency-Key`` returns the job the
   first one created);
-- a full disk on an upload: 507; a value the database cannot hold: 422.
+- a value the database cannot hold: 422 (a full disk on an upload is the route's 507).
 """
 from __future__ import annotations
 
-import errno
 import logging
 
 import sqlalchemy as sa
@@ -125,13 +124,6 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Conflict)
     async def conflict(_request, error: Conflict):
         return error_response(409, str(error))
-
-    @app.exception_handler(OSError)
-    async def environment(_request, error: OSError):
-        if error.errno in (errno.ENOSPC, errno.EDQUOT):
-            return error_response(507, f"body: no space left on the service's disk "
-                                       f"({error.strerror})")
-        raise error
 
     async def store_error(_request, error: Exception):
         if isinstance(error, sa.exc.DataError):  # a value past what a column holds

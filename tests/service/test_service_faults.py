@@ -100,6 +100,10 @@ def test_cancel_takes_effect_within_two_heartbeats_while_reading_and_inside_a_ti
                   "cornell_box.usda", [1], same_bytes=False, resolution=[32, 24])
 
 
+# Without a token an upload says what it is (service/same_origin.py).
+OCTETS = {"Content-Type": "application/octet-stream"}
+
+
 @pytest.mark.slow
 def test_a_full_disk_defers_frames_until_space_is_back_and_uploads_get_507(serve, tmp_path):
     data = tmp_path / "data"
@@ -110,7 +114,7 @@ def test_a_full_disk_defers_frames_until_space_is_back_and_uploads_get_507(serve
         server = serve(workers=1)
         upload = b"#usda 1.0\n" + b"\n" * 200_000
         response = server.client.http.request("POST", "/v1/scenes", params={"filename": "a.usda"},
-                                          content=upload)
+                                              content=upload, headers=OCTETS)
         assert response.status_code == 507, response.text
         assert response.json()["detail"].startswith("body: the service's scene store is out "
                                                     "of space (No space left on device)")
@@ -135,7 +139,7 @@ def test_a_full_disk_defers_frames_until_space_is_back_and_uploads_get_507(serve
                       [1], same_bytes=True, resolution=[32, 24])
         assert server.frame(job, 1)["error"] is None
         assert server.client.http.request("POST", "/v1/scenes", params={"filename": "a.usda"},
-                                     content=upload).status_code == 201
+                                          content=upload, headers=OCTETS).status_code == 201
         server.stop()
 
 
