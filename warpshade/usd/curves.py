@@ -153,7 +153,7 @@ def read_basis_curves(prim, time, world_from_object: np.ndarray, material_row: i
     kind = curves.GetTypeAttr().Get(time)
     basis = curves.GetBasisAttr().Get(time)
     if kind == UsdGeom.Tokens.cubic and basis not in BASES:
-        diag.warn(f"BasisCurves of basis {basis!r} are skipped (bezier, bspline and "
+        diag.warn(f"BasisCurves of basis {basis} are skipped (bezier, bspline and "
                   "catmullRom are drawn)", path)
         return None
     layout = CurveLayout(counts, kind, basis, curves.GetWrapAttr().Get(time))
