@@ -33,6 +33,12 @@ EMPTY = {
     "luxtest_usdlux/usd/dome.usda",
     "luxtest_usdlux/usd/visibleRect.usda",
 }
+# Roots whose gprims are all smaller than a pixel at 64x48 (1000 unit spheres and cubes, 494
+# teapots, framed from 840 units): every camera ray misses; at 640x480 about 1500 pixels hit.
+SUBPIXEL = {
+    "intent_vfx_simple_asset/scenes/simpleAssetScene.usd",
+    "intent_vfx_teapots/scenes/teapotScene_layout.usd",
+}
 # Roots whose frame comes with a warning that must be there (a fallback the user must know of).
 EXPECTED_WARNINGS = {
     "luxtest_usdlux/usd/iesTest.usda": "/Render/Settings.camera names /cameras/camera1, no prim",
@@ -66,7 +72,7 @@ def test_shared_root_renders(root, tmp_path):
         np.testing.assert_array_equal(image, np.zeros((48, 64, 4), np.float32))
         assert any("nothing to draw" in line for line in warnings), proc.stderr
     else:
-        assert image[..., 3].any(), "no geometry was hit"
+        assert image[..., 3].any() != (root in SUBPIXEL), "no geometry was hit"
         assert not any("nothing to draw" in line for line in warnings), proc.stderr
     if root in EXPECTED_WARNINGS:
         assert any(EXPECTED_WARNINGS[root] in line for line in warnings), proc.stderr
