@@ -566,11 +566,12 @@ def test_every_luxtest_root_renders_in_physical_units_with_soft_shadows(root, tm
     out = tmp_path / "frame.exr"
     code = cli.main(["render", str(SCENES / "luxtest_usdlux" / root), "-o", str(out),
                      "--res", "64x48", "--light-units", "physical", "--shadows", "-q"])
-    if root in ("usd/dome.usda", "usd/visibleRect.usda", "usd/iesTest.usda"):
-        assert code == 1 and not out.exists()  # no geometry, or a missing camera (as classic)
-        return
     assert code == 0
     image = read_exr(str(out))
+    if root in ("usd/dome.usda", "usd/visibleRect.usda"):
+        # Nothing to draw (lights only): an empty frame, as in classic units.
+        assert not image.any()
+        return
     assert np.isfinite(image).all() and image[..., 3].any()
     assert image[..., :3].max() > 0.01
 
@@ -657,7 +658,7 @@ def test_service_jobs_carry_light_units_and_reject_bad_values(tmp_path):
     settings = ServiceSettings(data_dir=tmp_path / "data", scene_root=root)
     app = create_app(settings)
     try:
-        http = TestClient(app)
+        http = TestClient(app, base_url="http://127.0.0.1")  # a loopback Host, as no-token mode requires
         job = {"scene": "disk.usda", "camera": "/Cam", "resolution": [W, H]}
         for bad, detail in (({"light_units": "lux"},
                              "light_units: Input should be 'classic' or 'physical'"),
