@@ -150,6 +150,6 @@ def test_render_settings_included_purposes_are_the_default(tmp_path):
     assert main(["render", str(layer), "-o", str(out), "-q"]) == 0
     assert read_exr(str(out))[..., 3].sum() > 0          # the guide is drawn
     out.unlink()
-    # The flag wins: without the guide purpose nothing is left to render.
-    assert main(["render", str(layer), "-o", str(out), "-q", "--purposes", "default"]) == 1
-    assert not out.exists()
+    # The flag wins: without the guide purpose nothing is left to draw, an empty frame.
+    assert main(["render", str(layer), "-o", str(out), "-q", "--purposes", "default"]) == 0
+    assert not read_exr(str(out)).any()
