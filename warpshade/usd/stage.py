@@ -1,6 +1,9 @@
 """Reading an open stage, at one time, into a `Scene`: the walk over its prims (instance
 proxies, PointInstancers and native instances included), the camera chosen, the lights
-resolved, then the parts packed into arrays (`scene_arrays`). Opening a stage is `opening`."""
+resolved, then the parts packed into arrays (`scene_arrays`). Opening a stage is `opening`.
+
+(Over 400 lines on purpose: the walk's readers of gprims, instancers, native instances and prim ids
+share one traversal's state and are read together.)"""
 from __future__ import annotations
 
 import dataclasses
