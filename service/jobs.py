@@ -13,7 +13,8 @@ with "." are the workers' temporary files and refused.
 
 The scene's assets and size are checked by service/assets.py; the work a job asks for (pixels
 a frame, rays a frame and a job) is bounded by the service's limits, each refused with a 422
-naming the limit, and the limits travel with the job (`render["limits"]`) for the workers."""
+naming the limit (a frame with AOVs counts its pixels `AOV_PIXEL_WEIGHT` times: they hold
+that much more memory), and the limits travel with the job (`render["limits"]`) for the workers."""
 from __future__ import annotations
 
 import dataclasses
@@ -49,6 +50,10 @@ MAX_OUTPUT_PATH = 1024
 MAX_OUTPUT_COMPONENT = 255
 # Job ids at submit are not known yet: the length check fills in one this long.
 JOB_ID_SAMPLE = 10 ** 12
+# A frame with AOVs holds every AOV buffer and its EXR channels besides the colour: its peak
+# memory a pixel, measured at 3072x3072 (warpshade render, cornell_box), is 113 to 123 bytes
+# against 33 for the colour alone. The pixel limit counts each of its pixels this many times.
+AOV_PIXEL_WEIGHT = 4
 NAME_CHARACTERS = re.compile(r"[^A-Za-z0-9._-]+")
 MAX_NAME = 100
 
@@ -120,7 +125,8 @@ def check_render(values: dict, service: ServiceSettings) -> RenderSettings:
         if settings.resolution is not None:
             check_samples(settings.resolution, settings.spp, service.max_samples_per_frame,
                           where="")
-            check_pixels(settings.resolution, service.max_pixels_per_frame, where="")
+            check_pixels(settings.resolution, service.max_pixels_per_frame, where="",
+                         aovs=settings.aovs)
     except SettingsError as error:
         raise InvalidRequest(error.field or "render", error.reason) from None
     return settings
@@ -137,21 +143,26 @@ def check_samples(resolution, spp: int, limit: int | None,
                             field="resolution")
 
 
-def check_pixels(resolution, limit: int | None, where: str = " (from the stage)") -> None:
+def check_pixels(resolution, limit: int | None, where: str = " (from the stage)",
+                 aovs=()) -> None:
     """A frame's width · height within the service's `limit` (SettingsError naming the
-    resolution otherwise)."""
+    resolution otherwise); with `aovs`, each pixel counts as `AOV_PIXEL_WEIGHT`."""
     width, height = resolution
-    if limit is not None and width * height > limit:
-        raise SettingsError(f"{width}x{height}{where} is {width * height} pixels, more than this "
-                            f"service's limit of {limit} (max_pixels_per_frame)",
-                            field="resolution")
+    weight = AOV_PIXEL_WEIGHT if aovs else 1
+    if limit is not None and width * height * weight > limit:
+        counted = (f", counted {weight} times with AOVs ({', '.join(aovs)})"
+                   if weight > 1 else "")
+        raise SettingsError(f"{width}x{height}{where} is {width * height} pixels{counted}, "
+                            f"more than this service's limit of {limit} "
+                            "(max_pixels_per_frame)", field="resolution")
 
 
 def check_frame(resolution, spp: int, render: dict) -> None:
     """A worker's check of a frame whose resolution came from the stage: the job's sample and
     pixel limits (SettingsError naming the resolution)."""
     check_samples(resolution, spp, render.get("max_samples"))
-    check_pixels(resolution, render.get("limits", {}).get("pixels_per_frame"))
+    check_pixels(resolution, render.get("limits", {}).get("pixels_per_frame"),
+                 aovs=tuple(render.get("aovs", ())))
 
 
 def check_work(settings: RenderSettings, stage, lights: int, frames: int,
@@ -169,7 +180,7 @@ def check_work(settings: RenderSettings, stage, lights: int, frames: int,
         if resolution is None:
             resolution = cameras.settings_resolution(found, time) or cameras.DEFAULT_RESOLUTION
             check_samples(resolution, settings.spp, service.max_samples_per_frame)
-            check_pixels(resolution, service.max_pixels_per_frame)
+            check_pixels(resolution, service.max_pixels_per_frame, aovs=settings.aovs)
         units = settings.light_units or cameras.settings_light_units(found, time) or "classic"
         samples = (settings.light_samples or cameras.settings_light_samples(found, time)
                    or DEFAULT_LIGHT_SAMPLES) if units == "physical" else 1

@@ -69,7 +69,8 @@ def setting_field(row: Setting) -> tuple[object, object]:
     elif row.kind == "choice":
         annotation = Literal[row.choices]
     elif row.kind == "names":
-        annotation = Annotated[list[Literal[row.choices]], Field(min_length=row.low or 0)]
+        annotation = Annotated[list[Literal[row.choices]],
+                               Field(min_length=row.low or 0, max_length=len(row.choices))]
     elif row.kind == "resolution":
         annotation = Annotated[list[Annotated[StrictInt, Field(ge=1, le=MAX_SIDE)]],
                                Field(min_length=2, max_length=2)]

@@ -81,7 +81,8 @@ class ServiceSettings:
     max_samples_per_frame: int = _field(1 << 28, "largest width · height · spp of one frame "
                                                  "(1 << 28: 4096x4096 at 16 spp)", min=1)
     max_pixels_per_frame: int = _field(4096 * 4096, "largest width · height of one frame "
-                                                    "(memory: about 17 bytes a pixel)", min=1)
+                                                    "(peak memory: about 33 bytes a pixel; "
+                                                    "a frame with AOVs counts 4 times)", min=1)
     max_rays_per_frame: int = _field(4_000_000_000, "most rays one frame may trace, "
                                                     "W·H·spp·(1 + shadow rays per camera ray) "
                                                     "as `warpshade render --max-rays` counts "

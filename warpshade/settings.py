@@ -57,7 +57,7 @@ class Setting:
 
     kind: int (a whole number from `low` to `high`), float (a finite number above `low`),
         bool, text (a non-empty string), choice (one of `choices`), names (a tuple of
-        `choices`, at least `low` of them), resolution ((width, height), 1..MAX_SIDE a side).
+        `choices`, each once, at least `low` of them), resolution ((width, height), 1..MAX_SIDE a side).
     help: what it does, and what decides it when it is None ("take it from the stage").
     flag: its command-line spelling; None: not on the command line. A bool that defaults to
         True is turned off by its flag (``--no-default-light``).
@@ -120,13 +120,13 @@ class RenderSettings:
         flag="--purposes", metavar="LIST", choices=PURPOSES, low=1)
     aovs: tuple[str, ...] = _setting(
         (), "names", "outputs beside the colour: depth, normal, albedo, position, primId, "
-        "instanceId, semantic", flag="--aov", metavar="NAME[:half]", choices=AOVS)
+        "instanceId, semantic", flag="--aov", metavar="NAME[:half]", choices=AOVS, job=True)
     half_aovs: tuple[str, ...] = _setting(
         (), "names", "those of the AOVs written as half floats (ids stay float32)",
-        choices=AOVS)
+        choices=AOVS, job=True)
     semantic_taxonomy: str = _setting(
         "class", "text", "the UsdSemantics.LabelsAPI taxonomy the semantic AOV reads",
-        flag="--semantic-taxonomy", metavar="NAME")
+        flag="--semantic-taxonomy", metavar="NAME", job=True)
     default_light: bool = _setting(True, "bool", "light a stage that has no lights with a "
                                    "headlight", flag="--no-default-light")
     light_units: str | None = _setting(
@@ -219,6 +219,7 @@ def check(row: Setting, value, field: str | None = None):
         if unknown or len(value) < (low or 0):
             raise SettingsError(f"{', '.join(unknown) or 'none given'}: choose from "
                                 f"{', '.join(row.choices)}", field=field)
+        value = tuple(dict.fromkeys(value))  # each name once, in the order given
     elif row.kind == "resolution":
         value = check_resolution(value, source=field)
     return value

@@ -26,8 +26,8 @@ def test_every_row_is_a_field_with_a_kind_and_a_help():
         assert row.name == name and row.kind in BAD and row.help
         assert row.default == RenderSettings.__dataclass_fields__[name].default
         assert (row.flag is None) or row.flag.startswith("--")
-    assert JOB_SETTINGS == ("resolution", "camera", "spp", "shadows", "seed", "light_units",
-                            "light_samples")
+    assert JOB_SETTINGS == ("resolution", "camera", "spp", "shadows", "seed", "aovs",
+                            "half_aovs", "semantic_taxonomy", "light_units", "light_samples")
 
 
 def test_render_has_a_flag_for_each_row_with_one_and_its_defaults_are_the_librarys():
@@ -35,7 +35,7 @@ def test_render_has_a_flag_for_each_row_with_one_and_its_defaults_are_the_librar
     assert set(args.setting_flags) == {n for n, r in SETTINGS.items() if r.flag}
     assert cli.settings_from_flags(args) == RenderSettings()
     job = parsed("submit", "stage.usda")
-    assert job.setting_flags == JOB_SETTINGS
+    assert job.setting_flags == tuple(n for n in JOB_SETTINGS if SETTINGS[n].flag)
     assert cli.settings_from_flags(job) == RenderSettings()
 
 
@@ -53,8 +53,13 @@ def test_flags_set_their_fields():
     job = parsed("submit", "s.usda", "--res", "32x24", "--spp", "4", "--light-units",
                  "physical", "--frames", "1:3")
     assert cli.settings_from_flags(job).job_values() == {
-        "resolution": [32, 24], "spp": 4, "shadows": False, "seed": 0,
-        "light_units": "physical"}
+        "resolution": [32, 24], "spp": 4, "shadows": False, "seed": 0, "aovs": [],
+        "half_aovs": [], "semantic_taxonomy": "class", "light_units": "physical"}
+    job = parsed("submit", "s.usda", "--aov", "depth:half,semantic,depth", "--semantic-taxonomy",
+                 "material")
+    assert cli.settings_from_flags(job).job_values() == {
+        "spp": 1, "shadows": False, "seed": 0, "aovs": ["depth", "semantic"],
+        "half_aovs": ["depth"], "semantic_taxonomy": "material"}
 
 
 @pytest.mark.parametrize("name", list(SETTINGS))
@@ -96,4 +101,5 @@ def test_a_jobs_stored_settings_read_back_as_the_same_settings():
     assert RenderSettings.from_job_values(stored) == settings
     assert RenderSettings.from_job_values(stored, time=2.0, threads=3) == settings.replace(
         time=2.0, threads=3)
-    assert RenderSettings().job_values() == {"spp": 1, "shadows": False, "seed": 0}
+    assert RenderSettings().job_values() == {"spp": 1, "shadows": False, "seed": 0, "aovs": [],
+                                             "half_aovs": [], "semantic_taxonomy": "class"}

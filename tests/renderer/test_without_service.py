@@ -61,7 +61,8 @@ def test_import_warpshade_and_its_public_names_need_no_service_module():
         "main = lambda argv: 0"))
     status, out, lines, refused = without_service(code=code)
     assert (status, lines, refused) == (0, [], [])
-    assert out.strip() == "{'spp': 4, 'shadows': False, 'seed': 0}"
+    assert out.strip() == ("{'spp': 4, 'shadows': False, 'seed': 0, 'aovs': [], 'half_aovs': [], "
+                           "'semantic_taxonomy': 'class'}")
 
 
 def test_render_help_and_a_render_need_no_service_module(tmp_path):

@@ -4,6 +4,7 @@ refuses is refused with the same message by the CLI, the Python API and a worker
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from service.settings import ServiceSettings
 from service.store import JobStore
 from service.worker import Worker
 from warpshade.cli import main
+from warpshade.film import read_exr_channels, read_exr_header
 from warpshade.settings import DEFAULT_MAX_RAYS
 
 # Two cameras far apart, a moving one and a still one, over a quad, a sphere and a rect light.
@@ -50,15 +52,22 @@ def RectLight "Panel"
     float3 xformOp:rotateXYZ = (-45, 0, 0)
     uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateXYZ"]
 }
-def Mesh "Quad"
+def Mesh "Quad" (
+    prepend apiSchemas = ["SemanticsLabelsAPI:class"]
+)
 {
+    token[] semantics:labels:class = ["wall"]
     int[] faceVertexCounts = [4]
     int[] faceVertexIndices = [0, 1, 2, 3]
     point3f[] points = [(-3, -1, -2), (3, -1, -2), (3, 2, -2.5), (-3, 2, -2)]
     color3f[] primvars:displayColor = [(0.8, 0.5, 0.3)]
 }
-def Sphere "Ball"
+def Sphere "Ball" (
+    prepend apiSchemas = ["SemanticsLabelsAPI:class", "SemanticsLabelsAPI:material"]
+)
 {
+    token[] semantics:labels:class = ["ball"]
+    token[] semantics:labels:material = ["metal"]
     double radius = 0.7
     double3 xformOp:translate = (0.4, 0, 0)
     uniform token[] xformOpOrder = ["xformOp:translate"]
@@ -149,6 +158,38 @@ def test_origin_time_fixes_the_camera_relative_origin_at_that_frame_per_settings
     np.testing.assert_array_equal(alone.scene.origin, [-0.2, 0.0, 5.0])
     with pytest.raises(RuntimeError, match="not the one prepared last"):
         renderer.trace(third)  # the BVH is another frame's now
+
+
+@pytest.mark.parametrize("aovs, flags, taxonomy", [
+    (["depth", "semantic"], ["--aov", "depth:half,semantic"], "class"),
+    (["semantic", "normal", "primId"], ["--aov", "semantic,normal", "--aov", "primId",
+                                        "--semantic-taxonomy", "material"], "material")])
+def test_a_jobs_aovs_are_the_clis_channels_bit_for_bit(service, tmp_path, aovs, flags,
+                                                      taxonomy):
+    """A job asking for AOVs (half floats and a taxonomy too) publishes each frame's EXR with
+    exactly the channels, bytes and label table `warpshade render --frames` writes."""
+    settings, store = service
+    half = ["depth"] if "depth:half" in flags[1] else []
+    job = submit(service, frames="1-2", resolution=list(RESOLUTION), camera="/Near",
+                 aovs=aovs, half_aovs=half, semantic_taxonomy=taxonomy)
+    outcomes = drain(service, Worker(settings, store))
+    assert [(o.frame, o.state) for o in outcomes] == [(1, "succeeded"), (2, "succeeded")]
+    cli = tmp_path / "cli.####.exr"
+    assert main(["render", str(settings.scene_root / "two_cameras.usda"), "--frames", "1:2",
+                 "--res", "40x30", "--camera", "/Near", *flags, "-q", "-o", str(cli)]) == 0
+    for frame in (1, 2):
+        published, direct = output(service, job, frame), tmp_path / f"cli.{frame:04d}.exr"
+        channels = read_exr_channels(str(published))
+        assert set(channels) == set(read_exr_channels(str(direct))) > {"R", "G", "B", "A"}
+        for name, pixels in read_exr_channels(str(direct)).items():
+            assert channels[name].dtype == pixels.dtype, name
+            np.testing.assert_array_equal(channels[name], pixels, err_msg=name)
+        assert published.read_bytes() == direct.read_bytes()
+    header = read_exr_header(str(published))
+    labels = {"class": ["ball", "wall"], "material": ["metal"]}[taxonomy]
+    assert (header["warpshade:semanticTaxonomy"], header["warpshade:semanticLabels"]) == (
+        taxonomy, json.dumps(labels))
+    assert set(np.unique(channels["semantic"])) == set(range(len(labels))) | {-1}
 
 
 # 2500 × 2000 pixels at 1 spp, each with one camera ray and 4096 shadow rays (the rect light's

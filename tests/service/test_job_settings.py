@@ -67,7 +67,8 @@ def test_a_job_carries_render_settings_and_stores_their_json(service):
               "scene_dependencies": service.max_scene_dependencies,
               "scene_prims": service.max_scene_prims}
     assert spec.render == {"resolution": [32, 24], "camera": "/Cam", "spp": 4,
-                           "shadows": False, "seed": 0, "light_units": "physical",
+                           "shadows": False, "seed": 0, "aovs": [], "half_aovs": [],
+                           "semantic_taxonomy": "class", "light_units": "physical",
                            "max_samples": 1 << 20, "limits": limits, "origin_time": 101}
     # The job's ray limit a frame is the render's ray budget at the worker.
     assert jobs.render_settings(spec.render, 103, threads=2) == spec.settings.replace(
@@ -95,6 +96,27 @@ def test_bad_job_settings_name_the_request_field(service, request_, detail):
         jobs.make_spec(service, scene="cornell_box.usda", **request_)
     assert str(error.value).startswith(detail), str(error.value)
     assert "--" not in str(error.value)
+
+
+def test_aovs_count_against_the_pixel_limit(service):
+    """A frame with AOVs holds about four times the memory a pixel (jobs.AOV_PIXEL_WEIGHT):
+    the pixel limit counts it so, whether the job or the stage gives the resolution."""
+    tight = service.replace(max_pixels_per_frame=64 * 64 * 3)
+    assert jobs.make_spec(tight, scene="cornell_box.usda", resolution=[64, 64]).settings.aovs == ()
+    spec = jobs.make_spec(tight, scene="cornell_box.usda", resolution=[32, 32],
+                          aovs=["depth", "semantic", "depth"], half_aovs=["depth"])
+    assert (spec.settings.aovs, spec.render["aovs"]) == (("depth", "semantic"),
+                                                         ["depth", "semantic"])
+    with pytest.raises(InvalidRequest) as error:
+        jobs.make_spec(tight, scene="cornell_box.usda", resolution=[64, 64], aovs=["depth"])
+    assert str(error.value) == (
+        "resolution: 64x64 is 4096 pixels, counted 4 times with AOVs (depth), more than "
+        "this service's limit of 12288 (max_pixels_per_frame)")
+    stage_sized = service.replace(max_pixels_per_frame=640 * 640 * 3)  # the stage: 640x640
+    jobs.make_spec(stage_sized, scene="cornell_box.usda")
+    with pytest.raises(InvalidRequest, match=r"^resolution: 640x640 \(from the stage\) is "
+                                             r"409600 pixels, counted 4 times with AOVs"):
+        jobs.make_spec(stage_sized, scene="cornell_box.usda", aovs=["normal"])
 
 
 @pytest.mark.parametrize("template, path", [
