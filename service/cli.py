@@ -79,6 +79,10 @@ def add_commands(commands) -> None:
         serve.add_argument(flag, type=int, dest=name, metavar="N",
                            default=defaults[name].default,
                            help=f"{help_of(name)} (default {defaults[name].default})")
+    serve.add_argument("--idempotency-ttl", type=float, metavar="S",
+                       default=defaults["idempotency_ttl"].default,
+                       help=f"{help_of('idempotency_ttl')} (default "
+                            f"{defaults['idempotency_ttl'].default:g})")
     _worker_options(serve)
     serve.set_defaults(run=_serve)
 
@@ -202,6 +206,7 @@ def _serve(args) -> int:
                          scene_root=Path(args.scene_root) if args.scene_root else None,
                          max_upload_bytes=int(args.max_upload_mb * (1 << 20)),
                          max_frames=args.max_frames, max_samples_per_frame=args.max_samples,
+                         idempotency_ttl=args.idempotency_ttl,
                          **{name: getattr(args, name) for _, name in LIMIT_FLAGS})
     return Service(settings).run()
 

@@ -3,8 +3,9 @@
 - The API runs in this process (uvicorn on a socket bound here, so `--port 0` works and the
   address is known before the first request).
 - The sweeper sends expired leases back to the queue every `lease_ttl / 2` (workers also sweep
-  before each claim), fails the queued frames of jobs every live worker is blocked from, and
-  checks published outputs once at start and every `check_interval`.
+  before each claim), fails the queued frames of jobs every live worker is blocked from,
+  forgets Idempotency-Keys older than `idempotency_ttl`, and checks published outputs once at
+  start and every `check_interval`.
 - Each worker is its own process (`warpshade worker --parent-pid ...`): a crash of one render
   costs one lease, never the service. A worker that exits is started again. Workers get
   SIGTERM when this process ends, even when it is SIGKILLed (Linux: PR_SET_PDEATHSIG; else
@@ -155,6 +156,7 @@ class Service:
                 # Frames every live worker is blocked from fail (the store logs each), so no
                 # frame waits for nobody and no task is deferred for it again.
                 self.store.fail_unclaimable(settings.lease_ttl)
+                self.store.expire_idempotency_keys()
                 if self.dispatcher is not None:
                     for job in self.dispatcher.retry_stalled():
                         log.warning("procrastinate job %s: its worker stopped heartbeating; "

@@ -95,6 +95,11 @@ class ServiceSettings:
                                          "stage may hold (reading costs about 1 ms a prim)",
                                   min=1)
     max_json_bytes: int = _field(64 << 10, "largest JSON request body", min=1)
+    idempotency_ttl: float = _field(86400.0, "how long POST /v1/jobs remembers an "
+                                             "Idempotency-Key: a retry within it returns the "
+                                             "key's job; after it the key is forgotten (swept) "
+                                             "and a submit under it creates a new job",
+                                    min=1.0, max=365 * 86400.0)
     preview_max_side: int = _field(1024, "longest side of a frame's preview.png (bigger frames "
                                          "are box-filtered down, read a band at a time)",
                                    min=16, max=16384)

@@ -48,10 +48,12 @@ class JobStore(Leases, Sweeps, Control, WorkerRegistry, Queries):
     schema (creating it when new)."""
 
     def __init__(self, url: str, *, clock: Callable[[], float] | None = None,
-                 max_lost: int = 3, max_retries: int = 1, block_after: int = 3):
+                 max_lost: int = 3, max_retries: int = 1, block_after: int = 3,
+                 idempotency_ttl: float = 86400.0):
         self.max_lost = max_lost
         self.max_retries = max_retries
         self.block_after = block_after  # 0: never block a worker
+        self.idempotency_ttl = idempotency_ttl  # seconds an Idempotency-Key is remembered
         super().__init__(url, clock=clock)
 
 
@@ -62,7 +64,8 @@ def open_store(settings) -> JobStore:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     try:
         return JobStore(settings.db_url, max_lost=settings.max_lost,
-                        max_retries=settings.max_retries, block_after=settings.block_after)
+                        max_retries=settings.max_retries, block_after=settings.block_after,
+                        idempotency_ttl=settings.idempotency_ttl)
     except (sa.exc.DatabaseError, ValueError) as error:  # unreachable, damaged, too new
         reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
         raise WarpshadeError(f"--db {redact_url(settings.db_url)}: cannot open the job "

@@ -1,7 +1,7 @@
 """Job control, what the API writes: scenes uploaded (content-addressed), jobs submitted
-with one queued frame task per frame (once per Idempotency-Key), canceled, paused and
-resumed, and retried. Each is one transaction; cancel, pause and retry hold the job's row
-first (`locks`)."""
+with one queued frame task per frame (once per Idempotency-Key while the key is younger
+than `idempotency_ttl`), canceled, paused and resumed, and retried. Each is one
+transaction; cancel, pause and retry hold the job's row first (`locks`)."""
 from __future__ import annotations
 
 from pathlib import PurePosixPath
@@ -40,10 +40,10 @@ class Control(Database):
         for outputs another job owns."""
         try:
             with self._write() as conn:
-                known = self._job_of_key(conn, key, request_sha256)
+                now = self._now(conn)
+                known = self._job_of_key(conn, key, request_sha256, now)
                 if known is not None:
                     return known, False
-                now = self._now(conn)
                 job_id = conn.execute(jobs.insert().values(
                     name=spec.name, scene=spec.scene, scene_path=spec.scene_path,
                     render=spec.render, output=spec.output, priority=spec.priority,
@@ -66,7 +66,7 @@ class Control(Database):
         except sa.exc.IntegrityError:
             if key is not None:  # the same key, committed by a concurrent submit (PostgreSQL)
                 with self._read() as conn:
-                    known = self._job_of_key(conn, key, request_sha256)
+                    known = self._job_of_key(conn, key, request_sha256, self._now(conn))
                 if known is not None:
                     return known, False
             # Two jobs naming the same outputs, submitted at the same moment (PostgreSQL:
@@ -75,18 +75,35 @@ class Control(Database):
                            "outputs") from None
         return job_id, True
 
-    @staticmethod
-    def _job_of_key(conn, key: str | None, request_sha256: str | None) -> int | None:
+    def _job_of_key(self, conn, key: str | None, request_sha256: str | None,
+                    now: float) -> int | None:
+        """The job `key` names, None when the key is new or older than `idempotency_ttl`
+        (an expired key the sweeper has not deleted yet is deleted here, in the submit's
+        transaction, so the submit takes the key afresh). Raises Conflict for a live key
+        with another request."""
         if key is None:
             return None
         row = conn.execute(sa.select(idempotency_keys).where(
             idempotency_keys.c.key == key)).first()
         if row is None:
             return None
+        if row.created_at <= now - self.idempotency_ttl:
+            conn.execute(idempotency_keys.delete().where(idempotency_keys.c.key == key,
+                                                         idempotency_keys.c.created_at
+                                                         == row.created_at))
+            return None
         if row.request_sha256 != request_sha256:
             raise Conflict(f"Idempotency-Key: {key!r} was used for job {row.job_id}, "
                            "submitted with another request")
         return row.job_id
+
+    def expire_idempotency_keys(self) -> int:
+        """Forget the Idempotency-Keys older than `idempotency_ttl` (`serve`'s sweeper, every
+        sweep); returns how many. Their jobs stay."""
+        with self._write() as conn:
+            cutoff = self._now(conn) - self.idempotency_ttl
+            return conn.execute(idempotency_keys.delete().where(
+                idempotency_keys.c.created_at <= cutoff)).rowcount
 
     def cancel(self, job_id: int) -> None:
         """Cancel every queued and running frame; a running render stops at its worker's next

@@ -58,7 +58,8 @@ class Service:
         self.store = JobStore(self.settings.db_url, clock=self.clock,
                               max_lost=self.settings.max_lost,
                               max_retries=self.settings.max_retries,
-                              block_after=self.settings.block_after)
+                              block_after=self.settings.block_after,
+                              idempotency_ttl=self.settings.idempotency_ttl)
         self.tmp_path = tmp_path
 
     def submit(self, scene="cornell_box.usda", **request) -> int:
@@ -463,6 +464,37 @@ def test_a_custom_output_template_and_output_conflicts(service):
     assert service.output(job, 2).is_file()
     with pytest.raises(Conflict, match=r"output: shots/hero_v1/002.exr already belongs to job"):
         service.submit(frames="2-3", output="shots/{name}_v1/{frame:03d}.exr", name="hero")
+
+
+def test_an_idempotency_key_returns_its_job_within_its_ttl_and_is_forgotten_after(
+        tmp_path, database_url):
+    service = Service(tmp_path, SCENES, database_url=database_url, idempotency_ttl=3600.0)
+    store = service.store
+
+    def submit(key, frames="1"):
+        spec = jobs.make_spec(service.settings, scene="cornell_box.usda", frames=frames,
+                              resolution=[32, 24], output=f"{key}-{{job}}/{{frame}}.exr")
+        return store.submit_job(spec, key, f"request {frames}")
+    try:
+        first, created = submit("nightly")
+        assert created
+        service.clock.advance(3599)  # a retry within the TTL: the same job
+        assert submit("nightly") == (first, False)
+        with pytest.raises(Conflict, match="'nightly' was used for job"):
+            submit("nightly", frames="2")
+        assert store.expire_idempotency_keys() == 0
+        service.clock.advance(1)  # the TTL has passed: the key names no job any more
+        again, created = submit("nightly")
+        assert created and again != first
+        assert submit("nightly") == (again, False)  # ... and names the new one from now on
+        other, _ = submit("weekly")
+        service.clock.advance(3600)
+        assert store.expire_idempotency_keys() == 2  # the sweep forgets both keys
+        assert store.expire_idempotency_keys() == 0
+        assert submit("weekly", frames="2")[1]  # a new job, not a 409
+        assert [store.job(j).id for j in (first, again, other)] == [first, again, other]
+    finally:
+        store.close()
 
 
 def test_scene_paths_stay_inside_the_scene_root(tmp_path):
