@@ -11,7 +11,9 @@ opened. A usdz member counts as its package file.
 The check runs at submit (a 422 naming the layer and the asset path) and again when a worker
 opens the stage (the files may have changed since), where it also checks the layers the opened
 stage actually composed; while a worker reads a frame, `warpshade.usd.textures` is told to
-read only textures inside the roots (`Confinement.allows`).
+read only textures inside the roots (`Confinement.allows`). What USD says meanwhile (an
+unresolved reference, a composition error) is caught by warpshade's diagnostics capture and
+becomes one-line warnings when the stage passes, never Tf's raw text on stderr.
 
 Size: a stage's dependencies (layers + assets) and its composed prims (payloads included,
 instances expanded) are bounded (`max_scene_dependencies`, `max_scene_prims`). The prims are
@@ -28,6 +30,7 @@ from pathlib import Path
 from pxr import Ar, Pcp, Sdf, Tf, Usd, UsdLux, UsdUtils
 
 from warpshade.errors import SceneError
+from warpshade.usd.diagnostics import log as usd_log, usd_diagnostics
 
 FORBIDDEN = "is missing or outside the scene root and the upload store"
 
@@ -54,18 +57,21 @@ class Confinement:
 
     @classmethod
     def of(cls, settings) -> "Confinement":
-        """The confinement of a `ServiceSettings`: its upload store and its scene root."""
+        """The confinement of a `ServiceSettings`: its upload store, its scene root and its
+        further roots (a worker's)."""
         roots = [Path(os.path.realpath(settings.scenes_dir))]
-        if settings.scene_root is not None:
-            roots.append(Path(os.path.realpath(settings.scene_root)))
+        for root in (settings.scene_root, *settings.more_scene_roots):
+            if root is not None:
+                roots.append(Path(os.path.realpath(root)))
         return cls(tuple(roots), settings.max_scene_dependencies, settings.max_scene_prims,
                    (Path(os.path.realpath(settings.data_dir)),))
 
     @classmethod
     def of_job(cls, render: dict, settings) -> "Confinement":
         """The confinement a job was submitted under (its `render["limits"]`, written by the
-        API: a worker on another machine need not know the server's folders), else the
-        worker's own."""
+        API: a worker on another machine need not know the server's folders), else (a job
+        queued before the roots travelled with jobs) the worker's own: its upload store and
+        `--scene-root`s, never none."""
         limits = render.get("limits", {})
         if "asset_roots" not in limits:
             return cls.of(settings)
@@ -108,7 +114,23 @@ class Confinement:
         """Walk the dependencies of the stage whose root layer is `path` (a file inside the
         roots). Returns the layers it opened (a stage opened while they are held reuses them);
         raises SceneError naming the first layer and asset path that resolves outside the
-        roots or not at all, or when there are too many layers and assets."""
+        roots or not at all, or when there are too many layers and assets. USD's messages
+        meanwhile are one-line warnings (`_warn`)."""
+        with usd_diagnostics() as usd_lines:
+            layers = self._walk(path)
+        self._warn(path, usd_lines)
+        return layers
+
+    def _warn(self, path: str, usd_lines: list[str]) -> None:
+        """USD's diagnostics of a check that passed ("Failed to resolve ...", composition
+        errors), one line each on warpshade's log (serve's stderr; a worker's attempt log)
+        naming the stage, instead of Tf's raw text on stderr. A check that refuses the stage
+        raises before this, and its USD messages are dropped: USD warns of a missing file and
+        not of a forbidden one, and the refusal says the same of both (`FORBIDDEN`)."""
+        for line in usd_lines:
+            usd_log.warning("%s: %s", self.shown(path), line)
+
+    def _walk(self, path: str) -> list:
         refused: list[tuple[str, str]] = []
 
         def visit(layer, info):
@@ -184,12 +206,15 @@ class Confinement:
         dependencies, then the stage opened and its prims counted. The stage is None when it
         cannot be opened (the worker's frame then fails saying why). Raises SceneError."""
         layers = self.check_dependencies(path)
-        try:
-            stage = Usd.Stage.Open(path, Usd.Stage.LoadAll)
-        except Tf.ErrorException:
-            stage = None
+        with usd_diagnostics() as usd_lines:  # composition errors
+            try:
+                stage = Usd.Stage.Open(path, Usd.Stage.LoadAll)
+            except Tf.ErrorException:
+                stage = None
         if stage is None:
+            self._warn(path, usd_lines)
             return SceneSize(len(layers), 0, 0), None
         prims, lights = self.check_stage(stage)
+        self._warn(path, usd_lines)
         return SceneSize(len(layers), prims, lights), stage
 

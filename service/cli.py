@@ -4,6 +4,7 @@
     warpshade serve --data DIR [--db postgresql://...] [--queue poll|procrastinate]
                     [--host 127.0.0.1] [--port 8470] [--workers N] [--lease-ttl S]
     warpshade worker --data DIR [--db postgresql://...] [--queue poll|procrastinate]
+                     [--scene-root DIR ...]
     warpshade submit STAGE [--frames 1:48] [--res WxH] [--spp N] [--camera PATH] ...
                      [--priority P] [--paused] [--server URL] [--wait]
     warpshade jobs | status ID | cancel ID | pause ID | resume ID | retry ID | logs ID [FRAME]
@@ -24,6 +25,7 @@ import importlib
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -88,6 +90,11 @@ def add_commands(commands) -> None:
 
     worker = commands.add_parser("worker", help="run one worker alone against --data")
     worker.add_argument("--data", required=True, metavar="DIR", help=help_of("data_dir"))
+    worker.add_argument("--scene-root", metavar="DIR", action="append", default=[],
+                        help="a folder this worker's stages may read from, besides DIR/scenes, "
+                             "for jobs that carry no roots of their own (submitted before "
+                             "roots were recorded with jobs); jobs that carry them use "
+                             "theirs; may be given more than once")
     _worker_options(worker)
     worker.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     worker.set_defaults(run=_worker)
@@ -213,10 +220,18 @@ def _serve(args) -> int:
 
 def _worker(args) -> int:
     server = _service("server")
-    worker = _service("worker").Worker(_settings(args), isolated=True)
-    server.stop_on_signals(worker.stop)
+    # A signal (or the parent's end) stops the worker whenever it comes: while it waits for
+    # its database too.
+    stopping = threading.Event()
+    server.stop_on_signals(stopping.set)
     if args.parent_pid:
-        server.exit_with_parent(args.parent_pid, worker.stop)
+        server.exit_with_parent(args.parent_pid, stopping.set)
+    roots = [Path(root) for root in args.scene_root]
+    settings = _settings(args, scene_root=roots[0] if roots else None,
+                         more_scene_roots=tuple(roots[1:]))
+    worker = _service("worker").connect(settings, stopping, isolated=True)
+    if worker is None:
+        return 0  # stopped before the database could be reached
     if worker.settings.queue == "procrastinate":
         _service("queue").run_worker(worker)
     else:

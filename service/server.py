@@ -186,6 +186,8 @@ class Service:
                    "--block-after", str(s.block_after),
                    "--poll", repr(s.poll_interval), "--queue", s.queue,
                    "--parent-pid", str(os.getpid())]
+        if s.scene_root is not None:  # for jobs that carry no roots of their own
+            command += ["--scene-root", str(s.scene_root)]
         return command
 
     def worker_env(self) -> dict:

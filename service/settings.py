@@ -65,6 +65,10 @@ class ServiceSettings:
                                      "characters)")
     scene_root: Path | None = _field(None, "folder whose USD files jobs may name by path; "
                                            "none: only uploaded scenes")
+    more_scene_roots: tuple[Path, ...] = _field((), "further folders a worker's stages may "
+                                                    "read from (`warpshade worker --scene-root` "
+                                                    "given more than once), for jobs that "
+                                                    "carry no roots of their own")
     render_threads: int = _field(1, "threads per render in one worker (1: run one worker "
                                     "per core instead; a canceled render stops when its "
                                     "tiles in flight finish)", min=1, max=1024)
@@ -142,6 +146,12 @@ class ServiceSettings:
             if not root.is_dir():
                 raise SettingsError(f"scene_root: {root} is not a folder")
             object.__setattr__(self, "scene_root", root.resolve())
+        more = []
+        for root in map(Path, self.more_scene_roots):
+            if not root.is_dir():
+                raise SettingsError(f"more_scene_roots: {root} is not a folder")
+            more.append(root.resolve())
+        object.__setattr__(self, "more_scene_roots", tuple(more))
 
     # Derived intervals: a lease survives two missed heartbeats; a sweep runs twice per TTL,
     # so a dead worker's frame is back in the queue within lease_ttl + sweep_interval.

@@ -40,9 +40,9 @@ from warpshade.render import RenderCanceled
 
 from .assets import Confinement
 from .render_process import ChildError, FrameTask, InlineRender, RenderProcess
-from .settings import ServiceSettings
+from .settings import ServiceSettings, redact_url
 from .outputs import attempt_temp, fsync_dir, remove_partial_outputs
-from .store import Claim, JobStore, log_stamp, open_store
+from .store import Claim, JobStore, log_stamp, open_store, unreachable
 
 log = logging.getLogger("warpshade.service")
 
@@ -125,20 +125,26 @@ class Worker:
     stop before their next tile."""
 
     def __init__(self, settings: ServiceSettings, store: JobStore | None = None, *,
-                 worker_id: str | None = None, on_progress=None, isolated: bool = False):
+                 worker_id: str | None = None, on_progress=None, isolated: bool = False,
+                 stopping: threading.Event | None = None):
         self.settings = settings
-        self.store = store or open_store(settings)
         self.host = socket.gethostname()
         self.pid = os.getpid()
         self.id = worker_id or f"{self.host}-{self.pid}-{secrets.token_hex(3)}"
-        self.renderer = RenderProcess() if isolated else InlineRender()
         self.on_progress = on_progress
         self._backoff = 0.0  # seconds to wait after an environment error (0: none)
-        self._stopping = threading.Event()
+        self._stopping = stopping or threading.Event()  # `stop()` sets it
         self._current: _Current | None = None
         self._last_beat = 0.0
         self.capabilities = capabilities(settings)
-        self.store.register_worker(self.id, self.host, self.pid, self.capabilities)
+        self.store = store or open_store(settings)
+        try:
+            self.store.register_worker(self.id, self.host, self.pid, self.capabilities)
+        except BaseException:
+            if store is None:
+                self.store.close()
+            raise
+        self.renderer = RenderProcess() if isolated else InlineRender()
 
     @property
     def scenes(self):
@@ -347,6 +353,27 @@ def capabilities(settings: ServiceSettings) -> dict:
             "python": platform.python_version()}
 
 
+def connect(settings: ServiceSettings, stop: threading.Event, **options) -> Worker | None:
+    """A `Worker(settings, **options)` once its job store can be reached: while the database
+    is away (not up yet, restarting, the network down) the worker waits and tries again, the
+    waits doubling from `CONNECT_BACKOFF` up to `DB_BACKOFF_MAX`, one log line a try naming
+    the database (its password hidden). None when `stop` is set first. A store that cannot
+    serve for another reason (a damaged SQLite file, a schema newer than this code) raises
+    WarpshadeError at once."""
+    backoff = Backoff(CONNECT_BACKOFF)
+    where = f"worker: job store {redact_url(settings.db_url)}"
+    while not stop.is_set():
+        try:
+            return Worker(settings, stopping=stop, **options)
+        except Exception as error:  # noqa: BLE001 - classified: what is not passing is raised
+            if not unreachable(error):
+                raise
+            reason = getattr(error, "reason", None) or _first_line(getattr(error, "orig", None)
+                                                                   or error)
+            backoff.wait(stop, where, error, f"unreachable ({reason})")
+    return None
+
+
 class Backoff:
     """Waits after a failure (the database busy or gone) that double from `first` up to
     `DB_BACKOFF_MAX` while the failures go on: a worker never exits for one, and reconnects
@@ -355,11 +382,13 @@ class Backoff:
     def __init__(self, first: float):
         self.first, self.seconds = first, 0.0
 
-    def wait(self, stop: threading.Event, who: str, error: BaseException) -> None:
+    def wait(self, stop: threading.Event, who: str, error: BaseException,
+             what: str | None = None) -> None:
+        """Log one line (`who`: `what`, by default the error's type and first line) and wait
+        the next back-off, or until `stop` is set."""
         self.seconds = min(max(self.seconds * 2, self.first), DB_BACKOFF_MAX)
-        log.warning("%s: %s: %s; retrying in %.1fs", who, type(error).__name__,
-                    str(error).strip().splitlines()[0] if str(error).strip() else "",
-                    self.seconds)
+        what = what or f"{type(error).__name__}: {_first_line(error)}"
+        log.warning("%s: %s; retrying in %.1fs", who, what, self.seconds)
         stop.wait(self.seconds)
 
     def reset(self) -> None:
@@ -368,6 +397,8 @@ class Backoff:
 
 # The longest wait between two tries of a worker whose database is gone.
 DB_BACKOFF_MAX = 10.0
+# A starting worker's first wait for a database it cannot reach (then doubling).
+CONNECT_BACKOFF = 0.5
 # Errors of the machine, not of the job: the output volume full, over quota, read-only or
 # failing. OpenEXR reports them as a RuntimeError whose text ends with the C library's message.
 ENVIRONMENT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS)
@@ -389,6 +420,11 @@ def _describe(error: BaseException) -> tuple[str, str, str]:
     if isinstance(error, ChildError):
         return error.type_name, str(error), error.trace
     return type(error).__name__, str(error), traceback.format_exc().rstrip()
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else ""
 
 
 def _remove(path: Path) -> None:

@@ -24,7 +24,7 @@ import sqlalchemy as sa
 from ..outputs import sha256_file
 from ..settings import redact_url
 from .control import Control
-from .database import StoreGone, store_unavailable
+from .database import StoreGone, StoreUnreachable, store_unavailable, unreachable
 from .leases import Claim, Leases, log_stamp, next_frame_query
 from .queries import Queries, job_state
 from .schema import (ATTEMPT_STATES, CANCELED, FAILED, FRAME_STATES, JOB_STATES, QUEUED,
@@ -35,10 +35,11 @@ from .registry import WorkerRegistry
 
 __all__ = [
     "ATTEMPT_STATES", "CANCELED", "FAILED", "FRAME_STATES", "JOB_STATES", "QUEUED",
-    "QUOTED_ERROR", "RUNNING", "SUCCEEDED", "Claim", "JobStore", "StoreGone", "Swept",
+    "QUOTED_ERROR", "RUNNING", "SUCCEEDED", "Claim", "JobStore", "StoreGone", "StoreUnreachable",
+    "Swept",
     "attempts", "frames", "idempotency_keys", "job_state", "jobs", "log_stamp", "metadata",
     "next_frame_query", "open_store", "renders", "scenes", "sha256_file", "store_unavailable",
-    "worker_failures", "workers",
+    "unreachable", "worker_failures", "workers",
 ]
 
 
@@ -58,7 +59,9 @@ class JobStore(Leases, Sweeps, Control, WorkerRegistry, Queries):
 
 
 def open_store(settings) -> JobStore:
-    """The store a `ServiceSettings` names (creating DIR and the tables when new)."""
+    """The store a `ServiceSettings` names (creating DIR and the tables when new). Raises
+    StoreUnreachable when its database cannot be reached now, WarpshadeError when it cannot
+    serve (damaged, too new)."""
     from warpshade.errors import WarpshadeError
 
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -66,7 +69,10 @@ def open_store(settings) -> JobStore:
         return JobStore(settings.db_url, max_lost=settings.max_lost,
                         max_retries=settings.max_retries, block_after=settings.block_after,
                         idempotency_ttl=settings.idempotency_ttl)
-    except (sa.exc.DatabaseError, ValueError) as error:  # unreachable, damaged, too new
-        reason = str(getattr(error, "orig", None) or error).strip().splitlines()[0]
-        raise WarpshadeError(f"--db {redact_url(settings.db_url)}: cannot open the job "
-                             f"store: {reason}") from None
+    except (sa.exc.DatabaseError, sa.exc.InterfaceError, ValueError) as error:
+        reason = (str(getattr(error, "orig", None) or error).strip().splitlines() or
+                  [type(error).__name__])[0]
+        message = f"--db {redact_url(settings.db_url)}: cannot open the job store: {reason}"
+        if unreachable(error):
+            raise StoreUnreachable(message, reason) from None
+        raise WarpshadeError(message) from None

@@ -40,6 +40,25 @@ class StoreGone(WarpshadeError):
     is written now would go to a file nobody reads again, so nothing is."""
 
 
+class StoreUnreachable(WarpshadeError):
+    """The job store's database cannot be reached now (not up yet, restarting, the network
+    away): `reason` is the driver's one line. A worker waits for it (`worker.connect`)."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def unreachable(error: BaseException) -> bool:
+    """Whether `error` is the database being away (a connection refused, cut or timed out,
+    SQLite's file locked), which passes, rather than a fault that stays (a damaged file, a
+    schema newer than this code, a bug). The driver does not say which of its connection
+    errors last (a wrong password, a database not created yet): all of them count as
+    passing, and whoever waits logs each try."""
+    return isinstance(error, (StoreUnreachable, sa.exc.OperationalError, sa.exc.InterfaceError,
+                              sa.exc.DisconnectionError, sa.exc.TimeoutError))
+
+
 def store_unavailable(error: Exception) -> str | None:
     """One line saying why the store cannot answer now (a lost connection, a locked or
     corrupt database, its file gone), or None when `error` is not about the store's state

@@ -148,6 +148,31 @@ def test_a_symlink_out_of_the_root_is_outside(serve, folders):
     assert response.json()["detail"] == f"scene: link.usda: asset @./link.png@ {FORBIDDEN}"
 
 
+def test_usd_messages_of_the_submit_check_are_one_line_warnings_not_raw_stderr(serve, folders):
+    """USD's "Failed to resolve reference" (a refused scene: dropped, as a forbidden file gets
+    no such message) and composition errors (an accepted scene: one warning line naming the
+    stage) never reach serve's stderr as Tf's multi-line text."""
+    root = folders[0]
+    (root / "reference_missing.usda").write_text(
+        '#usda 1.0\ndef Xform "W" (references = @./no_such_ref.usda@) {}\n')
+    (root / "unresolved_prim.usda").write_text(
+        '#usda 1.0\ndef Xform "V" (references = @./ball.usda@</Nope>) {}\n'
+        'def Sphere "S" {}\n')
+    refused = submit(serve, scene="reference_missing.usda")
+    assert refused.status_code == 422
+    assert refused.json()["detail"] == (
+        f"scene: reference_missing.usda: asset @./no_such_ref.usda@ {FORBIDDEN}")
+    accepted = submit(serve, scene="unresolved_prim.usda", paused=True)
+    assert accepted.status_code == 201, accepted.text
+    log = serve.log()
+    assert "Failed to resolve" not in log and "no_such_ref" not in log
+    assert "Warning: in " not in log and "instantiating stage" not in log  # Tf's own text
+    assert [line for line in log.splitlines() if "Unresolved reference" in line] == [
+        f"warpshade: warning: unresolved_prim.usda: USD: In </V>: Unresolved reference prim "
+        f"path @{root}/ball.usda@</Nope> introduced by @{root}/unresolved_prim.usda@</V>"]
+    assert post(serve, f"/v1/jobs/{accepted.json()['id']}/cancel").status_code == 200
+
+
 def test_the_worker_checks_again_when_it_opens_the_stage(serve, folders):
     """A layer that was fine at submit and then changed to reach outside fails its frame with
     the same message, and nothing of the outside file is rendered."""
@@ -162,6 +187,81 @@ def test_the_worker_checks_again_when_it_opens_the_stage(serve, folders):
     assert done["errors"][0]["error"] == (
         f"changes.usda: asset @{outside}/tex.png@ {FORBIDDEN}")
     assert done["outputs"] == []
+
+
+def test_a_standalone_worker_confines_jobs_without_roots_to_its_own(folders, tmp_path):
+    """Jobs queued before the roots travelled with jobs carry none (their `render` has no
+    `limits`): a standalone `warpshade worker --scene-root ROOT` confines them to its own
+    roots (the upload store and ROOT), never to none. One renders what `warpshade render`
+    renders; one whose layer changed after submit to sublayer a file outside the root, added
+    after the submit, fails naming it, as does a job that carries its roots."""
+    import sqlalchemy as sa
+    import subprocess
+    import sys
+
+    import warpshade
+    from service.store import jobs
+    from test_service_process import LEASE_TTL, wait_until
+
+    root, outside, _ = folders
+    for name in ("legacy_changes", "recorded_changes"):
+        (root / f"{name}.usda").write_text(SPHERE)
+    server = Serve(tmp_path / "data", workers=0, extra=("--scene-root", str(root)))
+    worker = None
+    try:
+        ids = {scene: submit(server, scene=f"{scene}.usda").json()["id"]
+               for scene in ("ball", "legacy_changes", "recorded_changes")}
+        engine = sa.create_engine(server.db_url)
+        with engine.begin() as conn:  # as a job queued before the roots were recorded
+            for scene in ("ball", "legacy_changes"):
+                render = conn.execute(sa.select(jobs.c.render).where(
+                    jobs.c.id == ids[scene])).scalar()
+                assert render.pop("limits")["asset_roots"][1] == str(root)
+                conn.execute(jobs.update().where(jobs.c.id == ids[scene]).values(render=render))
+        engine.dispose()
+        later = outside / f"added_later_{tmp_path.name}.usda"
+        later.write_text(SPHERE.replace("radius = 1", "radius = 3"))
+        for name in ("legacy_changes", "recorded_changes"):
+            stage = root / f"{name}.usda"
+            stage.write_text(f"#usda 1.0\n(subLayers = [@{later}@])\n")
+            os.utime(stage, ns=(time.time_ns(), time.time_ns() + 10**9))
+
+        log_path = tmp_path / "worker.log"
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(server.data),
+             "--lease-ttl", str(LEASE_TTL), "--scene-root", str(root)],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=open(log_path, "w"),
+            env=server.env, start_new_session=True)
+        done = server.wait_job(ids["ball"], timeout=120)
+        direct = tmp_path / "direct.exr"
+        warpshade.render_file(str(root / "ball.usda"), warpshade.RenderSettings(
+            resolution=tuple(RES), time=1.0), exr_path=str(direct))
+        assert Path(done["outputs"][0]["path"]).read_bytes() == direct.read_bytes()
+        for name in ("legacy_changes", "recorded_changes"):
+            failed = server.wait_job(ids[name], states=("failed",), timeout=120)
+            assert failed["errors"][0]["error"] == (
+                f"{name}.usda: asset @{later}@ {FORBIDDEN}"), (failed, log_path.read_text())
+            assert failed["outputs"] == []
+        assert worker.poll() is None, log_path.read_text()
+    finally:
+        if worker is not None and worker.poll() is None:
+            worker.terminate()
+            worker.wait(timeout=30)
+        server.stop()
+
+
+def test_serve_gives_its_workers_its_scene_root(tmp_path, folders):
+    from service.server import Service
+    from service.settings import ServiceSettings
+
+    root = folders[0]
+    service = Service(ServiceSettings(data_dir=tmp_path / "data", scene_root=root))
+    try:
+        command = service.worker_command()
+    finally:
+        service.store.close()
+        os.close(service._lock)  # the data folder's lock (serve.lock)
+    assert command[command.index("--scene-root") + 1] == str(root)
 
 
 def test_uploads_that_reference_each_other_by_id_render(serve):

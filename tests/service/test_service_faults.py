@@ -158,6 +158,61 @@ def private_pg():
 
 
 @pytest.mark.slow
+def test_a_standalone_worker_started_before_its_database_waits_for_it_and_renders(
+        private_pg, tmp_path):
+    """`warpshade worker` started while its PostgreSQL is down: it does not exit, it logs one
+    line a try naming the database without its password, the waits growing, and once the
+    database is up it registers and renders the job submitted then."""
+    private_pg.stop()
+    # The private server trusts every connection: the password is never asked for.
+    url = private_pg.url.replace("postgres@", "postgres:not-this-password@")
+    shown = private_pg.url.replace("postgres@", "postgres:***@")
+    log_path = tmp_path / "worker.log"
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(tmp_path / "data"),
+         "--db", url, "--lease-ttl", str(LEASE_TTL)],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=open(log_path, "w"),
+        start_new_session=True)
+    server = None
+    try:
+        def tries():
+            assert worker.poll() is None, log_path.read_text()
+            found = [line for line in log_path.read_text().splitlines() if "unreachable" in line]
+            return found if len(found) >= 4 else None
+        lines = wait_until(tries, 60, "four tries of the worker")
+        for line in lines:
+            assert line.startswith(f"warpshade: warning: worker: job store {shown}: "
+                                   "unreachable (connection failed: "), line
+            assert "not-this-password" not in line
+        waits = [float(line.rsplit("retrying in ", 1)[1].rstrip("s")) for line in lines]
+        assert waits[:4] == [0.5, 1.0, 2.0, 4.0]
+        assert worker.poll() is None
+
+        private_pg.start()
+        direct = DirectRenders(tmp_path / "direct")
+        server = Serve(tmp_path / "data", workers=0, database_url=private_pg.url)
+        [worker_id] = wait_until(lambda: [w["id"] for w in server.live_workers()], 90,
+                                 "the worker to register")
+        job = server.client.submit(scene="cornell_box.usda", frames="1-2", resolution=[32, 24])
+        check_outputs(server, server.wait_job(job["id"], timeout=90), direct,
+                      "cornell_box.usda", [1, 2], same_bytes=True, resolution=[32, 24])
+        assert {server.frame(job["id"], f)["attempts"][-1]["worker"] for f in (1, 2)} == {
+            worker_id}
+        assert worker.poll() is None, log_path.read_text()
+    finally:
+        if worker.poll() is None:
+            worker.send_signal(signal.SIGTERM)
+            try:
+                worker.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait()
+        if server is not None:
+            server.stop()
+    assert worker.returncode == 0, log_path.read_text()
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("queue", ["procrastinate", "poll"])
 def test_a_standalone_worker_outlives_a_database_outage_and_renders_after_it(
         private_pg, tmp_path, queue):

@@ -75,7 +75,8 @@ class Serve:
         started = wait_until(lambda: self._started(info), START_TIMEOUT, "serve.json")
         self.url = started["url"]
         self.client = Client(self.url, self.env.get("WARPSHADE_TOKEN"))
-        wait_until(lambda: len(self.live_workers()) == workers, START_TIMEOUT,
+        # At least: a standalone worker of the same store may be live already.
+        wait_until(lambda: len(self.live_workers()) >= workers, START_TIMEOUT,
                    f"{workers} workers")
 
     def _started(self, info: Path):
