@@ -1,6 +1,8 @@
 """Files under the output root: a frame's final EXR, the temporary files an attempt writes
 beside it (`.NAME.attemptN.WORKER.tmp.exr`, and the EXR writer's own `..NAME.attemptN.*`),
-their checksums, and the check of published files against what the store recorded."""
+the whole EXR an attempt keeps while its publish waits for the database
+(`.NAME.writtenN.WORKER.exr`), their checksums, and the check of published files against
+what the store recorded."""
 from __future__ import annotations
 
 import contextlib
@@ -28,6 +30,26 @@ def attempt_temp(final: Path, attempt: int, worker_id: str) -> Path:
     return final.parent / f".{final.name}.attempt{attempt}.{worker_id}.tmp.exr"
 
 
+def written_temp(final: Path, attempt: int, worker_id: str) -> Path:
+    """Where `worker_id` keeps attempt `attempt`'s whole, hashed EXR while its publish waits
+    for the database (`Worker`): a name `remove_partial_outputs` leaves alone, so that a
+    sweep of the attempt's lease does not delete what the publish is about to commit."""
+    return final.parent / f".{final.name}.written{attempt}.{worker_id}.exr"
+
+
+def remove_stale_written(final: Path, attempt: int) -> list[Path]:
+    """Delete the `written_temp` files of attempts before `attempt` (their workers died
+    waiting for the database): once the frame is claimed again they can never publish."""
+    removed = []
+    for path in final.parent.glob(f".{final.name}.written*.exr"):
+        number = path.name[len(f".{final.name}.written"):].partition(".")[0]
+        if number.isdigit() and int(number) < attempt:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+                removed.append(path)
+    return removed
+
+
 def remove_partial_outputs(final: Path, attempt: int) -> list[Path]:
     """Delete what an attempt may have left beside its final path: its temporary EXR and
     the EXR writer's own temporary file, both named after the attempt."""
@@ -44,7 +66,8 @@ def finish_rename(final: Path, attempt: int, size: int, sha256: str) -> Path | N
     """A worker that died between publishing attempt `attempt` and renaming its temporary
     EXR to `final` left the published bytes under the temporary name: rename them now.
     Returns the file renamed, or None when no temporary file holds exactly those bytes."""
-    for tmp in final.parent.glob(f".{final.name}.attempt{attempt}.*.tmp.exr"):
+    for tmp in [*final.parent.glob(f".{final.name}.attempt{attempt}.*.tmp.exr"),
+                *final.parent.glob(f".{final.name}.written{attempt}.*.exr")]:
         with contextlib.suppress(FileNotFoundError):
             if sha256_file(tmp) == (size, sha256):
                 os.replace(tmp, final)

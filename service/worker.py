@@ -14,7 +14,9 @@ One frame, `Worker.run_one()`:
 4. Fenced publish: commit "succeeded" with its size and sha256 `WHERE attempt = this attempt`;
    only if that commit changed the row rename the file into place and fsync the folder.
    A stale worker's commit changes nothing, and it deletes its file: it never replaces the
-   current attempt's frame.
+   current attempt's frame. When the database is away at the publish, the whole file is kept
+   and the publish tried again until it answers (`_publish_when_back`), so an outage there
+   costs no second render.
 
 If the process dies between the commit and the rename, the record names a file that is not
 there; the service's output check (`JobStore.check_outputs`) re-queues such frames.
@@ -41,7 +43,8 @@ from warpshade.render import RenderCanceled
 from .assets import Confinement
 from .render_process import ChildError, FrameTask, InlineRender, RenderProcess
 from .settings import ServiceSettings, redact_url
-from .outputs import attempt_temp, fsync_dir, remove_partial_outputs
+from .outputs import (attempt_temp, fsync_dir, remove_partial_outputs, remove_stale_written,
+                      written_temp)
 from .store import Claim, JobStore, log_stamp, open_store, unreachable
 
 log = logging.getLogger("warpshade.service")
@@ -51,7 +54,8 @@ log = logging.getLogger("warpshade.service")
 class Outcome:
     """What became of one claimed frame: succeeded, failed, queued (retry), released,
     deferred (an environment error: handed back at no cost), superseded (lease lost or job
-    canceled: nothing published)."""
+    canceled: nothing published), abandoned (the worker stopped while its publish waited for
+    the database: nothing recorded; the frame renders again once its lease is swept)."""
 
     job_id: int
     frame: int
@@ -204,6 +208,7 @@ class Worker:
                                               state, **kw)
         final = self.settings.outputs_dir / claim.output
         tmp = attempt_temp(final, claim.attempt, self.id)
+        remove_stale_written(final, claim.attempt)
         start = time.perf_counter()
 
         def progress(done: int, total: int) -> None:
@@ -255,9 +260,20 @@ class Worker:
         seconds = time.perf_counter() - start
         attempt_log(f"wrote {tmp.name} ({size} bytes, sha256 {digest})")
         attempt_log(f"publishing {final} if attempt {claim.attempt} still holds the frame")
+
+        def publish() -> bool:
+            return self.store.publish(claim, size, digest, seconds, attempt_log.text(),
+                                      rays=rays, trace_seconds=trace_seconds)
         try:
-            committed = self.store.publish(claim, size, digest, seconds, attempt_log.text(),
-                                           rays=rays, trace_seconds=trace_seconds)
+            committed = publish()
+        except Exception as error:  # noqa: BLE001 - the database away: keep the file, retry
+            if not unreachable(error):
+                _remove(tmp)
+                raise
+            tmp, committed = self._publish_when_back(claim, tmp, final, attempt_log, publish,
+                                                     error)
+            if committed is None:
+                return outcome("abandoned", geometry=how)
         except BaseException:
             _remove(tmp)
             raise
@@ -270,6 +286,39 @@ class Worker:
         os.replace(tmp, final)
         fsync_dir(final.parent)
         return outcome("succeeded", output=final, geometry=how)
+
+    def _publish_when_back(self, claim: Claim, tmp: Path, final: Path, attempt_log,
+                           publish, error: Exception) -> tuple[Path, bool | None]:
+        """The database went away at the publish. The frame's file is whole and its sha256
+        known, so it is kept, under a name the lease's sweep leaves alone
+        (`outputs.written_temp`), and the publish is tried again, the waits doubling from
+        `poll_interval` to `DB_BACKOFF_MAX`, until the database answers: it then commits
+        (also if the lease was swept meanwhile but nobody claimed the frame since,
+        `Leases.publish`) or says the attempt was superseded. Returns (the file, publish's
+        answer); the answer is None when the worker stops first: the file is removed and the
+        frame renders again once its lease is swept."""
+        kept = written_temp(final, claim.attempt, self.id)
+        try:
+            os.replace(tmp, kept)
+        except FileNotFoundError:  # a sweep of this attempt's lease removed it just now
+            return kept, False
+        backoff = Backoff(self.settings.poll_interval)
+        while True:
+            attempt_log(f"publish: the job store is unreachable ({type(error).__name__}: "
+                        f"{_first_line(getattr(error, 'orig', None) or error)}); {kept.name} "
+                        "kept, trying again")
+            backoff.wait(self._stopping, f"worker {self.id}: publishing job {claim.job_id} "
+                         f"frame {claim.frame}", error)
+            if self._stopping.is_set():
+                _remove(kept)
+                return kept, None
+            try:
+                return kept, publish()
+            except Exception as again:  # noqa: BLE001
+                if not unreachable(again):
+                    _remove(kept)
+                    raise
+                error = again
 
     # -- the loop -----------------------------------------------------------------------
 

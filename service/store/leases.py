@@ -1,7 +1,8 @@
 """Leases, the frame task's state machine as its worker drives it: claim (queued → running
-under a new attempt number), renew (the heartbeat), publish (→ succeeded), fail (→ queued
-while the retry budget lasts, else failed), release (→ queued, a stopping worker's hand-back)
-and the record of an attempt that lost its frame. Expired leases are swept by `sweeps`.
+under a new attempt number), renew (the heartbeat), publish (→ succeeded; resumable after a
+database outage, see `Leases.publish`), fail (→ queued while the retry budget lasts, else
+failed), release (→ queued, a stopping worker's hand-back) and the record of an attempt
+that lost its frame. Expired leases are swept by `sweeps`.
 
 Every change a worker makes to its frame is fenced by the frame's attempt number: ``UPDATE
 frames ... WHERE id = :frame AND attempt = :attempt AND state = 'running'``. A worker whose
@@ -147,19 +148,36 @@ class Leases(Database):
                 rays: int | None = None, trace_seconds: float | None = None) -> bool:
         """Commit "succeeded" for this attempt only. True: the caller now renames its file
         into place. False: the attempt was superseded; the caller must discard its file.
-        `rays` traced in `trace_seconds` are recorded for the metrics."""
+        `rays` traced in `trace_seconds` are recorded for the metrics.
+
+        A publish may be tried again after the database went away (`Worker` does, keeping
+        its whole file, `size` and `sha256` known). So it is True again when this attempt's
+        publish of these bytes committed already (the first try's answer was lost with the
+        connection); and it also commits when the attempt's lease was swept meanwhile (no
+        heartbeat could renew it) but no other attempt has claimed the frame since: the
+        frame is queued under this attempt's number, its attempt record "lost", and the file
+        need not be rendered again. A frame canceled or claimed again is superseded."""
         with self._write() as conn:
             lock_job(conn, claim.job_id)
             now = self._now(conn)
+            row = conn.execute(sa.select(frames.c.state, frames.c.attempt, frames.c.size,
+                                         frames.c.sha256)
+                               .where(frames.c.id == claim.frame_id)).one()
+            if (row.attempt, row.state, row.size, row.sha256) == (claim.attempt, SUCCEEDED,
+                                                                  size, sha256):
+                return True  # an earlier try of this publish committed
+            takes = [RUNNING]
+            if row.state == QUEUED and self._attempt_state(conn, claim) == "lost":
+                takes.append(QUEUED)  # swept while the database was away, not claimed since
             ok = conn.execute(frames.update().where(
                 frames.c.id == claim.frame_id, frames.c.attempt == claim.attempt,
-                frames.c.state == RUNNING).values(
+                frames.c.state.in_(takes)).values(
                 state=SUCCEEDED, size=size, sha256=sha256, seconds=seconds, error=None,
                 lost=0, worker_id=None, lease_expires=None, progress=1.0,
                 finished_at=now)).rowcount == 1
             conn.execute(self._attempt(claim).values(
                 state="succeeded" if ok else self._superseded_state(conn, claim),
-                finished_at=now, log=log))
+                finished_at=now, log=log, **({"error": None} if ok else {})))
             if ok:
                 finish_job_if_done(conn, claim.job_id, now)
                 if rays is not None and trace_seconds is not None:
@@ -267,8 +285,11 @@ class Leases(Database):
                                        attempts.c.attempt == claim.attempt)
 
     @staticmethod
-    def _superseded_state(conn, claim: Claim) -> str:
-        """Why an attempt lost its frame: swept (lost) or canceled under it (stopped)."""
-        current = conn.execute(sa.select(attempts.c.state).where(
+    def _attempt_state(conn, claim: Claim) -> str | None:
+        return conn.execute(sa.select(attempts.c.state).where(
             attempts.c.frame_id == claim.frame_id, attempts.c.attempt == claim.attempt)).scalar()
-        return "lost" if current == "lost" else "stopped"
+
+    @classmethod
+    def _superseded_state(cls, conn, claim: Claim) -> str:
+        """Why an attempt lost its frame: swept (lost) or canceled under it (stopped)."""
+        return "lost" if cls._attempt_state(conn, claim) == "lost" else "stopped"

@@ -329,6 +329,119 @@ def test_a_worker_dead_between_publish_and_rename_leaves_a_file_the_check_rename
         service.output(job, f).name for f in (1, 2))
 
 
+# -- a publish interrupted by a database outage ---------------------------------------------
+
+def outage(store, monkeypatch, tries: int, during=None, committed_first: bool = False):
+    """Make the store's next `tries` publishes fail as a lost connection does, calling
+    `during(try number)` at each; with `committed_first`, the first one commits before its
+    answer is lost. Returns the list of tries made (each: the frame's state then)."""
+    import sqlalchemy as sa
+
+    real, made = store.publish, []
+
+    def publish(claim, *args, **kwargs):
+        made.append(store.frame(claim.job_id, claim.frame).state)
+        if len(made) <= tries:
+            if during is not None:
+                during(len(made))
+            if committed_first and len(made) == 1:
+                assert real(claim, *args, **kwargs)
+            raise sa.exc.OperationalError("UPDATE frames ...", {}, Exception(
+                "server closed the connection unexpectedly"))
+        return real(claim, *args, **kwargs)
+    monkeypatch.setattr(store, "publish", publish)
+    return made
+
+
+@pytest.fixture
+def fast_retries(tmp_path, database_url):
+    server = Service(tmp_path, SCENES, database_url=database_url, poll_interval=0.01)
+    yield server
+    server.store.close()
+
+
+def published_once(service, job: int, tmp_path) -> None:
+    """Frame 1 succeeded by its first attempt, its file a direct render's, nothing left."""
+    [attempt] = service.attempts(job, 1)
+    assert (attempt.attempt, attempt.state, attempt.error) == (1, "succeeded", None)
+    assert service.frame(job, 1).state == "succeeded" and service.job_state(job) == "succeeded"
+    path = service.output(job, 1)
+    assert path.read_bytes() == direct_render(tmp_path, SCENES / "cornell_box.usda",
+                                              1).read_bytes()
+    assert (service.frame(job, 1).size, service.frame(job, 1).sha256) == sha256_file(path)
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]
+
+
+def test_a_publish_during_a_database_outage_is_tried_again_not_rendered_again(
+        fast_retries, monkeypatch, tmp_path):
+    service = fast_retries
+    job = service.submit(frames="1")
+    made = outage(service.store, monkeypatch, tries=3)
+    [outcome] = service.drain()
+    assert (outcome.state, outcome.attempt) == ("succeeded", 1)
+    assert made == ["running"] * 4
+    published_once(service, job, tmp_path)
+    assert "the job store is unreachable (OperationalError" in service.attempts(job, 1)[0].log
+
+
+def test_a_publish_whose_lease_was_swept_in_the_outage_commits_if_nobody_claimed_the_frame(
+        fast_retries, monkeypatch, tmp_path):
+    from service.outputs import remove_partial_outputs
+
+    service = fast_retries
+
+    def swept(attempt):  # the database is back for serve's sweeper first
+        if attempt == 2:
+            service.clock.advance(TTL + 1)
+            for lost in service.store.sweep():
+                remove_partial_outputs(service.settings.outputs_dir / lost.output,
+                                       lost.attempt)
+    job = service.submit(frames="1")
+    made = outage(service.store, monkeypatch, tries=2, during=swept)
+    [outcome] = service.drain()
+    assert (outcome.state, outcome.attempt) == ("succeeded", 1)
+    assert made == ["running", "running", "queued"]
+    published_once(service, job, tmp_path)
+    assert service.frame(job, 1).lost == 0
+
+
+def test_a_publish_whose_answer_was_lost_is_not_published_twice(fast_retries, monkeypatch,
+                                                                 tmp_path):
+    service = fast_retries
+    job = service.submit(frames="1")
+    made = outage(service.store, monkeypatch, tries=1, committed_first=True)
+    [outcome] = service.drain()
+    assert outcome.state == "succeeded"
+    assert made == ["running", "succeeded"]
+    published_once(service, job, tmp_path)
+
+
+def test_a_publish_after_the_frame_was_claimed_again_in_the_outage_is_superseded(
+        fast_retries, monkeypatch, tmp_path):
+    service = fast_retries
+    job = service.submit(frames="1")
+    other = service.worker(worker_id="worker-b")
+    outcomes = []
+
+    def claimed_again(attempt):  # swept and claimed by another worker, which publishes
+        if attempt == 2:
+            service.clock.advance(TTL + 1)
+            monkeypatch.undo()
+            outcomes.append(other.run_one())
+            monkeypatch.setattr(service.store, "publish", flaky)
+    made = outage(service.store, monkeypatch, tries=2, during=claimed_again)
+    flaky = service.store.publish
+    [outcome] = service.drain(service.worker(worker_id="worker-a"))
+    assert [(o.state, o.attempt) for o in outcomes] == [("succeeded", 2)]
+    assert (outcome.state, outcome.attempt) == ("superseded", 1)
+    assert made == ["running", "running", "succeeded"]
+    assert [a.state for a in service.attempts(job, 1)] == ["lost", "succeeded"]
+    path = service.output(job, 1)
+    assert path.read_bytes() == direct_render(tmp_path, SCENES / "cornell_box.usda",
+                                              1).read_bytes()
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]
+
+
 # -- geometry kept, refit or rebuilt between frames -----------------------------------------
 
 ANIMATED = """#usda 1.0

@@ -21,6 +21,7 @@ import pytest
 
 from service import testing
 from service.client import ServiceUnavailable
+from service.outputs import sha256_file
 from test_service_process import (HEARTBEAT, LEASE_TTL, MARGIN, SCENES, DirectRenders, Serve,
                                   check_outputs, wait_until)
 from test_service_process import database_url, serve  # noqa: F401 - the fixtures
@@ -210,6 +211,52 @@ def test_a_standalone_worker_started_before_its_database_waits_for_it_and_render
         if server is not None:
             server.stop()
     assert worker.returncode == 0, log_path.read_text()
+
+
+@pytest.mark.slow
+def test_a_frame_rendered_during_a_database_outage_is_published_after_it_not_rendered_again(
+        private_pg, tmp_path):
+    """The database goes away while a standalone worker renders a frame (a heavy stage,
+    seconds of reading) and stays away past the lease: the worker keeps the whole file and
+    publishes it when the database is back, by its first attempt (swept or not meanwhile)."""
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    heavy_stage(scenes / "heavy.usda", 10_000)  # about 5 s of reading
+    server = Serve(tmp_path / "data", workers=0, database_url=private_pg.url,
+                   extra=("--scene-root", str(scenes)))
+    log_path = tmp_path / "worker.log"
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "warpshade.cli", "worker", "--data", str(server.data),
+         "--db", private_pg.url, "--lease-ttl", str(LEASE_TTL)],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=open(log_path, "w"),
+        env=server.env, start_new_session=True)
+    try:
+        wait_until(lambda: server.live_workers(), 90, "the worker to register")
+        job = server.client.submit(scene="heavy.usda", frames="1", resolution=[32, 24])["id"]
+        wait_until(lambda: server.frame(job, 1)["state"] == "running", 60, "the claim")
+        private_pg.stop()
+        wait_until(lambda: f"publishing job {job} frame 1: OperationalError" in
+                   log_path.read_text(), 120, "the render to end and its publish to fail")
+        time.sleep(2 * LEASE_TTL)  # the lease expires meanwhile
+        private_pg.start()
+        done = server.wait_job(job, timeout=90)
+        [attempt] = server.frame(job, 1)["attempts"]
+        assert (attempt["attempt"], attempt["state"]) == (1, "succeeded"), attempt
+        [output] = done["outputs"]
+        assert (output["size"], output["sha256"]) == sha256_file(Path(output["path"]))
+        folder = Path(output["path"]).parent
+        assert [p.name for p in folder.iterdir()] == [Path(output["path"]).name]
+        assert "the job store is unreachable" in server.client.log(job, 1)
+        assert worker.poll() is None, log_path.read_text()
+    finally:
+        if worker.poll() is None:
+            worker.send_signal(signal.SIGTERM)
+            try:
+                worker.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                worker.kill()
+                worker.wait()
+        server.stop()
 
 
 @pytest.mark.slow
