@@ -9,25 +9,36 @@ the renderer traces: from each primary hit facing the camera, towards every shad
 faces the point (N·L > 0), offset as in docs/contract.md. Both engines trace the identical
 arrays on one core (one Warp launch runs on one core; embreex traces on one thread).
 
-    python bench/rays.py STAGE [--repeat 3]
+    python bench/rays.py STAGE [--repeat 3] [--baseline COMMIT]
+
+With `--baseline`, another commit's `warpshade/wide_bvh.py` is imported beside the working
+tree's and traced alternated with it on the same rays (what a change to the wide BVH gained).
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import re
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import warp as wp
 
 from warpshade import RenderSettings, runtime, usd
 from warpshade.accel import BVH_CONSTRUCTOR, BVH_LEAF_SIZE
-from warpshade.wide_bvh import WideBvh, wide_any, wide_hit
+from warpshade import wide_bvh
 from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
 from warpshade.scene import LIGHT_POINT
 
 wp.set_module_options({"enable_backward": False})  # the wide queries have no adjoints
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @wp.kernel
@@ -53,31 +64,73 @@ def occluded_kernel(mesh: wp.uint64, origins: wp.array(dtype=wp.vec3),
     out[i] = wp.where(wp.mesh_query_ray_anyhit(mesh, origins[i], directions[i], t_max[i]), 1, 0)
 
 
-@wp.kernel
-def wide_closest_kernel(nodes: wp.array(dtype=wp.float32),
-                        triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
-                        root: int,
-                        origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                        t_out: wp.array(dtype=float), face_out: wp.array(dtype=int),
-                        u_out: wp.array(dtype=float), v_out: wp.array(dtype=float)):
-    i = wp.tid()
-    h = wide_hit(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30)
-    face_out[i] = -1
-    if h.found != 0:
-        t_out[i] = h.t
-        face_out[i] = h.row
-        u_out[i] = h.u
-        v_out[i] = h.v
+def wide_kernels(wide):
+    """The closest-hit and any-hit kernels of the wide BVH module `wide` (warpshade.wide_bvh,
+    or another commit's copy of it from `wide_at`), one Warp module each."""
+    wide_hit, wide_any = wide.wide_hit, wide.wide_any
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def closest(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                rows: wp.array(dtype=wp.int32), root: int, origins: wp.array(dtype=wp.vec3),
+                directions: wp.array(dtype=wp.vec3), t_out: wp.array(dtype=float),
+                face_out: wp.array(dtype=int), u_out: wp.array(dtype=float),
+                v_out: wp.array(dtype=float)):
+        i = wp.tid()
+        h = wide_hit(nodes, triangles, rows, root, origins[i], directions[i], 1.0e30)
+        face_out[i] = -1
+        if h.found != 0:
+            t_out[i] = h.t
+            face_out[i] = h.row
+            u_out[i] = h.u
+            v_out[i] = h.v
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def occluded(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                 root: int, origins: wp.array(dtype=wp.vec3),
+                 directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+                 out: wp.array(dtype=int)):
+        i = wp.tid()
+        overflow = int(0)
+        out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i], overflow)
+
+    return closest, occluded
 
 
-@wp.kernel
-def wide_occluded_kernel(nodes: wp.array(dtype=wp.float32),
-                         triangles: wp.array(dtype=wp.float32), root: int,
-                         origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
-                         t_max: wp.array(dtype=float), out: wp.array(dtype=int)):
-    i = wp.tid()
-    overflow = int(0)
-    out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i], overflow)
+def wide_at(commit: str):
+    """warpshade/wide_bvh.py as it is at `commit`, imported as a module of its own (beside
+    the working tree's, so that both trace in one process)."""
+    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:warpshade/wide_bvh.py"],
+                            check=True, capture_output=True, text=True).stdout
+    name = "_wide_bvh_" + re.sub(r"\W", "_", commit)
+    path = Path(tempfile.mkdtemp(prefix="warpshade-rays-")) / f"{name}.py"
+    path.write_text(source)  # Warp reads a kernel's source back from its file
+    spec = importlib.util.spec_from_file_location(f"warpshade.{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+class WideTracer:
+    """A wide BVH module's tree over one mesh and its kernels, tracing a fixed ray set."""
+
+    def __init__(self, wide, mesh: wp.Mesh, triangles: int):
+        self.closest, self.occluded = wide_kernels(wide)
+        self.tree = wide.WideBvh([mesh], [np.arange(triangles)])
+        start = time.perf_counter()
+        self.tree.collapse(0)
+        self.tree.join()
+        self.collapse_s = time.perf_counter() - start
+
+    def primary(self, o, d, out):
+        tree = self.tree
+        wp.launch(self.closest, dim=len(o), inputs=[tree.nodes, tree.triangles, tree.rows,
+                                                    tree.root, o, d, *out])
+
+    def shadow(self, o, d, t_max, out):
+        tree = self.tree
+        wp.launch(self.occluded, dim=len(o), inputs=[tree.nodes, tree.triangles, tree.root, o,
+                                                     d, t_max, out])
 
 
 def camera_rays(scene):
@@ -154,7 +207,10 @@ def alternated_medians(fns, repeat):
     return [statistics.median(t) for t in times]
 
 
-def measure(stage_path: str, repeat: int = 3) -> dict:
+def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> dict:
+    """Rays per second per core on the stage's primary and shadow rays. With `baseline` (a
+    commit), that commit's wide BVH is traced too, alternated with the working tree's on the
+    same rays (keys `baseline_*`), and must agree with it on every ray."""
     from embreex import rtcore_scene as rtcs
     from embreex.mesh_construction import TriangleMesh
 
@@ -170,45 +226,39 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
     t_out, u_out, v_out = (wp.zeros(n, dtype=float) for _ in range(3))
     face_out = wp.zeros(n, dtype=int)
 
-    wide = WideBvh([mesh], [np.arange(tris.mesh_count)])
-    start = time.perf_counter()
-    wide.collapse(0)
-    wide.join()
-    wide_build = time.perf_counter() - start
-    wide_out = [wp.zeros(n, dtype=float), wp.zeros(n, dtype=int), wp.zeros(n, dtype=float),
-                wp.zeros(n, dtype=float)]
+    tracers = {"wide": WideTracer(wide_bvh, mesh, tris.mesh_count)}
+    if baseline:
+        tracers["baseline"] = WideTracer(wide_at(baseline), mesh, tris.mesh_count)
+    primary_out = {name: [wp.zeros(n, dtype=float), wp.zeros(n, dtype=int),
+                          wp.zeros(n, dtype=float), wp.zeros(n, dtype=float)]
+                   for name in tracers}
 
     def warp_primary():
         wp.launch(closest_kernel, dim=n, inputs=[mesh.id, arrays["o"], arrays["d"], t_out,
                                                   face_out, u_out, v_out])
 
-    def wide_primary():
-        wp.launch(wide_closest_kernel, dim=n, inputs=[wide.nodes, wide.triangles, wide.rows,
-                                                       wide.root, arrays["o"], arrays["d"],
-                                                       *wide_out])
-    warp_primary()  # compile / load
-    wide_primary()
-    warp_p, wide_p = alternated_medians([warp_primary, wide_primary], repeat)
-    primary_agree = float(np.mean((wide_out[1].numpy() >= 0) == (face_out.numpy() >= 0)))
-    primary_t_equal = float(np.mean(wide_out[0].numpy() == t_out.numpy()))
+    primary = {"warp": warp_primary} | {
+        name: (lambda t=t, out=primary_out[name]: t.primary(arrays["o"], arrays["d"], out))
+        for name, t in tracers.items()}
+    for fn in primary.values():
+        fn()  # compile / load
+    primary_s = dict(zip(primary, alternated_medians(list(primary.values()), repeat)))
     so, sd, st = shadow_rays(scene, o, d, t_out.numpy(), face_out.numpy(), u_out.numpy(),
                              v_out.numpy())
     s_arrays = [wp.array(so, dtype=wp.vec3), wp.array(sd, dtype=wp.vec3),
                 wp.array(st, dtype=float)]
     s_out = wp.zeros(len(so), dtype=int)
-
-    wide_s_out = wp.zeros(len(so), dtype=int)
+    shadow_out = {name: wp.zeros(len(so), dtype=int) for name in tracers}
 
     def warp_shadow():
         wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
 
-    def wide_shadow():
-        wp.launch(wide_occluded_kernel, dim=len(so), inputs=[wide.nodes, wide.triangles,
-                                                              wide.root, *s_arrays, wide_s_out])
-    warp_shadow()
-    wide_shadow()
-    warp_s, wide_s = alternated_medians([warp_shadow, wide_shadow], repeat)
-    shadow_wide_agree = float(np.mean(wide_s_out.numpy() == s_out.numpy()))
+    shadow = {"warp": warp_shadow} | {
+        name: (lambda t=t, out=shadow_out[name]: t.shadow(*s_arrays, out))
+        for name, t in tracers.items()}
+    for fn in shadow.values():
+        fn()
+    shadow_s = dict(zip(shadow, alternated_medians(list(shadow.values()), repeat)))
 
     embree = rtcs.EmbreeScene()
     start = time.perf_counter()
@@ -220,24 +270,45 @@ def measure(stage_path: str, repeat: int = 3) -> dict:
                               repeat)
     e_hits = embree.run(so, sd, dists=st.copy(), query="OCCLUDED")
     occluded_agree = float(np.mean((np.asarray(e_hits) >= 0) == (s_out.numpy() == 1)))
-    return {
+    wide = tracers["wide"]
+    results = {
         "triangles": int(scene.triangles.count), "primary_rays": n, "shadow_rays": len(so),
-        "warp_primary_mrays_per_s": n / warp_p / 1e6,
-        "wide_primary_mrays_per_s": n / wide_p / 1e6,
-        "wide_shadow_mrays_per_s": len(so) / wide_s / 1e6,
-        "wide_primary_hit_agreement": primary_agree, "wide_primary_t_equal": primary_t_equal,
-        "wide_shadow_agreement": shadow_wide_agree, "wide_collapse_s": wide_build,
-        "wide_nodes": wide.node_count[0], "wide_depth": wide.depth[0],
+        "warp_primary_mrays_per_s": n / primary_s["warp"] / 1e6,
+        "wide_primary_mrays_per_s": n / primary_s["wide"] / 1e6,
+        "wide_shadow_mrays_per_s": len(so) / shadow_s["wide"] / 1e6,
+        "wide_primary_hit_agreement": float(np.mean(
+            (primary_out["wide"][1].numpy() >= 0) == (face_out.numpy() >= 0))),
+        "wide_primary_t_equal": float(np.mean(primary_out["wide"][0].numpy()
+                                              == t_out.numpy())),
+        "wide_shadow_agreement": float(np.mean(shadow_out["wide"].numpy() == s_out.numpy())),
+        "wide_collapse_s": wide.collapse_s,
+        "wide_nodes": wide.tree.node_count[0], "wide_depth": wide.tree.depth[0],
         "embree_primary_mrays_per_s": n / embree_p / 1e6,
-        "warp_shadow_mrays_per_s": len(so) / warp_s / 1e6,
+        "warp_shadow_mrays_per_s": len(so) / shadow_s["warp"] / 1e6,
         "embree_shadow_mrays_per_s": len(so) / embree_s / 1e6,
         "shadow_agreement": occluded_agree, "embree_build_s": embree_build,
     }
+    if baseline:
+        base, new = primary_out["baseline"], primary_out["wide"]
+        results |= {
+            "baseline": baseline,
+            "baseline_primary_mrays_per_s": n / primary_s["baseline"] / 1e6,
+            "baseline_shadow_mrays_per_s": len(so) / shadow_s["baseline"] / 1e6,
+            "primary_speedup_over_baseline": primary_s["baseline"] / primary_s["wide"],
+            "shadow_speedup_over_baseline": shadow_s["baseline"] / shadow_s["wide"],
+            "baseline_primary_t_equal": float(np.mean(base[0].numpy() == new[0].numpy())),
+            "baseline_primary_same_face": float(np.mean(base[1].numpy() == new[1].numpy())),
+            "baseline_shadow_agreement": float(np.mean(shadow_out["baseline"].numpy()
+                                                       == shadow_out["wide"].numpy())),
+        }
+    return results
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("stage")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--baseline", metavar="COMMIT",
+                        help="also trace COMMIT's wide BVH, alternated with the working tree's")
     args = parser.parse_args()
-    print(json.dumps(measure(args.stage, args.repeat), indent=1))
+    print(json.dumps(measure(args.stage, args.repeat, args.baseline), indent=1))

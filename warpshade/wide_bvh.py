@@ -11,21 +11,24 @@ walks down to about a third, and the eight child boxes of a node are tested at o
 `-march=native`). On bench/'s 1.3 M-triangle blob, 8 wide traces 10-25% more rays per second
 than 4 wide, and 16 wide fewer (`WIDTH`).
 
-The leaves are `wp.Mesh`'s own: the same primitive ranges, their triangles' corners copied
-side by side in the tree's order (36 bytes a triangle), tested with the watertight
-ray-triangle test of `wp::intersect_ray_tri_woop` (its per-ray shear set up once per ray),
-so a hit's t, barycentrics and normal are bit for bit those of `wp.mesh_query_ray`; only
-which of two triangles at exactly the same t is reported may differ. Closest-hit queries
-visit children near to far; any-hit queries in slot order (sorting costs more than it
-saves there). `wp.Mesh` stays the reference the tests compare against, and the fallback for
-a tree too deep for the traversal's stack (`WideBvh.usable`), which never happens for the
-builders' depth-limited trees.
+The leaves are `wp.Mesh`'s own: the same primitive ranges, their triangles copied in the
+tree's order into blocks of BLOCK (4) triangles whose corners lie side by side per coordinate,
+so that a block is tested at once in 4-lane registers with the watertight ray-triangle test of
+`wp::intersect_ray_tri_woop`, operation for operation in each lane (its per-ray shear set up
+once per ray): a hit's t, barycentrics and normal are bit for bit those of
+`wp.mesh_query_ray`; only which of two triangles at exactly the same t is reported may differ.
+Closest-hit queries visit children near to far; any-hit queries in slot order (sorting costs
+more than it saves there). `wp.Mesh` stays the reference the tests compare against, and the
+fallback for a tree too deep for the traversal's stack (`WideBvh.usable`), which never happens
+for the builders' depth-limited trees.
 
 Each node is 8·WIDTH slots of 4 bytes (four cache lines): the children's boxes as lower x,
 upper x, lower y, upper y, lower z, upper z (WIDTH floats each), then WIDTH child links and
 WIDTH leaf sizes as int32. A link >= 0 is an inner node's index; a leaf links to
--(first + 1), `first` being its first slot in the BVH's primitive order; an empty slot has an
-empty box.
+-(first + 1), `first` being its first block, and its size is its number of blocks; an empty
+slot has an empty box. A block is BLOCK_FLOATS floats: for each of the 3 corners and 3 axes,
+that coordinate of its BLOCK triangles (a leaf's last block repeats its first triangle in the
+lanes it does not fill); `rows` holds BLOCK rows a block.
 """
 from __future__ import annotations
 
@@ -38,6 +41,8 @@ wp.set_module_options({"enable_backward": False})  # the snippets have no adjoin
 
 WIDTH = 8  # children per node
 NODE_SLOTS = 8 * WIDTH  # 6 box planes and 2 int rows of WIDTH each
+BLOCK = 4  # triangles of a leaf tested at once
+BLOCK_FLOATS = 9 * BLOCK  # a block's corners: 3 corners × 3 axes, BLOCK floats each
 # Entries; a node pushes at most WIDTH − 1, so 36 levels fit: Warp's builders stop splitting
 # at depth 32, and a wide tree is never deeper than its binary one (plus the top node).
 STACK_SIZE = 256
@@ -46,13 +51,16 @@ MAX_DEPTH = STACK_SIZE // (WIDTH - 1)
 _COLLAPSE = """
     using namespace wp;
     const int W = %(width)d, SLOTS = %(slots)d;
+    const int BLOCK = %(block)d, BLOCK_FLOATS = %(block_floats)d;
     Mesh m = mesh_get(mesh);
     const BVH& bvh = m.bvh;
     float* out = nodes.data + base * SLOTS;
     int* source = scratch.data + base;
-    int* slot_rows = rows.data + tri_base;
+    float* blocks = triangles.data + block_base * BLOCK_FLOATS;
+    int* block_rows = rows.data + block_base * BLOCK;
     const float inf = __builtin_inff();
     int count = 1;
+    int block_count = 0;
     int depth = 1;
     int level_end = 1;
     source[0] = *bvh.root;
@@ -98,8 +106,26 @@ _COLLAPSE = """
                 node[2 * W + c] = lo.y; node[3 * W + c] = hi.y;
                 node[4 * W + c] = lo.z; node[5 * W + c] = hi.z;
                 if (lo.b) {
-                    link[c] = -(tri_base + int(lo.i)) - 1;
-                    link[W + c] = int(hi.i) - int(lo.i);
+                    // The leaf's triangles in blocks of BLOCK, the corners of a block's
+                    // triangles side by side per coordinate (9 rows of BLOCK floats); a last
+                    // block not filled repeats its first triangle, which never wins a tie.
+                    const int first = int(lo.i), size = int(hi.i) - int(lo.i);
+                    const int leaf_blocks = (size + BLOCK - 1) / BLOCK;
+                    link[c] = -(block_base + block_count) - 1;
+                    link[W + c] = leaf_blocks;
+                    for (int b = 0; b < leaf_blocks; ++b, ++block_count) {
+                        float* block = blocks + block_count * BLOCK_FLOATS;
+                        for (int lane = 0; lane < BLOCK; ++lane) {
+                            const int at = b * BLOCK + (b * BLOCK + lane < size ? lane : 0);
+                            const int face = bvh.primitive_indices[first + at];
+                            block_rows[block_count * BLOCK + lane] = part_rows.data[face];
+                            for (int corner = 0; corner < 3; ++corner) {
+                                const vec3 p = m.points[m.indices[face * 3 + corner]];
+                                for (int axis = 0; axis < 3; ++axis)
+                                    block[(corner * 3 + axis) * BLOCK + lane] = p[axis];
+                            }
+                        }
+                    }
                 } else {
                     link[c] = base + count;
                     link[W + c] = 0;
@@ -114,32 +140,20 @@ _COLLAPSE = """
             }
         }
     }
-    // The leaves' triangles in the tree's primitive order, their corners side by side:
-    // a leaf's triangles are then one run of memory, not three dependent loads each.
-    float* corners = triangles.data + tri_base * 9;
-    for (int slot = 0; slot < bvh.num_items; ++slot) {
-        const int face = bvh.primitive_indices[slot];
-        slot_rows[slot] = part_rows.data[face];
-        for (int c = 0; c < 3; ++c) {
-            const vec3 p = m.points[m.indices[face * 3 + c]];
-            corners[slot * 9 + c * 3 + 0] = p[0];
-            corners[slot * 9 + c * 3 + 1] = p[1];
-            corners[slot * 9 + c * 3 + 2] = p[2];
-        }
-    }
     info[0] = count;
     info[1] = depth;
-""" % {"width": WIDTH, "slots": NODE_SLOTS}
+    info[2] = block_count;
+""" % {"width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK, "block_floats": BLOCK_FLOATS}
 
 
 @wp.func_native(_COLLAPSE)
 def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
               scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
               triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
-              part_rows: wp.array(dtype=wp.int32), tri_base: int,
+              part_rows: wp.array(dtype=wp.int32), block_base: int,
               info: wp.array(dtype=wp.int32)):
-    """Write part `mesh`'s wide nodes from `base` on, its leaf triangles and rows from
-    `tri_base` on; info = (node count, depth)."""
+    """Write part `mesh`'s wide nodes from `base` on, its leaf blocks and their rows from
+    block `block_base` on; info = (node count, depth, block count)."""
     ...
 
 
@@ -147,22 +161,21 @@ def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
 def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
                      scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
                      triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
-                     part_rows: wp.array(dtype=wp.int32), tri_base: int,
+                     part_rows: wp.array(dtype=wp.int32), block_base: int,
                      info: wp.array(dtype=wp.int32)):
-    _collapse(mesh, nodes, scratch, base, root_width, triangles, rows, part_rows, tri_base,
+    _collapse(mesh, nodes, scratch, base, root_width, triangles, rows, part_rows, block_base,
               info)
 
 
-# The traversal, shared by the closest-hit and any-hit queries. The leaves among a node's hit
-# children are tested at once; the inner ones are visited near to far when `ordered` (pushed
-# far first). A stack entry keeps its entry distance and is dropped once a closer hit is found.
+# The traversal, shared by the closest-hit and any-hit queries (each visits the children its
+# own way: CLOSEST_VISIT, ANY_VISIT): the ray's set-up, the block test and a node's box test.
 _TRAVERSE = """
     using namespace wp;
-    const int W = %(width)d, SLOTS = %(slots)d;
+    const int W = %(width)d, SLOTS = %(slots)d, BLOCK_FLOATS = %(block_floats)d;
     typedef float fw __attribute__((ext_vector_type(%(width)d)));
     typedef int iw __attribute__((ext_vector_type(%(width)d)));
     const float* all = nodes.data;
-    const float* corners = triangles.data;
+    const float* blocks = triangles.data;
     const vec3 d = mesh_query_ray_safe_dir(direction);
     const float rx = 1.0f / d[0], ry = 1.0f / d[1], rz = 1.0f / d[2];
     const int near_x = rx >= 0.0f ? 0 : W, near_y = ry >= 0.0f ? 2 * W : 3 * W;
@@ -171,6 +184,11 @@ _TRAVERSE = """
     const fw ox = origin[0], oy = origin[1], oz = origin[2];
     const fw irx = rx, iry = ry, irz = rz;
     const fw zero = 0.0f;
+    // The slab test's max and min as one instruction each (x86's maxps: the second operand
+    // where either is NaN), not IEEE maxNum's NaN handling: no slab distance is NaN, as no
+    // direction component is 0 (mesh_query_ray_safe_dir).
+    auto larger = [](fw a, fw b) -> fw { return a > b ? a : b; };
+    auto smaller = [](fw a, fw b) -> fw { return a < b ? a : b; };
     // wp::intersect_ray_tri_woop's watertight test (Woop, Benthin and Wald 2013), operation
     // for operation, with its per-ray shear set up once here rather than per triangle.
     const int kz = max_dim(direction);
@@ -184,35 +202,65 @@ _TRAVERSE = """
     const float Sx = direction[kx] / direction[kz];
     const float Sy = direction[ky] / direction[kz];
     const float Sz = 1.0f / direction[kz];
-    auto watertight = [&](const float* c, float& t, float& u, float& v) -> bool {
-        const float Ax = (c[kx] - origin[kx]) - Sx * (c[kz] - origin[kz]);
-        const float Ay = (c[ky] - origin[ky]) - Sy * (c[kz] - origin[kz]);
-        const float Bx = (c[3 + kx] - origin[kx]) - Sx * (c[3 + kz] - origin[kz]);
-        const float By = (c[3 + ky] - origin[ky]) - Sy * (c[3 + kz] - origin[kz]);
-        const float Cx = (c[6 + kx] - origin[kx]) - Sx * (c[6 + kz] - origin[kz]);
-        const float Cy = (c[6 + ky] - origin[ky]) - Sy * (c[6 + kz] - origin[kz]);
-        float U = diff_product(Cx, By, Cy, Bx);
-        float V = diff_product(Ax, Cy, Ay, Cx);
-        float W = diff_product(Bx, Ay, By, Ax);
-        if (U == 0.0f || V == 0.0f || W == 0.0f) {
-            U = (float)((double)Cx * (double)By - (double)Cy * (double)Bx);
-            V = (float)((double)Ax * (double)Cy - (double)Ay * (double)Cx);
-            W = (float)((double)Bx * (double)Ay - (double)By * (double)Ax);
+    // A block's BLOCK triangles at once, lane by lane the same operations (so the same
+    // floats): the lanes that hit in [0, best) as bits, with their t and barycentrics.
+    typedef float fb __attribute__((ext_vector_type(%(block)d)));
+    typedef int ib __attribute__((ext_vector_type(%(block)d)));
+    typedef bool bb __attribute__((ext_vector_type(%(block)d)));
+    const int B = %(block)d;
+    const fb okx = origin[kx], oky = origin[ky], okz = origin[kz];
+    const fb skx = Sx, sky = Sy, skz = Sz;
+    auto lane_row = [](const float* block, int r) -> fb {
+        fb x;
+        __builtin_memcpy(&x, block + r * B, sizeof(fb));
+        return x;
+    };
+    auto diff_products = [](fb a, fb b, fb c, fb d) -> fb {  // wp::diff_product per lane
+        const fb cd = c * d;
+        const fb diff = __builtin_elementwise_fma(a, b, -cd);
+        const fb error = __builtin_elementwise_fma(-c, d, cd);
+        return diff + error;
+    };
+    auto watertight = [&](const float* block, float best, fb& t, fb& u, fb& v) -> unsigned {
+        const fb az = lane_row(block, kz) - okz, bz = lane_row(block, 3 + kz) - okz;
+        const fb cz = lane_row(block, 6 + kz) - okz;
+        const fb Ax = (lane_row(block, kx) - okx) - skx * az;
+        const fb Ay = (lane_row(block, ky) - oky) - sky * az;
+        const fb Bx = (lane_row(block, 3 + kx) - okx) - skx * bz;
+        const fb By = (lane_row(block, 3 + ky) - oky) - sky * bz;
+        const fb Cx = (lane_row(block, 6 + kx) - okx) - skx * cz;
+        const fb Cy = (lane_row(block, 6 + ky) - oky) - sky * cz;
+        fb U = diff_products(Cx, By, Cy, Bx);
+        fb V = diff_products(Ax, Cy, Ay, Cx);
+        fb W = diff_products(Bx, Ay, By, Ax);
+        const ib zero = (U == 0.0f) | (V == 0.0f) | (W == 0.0f);
+        if (__builtin_reduce_or(zero)) {  // on an edge or vertex: again in double precision
+            for (int lane = 0; lane < B; ++lane) {
+                if (!zero[lane])
+                    continue;
+                U[lane] = (float)((double)Cx[lane] * (double)By[lane]
+                                  - (double)Cy[lane] * (double)Bx[lane]);
+                V[lane] = (float)((double)Ax[lane] * (double)Cy[lane]
+                                  - (double)Ay[lane] * (double)Cx[lane]);
+                W[lane] = (float)((double)Bx[lane] * (double)Ay[lane]
+                                  - (double)By[lane] * (double)Ax[lane]);
+            }
         }
-        if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f))
-            return false;
-        const float det = U + V + W;
-        if (det == 0.0f)
-            return false;
-        const float T = U * (Sz * (c[kz] - origin[kz])) + V * (Sz * (c[3 + kz] - origin[kz]))
-                        + W * (Sz * (c[6 + kz] - origin[kz]));
-        if (xorf(T, sign_mask(det)) < 0.0f)
-            return false;
-        const float rcp_det = 1.0f / det;
+        const ib outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f))
+                           & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
+        const fb det = U + V + W;
+        const fb T = U * (skz * az) + V * (skz * bz) + W * (skz * cz);
+        // xorf(T, sign_mask(det)) < 0: T and det of opposite signs, the hit behind the ray.
+        const ib signed_t = __builtin_bit_cast(ib, T)
+                            ^ (__builtin_bit_cast(ib, det) & (ib)(int)0x80000000);
+        const ib behind = __builtin_bit_cast(fb, signed_t) < 0.0f;
+        const fb rcp_det = 1.0f / det;
+        t = T * rcp_det;
         u = U * rcp_det;
         v = V * rcp_det;
-        t = T * rcp_det;
-        return true;
+        const ib hit = ~outside & (det != 0.0f) & ~behind & (t < best) & (t >= 0.0f);
+        return __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bb))
+               & ((1u << B) - 1);
     };
     float best = t_max;
     int stack_node[%(stack)d];
@@ -230,15 +278,23 @@ _TRAVERSE = """
         __builtin_memcpy(&fy, box + far_y, sizeof(fw));
         __builtin_memcpy(&lz, box + near_z, sizeof(fw));
         __builtin_memcpy(&fz, box + far_z, sizeof(fw));
-        const fw enter = __builtin_elementwise_max(
-            __builtin_elementwise_max((lx - ox) * irx, (ly - oy) * iry), (lz - oz) * irz);
-        const fw leave = __builtin_elementwise_min(
-            __builtin_elementwise_min((fx - ox) * irx, (fy - oy) * iry), (fz - oz) * irz);
-        const iw hit = (__builtin_elementwise_max(enter, zero) <= leave) & (enter < best);
+        const fw enter = larger(larger((lx - ox) * irx, (ly - oy) * iry), (lz - oz) * irz);
+        const fw leave = smaller(smaller((fx - ox) * irx, (fy - oy) * iry), (fz - oz) * irz);
+        const iw hit = (larger(enter, zero) <= leave) & (enter < best);
         typedef bool bw __attribute__((ext_vector_type(%(width)d)));
         unsigned lanes = __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bw));
         float enter_t[W];
         __builtin_memcpy(enter_t, &enter, sizeof(fw));
+%(visit)s
+    }
+    %(finish)s
+"""
+
+# A node's hit children in a closest-hit query.
+CLOSEST_VISIT = r'''
+        // The leaves among the hit children are tested at once, the inner ones visited near to
+        // far (pushed far first); a stack entry whose box starts beyond the closest hit so far
+        // is dropped.
         int inner[W];
         float inner_t[W];
         int inner_count = 0;
@@ -248,7 +304,7 @@ _TRAVERSE = """
             const int child = link[c];
             if (child >= 0) {
                 int at = inner_count++;  // insertion by entry distance, nearest first
-                while (%(ordered)s && at > 0 && inner_t[at - 1] > enter_t[c]) {
+                while (at > 0 && inner_t[at - 1] > enter_t[c]) {
                     inner[at] = inner[at - 1];
                     inner_t[at] = inner_t[at - 1];
                     --at;
@@ -259,15 +315,29 @@ _TRAVERSE = """
             }
             const int first = -child - 1;
             const int last = first + link[W + c];
-            for (int slot = first; slot < last; ++slot) {
-                const float* corner = corners + slot * 9;
-                float tri_t, tri_u, tri_v;
-                if (watertight(corner, tri_t, tri_u, tri_v) && tri_t < best && tri_t >= 0.0f) {
-                    %(on_hit)s
+            for (int b = first; b < last; ++b) {
+                fb tri_t, tri_u, tri_v;
+                unsigned hits = watertight(blocks + b * BLOCK_FLOATS, best, tri_t, tri_u, tri_v);
+                if (!hits)
+                    continue;
+                int lane = __builtin_ctz(hits);  // the nearest, the first of equals
+                for (hits &= hits - 1; hits; hits &= hits - 1) {
+                    const int other = __builtin_ctz(hits);
+                    if (tri_t[other] < tri_t[lane])
+                        lane = other;
                 }
+                best = tri_t[lane];
+                found = true;
+                hit_slot = b * B + lane;
+                u = tri_u[lane];
+                v = tri_v[lane];
             }
         }
-        if (inner_count > 0 && top + inner_count <= %(stack)d) {
+        if (top + inner_count > %(stack)d) {
+            overflow = 1;  // cannot happen for a tree of at most MAX_DEPTH levels
+            break;
+        }
+        if (inner_count > 0) {
             for (int c = inner_count - 1; c > 0; --c) {
                 stack_node[top] = inner[c];
                 stack_t[top] = inner_t[c];
@@ -277,9 +347,6 @@ _TRAVERSE = """
                 node = inner[0];
                 continue;
             }
-        } else if (inner_count > 0) {
-            overflow = 1;  // cannot happen for a tree of at most MAX_DEPTH levels
-            break;
         }
         bool next = false;
         while (top > 0) {
@@ -291,32 +358,63 @@ _TRAVERSE = """
             }
         }
         if (!next)
+            break;'''
+
+# A node's hit children in an any-hit query: the leaves tested at once (the first hit ends
+# the query), the inner children visited in slot order.
+ANY_VISIT = r'''
+        int inner[W];
+        int inner_count = 0;
+        while (lanes) {
+            const int c = __builtin_ctz(lanes);
+            lanes &= lanes - 1;
+            const int child = link[c];
+            if (child >= 0) {
+                inner[inner_count++] = child;
+                continue;
+            }
+            const int first = -child - 1;
+            const int last = first + link[W + c];
+            for (int b = first; b < last; ++b) {
+                fb tri_t, tri_u, tri_v;
+                if (watertight(blocks + b * BLOCK_FLOATS, best, tri_t, tri_u, tri_v))
+                    return 1;
+            }
+        }
+        if (top + inner_count > %(stack)d) {
+            overflow = 1;  // cannot happen for a tree of at most MAX_DEPTH levels
             break;
-    }
-    %(finish)s
-"""
+        }
+        if (inner_count > 0) {
+            for (int c = inner_count - 1; c > 0; --c)
+                stack_node[top++] = inner[c];
+            node = inner[0];
+            continue;
+        }
+        if (top == 0)
+            break;
+        node = stack_node[--top];'''
 
 _CLOSEST = _TRAVERSE % {
-    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS,
-    "declare": "bool found = false;", "ordered": "true",
-    "on_hit": """best = tri_t;
-                    found = true;
-                    row = rows.data[slot];
-                    u = tri_u;
-                    v = tri_v;
-                    const vec3 p(corner[0], corner[1], corner[2]);
-                    normal = cross(vec3(corner[3], corner[4], corner[5]) - p,
-                                   vec3(corner[6], corner[7], corner[8]) - p);""",
+    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK,
+    "block_floats": BLOCK_FLOATS,
+    "declare": "bool found = false;\n    int hit_slot = 0;",
+    "visit": CLOSEST_VISIT % {"stack": STACK_SIZE},
     "finish": """t = best;
-    if (found)
-        normal = normalize(normal);
+    if (found) {
+        row = rows.data[hit_slot];
+        const float* c = blocks + (hit_slot / B) * BLOCK_FLOATS + hit_slot % B;
+        const vec3 p(c[0], c[B], c[2 * B]);
+        normal = normalize(cross(vec3(c[3 * B], c[4 * B], c[5 * B]) - p,
+                                 vec3(c[6 * B], c[7 * B], c[8 * B]) - p));
+    }
     return found ? 1 : 0;""",
 }
 
 _ANY = _TRAVERSE % {
-    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS,
-    "declare": "", "ordered": "false",
-    "on_hit": "return 1;",
+    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK,
+    "block_floats": BLOCK_FLOATS,
+    "declare": "", "visit": ANY_VISIT % {"stack": STACK_SIZE},
     "finish": "return 0;",
 }
 
@@ -393,7 +491,8 @@ class WideBvh:
         triangles = [len(r) for r in part_rows]
         sizes = [capacity(n) for n in triangles]
         self.base = (1 + np.cumsum([0] + sizes[:-1])).astype(np.int32)
-        self.tri_base = np.cumsum([0] + triangles[:-1]).astype(np.int32)
+        # A leaf of n triangles takes ceil(n / BLOCK) <= n blocks.
+        self.block_base = np.cumsum([0] + triangles[:-1]).astype(np.int32)
         self.root = 0 if len(meshes) > 1 else 1
         if len(meshes) > WIDTH:
             raise ValueError(f"at most {WIDTH} parts, not {len(meshes)}")
@@ -401,14 +500,16 @@ class WideBvh:
         # Sized for the worst case; pages never written are never resident.
         self.nodes = wp.empty((1 + int(sum(sizes))) * NODE_SLOTS, dtype=wp.float32,
                               device=DEVICE)
-        self.triangles = wp.empty(int(sum(triangles)) * 9, dtype=wp.float32, device=DEVICE)
-        self.rows = wp.empty(int(sum(triangles)), dtype=wp.int32, device=DEVICE)
+        self.triangles = wp.empty(max(int(sum(triangles)), 1) * BLOCK_FLOATS, dtype=wp.float32,
+                                  device=DEVICE)
+        self.rows = wp.empty(max(int(sum(triangles)), 1) * BLOCK, dtype=wp.int32, device=DEVICE)
         self._part_rows = [wp.array(np.ascontiguousarray(r, np.int32), dtype=wp.int32,
                                     device=DEVICE) for r in part_rows]
         self._scratch = wp.empty(int(sum(sizes)) + 1, dtype=wp.int32, device=DEVICE)
-        self._info = [wp.zeros(2, dtype=wp.int32, device=DEVICE) for _ in meshes]
+        self._info = [wp.zeros(3, dtype=wp.int32, device=DEVICE) for _ in meshes]
         self.node_count = [0] * len(meshes)
         self.depth = [0] * len(meshes)
+        self.block_count = [0] * len(meshes)
 
     def collapse(self, part: int) -> None:
         """(Re)build part `part`'s nodes from its mesh's BVH (after a build or a refit); then
@@ -416,9 +517,10 @@ class WideBvh:
         wp.launch(_collapse_kernel, 1, inputs=[
             self.meshes[part].id, self.nodes, self._scratch, int(self.base[part]),
             self.root_width,
-            self.triangles, self.rows, self._part_rows[part], int(self.tri_base[part]),
+            self.triangles, self.rows, self._part_rows[part], int(self.block_base[part]),
             self._info[part]], device=DEVICE)
-        self.node_count[part], self.depth[part] = (int(x) for x in self._info[part].numpy())
+        self.node_count[part], self.depth[part], self.block_count[part] = (
+            int(x) for x in self._info[part].numpy())
 
     def join(self) -> None:
         """Node 0 over the parts: it takes over their roots' children (each root was opened

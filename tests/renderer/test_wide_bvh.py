@@ -10,7 +10,7 @@ import warp as wp
 from pxr import Vt
 
 from warpshade import runtime, wide_bvh
-from warpshade.wide_bvh import WideBvh, wide_any, wide_hit
+from warpshade.wide_bvh import NODE_SLOTS, WIDTH, WideBvh, wide_any, wide_hit
 
 import test_accel_split
 
@@ -98,6 +98,32 @@ def test_a_triangle_soup_gives_the_reference_hits(constructor):
     assert_same_hits(f, i)
     np.testing.assert_array_equal(i[:, 2], i[:, 0])  # a hit before t_max iff a closest one
     assert wide.usable and wide.node_count[0] <= wide_bvh.capacity(len(indices))
+
+
+def leaf_blocks(wide):
+    """The number of blocks of each leaf of a one-part tree (read from its nodes' links)."""
+    nodes = wide.nodes.numpy()[NODE_SLOTS:(wide.node_count[0] + 1) * NODE_SLOTS]
+    links = nodes.reshape(-1, NODE_SLOTS)[:, 6 * WIDTH:].view(np.int32)
+    link, size = links[:, :WIDTH], links[:, WIDTH:]
+    return size[(link < 0) & (size > 0)]  # an empty slot links to -1 with no blocks
+
+
+@pytest.mark.parametrize("leaf_size", [1, 3, wide_bvh.BLOCK, wide_bvh.BLOCK + 1, 11])
+def test_leaves_of_every_size_give_the_reference_hits(leaf_size):
+    """A leaf's triangles are tested BLOCK at a time: leaves that fill part of a block, one
+    block, and several (the last one partly) give wp.Mesh's hits, t bit for bit, and the
+    repeated triangles that fill a last block never take a hit from their original."""
+    rng = np.random.default_rng(leaf_size)
+    points = rng.normal(size=(3000, 3))
+    indices = rng.integers(0, len(points), size=(8000, 3))
+    origins, directions = unit_rays(rng, 8000)
+    t_max = rng.uniform(0.5, 8.0, size=len(origins))
+    wide, f, i = trace_both(points, indices, origins, directions, t_max, "sah", leaf_size)
+    assert 0.2 < i[:, 4].mean() < 0.95
+    assert_same_hits(f, i)
+    blocks = leaf_blocks(wide)
+    assert blocks.sum() == wide.block_count[0]
+    assert blocks.max() == -(-leaf_size // wide_bvh.BLOCK)  # the fullest leaves' blocks
 
 
 def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
