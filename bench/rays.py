@@ -7,7 +7,9 @@ Warp is measured twice on each ray set: with `wp.Mesh`'s own binary-BVH queries
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
 the renderer traces: from each primary hit facing the camera, towards every shadowed light that
 faces the point (N·L > 0), offset as in docs/contract.md. Both engines trace the identical
-arrays on one core (one Warp launch runs on one core; embreex traces on one thread).
+arrays on one core (one Warp launch runs on one core; embreex traces on one thread), timed by
+that thread's CPU time (`time.thread_time`), so that waiting for a core on a loaded machine
+does not count.
 
     python bench/rays.py STAGE [--repeat 3] [--baseline COMMIT]
 
@@ -188,22 +190,20 @@ def shadow_rays(scene, o, d, t, face, u, v):
 
 
 def median_seconds(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median CPU seconds of the calling thread (the one that traces) over `repeat` calls."""
+    return alternated_medians([fn], repeat)[0]
 
 
 def alternated_medians(fns, repeat):
-    """Median seconds of each of `fns`, run in turn A B A B ... `repeat` times."""
+    """Median CPU seconds of the calling thread for each of `fns`, run in turn A B A B ...
+    `repeat` times. CPU time, not wall time: on a shared machine a trace that waits for the
+    core is not charged for the wait, so the figures are per core."""
     times = [[] for _ in fns]
     for _ in range(repeat):
         for fn, out in zip(fns, times):
-            start = time.perf_counter()
+            start = time.thread_time()
             fn()
-            out.append(time.perf_counter() - start)
+            out.append(time.thread_time() - start)
     return [statistics.median(t) for t in times]
 
 
