@@ -8,7 +8,7 @@ import logging
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, UsdGeom, UsdRender
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdRender
 
 import warpshade
 from stages import distant_light, mesh, new_stage, perspective_camera, quad, render
@@ -172,3 +172,208 @@ def test_polygonal_meshes_keep_their_authored_normals():
     sun = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
     hit = a[..., 3] > 0
     np.testing.assert_allclose(a[..., 0][hit], 0.18 * max(0.0, n @ sun), rtol=1e-5)
+
+
+def text_stage(text: str):
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    layer.ImportFromString(text)
+    return Usd.Stage.Open(layer)
+
+
+def prim_text(kind: str, name: str, body: str) -> str:
+    return f'def {kind} "{name}"\n{{\n{body}}}\n'
+
+
+# A stage as text: a camera, a sun, a floor and a ball the broken prims sit beside.
+GOOD = '''#usda 1.0
+(
+    upAxis = "Y"
+)
+def Camera "Cam"
+{
+    float focalLength = 35
+    float horizontalAperture = 24
+    float verticalAperture = 18
+    double3 xformOp:translate = (0, 0, 6)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def DistantLight "Sun"
+{
+    float3 xformOp:rotateXYZ = (-20, 30, 0)
+    uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+}
+def Mesh "Floor"
+{
+    point3f[] points = [(-2, -1, -2), (2, -1, -2), (2, -1, 2), (-2, -1, 2)]
+    int[] faceVertexCounts = [4]
+    int[] faceVertexIndices = [0, 3, 2, 1]
+    uniform token subdivisionScheme = "none"
+}
+def Sphere "Ball"
+{
+    double radius = 0.5
+    double3 xformOp:translate = (-1, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+'''
+AT_RIGHT = '''    double3 xformOp:translate = (1, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+'''
+TRIANGLE = '''    point3f[] points = [(0, 0, 0), (0.8, 0, 0), (0, 0.8, 0)]
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    uniform token subdivisionScheme = "none"
+'''
+INSTANCES = '''    rel prototypes = </Bad/Protos/Ball>
+    int[] protoIndices = [0, 0]
+    point3f[] positions = [(1, 0, 0), (1, 1, 0)]
+'''
+PROTOTYPES = prim_text("Xform", "Protos", prim_text("Sphere", "Ball", "    double radius = 0.3\n"))
+
+
+BROKEN_GPRIMS = {
+    "an op of a type the op cannot use (a USD error)": (
+        prim_text("Mesh", "Bad", TRIANGLE + '    string xformOp:translate = "right"\n'
+                  '    uniform token[] xformOpOrder = ["xformOp:translate"]\n'),
+        "/Bad.xformOp:translate (Invalid combination of opType (TypeTranslate) and opVal "
+        "(right). Returning identity matrix.)"),
+    "a dimension of the wrong type": (
+        prim_text("Cube", "Bad", '    string size = "big"\n' + AT_RIGHT),
+        "/Bad.size (authored as string, its type is double)"),
+    "a vector where a number belongs": (
+        prim_text("Capsule", "Bad", '    double3 height = (1, 1, 1)\n' + AT_RIGHT),
+        "/Bad.height (authored as double3, its type is double)"),
+    "face vertex indices of the wrong type": (
+        prim_text("Mesh", "Bad", TRIANGLE.replace("int[] faceVertexIndices = [0, 1, 2]",
+                                                  "int faceVertexIndices = 2") + AT_RIGHT),
+        "/Bad.faceVertexIndices (authored as int, its type is int[])"),
+    "points widths of the wrong type": (
+        prim_text("Points", "Bad", '    point3f[] points = [(0, 0, 0), (0, 0.5, 0)]\n'
+                  '    string widths = "thin"\n' + AT_RIGHT),
+        "/Bad.widths (authored as string, its type is float[])"),
+    "curve vertex counts of the wrong type": (
+        prim_text("BasisCurves", "Bad", '    point3f[] points = [(0, 0, 0), (0, 0.5, 0)]\n'
+                  '    float[] widths = [0.1]\n    string curveVertexCounts = "two"\n'
+                  + AT_RIGHT),
+        "/Bad.curveVertexCounts (authored as string, its type is int[])"),
+    "instancer protoIndices of the wrong type": (
+        prim_text("PointInstancer", "Bad", INSTANCES.replace("int[] protoIndices = [0, 0]",
+                                                             'string protoIndices = "0 0"')
+                  + PROTOTYPES),
+        "/Bad.protoIndices (authored as string, its type is int[])"),
+    "an Xform above a gprim with an op of a type the op cannot use": (
+        prim_text("Xform", "Bad", '    float2 xformOp:scale = (2, 2)\n'
+                  '    uniform token[] xformOpOrder = ["xformOp:scale"]\n'
+                  + prim_text("Sphere", "Child", AT_RIGHT)),
+        "/Bad.xformOp:scale (Invalid combination of opType (TypeScale) and opVal ((2, 2))."
+        " Returning identity matrix.)"),
+}
+
+
+@pytest.mark.parametrize("case", list(BROKEN_GPRIMS))
+def test_a_gprim_with_inconsistent_data_is_skipped_and_the_rest_renders(case, caplog):
+    """Before: USD's error (an op's value of the wrong type) failed the frame, and so did the
+    Python exceptions the other values raised in the readers."""
+    text, detail = BROKEN_GPRIMS[case]
+    image = assert_renders_as(text_stage(GOOD + text), text_stage(GOOD), caplog,
+                              "inconsistent", f"prims with inconsistent data are skipped: {detail}")
+    assert image[..., 3].sum() > 0.2 * W * H  # the floor and the ball are there
+
+
+def test_an_op_xform_op_order_names_without_a_value_is_left_out_as_usd_leaves_it():
+    """Not a broken part: USD computes the transform without the op, and so does usdImaging
+    (OpenUSD's testUsdImagingGLInstancingWithMaterials has such an Xform)."""
+    missing = prim_text("Cube", "Odd", '    double size = 0.5\n    double3 xformOp:translate = '
+                        '(1, 0, 0)\n    uniform token[] xformOpOrder = ["xformOp:translate", '
+                        '"xformOp:scale"]\n')
+    image = render(text_stage(GOOD + missing), (W, H))
+    np.testing.assert_array_equal(image, render(text_stage(GOOD + missing.replace(
+        ', "xformOp:scale"', "")), (W, H)))
+
+
+@pytest.mark.parametrize("prototype, detail", [
+    (PROTOTYPES.replace("double radius = 0.3", 'string radius = "small"'),
+     "/Bad/Protos/Ball.radius (authored as string, its type is double)"),
+    # A mesh prototype used twice: drawn by two levels (one BVH, placed per instance).
+    (prim_text("Xform", "Protos", prim_text("Mesh", "Ball", TRIANGLE.replace(
+        "int[] faceVertexCounts = [3]", 'string faceVertexCounts = "3"'))),
+     "/Bad/Protos/Ball.faceVertexCounts (authored as string, its type is int[])")])
+def test_a_broken_prototype_prim_is_skipped_in_every_instance(prototype, detail, caplog):
+    assert_renders_as(text_stage(GOOD + prim_text("PointInstancer", "Bad",
+                                                  INSTANCES + prototype)),
+                      text_stage(GOOD), caplog, "inconsistent",
+                      f"prims with inconsistent data are skipped: {detail}")
+
+
+def test_a_broken_light_is_skipped_and_the_others_light_the_stage(caplog):
+    lamp = prim_text("SphereLight", "Lamp", '    float inputs:radius = 0.1\n'
+                     '    string inputs:intensity = "bright"\n' + AT_RIGHT)
+    assert_renders_as(text_stage(GOOD + lamp), text_stage(GOOD), caplog, "inconsistent",
+                      "prims with inconsistent data are skipped: /Lamp.inputs:intensity "
+                      "(authored as string, its type is float)")
+
+
+def test_a_broken_material_falls_back_to_display_color(caplog):
+    bound = GOOD.replace('def Sphere "Ball"\n{',
+                         'def Sphere "Ball" (prepend apiSchemas = ["MaterialBindingAPI"])\n{\n'
+                         '    rel material:binding = </Mat>')
+    material = '''def Material "Mat"
+{
+    token outputs:surface.connect = </Mat/Surface.outputs:surface>
+    def Shader "Surface"
+    {
+        uniform token info:id = "UsdPreviewSurface"
+        string inputs:diffuseColor = "red"
+        token outputs:surface
+    }
+}
+'''
+    assert_renders_as(text_stage(bound + material), text_stage(GOOD), caplog, "inconsistent",
+                      "materials with inconsistent data are not used (their gprims take "
+                      "displayColor): /Mat/Surface.inputs:diffuseColor (authored as string, its "
+                      "type is color3f)")
+
+
+BROKEN_CAMERA = GOOD.replace("float focalLength = 35", 'string focalLength = "long"')
+
+
+def test_a_broken_camera_is_skipped_and_the_scene_framed(caplog):
+    without = text_stage(GOOD)
+    without.RemovePrim("/Cam")
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = render(text_stage(BROKEN_CAMERA), (W, H), camera=None)
+    assert warnings_of(caplog, "inconsistent") == [
+        "prims with inconsistent data are skipped: /Cam.focalLength (authored as string, its "
+        "type is float)"]
+    assert len(warnings_of(caplog, "no camera in the stage")) == 1
+    np.testing.assert_array_equal(image, render(without, (W, H), camera=None))
+
+
+def test_a_broken_settings_camera_falls_back_to_the_stage_camera(caplog):
+    second = prim_text("Camera", "Good", '    float focalLength = 50\n    float '
+                       'horizontalAperture = 24\n    float verticalAperture = 18\n'
+                       '    double3 xformOp:translate = (0, 0.5, 7)\n'
+                       '    uniform token[] xformOpOrder = ["xformOp:translate"]\n')
+    settings = '''def Scope "Render"
+{
+    def RenderSettings "Settings"
+    {
+        rel camera = </Cam>
+        uniform int2 resolution = (48, 36)
+    }
+}
+'''
+    with caplog.at_level(logging.WARNING, logger="warpshade"):
+        image = warpshade.render_stage(text_stage(BROKEN_CAMERA + second + settings)).image
+    assert warnings_of(caplog, "Settings.camera") == [
+        "/Render/Settings.camera names /Cam, a camera with inconsistent data (skipped); the "
+        "stage is rendered as if it named no camera"]
+    np.testing.assert_array_equal(image, render(text_stage(GOOD + second), (W, H),
+                                                camera="/Good").astype(np.float32))
+
+
+def test_camera_naming_a_broken_camera_is_an_error():
+    with pytest.raises(warpshade.SceneError, match=r"/Cam: --camera names a camera with "
+                       r"inconsistent data: focalLength \(authored as string, its type is "
+                       r"float\)"):
+        render(text_stage(BROKEN_CAMERA), (W, H))

@@ -19,6 +19,7 @@ from pxr import UsdGeom, UsdShade
 from ..errors import SceneError
 from ..materials import DIELECTRIC_F0, MIN_ROUGHNESS
 from ..scene import INPUT_COUNT, INPUT_OPACITY, Materials
+from .consistency import READ_ERRORS, material_problem
 from .diagnostics import Diagnostics
 from .shader_graph import (IDENTITY_2D, PrimvarReader, Unsupported, compose_2d, driver,
                            source, value)
@@ -158,6 +159,19 @@ class MaterialTable:
         key = ("material", str(material.GetPath()))
         if key in self._index:
             return self._index[key]
+        try:
+            return self._surface_row(key, material)
+        except READ_ERRORS:
+            # Diagnosed only when reading failed: a shader input of the wrong type.
+            problem = material_problem(material)
+            if problem is None:
+                raise
+            self._diag.warn("materials with inconsistent data are not used (their gprims take "
+                            "displayColor)", problem)
+            self._index[key] = None
+            return None
+
+    def _surface_row(self, key, material) -> int | None:
         shader, _, _ = material.ComputeSurfaceSource(RENDER_CONTEXT)
         shader_id = shader.GetShaderId() if shader else None
         if shader_id == PHONG_ID:

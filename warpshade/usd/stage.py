@@ -15,6 +15,7 @@ from ..errors import SceneError
 from ..scene import Camera, Scene
 from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSettings
 from . import camera as cameras
+from .consistency import READ_ERRORS, prim_problem
 from .diagnostics import Diagnostics, log, usd_diagnostics
 from .curves import read_basis_curves
 from .geometry import MeshPart, read_mesh, transform_part
@@ -29,6 +30,8 @@ from .shapes import SHAPE_TYPES, read_shape
 from .skinning import Skinning
 from .tet_meshes import read_tet_mesh
 
+# The one warning for every prim skipped for its inconsistent data (docs/contract.md).
+BROKEN_PRIMS = "prims with inconsistent data are skipped"
 # Gprims drawn as round cones (round_cones.py), with their readers.
 ROUND_CONE_READERS = ((UsdGeom.Points, read_points), (UsdGeom.BasisCurves, read_basis_curves))
 # A prototype used at least this often is kept once and placed per instance (two levels);
@@ -72,8 +75,9 @@ def load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: bool
     """Read everything the renderer needs from `stage` at the settings' time.
 
     Raises SceneError (naming the layer, prim and attribute) when the stage cannot be rendered
-    as asked: no geometry, an unknown camera path, invalid topology, an error USD itself raises
-    while reading (an invalid xformOpOrder, say). Warnings for what the model does not cover
+    as asked: an unknown or broken `--camera`, an error USD raises outside any one prim's read.
+    A prim with inconsistent data (an attribute of the wrong type, an xformOpOrder naming an
+    op without a usable value, a USD error while reading it) is skipped with a warning. Warnings for what the model does not cover
     are logged on the "warpshade" logger and kept in `Scene.notes`. `camera_relative=False`
     keeps plain world coordinates (only the stability report uses it, to show the difference);
     `origin` fixes the camera-relative origin (frames of one sequence share the first frame's,
@@ -167,7 +171,7 @@ class _Traversal:
         self.xforms = UsdGeom.XformCache(time)
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
-        self.skinning: Skinning | None = None  # made at the first SkelRoot
+        self.skinning = Skinning(time, self.xforms, diag)
         self.semantics = SemanticLabels(settings, time, diag)  # read if the AOV is asked for
         self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
         self.round_parts = []  # (RoundConePart, prim index): Points and BasisCurves
@@ -189,10 +193,40 @@ class _Traversal:
         for prim in iterator:
             try:
                 self._visit_prim(prim, iterator, to_world, instance)
-            except Tf.ErrorException as error:
-                raise SceneError(f"USD error: {first_line(error)}",
-                                 layer=self.stage.GetRootLayer().identifier,
-                                 prim=str(prim.GetPath())) from None
+            except READ_ERRORS as error:
+                if not self._broken(prim, error):
+                    raise
+                iterator.PruneChildren()  # what lies below it: placed or hidden by it
+
+    def _broken(self, prim, error: Exception) -> bool:
+        """Whether `error`, raised while reading `prim`, comes from the prim's inconsistent
+        data (an attribute of the wrong type, an op USD cannot use, a USD error): then it is a
+        broken part, skipped with one warning. Found only when a read fails, so a stage of
+        consistent prims pays nothing for it. Any other error is not a stage's fault."""
+        problem = prim_problem(prim, self.time)
+        if problem is not None:
+            self.diag.warn(BROKEN_PRIMS, f"{prim.GetPath()}.{problem}")
+            return True
+        if not isinstance(error, Tf.ErrorException):
+            return False
+        # A USD error: of an Xform above it (an op of the wrong type) when one has a problem.
+        above = prim.GetParent()
+        while above and not above.IsPseudoRoot():
+            problem = prim_problem(above, self.time)
+            if problem is not None:
+                self.diag.warn(BROKEN_PRIMS, f"{above.GetPath()}.{problem}")
+                return True
+            above = above.GetParent()
+        self.diag.warn(BROKEN_PRIMS, f"{prim.GetPath()} (USD error: {first_line(error)})")
+        return True
+
+    def _consistent(self, prim) -> bool:
+        """For prims read after the walk (cameras, lights; few): whether their data is
+        consistent, else warned as a broken part."""
+        problem = prim_problem(prim, self.time)
+        if problem is not None:
+            self.diag.warn(BROKEN_PRIMS, f"{prim.GetPath()}.{problem}")
+        return problem is None
 
     def _visit_prim(self, prim, iterator, to_world, instance) -> None:
         if prim.IsA(UsdGeom.Imageable):
@@ -204,8 +238,6 @@ class _Traversal:
                 iterator.PruneChildren()  # so is a guide or proxy purpose
                 return
         if prim.IsA(UsdSkel.Root):
-            if self.skinning is None:
-                self.skinning = Skinning(self.time, self.xforms, self.diag)
             self.skinning.add_root(prim)  # its skinned meshes are posed as they are read
         if prim.IsInstance() and to_world is None and self._native_instance(prim):
             iterator.PruneChildren()  # drawn by two levels
@@ -223,9 +255,11 @@ class _Traversal:
         elif to_world is not None:
             return  # cameras, lights and settings inside prototypes are not instanced
         elif prim.IsA(UsdGeom.Camera):
-            self.cameras.append(prim)
+            if self._consistent(prim):
+                self.cameras.append(prim)
         elif is_light(prim):
-            self.lights.add(prim, self.world(prim))
+            if self._consistent(prim):
+                self.lights.add(prim, self.world(prim))
         elif prim.IsA(UsdRender.Settings):
             self.settings_prims.append(prim)
 
@@ -236,22 +270,28 @@ class _Traversal:
         rows = self._material_rows(prim, binding_prim)
         key = (str(prim.GetPath()), rows)
         if key not in self._read_parts:
-            world = self.world(prim)
-            if abs(np.linalg.det(world[:3, :3])) < np.finfo(np.float64).tiny:
-                self.diag.warn("gprims with a non-invertible (zero-scale) transform are skipped",
-                               key[0])
-                part = None
-            else:
-                part = self._read_gprim(prim, world, rows)
-            self._read_parts[key] = part
+            try:
+                self._read_parts[key] = self._placed_gprim(prim, rows)
+            except READ_ERRORS as error:
+                if not self._broken(prim, error):
+                    raise
+                self._read_parts[key] = None
         return self._read_parts[key]
+
+    def _placed_gprim(self, prim, rows):
+        world = self.world(prim)
+        if abs(np.linalg.det(world[:3, :3])) < np.finfo(np.float64).tiny:
+            self.diag.warn("gprims with a non-invertible (zero-scale) transform are skipped",
+                           str(prim.GetPath()))
+            return None
+        return self._read_gprim(prim, world, rows)
 
     def _read_gprim(self, prim, world, rows):
         """The gprim's part, or None (skipped with one warning naming it and the attribute)
         when its data is inconsistent."""
         try:
             if prim.IsA(UsdGeom.Mesh):
-                posed = self.skinning.pose(prim, world) if self.skinning else None
+                posed = self.skinning.pose(prim, world)
                 if posed is not None:
                     world = posed.world_from_object
                 row, subset_rows = rows[0], rows[1:]
@@ -443,6 +483,10 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
                    resolution, diag) -> Camera:
     def read(path, source):
         prim = stage.GetPrimAtPath(path) if Sdf.Path.IsValidPathString(path) else None
+        problem = prim_problem(prim, time) if prim else None
+        if problem is not None:  # only --camera gets here with one: the others were skipped
+            raise SceneError(f"{source} names a camera with inconsistent data: {problem}",
+                             layer=stage.GetRootLayer().identifier, prim=path)
         world = (np.array(xforms.GetLocalToWorldTransform(prim), np.float64).T
                  if prim and prim.IsA(UsdGeom.Xformable) else np.eye(4))
         return cameras.read_camera(stage, path, time, world, source)
@@ -452,10 +496,12 @@ def _choose_camera(stage, settings, render_settings, camera_prims, time, xforms,
     path = cameras.settings_camera_path(render_settings)
     if path:
         prim = stage.GetPrimAtPath(path)
-        if prim and prim.IsA(UsdGeom.Camera):
+        broken = bool(prim) and prim_problem(prim, time) is not None
+        if prim and prim.IsA(UsdGeom.Camera) and not broken:
             return read(path, f"{render_settings.GetPath()}.camera")
-        # A render settings prim naming no camera: as if it named none.
-        what = f"a {prim.GetTypeName() or 'typeless prim'}" if prim else "no prim"
+        # A render settings prim naming no camera, or a broken one: as if it named none.
+        what = ("a camera with inconsistent data (skipped)" if broken
+                else f"a {prim.GetTypeName() or 'typeless prim'}" if prim else "no prim")
         diag.warn(f"{render_settings.GetPath()}.camera names {path}, {what}; the stage is "
                   "rendered as if it named no camera")
     if camera_prims:
