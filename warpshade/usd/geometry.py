@@ -265,12 +265,13 @@ def _has_authored_normals(prim, mesh) -> bool:
 
 def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, posed, diag):
     """Authored normals as (object-space values (Q, 3), index (T, 3) per triangle corner), or
-    None. primvars:normals wins over the normals attribute; `posed` replaces the latter's
-    values (a skinned mesh's)."""
+    None. primvars:normals wins over the normals attribute; `posed` replaces the winner's
+    values (a skinned mesh's, flattened)."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
     if primvar and primvar.HasAuthoredValue():
-        values, interpolation, attribute = (primvar.ComputeFlattened(time),
-                                            primvar.GetInterpolation(), "primvars:normals")
+        values, interpolation, attribute = (
+            primvar.ComputeFlattened(time) if posed is None else posed,
+            primvar.GetInterpolation(), "primvars:normals")
     elif mesh.GetNormalsAttr().HasAuthoredValue():
         values, interpolation, attribute = (
             mesh.GetNormalsAttr().Get(time) if posed is None else posed,

@@ -455,8 +455,8 @@ class _Traversal:
         if not proto or len(proto.GetInstances()) < TWO_LEVEL_MIN_USES:
             return False
         meshes = self._meshes_only(proto)
-        if not meshes:
-            return False
+        if not meshes or any(m.HasAPI(UsdSkel.BindingAPI) for m in meshes):
+            return False  # skinned meshes are posed per instance, through its proxies
         world = self.world(prim)  # prototype prims are placed relative to the prototype root
         for mesh_prim in meshes:
             proxy = self.stage.GetPrimAtPath(prim.GetPath().AppendPath(
