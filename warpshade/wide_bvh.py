@@ -5,8 +5,10 @@ it are one data structure and change together.)
 
 `wp.Mesh`'s BVH is binary: a ray visits one node per level and tests two boxes there, one
 after the other. Collapsing it into 8-wide nodes (each node keeps up to eight of the binary
-tree's descendants, the largest opened first, as Embree's BVH8 does) cuts the levels a ray
-walks down to about a third, and the eight child boxes of a node are tested at once in
+tree's descendants, which ones chosen by the surface area heuristic over the whole subtree,
+as in Ylitie, Karras and Laine's 2017 wide BVHs: about 6 of 8 slots filled on bench/'s
+stage, where opening the largest child first filled 4) cuts the levels a ray walks down to
+about a third, and the eight child boxes of a node are tested at once in
 8-lane vector registers (clang vector extensions; Warp compiles CPU kernels with
 `-march=native`). On bench/'s 1.3 M-triangle blob, 8 wide traces 10-25% more rays per second
 than 4 wide, and 16 wide fewer (`WIDTH`).
@@ -43,6 +45,11 @@ WIDTH = 8  # children per node
 NODE_SLOTS = 8 * WIDTH  # 6 box planes and 2 int rows of WIDTH each
 BLOCK = 4  # triangles of a leaf tested at once
 BLOCK_FLOATS = 9 * BLOCK  # a block's corners: 3 corners × 3 axes, BLOCK floats each
+# The collapse's costs, per unit of box area: a wide node's box tests, a block's triangle
+# tests (measured on bench/'s stage: the SIMD tests of 8 boxes and of 4 triangles cost
+# about the same).
+NODE_COST = 1.0
+BLOCK_COST = 1.0
 # Entries; a node pushes at most WIDTH − 1, so 36 levels fit: Warp's builders stop splitting
 # at depth 32, and a wide tree is never deeper than its binary one (plus the top node).
 STACK_SIZE = 256
@@ -52,6 +59,7 @@ _COLLAPSE = """
     using namespace wp;
     const int W = %(width)d, SLOTS = %(slots)d;
     const int BLOCK = %(block)d, BLOCK_FLOATS = %(block_floats)d;
+    const float NODE_COST = %(node_cost)rf, BLOCK_COST = %(block_cost)rf;
     Mesh m = mesh_get(mesh);
     const BVH& bvh = m.bvh;
     float* out = nodes.data + base * SLOTS;
@@ -59,6 +67,84 @@ _COLLAPSE = """
     float* blocks = triangles.data + block_base * BLOCK_FLOATS;
     int* block_rows = rows.data + block_base * BLOCK;
     const float inf = __builtin_inff();
+    // The SAH collapse (Ylitie, Karras and Laine 2017, without merging leaves): cost[n·W + i-1]
+    // is the least expected cost of binary subtree n given at most i slots of a wide node
+    // (one slot: it is a leaf, or a wide node of its own; more: it may be opened, its
+    // children sharing the slots), each node's box area standing for the chance a ray
+    // enters it. Children come before parents in reverse breadth-first order. split[n·W + i-1]
+    // is the slots n's left child takes when n is opened with i.
+    info[3] = bvh.max_nodes > binary_capacity ? 1 : 0;
+    if (info[3])
+        return;
+    int* order = orders.data;
+    float* cost = costs.data;
+    int8* split = splits.data;
+    int ordered = 1;
+    order[0] = *bvh.root;
+    for (int q = 0; q < ordered; ++q) {
+        const BVHPackedNodeHalf lo = bvh.node_lowers[order[q]];
+        if (!lo.b) {
+            order[ordered++] = lo.i;
+            order[ordered++] = bvh.node_uppers[order[q]].i;
+        }
+    }
+    for (int q = ordered - 1; q >= 0; --q) {
+        const int n = order[q];
+        const BVHPackedNodeHalf lo = bvh.node_lowers[n];
+        const BVHPackedNodeHalf hi = bvh.node_uppers[n];
+        const float dx = hi.x - lo.x, dy = hi.y - lo.y, dz = hi.z - lo.z;
+        const float area = dx * dy + dy * dz + dz * dx;
+        float* c = cost + n * W;
+        if (lo.b) {
+            const int leaf_blocks = (int(hi.i) - int(lo.i) + BLOCK - 1) / BLOCK;
+            for (int i = 0; i < W; ++i)
+                c[i] = area * BLOCK_COST * leaf_blocks;
+            continue;
+        }
+        const float* left = cost + lo.i * W;
+        const float* right = cost + hi.i * W;
+        float opened[W + 1];
+        for (int i = 2; i <= W; ++i) {
+            opened[i] = inf;
+            for (int j = 1; j < i; ++j) {
+                const float both = left[j - 1] + right[i - j - 1];
+                if (both < opened[i]) {
+                    opened[i] = both;
+                    split[n * W + i - 1] = int8(j);
+                }
+            }
+        }
+        c[0] = area * NODE_COST + opened[W];
+        for (int i = 2; i <= W; ++i)
+            c[i - 1] = opened[i] < c[0] ? opened[i] : c[0];
+    }
+    // A wide node's children: its binary node opened with `slots`, the slots shared down the
+    // subtree as the costs chose (a subtree kept whole where opening it costs no less).
+    auto gather = [&](int n, int slots, int* child) -> int {
+        if (slots == 1 || bvh.node_lowers[n].b) {
+            child[0] = n;
+            return 1;
+        }
+        int pending[W], pending_slots[W];
+        int waiting = 0, found = 0;
+        auto open = [&](int x, int i) {
+            const int j = split[x * W + i - 1];
+            pending[waiting] = bvh.node_uppers[x].i;
+            pending_slots[waiting++] = i - j;
+            pending[waiting] = bvh.node_lowers[x].i;
+            pending_slots[waiting++] = j;
+        };
+        open(n, slots);
+        while (waiting > 0) {
+            --waiting;
+            const int x = pending[waiting], i = pending_slots[waiting];
+            if (i == 1 || bvh.node_lowers[x].b || !(cost[x * W + i - 1] < cost[x * W]))
+                child[found++] = x;
+            else
+                open(x, i);
+        }
+        return found;
+    };
     int count = 1;
     int block_count = 0;
     int depth = 1;
@@ -70,32 +156,9 @@ _COLLAPSE = """
             level_end = count;
         }
         int child[W];
-        int n = 1;
-        child[0] = source[k];
-        // Open the largest inner child until there are W (root_width at the part's root,
-        // whose children the top node takes over when there are several parts).
-        const int limit = k == 0 ? root_width : W;
-        while (n < limit) {
-            int widest = -1;
-            float widest_area = -1.0f;
-            for (int c = 0; c < n; ++c) {
-                const BVHPackedNodeHalf lo = bvh.node_lowers[child[c]];
-                if (lo.b)
-                    continue;
-                const BVHPackedNodeHalf hi = bvh.node_uppers[child[c]];
-                const float dx = hi.x - lo.x, dy = hi.y - lo.y, dz = hi.z - lo.z;
-                const float area = dx * dy + dy * dz + dz * dx;
-                if (area > widest_area) {
-                    widest_area = area;
-                    widest = c;
-                }
-            }
-            if (widest < 0)
-                break;
-            const int opened = child[widest];
-            child[widest] = bvh.node_lowers[opened].i;
-            child[n++] = bvh.node_uppers[opened].i;
-        }
+        // root_width slots at the part's root, whose children the top node takes over when
+        // there are several parts.
+        const int n = gather(source[k], k == 0 ? root_width : W, child);
         float* node = out + k * SLOTS;
         int* link = (int*)(node + 6 * W);
         for (int c = 0; c < W; ++c) {
@@ -143,7 +206,8 @@ _COLLAPSE = """
     info[0] = count;
     info[1] = depth;
     info[2] = block_count;
-""" % {"width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK, "block_floats": BLOCK_FLOATS}
+""" % {"width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK, "block_floats": BLOCK_FLOATS,
+       "node_cost": NODE_COST, "block_cost": BLOCK_COST}
 
 
 @wp.func_native(_COLLAPSE)
@@ -151,9 +215,13 @@ def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
               scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
               triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
               part_rows: wp.array(dtype=wp.int32), block_base: int,
+              orders: wp.array(dtype=wp.int32), costs: wp.array(dtype=wp.float32),
+              splits: wp.array(dtype=wp.int8), binary_capacity: int,
               info: wp.array(dtype=wp.int32)):
     """Write part `mesh`'s wide nodes from `base` on, its leaf blocks and their rows from
-    block `block_base` on; info = (node count, depth, block count)."""
+    block `block_base` on; info = (node count, depth, block count, 1 if the binary tree has
+    more than `binary_capacity` nodes and nothing was written). `orders`, `costs` and
+    `splits` are the SAH collapse's scratch (binary_capacity, ·W and ·W entries)."""
     ...
 
 
@@ -162,9 +230,11 @@ def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
                      scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
                      triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
                      part_rows: wp.array(dtype=wp.int32), block_base: int,
+                     orders: wp.array(dtype=wp.int32), costs: wp.array(dtype=wp.float32),
+                     splits: wp.array(dtype=wp.int8), binary_capacity: int,
                      info: wp.array(dtype=wp.int32)):
     _collapse(mesh, nodes, scratch, base, root_width, triangles, rows, part_rows, block_base,
-              info)
+              orders, costs, splits, binary_capacity, info)
 
 
 # The traversal, shared by the closest-hit and any-hit queries (each visits the children its
@@ -506,7 +576,8 @@ class WideBvh:
         self._part_rows = [wp.array(np.ascontiguousarray(r, np.int32), dtype=wp.int32,
                                     device=DEVICE) for r in part_rows]
         self._scratch = wp.empty(int(sum(sizes)) + 1, dtype=wp.int32, device=DEVICE)
-        self._info = [wp.zeros(3, dtype=wp.int32, device=DEVICE) for _ in meshes]
+        self._info = [wp.zeros(4, dtype=wp.int32, device=DEVICE) for _ in meshes]
+        self._triangles = triangles
         self.node_count = [0] * len(meshes)
         self.depth = [0] * len(meshes)
         self.block_count = [0] * len(meshes)
@@ -514,13 +585,19 @@ class WideBvh:
     def collapse(self, part: int) -> None:
         """(Re)build part `part`'s nodes from its mesh's BVH (after a build or a refit); then
         `join` the parts."""
+        binary = 2 * max(self._triangles[part], 1)  # a binary tree over n leaves: 2n − 1 nodes
         wp.launch(_collapse_kernel, 1, inputs=[
             self.meshes[part].id, self.nodes, self._scratch, int(self.base[part]),
             self.root_width,
             self.triangles, self.rows, self._part_rows[part], int(self.block_base[part]),
+            wp.empty(binary, dtype=wp.int32, device=DEVICE),
+            wp.empty(binary * WIDTH, dtype=wp.float32, device=DEVICE),
+            wp.empty(binary * WIDTH, dtype=wp.int8, device=DEVICE), binary,
             self._info[part]], device=DEVICE)
-        self.node_count[part], self.depth[part], self.block_count[part] = (
-            int(x) for x in self._info[part].numpy())
+        info = [int(x) for x in self._info[part].numpy()]
+        if info[3]:
+            raise RuntimeError(f"part {part}'s BVH has more than {binary} nodes")
+        self.node_count[part], self.depth[part], self.block_count[part] = info[:3]
 
     def join(self) -> None:
         """Node 0 over the parts: it takes over their roots' children (each root was opened

@@ -126,6 +126,47 @@ def test_leaves_of_every_size_give_the_reference_hits(leaf_size):
     assert blocks.max() == -(-leaf_size // wide_bvh.BLOCK)  # the fullest leaves' blocks
 
 
+@pytest.mark.parametrize("constructor", ["sah", "median", "cubql"])
+def test_the_sah_collapse_fills_the_wide_nodes(constructor):
+    """A displaced sphere (bench/'s blob, 20 000 triangles): L leaves need at least
+    ceil((L − 1) / (WIDTH − 1)) wide nodes; the SAH collapse, which opens a subtree wherever
+    that costs less, stays within 1.5 times that (opening the largest child first, as it did
+    before, made 2.3–2.6 times on every builder), and the hits stay wp.Mesh's."""
+    points, indices = blob_triangles(20000)
+    wide, f, i = trace_both(points, indices, *sphere_rays(np.random.default_rng(3), 4000),
+                            np.full(4000, 1e30), constructor, 4)
+    assert i[:, 4].mean() > 0.5
+    assert_same_hits(f, i)
+    leaves = len(leaf_blocks(wide))
+    fewest = -(-(leaves - 1) // (WIDTH - 1))
+    assert wide.node_count[0] <= 1.5 * fewest, (wide.node_count[0], fewest)
+
+
+def blob_triangles(triangles):
+    """bench/scenes.py's blob, its polygons fanned into triangles."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "scenes.py"
+    spec = importlib.util.spec_from_file_location("bench_scenes", path)
+    scenes = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scenes)
+    points, counts, face_indices, _ = scenes.blob(triangles)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    fans = [np.stack([face_indices[first], face_indices[first + k],
+                      face_indices[first + k + 1]], axis=1)
+            for k in range(1, counts.max() - 1) for first in [starts[counts > k + 1]]]
+    return points, np.concatenate(fans)
+
+
+def sphere_rays(rng, n):
+    """Rays from a sphere of radius 4 towards points near the origin."""
+    origins = rng.normal(size=(n, 3))
+    origins *= 4.0 / np.linalg.norm(origins, axis=1, keepdims=True)
+    directions = rng.normal(size=(n, 3)) * 0.3 - origins
+    return origins, directions / np.linalg.norm(directions, axis=1, keepdims=True)
+
+
 def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
     """Rays straight down (two zero direction components) exactly through the vertices and
     edge midpoints of a flat grid: watertight in both, with the same t."""
