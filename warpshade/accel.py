@@ -1,6 +1,7 @@
 """Acceleration structures and ray queries, intersection only: the world triangles' BVH (one
-`wp.Mesh`, or two halves, traced through their 8-wide collapse), a `wp.Bvh` over the world
-bounds of the analytic shapes, and a `wp.Bvh` over two-level instances of prototype meshes.
+`wp.Mesh`, or several parts built at once, traced through their 8-wide collapse), a `wp.Bvh`
+over the world bounds of the analytic shapes, and a `wp.Bvh` over two-level instances of
+prototype meshes.
 
 Two queries, two names (pbrt's Intersect / IntersectP): `closest_hit` for camera rays, which
 returns a `Hit` (t, kind, primitive, barycentrics: what the surface record is made from, see
@@ -12,13 +13,14 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import os
 
 import numpy as np
 import warp as wp
 
 from .runtime import DEVICE
 from .round_cones import RoundConeData, RoundConeTree, intersect_piece
-from .scene import Scene
+from .scene import Scene, point_bounds
 from .shapes import intersect_shape
 from .wide_bvh import WideBvh, WideHit, wide_any, wide_hit
 
@@ -26,15 +28,19 @@ from .wide_bvh import WideBvh, WideHit, wide_any, wide_hit
 # nodes its tree traces within 2% of SAH's (bench/accuracy.py compares the builders).
 BVH_CONSTRUCTOR = "cubql"
 BVH_LEAF_SIZE = 4  # triangles per leaf at most (cuBQL's own default, 0, means 1)
-# From this many world triangles on, they are split in two halves (by centroid, along the
-# longest axis) whose BVHs are built on two threads; the split depends on the mesh alone, so
-# the image does not depend on the machine.
+# From this many world triangles on, they are split into parts (halves, halved again while
+# each part keeps PART_MIN_TRIANGLES: by centroid, along the longest axis) whose BVHs are
+# built at once on the machine's cores and joined under one wide top node. The split depends
+# on the mesh alone, so the image does not depend on the machine. Smaller parts build faster
+# per triangle too (cuBQL over 1.3 M triangles: a quarter of them in a fifth of the time).
 SPLIT_MIN_TRIANGLES = 1 << 18
+PART_MIN_TRIANGLES = 1 << 18
+MAX_PARTS = 4  # at most WIDTH (wide_bvh.py) parts: the top node holds their roots' children
 
 
 @wp.struct
 class GeometryData:
-    meshes: wp.array(dtype=wp.uint64)         # 1 or 2 parts of the world triangles
+    meshes: wp.array(dtype=wp.uint64)         # 1 to MAX_PARTS parts of the world triangles
     mesh_rows: wp.array(dtype=wp.int32)       # per part, its faces' triangle rows, concatenated
     mesh_row_base: wp.array(dtype=wp.int32)   # where each part's rows start
     split_axis: int                           # 2 parts: part 0 holds the lower centroids
@@ -136,22 +142,25 @@ class Geometry:
         return action
 
     def _build_meshes(self, points: np.ndarray, indices: np.ndarray) -> None:
-        """The world triangles' BVHs: one, or two halves built at once on two threads."""
+        """The world triangles' BVHs: one, or parts (`_parts`) built at once on threads."""
         data = self.data
         self.meshes = []
         self._points = wp.array(points, dtype=wp.vec3, device=DEVICE)
         rows = [np.arange(len(indices), dtype=np.int32)]
         data.split_axis, data.split_value = 0, 0.0
         if len(indices) >= SPLIT_MIN_TRIANGLES:
-            rows, data.split_axis, data.split_value = _halves(points, indices)
-        parts = [device_array(indices[r], wp.int32) for r in rows]
-        self._part_indices = parts  # the meshes point into these arrays
+            rows, data.split_axis, data.split_value = _parts(points, indices)
+        self._part_indices = [None] * len(rows)  # the meshes point into these arrays
+
+        def build(k: int) -> wp.Mesh:
+            # Gathering a part's corners runs here too: NumPy's indexing releases the GIL.
+            part = indices if len(rows) == 1 else indices[rows[k]]
+            self._part_indices[k] = device_array(part, wp.int32)
+            return wp.Mesh(points=self._points, indices=self._part_indices[k],
+                           bvh_constructor=self.bvh_constructor, bvh_leaf_size=BVH_LEAF_SIZE)
+
         if len(indices):
-            self.meshes = _in_parallel([
-                lambda part=part: wp.Mesh(points=self._points, indices=part,
-                                          bvh_constructor=self.bvh_constructor,
-                                          bvh_leaf_size=BVH_LEAF_SIZE)
-                for part in parts])
+            self.meshes = _in_parallel([lambda k=k: build(k) for k in range(len(rows))])
         self._wide = WideBvh(self.meshes, rows if self.meshes else [])
         data.wide_root = self._wide.root
         data.wide_nodes = self._wide.nodes
@@ -183,10 +192,20 @@ class Geometry:
             return
         kept = getattr(self, "_prototypes", {})
         self._prototypes = {}
-        for k, (points, indices) in enumerate(zip(instances.points, instances.indices)):
+        new = {}  # the prototypes to build, at once on threads
+        for points, indices in zip(instances.points, instances.indices):
             key = (points.tobytes(), indices.tobytes())
-            self._prototypes[key] = kept.get(key) or _prototype_mesh(points, indices,
-                                                                     self.bvh_constructor)
+            if key in kept:
+                self._prototypes[key] = kept[key]
+            elif key not in new:
+                new[key] = (wp.array(points, dtype=wp.vec3, device=DEVICE),
+                            wp.array(indices.ravel(), dtype=wp.int32, device=DEVICE))
+        built = _in_parallel([lambda p=p, i=i: wp.Mesh(points=p, indices=i,
+                                                       bvh_constructor=self.bvh_constructor,
+                                                       bvh_leaf_size=BVH_LEAF_SIZE)
+                              for p, i in new.values()])
+        for (key, (p, i)), mesh in zip(new.items(), built):
+            self._prototypes[key] = (mesh, p, i)  # the arrays must live as long as the mesh
         meshes = [self._prototypes[(p.tobytes(), i.tobytes())][0]
                   for p, i in zip(instances.points, instances.indices)]
         data.instance_mesh = arr(np.array([meshes[q].id for q in instances.proto], np.uint64),
@@ -211,10 +230,10 @@ def device_array(a: np.ndarray, dtype) -> wp.array:
                     copy=DEVICE != "cpu")
 
 
-def _halves(points: np.ndarray, indices: np.ndarray):
-    """Triangle rows split at the median centroid along the centroids' longest extent:
-    ([rows below, rows above], axis, split value)."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
+def _halves(points: np.ndarray, indices: np.ndarray, box=None):
+    """Triangle rows split at the median centroid along the longest extent of `box` (lower,
+    upper; default: the points' box): ([rows below, rows above], axis, split value)."""
+    lo, hi = point_bounds(points) if box is None else box
     axis = int(np.argmax(hi - lo))
     column = points[:, axis]
     centroid = column[indices[:, 0]] + column[indices[:, 1]] + column[indices[:, 2]]
@@ -227,20 +246,38 @@ def _halves(points: np.ndarray, indices: np.ndarray):
             axis, float(split) / 3.0)
 
 
+def _parts(points: np.ndarray, indices: np.ndarray):
+    """Triangle rows split by `_halves`, each part halved again (along the longest side of its
+    share of the points' box, as a k-d tree cuts it) while the parts keep PART_MIN_TRIANGLES,
+    up to MAX_PARTS: ([rows of each part], axis, value of the first split), the lower side
+    of each split first."""
+    rows, axis, value = _halves(points, indices)
+    lo, hi = point_bounds(points)
+    boxes = _cut((lo, hi), axis, value)
+    while len(rows) * 2 <= MAX_PARTS and min(map(len, rows)) >= 2 * PART_MIN_TRIANGLES:
+        split_rows, split_boxes = [], []
+        for r, box in zip(rows, boxes):
+            (below, above), a, v = _halves(points, indices[r], box)
+            split_rows += [r[below], r[above]]
+            split_boxes += _cut(box, a, v)
+        rows, boxes = split_rows, split_boxes
+    return rows, axis, value
+
+
+def _cut(box, axis: int, value: float) -> list:
+    """The two boxes `box` is cut into by the plane at `value` across `axis`."""
+    (lo, hi), at = box, np.arange(3) == axis
+    return [(lo, np.where(at, value, hi)), (np.where(at, value, lo), hi)]
+
+
 def _in_parallel(calls: list) -> list:
-    """Run native Warp builds (they release the GIL) on one thread each; results in order."""
+    """Run native Warp builds (they release the GIL) on a thread per core at most; results in
+    order, the same whatever the number of threads."""
     if len(calls) <= 1:
         return [call() for call in calls]
-    with concurrent.futures.ThreadPoolExecutor(len(calls)) as pool:
+    threads = min(len(calls), len(os.sched_getaffinity(0)))
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
         return list(pool.map(lambda call: call(), calls))
-
-
-def _prototype_mesh(points: np.ndarray, indices: np.ndarray, constructor: str):
-    """(wp.Mesh, its arrays): the arrays must live as long as the mesh."""
-    p = wp.array(points, dtype=wp.vec3, device=DEVICE)
-    i = wp.array(indices.ravel(), dtype=wp.int32, device=DEVICE)
-    return (wp.Mesh(points=p, indices=i, bvh_constructor=constructor,
-                    bvh_leaf_size=BVH_LEAF_SIZE), p, i)
 
 
 @wp.func

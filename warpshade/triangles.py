@@ -35,13 +35,12 @@ def face_normals(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, n
     normals = np.empty((len(indices), 3), np.float32)
     ok = np.empty(len(indices), np.uint8)
     if len(indices):
+        # NumPy arrays go in as they are (Warp reads a CPU array's __array_interface__):
+        # no wp.array to build, which costs more than the kernel on a mesh of a few
+        # thousand triangles.
         wp.launch(_face_normals, dim=len(indices), device=runtime.DEVICE,
-                  inputs=[wp.array(np.ascontiguousarray(points, np.float64), dtype=wp.vec3d,
-                                   device=runtime.DEVICE, copy=False),
-                          wp.array(np.ascontiguousarray(indices, np.int32), dtype=wp.int32,
-                                   device=runtime.DEVICE, copy=False),
-                          wp.array(normals, dtype=wp.vec3, device=runtime.DEVICE, copy=False),
-                          wp.array(ok, dtype=wp.uint8, device=runtime.DEVICE, copy=False)])
+                  inputs=[np.ascontiguousarray(points, np.float64),
+                          np.ascontiguousarray(indices, np.int32), normals, ok])
     return normals, ok.view(bool)
 
 

@@ -16,6 +16,11 @@ from ..errors import SceneError
 from ..triangles import face_normals
 
 SMOOTH_SCHEMES = {"catmullClark", "loop"}
+# OpenBLAS runs a product of more than 2^18 multiply-adds on its threads, and on a busy
+# two-core machine a process's first such products take 0.1-0.5 s each (2 ms on one thread:
+# 650 k normals through a 3×3). Rows go through a matrix in blocks under that size instead:
+# each block is the same single-threaded dgemm, so the result is the same bit for bit.
+ROWS_PER_PRODUCT = 16384
 
 
 @dataclasses.dataclass
@@ -49,6 +54,16 @@ def _layer_of(prim) -> str | None:
     return stack[0].layer.identifier if stack else None
 
 
+def rows_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """rows (N, 3) @ matrix (3, K) in float64 (see ROWS_PER_PRODUCT)."""
+    rows = np.asarray(rows, np.float64)
+    out = np.empty((len(rows), matrix.shape[1]), np.float64)
+    for start in range(0, len(rows), ROWS_PER_PRODUCT):
+        end = start + ROWS_PER_PRODUCT
+        np.matmul(rows[start:end], matrix, out=out[start:end])
+    return out
+
+
 def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit rows (zero where unusable) and a mask of the rows that had a finite, non-zero
     length."""
@@ -57,6 +72,13 @@ def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     unit = v / np.where(ok, length, 1.0)[..., None]
     unit[~ok] = 0.0
     return unit, ok
+
+
+def _sum_rows(index: np.ndarray, rows: np.ndarray, count: int) -> np.ndarray:
+    """(count, 3) float64: out[index[k]] += rows[k], in order of k (what np.add.at adds, the
+    same sums bit for bit, several times faster: one np.bincount per column)."""
+    return np.stack([np.bincount(index, weights=rows[:, k], minlength=count)
+                     for k in range(3)], axis=1)
 
 
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
@@ -154,18 +176,16 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
         # triangles' cross products, front-wound) to each of its vertices.
         o0, o1, o2 = (points[fvi[c]] for c in (c0, c1, c2))
-        face_area = np.zeros((len(counts), 3))
-        np.add.at(face_area, face, np.cross(o1 - o0, o2 - o0))
+        face_area = _sum_rows(face, np.cross(o1 - o0, o2 - o0), len(counts))
         rendered = keep & (tris_per_face > 0)
         face_of_corner = np.repeat(np.arange(len(counts)), counts)
         used = rendered[face_of_corner]
-        vertex_sum = np.zeros_like(points)
-        np.add.at(vertex_sum, fvi[used], face_area[face_of_corner[used]])
+        vertex_sum = _sum_rows(fvi[used], face_area[face_of_corner[used]], len(points))
         authored = (_normalize_rows(vertex_sum)[0], fvi[corners])
     if authored is not None:
         values, normal_index = authored
         normal_from_object = np.linalg.inv(m[:3, :3]).T
-        normals, ok = _normalize_rows((values @ normal_from_object.T).astype(np.float32))
+        normals, ok = _normalize_rows(rows_times(values, normal_from_object.T).astype(np.float32))
         bad = ~ok[normal_index]
         if bad.any():
             # A zero-length normal is replaced by the face normal of each triangle using it.
@@ -310,7 +330,7 @@ def transform_part(part, world_from_part: np.ndarray):
     linear = world_from_part[:3, :3]
     if not isinstance(part, MeshPart):  # an analytic shape
         return dataclasses.replace(part, world_from_object=world_from_part @ part.world_from_object)
-    normals, _ = _normalize_rows((part.normals @ np.linalg.inv(linear)).astype(np.float32))
+    normals, _ = _normalize_rows(rows_times(part.normals, np.linalg.inv(linear)).astype(np.float32))
     per_corner = {"indices": part.indices, "normal_index": part.normal_index,
                   "color_index": part.color_index}
     primvars = part.primvars
@@ -318,5 +338,6 @@ def transform_part(part, world_from_part: np.ndarray):
         per_corner = {k: None if v is None else v[:, [0, 2, 1]] for k, v in per_corner.items()}
         primvars = {slot: (values, index[:, [0, 2, 1]])
                     for slot, (values, index) in primvars.items()}
-    return dataclasses.replace(part, points=part.points @ linear.T + world_from_part[:3, 3],
-                               normals=normals, primvars=primvars, **per_corner)
+    points = rows_times(part.points, linear.T) + world_from_part[:3, 3]
+    return dataclasses.replace(part, points=points, normals=normals, primvars=primvars,
+                               **per_corner)

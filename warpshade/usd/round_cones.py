@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 from pxr import UsdGeom
 
-from ..scene import RoundCones
+from ..scene import RoundCones, point_bounds
 
 # Width of a point or curve without `widths` (UsdImaging's fallback).
 DEFAULT_WIDTH = 1.0
@@ -37,11 +37,11 @@ class RoundConePart:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """World AABB of every sphere end."""
-        low = (self.p0 - self.r0[:, None]).min(axis=0)
-        high = (self.p0 + self.r0[:, None]).max(axis=0)
+        low, high = point_bounds(self.p0 - self.r0[:, None])[0], \
+            point_bounds(self.p0 + self.r0[:, None])[1]
         if self.p1 is not None:
-            low = np.minimum(low, (self.p1 - self.r1[:, None]).min(axis=0))
-            high = np.maximum(high, (self.p1 + self.r1[:, None]).max(axis=0))
+            low = np.minimum(low, point_bounds(self.p1 - self.r1[:, None])[0])
+            high = np.maximum(high, point_bounds(self.p1 + self.r1[:, None])[1])
         return low, high
 
 

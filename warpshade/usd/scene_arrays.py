@@ -6,17 +6,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scene import Instances, Shapes, Triangles, corners_at_first_entry
+from ..scene import Instances, Shapes, Triangles, corners_at_first_entry, point_bounds
 from .shapes import shape_world_bounds
 
 
-def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=(), boxes=()):
-    """(lower, upper) over every part; `boxes` are further (lower, upper) pairs."""
-    lows = [p.points.min(axis=0) for p in mesh_parts] + [low for low, _ in boxes]
-    highs = [p.points.max(axis=0) for p in mesh_parts] + [high for _, high in boxes]
-    for low, high in _instance_bounds(proto_parts, instances):
-        lows.append(low)
-        highs.append(high)
+def world_bounds(mesh_parts, shape_parts, boxes=()):
+    """(lower, upper) over every part; `boxes` are further (lower, upper) pairs (instances',
+    round cones')."""
+    mesh_boxes = [point_bounds(p.points) for p in mesh_parts]
+    lows = [low for low, _ in mesh_boxes] + [low for low, _ in boxes]
+    highs = [high for _, high in mesh_boxes] + [high for _, high in boxes]
     for part, _ in shape_parts:
         low, high = shape_world_bounds(part)
         lows.append(low)
@@ -26,22 +25,25 @@ def world_bounds(mesh_parts, shape_parts, proto_parts=(), instances=(), boxes=()
     return np.min(lows, axis=0), np.max(highs, axis=0)
 
 
-def _instance_bounds(proto_parts, instances):
+def instance_bounds(proto_parts, instances) -> list[tuple[np.ndarray, np.ndarray]]:
     """World AABB of every instance: its prototype's box corners through its matrix."""
-    boxes = [(p.points.min(axis=0), p.points.max(axis=0)) for p in proto_parts]
+    corners = []
+    for p in proto_parts:
+        low, high = point_bounds(p.points)
+        corners.append(np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T)
+    bounds = []
     for proto, world_from_stage, _ in instances:
-        low, high = boxes[proto]
-        corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T
-        world = corners @ world_from_stage[:3, :3].T + world_from_stage[:3, 3]
-        yield world.min(axis=0), world.max(axis=0)
+        world = corners[proto] @ world_from_stage[:3, :3].T + world_from_stage[:3, 3]
+        bounds.append((world.min(axis=0), world.max(axis=0)))
+    return bounds
 
 
-def instance_arrays(mesh_parts, proto_parts, instances, origin) -> Instances:
+def instance_arrays(mesh_parts, proto_parts, instances, bounds, origin) -> Instances:
+    """The two-level instances' arrays; `bounds` are their world boxes (`instance_bounds`)."""
     moved = np.eye(4)
     moved[:3, 3] = -origin
     tri_counts = [len(p.indices) for p in proto_parts]
     first_row = sum(len(p.indices) for p in mesh_parts)
-    bounds = list(_instance_bounds(proto_parts, instances))
     n = len(instances)
     return Instances(
         points=[p.points.astype(np.float32) for p in proto_parts],

@@ -24,7 +24,8 @@ from .materials import MaterialTable
 from .opening import first_line
 from .points import read_points
 from .round_cones import move_part, pack
-from .scene_arrays import concatenate_meshes, instance_arrays, shape_arrays, world_bounds
+from .scene_arrays import (concatenate_meshes, instance_arrays, instance_bounds, shape_arrays,
+                           world_bounds)
 from .semantics import SemanticLabels
 from .shapes import SHAPE_TYPES, read_shape
 from .skinning import Skinning
@@ -108,8 +109,9 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
         # An empty frame (A = 0 everywhere), as husk and usdrecord render one.
         diag.warn(f"nothing to draw at time {_time_text(time)}: the frame is empty")
 
-    lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts, walk.proto_parts,
-                                 walk.instances, [p.bounds() for p, _ in walk.round_parts])
+    instance_boxes = instance_bounds(walk.proto_parts, walk.instances)
+    lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts,
+                                instance_boxes + [p.bounds() for p, _ in walk.round_parts])
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
@@ -145,7 +147,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                                               mesh_count=len(walk.mesh_parts),
                                               primvar_slots=len(walk.materials.primvar_slots)),
                  instances=instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
-                                           origin),
+                                           instance_boxes, origin),
                  shapes=shape_arrays(walk.shape_parts, origin),
                  round_cones=pack(walk.round_parts, origin),
                  materials=walk.materials.build(),
@@ -183,6 +185,7 @@ class _Traversal:
         self.proto_parts, self.proto_prims, self.instances = [], [], []
         self._proto_index: dict[str, int] = {}
         self._proto_meshes: dict = {}
+        self._proto_uses: dict[str, int] = {}
 
     def world(self, prim) -> np.ndarray:
         return np.array(self.xforms.GetLocalToWorldTransform(prim), np.float64).T
@@ -263,11 +266,9 @@ class _Traversal:
         elif prim.IsA(UsdRender.Settings):
             self.settings_prims.append(prim)
 
-    def _read(self, prim, binding_prim=None):
-        """The gprim read at its own world placement (cached for instancing). Materials are
-        resolved on `binding_prim` (an instance proxy of this prototype prim) when given."""
-        binding_prim = binding_prim or prim
-        rows = self._material_rows(prim, binding_prim)
+    def _read(self, prim, rows: tuple[int, ...]):
+        """The gprim read at its own world placement with its material rows (`_material_rows`),
+        cached for instancing."""
         key = (str(prim.GetPath()), rows)
         if key not in self._read_parts:
             try:
@@ -326,7 +327,7 @@ class _Traversal:
                 *(self.materials.for_prim(s.GetPrim()) for s in subsets))
 
     def _gprim(self, prim, to_world, instance: int) -> None:
-        part = self._read(prim)
+        part = self._read(prim, self._material_rows(prim, prim))
         if part is None:
             return
         if to_world is not None:
@@ -436,23 +437,34 @@ class _Traversal:
 
     def _instance_mesh(self, prim, world_from_stage: np.ndarray, instance: int,
                        binding_prim=None) -> None:
-        part = self._read(prim, binding_prim)
+        # Materials are resolved on `binding_prim` (an instance proxy of this prototype prim)
+        # when given.
+        rows = self._material_rows(prim, binding_prim or prim)
+        part = self._read(prim, rows)
         if part is None:
             return
         index = self._prim_id(prim, binding_prim)
-        key = (str(prim.GetPath()), self._material_rows(prim, binding_prim or prim))
+        key = (str(prim.GetPath()), rows)
         if key not in self._proto_index:  # one prototype per mesh and material assignment
             self._proto_index[key] = len(self.proto_parts)
             self.proto_parts.append(part)
             self.proto_prims.append(index)
         self.instances.append((self._proto_index[key], world_from_stage, instance))
 
+    def _uses(self, proto) -> int:
+        """How many native instances share the prototype `proto` (counted once per prototype:
+        listing them per instance costs quadratic time on a stage of many instances)."""
+        key = str(proto.GetPath())
+        if key not in self._proto_uses:
+            self._proto_uses[key] = len(proto.GetInstances())
+        return self._proto_uses[key]
+
     def _native_instance(self, prim) -> bool:
         """Two levels for an instanceable prim whose prototype is meshes only and is shared by
         several instances: its meshes are placed by the instance's transform. False when the
         instance should be flattened instead."""
         proto = prim.GetPrototype()
-        if not proto or len(proto.GetInstances()) < TWO_LEVEL_MIN_USES:
+        if not proto or self._uses(proto) < TWO_LEVEL_MIN_USES:
             return False
         meshes = self._meshes_only(proto)
         if not meshes or any(m.HasAPI(UsdSkel.BindingAPI) for m in meshes):

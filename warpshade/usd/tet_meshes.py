@@ -7,7 +7,7 @@ import numpy as np
 from pxr import UsdGeom
 
 from ..triangles import face_normals
-from .geometry import MeshPart, fail
+from .geometry import MeshPart, fail, rows_times
 
 
 def read_tet_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
@@ -35,7 +35,7 @@ def read_tet_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     if left_handed != (np.linalg.det(world_from_object[:3, :3]) < 0):
         faces = faces[:, [0, 2, 1]]
     m = world_from_object
-    world_points = points @ m[:3, :3].T + m[:3, 3]
+    world_points = rows_times(points, m[:3, :3].T) + m[:3, 3]
     normals, ok = face_normals(world_points, faces)
     if not ok.all():
         diag.warn("zero-area triangles are dropped", str(prim.GetPath()))
