@@ -29,13 +29,15 @@ from .wide_bvh import WideBvh, WideHit, wide_any, wide_hit
 BVH_CONSTRUCTOR = "cubql"
 BVH_LEAF_SIZE = 4  # triangles per leaf at most (cuBQL's own default, 0, means 1)
 # From this many world triangles on, they are split into parts (halves, halved again while
-# each part keeps PART_MIN_TRIANGLES: by centroid, along the longest axis) whose BVHs are
-# built at once on the machine's cores and joined under one wide top node. The split depends
-# on the mesh alone, so the image does not depend on the machine. Smaller parts build faster
-# per triangle too (cuBQL over 1.3 M triangles: a quarter of them in a fifth of the time).
+# each part keeps PART_MIN_TRIANGLES, up to MAX_PARTS: by centroid, along the longest side)
+# whose BVHs are built at once on the machine's cores and joined under one wide top node. The
+# split depends on the mesh alone, so the image does not depend on the machine.
 SPLIT_MIN_TRIANGLES = 1 << 18
 PART_MIN_TRIANGLES = 1 << 18
-MAX_PARTS = 4  # at most WIDTH (wide_bvh.py) parts: the top node holds their roots' children
+# At most WIDTH (wide_bvh.py): the top node takes over the parts' roots' children. Two on the
+# two-core machines measured: four parts of bench/'s blob (1.3 M and 5 M triangles) built in
+# the same CPU time as two and traced 2-3% slower; more parts pay where more cores build them.
+MAX_PARTS = 2
 
 
 @wp.struct
