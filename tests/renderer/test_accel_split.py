@@ -107,3 +107,69 @@ def test_a_split_mesh_refits_when_points_move(split_everything):
     assert renderer.last_update == "refit"
     _, (fresh,) = render_all(stage, [2])
     np.testing.assert_allclose(refit, fresh, atol=1e-5)
+
+
+def test_parts_halve_each_half_again_along_its_longest_side(monkeypatch):
+    monkeypatch.setattr(accel, "MAX_PARTS", 4)
+    monkeypatch.setattr(accel, "PART_MIN_TRIANGLES", 100)
+    rng = np.random.default_rng(5)
+    points = rng.uniform(size=(3000, 3)) * (8.0, 5.0, 1.0)  # x, then y within each half
+    indices = rng.integers(0, len(points), size=(4000, 3))
+    rows, axis, _ = accel._parts(points, indices)
+    assert axis == 0 and len(rows) == 4
+    assert np.array_equal(np.sort(np.concatenate(rows)), np.arange(4000))
+    assert [len(r) for r in rows] == [1000] * 4
+    centroid = points[indices].mean(axis=1)
+    # Lower x first, and within each half lower y first (each half is about 4 × 5 × 1).
+    assert centroid[rows[1], 0].max() <= centroid[rows[2], 0].min() + 1e-9
+    assert centroid[rows[0], 1].max() <= centroid[rows[1], 1].min() + 1e-9
+    assert centroid[rows[2], 1].max() <= centroid[rows[3], 1].min() + 1e-9
+    monkeypatch.setattr(accel, "PART_MIN_TRIANGLES", 1001)  # halves too small to halve again
+    assert len(accel._parts(points, indices)[0]) == 2
+
+
+def test_a_mesh_in_four_parts_renders_the_same_image(monkeypatch):
+    stage, _, _ = scene()
+    _, (whole,) = render_all(stage, [None])
+    monkeypatch.setattr(accel, "SPLIT_MIN_TRIANGLES", 64)
+    monkeypatch.setattr(accel, "PART_MIN_TRIANGLES", 64)
+    monkeypatch.setattr(accel, "MAX_PARTS", 4)
+    parts_renderer, (parts,) = render_all(stage, [None])
+    assert len(parts_renderer._renderer.geometry.meshes) == 4
+    assert parts_renderer._renderer.geometry.data.wide == 1
+    assert np.mean(np.any(whole != parts, axis=-1)) <= 1e-3  # as for two halves
+    np.testing.assert_allclose(parts, whole, atol=1e-5)
+
+
+def test_prototypes_of_the_same_triangles_build_one_mesh(monkeypatch):
+    """Two prototype prims with equal points and faces (a copy per material, say) are one
+    wp.Mesh: the teapot layout's 494 prototype parts are a few distinct meshes."""
+    from pxr import Sdf, UsdGeom
+    stage = new_stage()
+    world_from_camera = np.eye(4)
+    world_from_camera[:3, 3] = (0.0, 0.0, 6.0)
+    perspective_camera(stage, world_from_camera=world_from_camera)
+    instancer = UsdGeom.PointInstancer.Define(stage, "/Inst")
+    for name in ("A", "B"):  # a pyramid, twice
+        mesh(stage, f"/Inst/Protos/{name}", [(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0),
+                                             (-0.5, 0.5, 0), (0, 0, 0.6)],
+             [3, 3, 3, 3], [0, 1, 4, 1, 2, 4, 2, 3, 4, 3, 0, 4])
+    instancer.CreatePrototypesRel().SetTargets([Sdf.Path("/Inst/Protos/A"),
+                                                Sdf.Path("/Inst/Protos/B")])
+    instancer.CreateProtoIndicesAttr([0, 1, 0, 1])
+    instancer.CreatePositionsAttr([(-1.5, 0, 0), (-0.5, 0, 0), (0.5, 0, 0), (1.5, 0, 0)])
+    distant_light(stage, "/Sun", (0.2, 0.3, 1.0))
+    builds = []
+    real_mesh = accel.wp.Mesh
+
+    def counting_mesh(*args, **kwargs):
+        builds.append(kwargs["indices"].shape[0] // 3)
+        return real_mesh(*args, **kwargs)
+
+    monkeypatch.setattr(accel.wp, "Mesh", counting_mesh)
+    result = warpshade.render_stage(stage, warpshade.RenderSettings(resolution=(W, H),
+                                                                    camera="/Cam"))
+    assert len(result.scene.instances.points) == 2  # two prototype parts, equal triangles
+    assert result.scene.instances.count == 4
+    assert builds == [4]  # one mesh of the pyramid's four triangles
+    assert (result.image[..., 3] > 0).mean() > 0.05
