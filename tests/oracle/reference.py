@@ -16,7 +16,8 @@ Conventions (stated once, used throughout)
 - Everything is brute force: every ray is tested against every triangle and analytic gprim
   (triangles in chunks, all rays at once), nothing is accelerated or approximated. Spheres,
   cubes and the gprims of ``reference_gprims`` are intersected exactly in object space, never
-  tessellated.
+  tessellated; so are Points (a sphere each) and linear BasisCurves (a round cone, the hull
+  of two spheres, per segment).
 
 Resolutions of points the contract leaves open are marked ``Contract reading:`` where they are made.
 """
@@ -127,7 +128,9 @@ class _Triangles:
 @dataclasses.dataclass(frozen=True)
 class _Quadric:
     """A ``Sphere`` (``half_extent`` = radius) or ``Cube`` (``half_extent`` = size / 2), centred
-    on its object-space origin, or one of `reference_gprims.KINDS` (``parts``: its parts)."""
+    on its object-space origin, or one of `reference_gprims.KINDS` (``parts``: its parts), or
+    a "round_cone": one point of a Points prim or one segment of a linear BasisCurves
+    (``parts``: `reference_gprims.hull_parts`, placed by its frame)."""
 
     path: str
     kind: str  # "sphere", "cube", or a reference_gprims kind
@@ -137,6 +140,7 @@ class _Quadric:
     double_sided: bool
     surface: int
     parts: dict | None = None
+    corners: np.ndarray | None = None  # world points bounding it, where not its object box
 
 
 @dataclasses.dataclass(frozen=True)
@@ -553,11 +557,89 @@ def _quadric(gprim, kind: str, time, surfaces: _SurfaceTable) -> _Quadric:
 
 def _quadric_corners(quadric: _Quadric) -> np.ndarray:
     """World positions of the 8 corners of the object-space bounding box."""
+    if quadric.corners is not None:
+        return quadric.corners
     if quadric.parts is not None:
         return _transform_points(reference_gprims.corners(quadric.parts), quadric.world_from_object)
     h = quadric.half_extent
     corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
     return _transform_points(corners, quadric.world_from_object)
+
+
+def _widths(geom, time):
+    """(widths, their interpolation) of a Points or Curves prim; 1.0 constant unauthored."""
+    attr = geom.GetWidthsAttr()
+    if not attr.HasAuthoredValue():
+        return np.array([1.0]), "constant"
+    return np.asarray(attr.Get(time), np.float64), geom.GetWidthsInterpolation()
+
+
+def _round_cone_quadric(path, p0, r0, p1, r1, surface) -> _Quadric:
+    """A sphere pair's hull as a quadric: p0, p1 world centres, r0, r1 world radii. Its bound
+    is the box of the two spheres (the renderer's scene bound is that)."""
+    frame = reference_gprims.round_cone_frame(p0, p1)
+    length = float(np.linalg.norm(p1 - p0))
+    corners = np.array([c + s * r for c, r in ((p0, r0), (p1, r1)) for s in (-1.0, 1.0)])
+    return _Quadric(path=path, kind="round_cone", half_extent=0.0, world_from_object=frame,
+                    object_from_world=np.linalg.inv(frame), double_sided=False, surface=surface,
+                    parts={"spine": 2, "parts": reference_gprims.hull_parts(r0, r1, length)},
+                    corners=corners)
+
+
+def _round_cone_quadrics(prim, time, surfaces: _SurfaceTable, log: _WarningLog) -> list:
+    """Points (a sphere per point) and linear BasisCurves (a round cone per segment) as
+    quadrics, in world space: docs/contract.md, "Points and curves". A width is a diameter in
+    object space; the world radius is width/2 * |det M|^(1/3)."""
+    path = str(prim.GetPath())
+    geom = UsdGeom.PointBased(prim)
+    world_from_object = np.array(geom.ComputeLocalToWorldTransform(time), dtype=np.float64)
+    scale = abs(np.linalg.det(world_from_object[:3, :3])) ** (1.0 / 3.0)
+    points = _transform_points(np.asarray(geom.GetPointsAttr().Get(time), np.float64),
+                               world_from_object)
+    n = len(points)
+    primvar = UsdGeom.Gprim(prim).GetDisplayColorPrimvar()
+    colors = primvar.ComputeFlattened(time) if primvar.HasValue() else None
+    per_point_colors = (colors is not None and len(colors) == n and n > 1
+                        and primvar.GetInterpolation() in ("vertex", "varying"))
+    constant_surface = surfaces.index(prim, _display_color(UsdGeom.Gprim(prim), time))
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+
+    def surface(k):
+        if per_point_colors and not material:
+            return surfaces.index(prim, _vec3(colors[k]))
+        return constant_surface
+
+    if prim.IsA(UsdGeom.Points):
+        widths, interpolation = _widths(UsdGeom.Points(prim), time)
+        # One width per point (vertex, varying), else one for all.
+        width = widths if interpolation in ("vertex", "varying") else np.full(n, widths[0])
+        radius = 0.5 * scale * width
+        return [_round_cone_quadric(path, points[k], radius[k], points[k], radius[k], surface(k))
+                for k in range(n)]
+    curves = UsdGeom.BasisCurves(prim)
+    widths, interpolation = _widths(curves, time)
+    if curves.GetTypeAttr().Get(time) != UsdGeom.Tokens.linear:
+        log.add("cubic BasisCurves not rendered by the reference", path)
+        return []
+    counts = np.asarray(curves.GetCurveVertexCountsAttr().Get(time), np.int64)
+    periodic = curves.GetWrapAttr().Get(time) == UsdGeom.Tokens.periodic
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    if interpolation in ("vertex", "varying"):  # for a linear curve, both are per vertex
+        width = widths
+    elif interpolation == "uniform":
+        width = np.repeat(widths, counts)
+    else:
+        width = np.full(n, widths[0])
+    radius = 0.5 * scale * np.maximum(width, 0.0)
+    out = []
+    for start, count in zip(starts, counts):
+        # Consecutive vertices; a periodic curve also joins its last vertex to its first.
+        ends = [(start + j, start + j + 1) for j in range(count - 1)]
+        if periodic:
+            ends.append((start + count - 1, start))
+        out += [_round_cone_quadric(path, points[a], radius[a], points[b], radius[b],
+                                    constant_surface) for a, b in ends]
+    return out
 
 
 def _light_radiance(light_api: UsdLux.LightAPI, time) -> np.ndarray:
@@ -725,6 +807,8 @@ def _load_scene(stage: Usd.Stage, time, shadows_all: bool, log: _WarningLog,
             elif reference_gprims.kind_of(prim):
                 quadrics.append(_quadric(UsdGeom.Gprim(prim), reference_gprims.kind_of(prim),
                                          time, surfaces))
+            elif prim.IsA(UsdGeom.Points) or prim.IsA(UsdGeom.BasisCurves):
+                quadrics += _round_cone_quadrics(prim, time, surfaces, log)
             else:
                 log.add(f"gprims of unsupported type {prim.GetTypeName()} not rendered", path)
 

@@ -1,4 +1,5 @@
-"""The reference's UsdGeom Cylinder, Cone, Cylinder_1, Capsule, Capsule_1 and Plane, read from
+"""The reference's UsdGeom Cylinder, Cone, Cylinder_1, Capsule, Capsule_1 and Plane, and the round
+cones of Points and linear BasisCurves (`hull_parts`, placed by `round_cone_frame`), read from
 the schema and docs/contract.md alone, in NumPy float64, brute force, never tessellated.
 
 Each is a union of parts in its prim's own space: surfaces of revolution about the spine (the
@@ -57,19 +58,43 @@ def read(prim, kind: str, time, fail) -> dict:
         parts = [("segment", (bottom, -h), (top, h))]
         parts += [("disk", z, r, sign) for z, r, sign in ((-h, bottom, -1.0), (h, top, 1.0))
                   if r > 0]
-    elif abs(bottom - top) >= height:
+    else:
+        parts = hull_parts(bottom, top, height)
+    return {"spine": SPINES[axis], "parts": parts}
+
+
+def hull_parts(bottom: float, top: float, height: float) -> list:
+    """The convex hull of two spheres on the spine, radius `bottom` centred at −height/2 and
+    `top` at +height/2, as parts: a capsule, and a round cone of Points or BasisCurves."""
+    h = 0.5 * height
+    if abs(bottom - top) >= height:
         # One sphere holds the other: their hull is the larger one.
         centre, r = (-h, bottom) if bottom > top else (h, top)
-        parts = [("zone", centre, r, -math.inf, math.inf)]
-    else:
-        # USD's capsule: each sphere up to the latitude where the line tangent to both
-        # touches it (sin = (bottom − top) / height), the two joined along that line.
-        latitude = math.asin((bottom - top) / height)
-        low = (bottom * math.cos(latitude), -h + bottom * math.sin(latitude))
-        high = (top * math.cos(latitude), h + top * math.sin(latitude))
-        parts = [("zone", -h, bottom, -math.inf, low[1]), ("segment", low, high),
-                 ("zone", h, top, high[1], math.inf)]
-    return {"spine": SPINES[axis], "parts": parts}
+        return [("zone", centre, r, -math.inf, math.inf)]
+    # Each sphere up to the latitude where the line tangent to both touches it
+    # (sin = (bottom − top) / height), the two joined along that line (USD's capsule too).
+    latitude = math.asin((bottom - top) / height)
+    low = (bottom * math.cos(latitude), -h + bottom * math.sin(latitude))
+    high = (top * math.cos(latitude), h + top * math.sin(latitude))
+    return [("zone", -h, bottom, -math.inf, low[1]), ("segment", low, high),
+            ("zone", h, top, high[1], math.inf)]
+
+
+def round_cone_frame(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """A row-vector 4×4 placing `hull_parts` (spine Z, centred) from p0 (bottom) to p1 (top):
+    rotation rows an orthonormal frame whose third row is the unit p1 − p0, translation the
+    midpoint. Coincident ends: no rotation."""
+    frame = np.eye(4)
+    axis = p1 - p0
+    length = np.linalg.norm(axis)
+    if length > 0:
+        z = axis / length
+        helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(helper, z)
+        x /= np.linalg.norm(x)
+        frame[:3, :3] = np.stack([x, np.cross(z, x), z])
+    frame[3, :3] = 0.5 * (p0 + p1)
+    return frame
 
 
 def to_local(v: np.ndarray, spine: int) -> np.ndarray:

@@ -54,6 +54,12 @@ on screen and cast shadows onto the ground)
     ``scale`` (0.7-1.35 per axis, in either order, so some compose to a shear), ``orient`` +
     ``scale``, a small translate + single-axis rotate, or a full ``transform`` matrix.
     Panels are single n-gons with subdivisionScheme ``none`` or ``catmullClark``.
+Points and BasisCurves (drawn after everything above, so the earlier draws are unchanged)
+    One ``Points`` prim of 5-10 points (widths 0.15-0.4 per point, or one of 0.2-0.35 for all)
+    and one linear ``BasisCurves`` prim of 1-2 curves of 3-5 vertices (widths 0.06-0.25 per
+    vertex, or one of 0.08-0.2; ``nonperiodic`` twice as often as ``periodic``), each under
+    ``_nest``'s transforms at a cluster point, with a Phong or UsdPreviewSurface material
+    (40 %), else a constant displayColor (the points sometimes one per point, ``vertex``).
 Materials (every seed has all four kinds, over ground, backdrop and objects)
     ``WarpshadePhong`` (shininess 1-316, or 0 at times), ``UsdPreviewSurface`` with
     ``useSpecularWorkflow = 1``, ``UsdPreviewSurface`` in the metallic workflow (metallic 0, 1
@@ -145,6 +151,8 @@ def random_scene(seed: int, path: str, *, shadows: bool, width: int = 64, height
     slots += _objects(stage, rng, azimuth, ANALYTIC_OBJECTS[seed % len(ANALYTIC_OBJECTS)])
     _materials(stage, rng, slots)
     _lights(stage, rng, azimuth, shadows)
+    # Drawn last, so the draws before them are those the seeds had without them.
+    _round_cone_objects(stage, rng)
 
     stage.GetRootLayer().Export(path)
     # A stage still open on ``path`` would keep serving the old layer from USD's registry.
@@ -639,6 +647,58 @@ def _material(stage: Usd.Stage, rng: random.Random, path: str, kind: str) -> Usd
                 shader.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(0)
     shader.CreateOutput("surface", Sdf.ValueTypeNames.Token)
     return material
+
+
+# --- Points and BasisCurves ----------------------------------------------------------------
+
+def _round_cone_objects(stage: Usd.Stage, rng: random.Random) -> None:
+    """One Points prim and one linear BasisCurves prim in the cluster, each under `_nest`'s
+    transforms, with a displayColor or one of the material kinds."""
+    points = UsdGeom.Points.Define(stage, _nest(stage, rng, "/World/Objects/Points",
+                                                _cluster_point(rng)))
+    count = rng.randint(5, 10)
+    points.CreatePointsAttr([Gf.Vec3f(_u(rng, -0.7, 0.7), _u(rng, -0.3, 0.5),
+                                      _u(rng, -0.7, 0.7)) for _ in range(count)])
+    if rng.random() < 0.6:
+        points.CreateWidthsAttr([_u(rng, 0.15, 0.4) for _ in range(count)])
+        points.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+    else:
+        points.CreateWidthsAttr([_u(rng, 0.2, 0.35)])
+        points.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    per_point = rng.random() < 0.5
+    _round_cone_look(stage, rng, points, "Points", count if per_point else 0)
+
+    curves = UsdGeom.BasisCurves.Define(stage, _nest(stage, rng, "/World/Objects/Curves",
+                                                     _cluster_point(rng)))
+    curves.CreateTypeAttr(UsdGeom.Tokens.linear)
+    curves.CreateWrapAttr(rng.choice((UsdGeom.Tokens.nonperiodic, UsdGeom.Tokens.nonperiodic,
+                                      UsdGeom.Tokens.periodic)))
+    counts = [rng.randint(3, 5) for _ in range(rng.randint(1, 2))]
+    curves.CreateCurveVertexCountsAttr(counts)
+    curves.CreatePointsAttr([Gf.Vec3f(_u(rng, -0.8, 0.8), _u(rng, -0.4, 0.6),
+                                      _u(rng, -0.8, 0.8)) for _ in range(sum(counts))])
+    if rng.random() < 0.6:
+        curves.CreateWidthsAttr([_u(rng, 0.06, 0.25) for _ in range(sum(counts))])
+        curves.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+    else:
+        curves.CreateWidthsAttr([_u(rng, 0.08, 0.2)])
+        curves.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+    _round_cone_look(stage, rng, curves, "Curves", 0)
+
+
+def _round_cone_look(stage: Usd.Stage, rng: random.Random, gprim, name: str,
+                     per_point: int) -> None:
+    """A material of a random kind (40 %), else a displayColor: constant, or one per point
+    when ``per_point`` (vertex interpolation)."""
+    if rng.random() < 0.4:
+        kind = rng.choice(MATERIAL_KINDS[:3])
+        UsdShade.MaterialBindingAPI.Apply(gprim.GetPrim()).Bind(
+            _material(stage, rng, f"/World/Looks/{name}_{kind}", kind))
+    elif per_point:
+        gprim.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set(
+            [_color(rng, 0.1, 0.9) for _ in range(per_point)])
+    else:
+        gprim.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([_color(rng, 0.1, 0.9)])
 
 
 # --- lights --------------------------------------------------------------------------------

@@ -1063,3 +1063,86 @@ def test_analytic_gprims_match_their_tessellation_in_the_reference(name, profile
     assert images[0][..., 3].mean() > 0.3
     differs = np.abs(images[0] - images[1]).max(axis=2) > PIXEL_LIMIT
     assert differs.mean() <= COARSE_EDGE_FRACTION, f"{differs.mean():.2%}"
+
+
+# --- Points and linear BasisCurves: round cones --------------------------------------------------
+
+
+def _round_cone_stage(build):
+    """A lit, framed stage (orthographic, 4 x 3 units) with what `build(stage)` adds under a
+    uniformly scaled, rotated /Group."""
+    stage = Usd.Stage.CreateInMemory()
+    _ortho_camera(stage, 2.0, 1.5)
+    _distant(stage, "/Sun", (0.3, 0.5, 1.0))
+    _point(stage, "/Lamp", (1.0, 1.5, 3.0), intensity=0.4)
+    group = UsdGeom.Xform.Define(stage, "/Group")
+    group.AddRotateXYZOp().Set(Gf.Vec3f(20.0, -35.0, 10.0))
+    group.AddScaleOp().Set(Gf.Vec3f(1.3))
+    build(stage)
+    return stage
+
+
+POINTS = [(-1.0, 0.2, 0.0), (-0.3, -0.4, 0.3), (0.4, 0.3, -0.2), (1.0, -0.2, 0.1)]
+WIDTHS = [0.5, 0.3, 0.6, 0.4]
+COLORS = [(0.9, 0.2, 0.1), (0.2, 0.8, 0.3), (0.1, 0.3, 0.9), (0.7, 0.7, 0.2)]
+
+
+def test_points_are_spheres_of_half_their_width_in_the_reference():
+    """Each point a sphere of diameter `widths` (scaled by |det M|^(1/3)) with its vertex
+    displayColor: the same image as Sphere prims so placed."""
+    def points(stage):
+        prim = UsdGeom.Points.Define(stage, "/Group/Points")
+        prim.CreatePointsAttr([Gf.Vec3f(*p) for p in POINTS])
+        prim.CreateWidthsAttr(WIDTHS)
+        prim.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+        prim.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set([Gf.Vec3f(*c) for c in COLORS])
+
+    def spheres(stage):
+        for k, (p, w, c) in enumerate(zip(POINTS, WIDTHS, COLORS)):
+            sphere = UsdGeom.Sphere.Define(stage, f"/Group/Ball{k}")
+            sphere.AddTranslateOp().Set(Gf.Vec3d(*_stored(p)))
+            sphere.CreateRadiusAttr(0.5 * float(_stored(w)))
+            sphere.CreateDisplayColorPrimvar().Set([Gf.Vec3f(*c)])
+
+    drawn, reference = (render_reference(_round_cone_stage(b), 64, 48, CAMERA)
+                        for b in (points, spheres))
+    assert drawn[..., 3].mean() > 0.05
+    np.testing.assert_array_equal(drawn[..., 3], reference[..., 3])
+    np.testing.assert_allclose(drawn, reference, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("wrap", ["nonperiodic", "periodic"])
+def test_linear_curves_are_round_cones_between_consecutive_vertices_in_the_reference(wrap):
+    """A linear curve of `widths` per vertex: one Capsule_1 per segment (radii the halved
+    widths at its ends, height its length, on its line), the closing one when periodic."""
+    def curve(stage):
+        prim = UsdGeom.BasisCurves.Define(stage, "/Group/Curve")
+        prim.CreateTypeAttr(UsdGeom.Tokens.linear)
+        prim.CreateWrapAttr(wrap)
+        prim.CreatePointsAttr([Gf.Vec3f(*p) for p in POINTS])
+        prim.CreateCurveVertexCountsAttr([len(POINTS)])
+        prim.CreateWidthsAttr(WIDTHS)
+        prim.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
+        prim.CreateDisplayColorPrimvar().Set([Gf.Vec3f(*COLORS[0])])
+
+    def capsules(stage):
+        ends = list(zip(range(len(POINTS) - 1), range(1, len(POINTS))))
+        if wrap == "periodic":
+            ends.append((len(POINTS) - 1, 0))
+        for k, (a, b) in enumerate(ends):
+            p0, p1 = _stored(POINTS[a]), _stored(POINTS[b])
+            capsule = stage.DefinePrim(f"/Group/Piece{k}", "Capsule_1")
+            frame = _frame_with_z(p1 - p0)
+            frame.SetTranslateOnly(Gf.Vec3d(*(0.5 * (p0 + p1))))
+            UsdGeom.Xformable(capsule).AddTransformOp().Set(frame)
+            capsule.GetAttribute("axis").Set("Z")
+            capsule.GetAttribute("radiusBottom").Set(0.5 * float(_stored(WIDTHS[a])))
+            capsule.GetAttribute("radiusTop").Set(0.5 * float(_stored(WIDTHS[b])))
+            capsule.GetAttribute("height").Set(float(np.linalg.norm(p1 - p0)))
+            UsdGeom.Gprim(capsule).CreateDisplayColorPrimvar().Set([Gf.Vec3f(*COLORS[0])])
+
+    drawn, reference = (render_reference(_round_cone_stage(b), 64, 48, CAMERA)
+                        for b in (curve, capsules))
+    assert drawn[..., 3].mean() > 0.1
+    differs = np.abs(drawn - reference).max(axis=2) > 1e-9
+    assert differs.mean() <= 2 / (64 * 48), f"{differs.sum()} pixels"  # grazing silhouettes

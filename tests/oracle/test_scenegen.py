@@ -65,6 +65,10 @@ def test_random_scene_opens_with_camera_lights_and_gprims(tmp_path, seed, shadow
     triangles = sum(sum(c - 2 for c in UsdGeom.Mesh(p).GetFaceVertexCountsAttr().Get())
                     for p in gprims if p.IsA(UsdGeom.Mesh))
     assert triangles <= MAX_TRIANGLES
+    assert any(p.IsA(UsdGeom.Points) for p in gprims)
+    assert any(p.IsA(UsdGeom.BasisCurves)
+               and UsdGeom.BasisCurves(p).GetTypeAttr().Get() == UsdGeom.Tokens.linear
+               for p in gprims)
     assert {_material_kind(p) for p in gprims} == {
         "phong", "preview_specular", "preview_metallic", "display"}
 
