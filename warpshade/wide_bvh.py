@@ -259,6 +259,13 @@ _TRAVERSE = """
     // direction component is 0 (mesh_query_ray_safe_dir).
     auto larger = [](fw a, fw b) -> fw { return a > b ? a : b; };
     auto smaller = [](fw a, fw b) -> fw { return a < b ? a : b; };
+    // A hit inner child's four cache lines, asked for as soon as its box is hit (it is
+    // visited next, or later from the stack).
+    auto prefetch = [&](int child) {
+        const char* line = (const char*)(all + child * SLOTS);
+        for (int k = 0; k < SLOTS * 4; k += 64)
+            __builtin_prefetch(line + k);
+    };
     // wp::intersect_ray_tri_woop's watertight test (Woop, Benthin and Wald 2013), operation
     // for operation, with its per-ray shear set up once here rather than per triangle.
     const int kz = max_dim(direction);
@@ -348,9 +355,13 @@ _TRAVERSE = """
         __builtin_memcpy(&fy, box + far_y, sizeof(fw));
         __builtin_memcpy(&lz, box + near_z, sizeof(fw));
         __builtin_memcpy(&fz, box + far_z, sizeof(fw));
-        const fw enter = larger(larger((lx - ox) * irx, (ly - oy) * iry), (lz - oz) * irz);
-        const fw leave = smaller(smaller((fx - ox) * irx, (fy - oy) * iry), (fz - oz) * irz);
-        const iw hit = (larger(enter, zero) <= leave) & (enter < best);
+        // The slabs, the ray's [0, best) range folded in: enter == best is let through (a
+        // box visited for nothing, never a box missed).
+        const fw enter = larger(larger((lx - ox) * irx, (ly - oy) * iry),
+                                larger((lz - oz) * irz, zero));
+        const fw leave = smaller(smaller((fx - ox) * irx, (fy - oy) * iry),
+                                 smaller((fz - oz) * irz, (fw)best));
+        const iw hit = enter <= leave;
         typedef bool bw __attribute__((ext_vector_type(%(width)d)));
         unsigned lanes = __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bw));
         float enter_t[W];
@@ -373,6 +384,7 @@ CLOSEST_VISIT = r'''
             lanes &= lanes - 1;
             const int child = link[c];
             if (child >= 0) {
+                prefetch(child);
                 int at = inner_count++;  // insertion by entry distance, nearest first
                 while (at > 0 && inner_t[at - 1] > enter_t[c]) {
                     inner[at] = inner[at - 1];
@@ -440,6 +452,7 @@ ANY_VISIT = r'''
             lanes &= lanes - 1;
             const int child = link[c];
             if (child >= 0) {
+                prefetch(child);
                 inner[inner_count++] = child;
                 continue;
             }
