@@ -1,7 +1,11 @@
 """Benchmark stages, generated (never committed): a dense displaced blob with authored vertex
-normals over a ground plane, six shadowed lights (three sphere, three distant) and a dome.
+normals over a ground plane, shadowed lights and a dome, 1280×720. Two variants:
 
-    python bench/scenes.py OUT.usdc [--triangles 1300000]
+- `six-lights` (the default of `write_stage`): six shadowed lights (three sphere, three distant).
+- `cards`: issue 15's stage, the peers' comparison's (bench/performance.py): three upright cards
+  around the blob (double-sided quads) and five shadowed lights (three sphere, two distant).
+
+    python bench/scenes.py OUT.usdc [--triangles 1300000] [--variant six-lights|cards]
 """
 from __future__ import annotations
 
@@ -79,12 +83,44 @@ def define_ground(stage, half: float, y: float):
     return ground
 
 
-def write_stage(path: str, triangles: int = 1_300_000) -> str:
+def define_card(stage, path: str, center, size, yaw: float, color):
+    """A double-sided upright quad of `size` (width, height) standing on its bottom edge at
+    `center` (x, y, z), turned `yaw` degrees about +Y from facing +Z."""
+    (w, h), a = size, math.radians(yaw)
+    right = np.array([math.cos(a), 0.0, -math.sin(a)]) * w / 2
+    bottom, up = np.asarray(center, float), np.array([0.0, h, 0.0])
+    card = UsdGeom.Mesh.Define(stage, path)
+    card.CreatePointsAttr([Gf.Vec3f(*map(float, p)) for p in
+                           (bottom - right, bottom + right, bottom + right + up,
+                            bottom - right + up)])
+    card.CreateFaceVertexCountsAttr([4])
+    card.CreateFaceVertexIndicesAttr([0, 1, 2, 3])  # counter-clockwise seen from the front
+    card.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    card.CreateDoubleSidedAttr(True)
+    card.CreateDisplayColorAttr([Gf.Vec3f(*color)])
+    return card
+
+
+VARIANTS = ("six-lights", "cards")
+
+
+def write_stage(path: str, triangles: int = 1_300_000, variant: str = "six-lights") -> str:
+    """Write the bench stage `variant` (one of VARIANTS) with a blob of about `triangles`
+    triangles to `path` (.usdc or .usda); returns `path`. ValueError for an unknown variant."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant {variant!r}: expected one of {', '.join(VARIANTS)}")
     stage = Usd.Stage.CreateNew(path)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     define_blob(stage, triangles)
     define_ground(stage, half=12.0, y=-1.15)
+    cards = variant == "cards"
+    if cards:
+        for k, (center, size, yaw, color) in enumerate((
+                ((-2.1, -1.15, -1.6), (1.1, 1.7), 35.0, (0.35, 0.55, 0.7)),
+                ((2.2, -1.15, -1.9), (1.2, 1.4), -40.0, (0.75, 0.7, 0.35)),
+                ((-0.9, -1.15, -4.0), (3.0, 2.6), 5.0, (0.5, 0.5, 0.55)))):
+            define_card(stage, f"/World/Cards/Card{k}", center, size, yaw, color)
 
     def shadowed(light, color, intensity):
         light.CreateColorAttr(Gf.Vec3f(*color))
@@ -97,9 +133,9 @@ def write_stage(path: str, triangles: int = 1_300_000) -> str:
         light = UsdLux.SphereLight.Define(stage, f"/World/Lights/Lamp{k}")
         light.AddTranslateOp().Set(Gf.Vec3d(*pos))
         shadowed(light, color, 0.25)
-    for k, (rot, color) in enumerate((((-50, 30, 0), (1.0, 1.0, 0.95)),
-                                      ((-35, -60, 0), (0.8, 0.85, 1.0)),
-                                      ((-70, 160, 0), (1.0, 0.9, 0.7)))):
+    suns = (((-50, 30, 0), (1.0, 1.0, 0.95)), ((-35, -60, 0), (0.8, 0.85, 1.0)),
+            ((-70, 160, 0), (1.0, 0.9, 0.7)))
+    for k, (rot, color) in enumerate(suns[:2] if cards else suns):
         light = UsdLux.DistantLight.Define(stage, f"/World/Lights/Sun{k}")
         light.AddRotateXYZOp().Set(Gf.Vec3f(*rot))
         shadowed(light, color, 0.2)
@@ -132,5 +168,6 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out")
     parser.add_argument("--triangles", type=int, default=1_300_000)
+    parser.add_argument("--variant", choices=VARIANTS, default="six-lights")
     args = parser.parse_args()
-    print(write_stage(args.out, args.triangles))
+    print(write_stage(args.out, args.triangles, args.variant))
