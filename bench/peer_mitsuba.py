@@ -17,9 +17,10 @@ here (`every_light`, about twenty lines) keeps its structure and traces each lig
 
 Dr.Jit's LLVM back end needs libLLVM ≥ 16 (Debian 12's 15 aborts in instruction selection):
 scripts/bench.sh installs Debian's libllvm19, and DRJIT_LIBLLVM_PATH is pointed at it unless
-it is set. One line of phases goes to stderr (import, read, load + BVH, render, write, and the
-rays traced); `--rays` adds a JSON line of the per-thread trace rates of the same camera rays
-and their shadow rays, traced alone (`ray_intersect_preliminary`, `ray_test`).
+it is set. One line of phases goes to stderr (import, read, load + BVH, render, write, the rays
+traced and the render's CPU seconds, all threads'); `--rays` adds a JSON line to stdout: the
+trace rates of the same camera rays and of their shadow rays, each traced alone
+(`ray_intersect_preliminary`, `ray_test`), per thread with `--threads 1`.
 """
 from __future__ import annotations
 
@@ -171,9 +172,10 @@ def render(mi_scene):
 
 
 def trace_rates(mi_scene, scene, origins, directions, repeat) -> dict:
-    """Per-thread (or per `dr.thread_count()`) rates of the camera rays alone
+    """Rates (M rays per CPU second, and per wall second) of the camera rays alone
     (`ray_intersect_preliminary`) and of their shadow rays alone (`ray_test`): from each hit
-    that faces the camera, towards every light facing its shading normal."""
+    that faces the camera, towards every light facing its shading normal. Per thread with
+    `--threads 1`."""
     o = mi.Point3f(*(np.ascontiguousarray(origins[:, k], np.float32) for k in range(3)))
     d = mi.Vector3f(*(np.ascontiguousarray(directions[:, k], np.float32) for k in range(3)))
     primary = mi.Ray3f(o, d)
@@ -204,17 +206,23 @@ def trace_rates(mi_scene, scene, origins, directions, repeat) -> dict:
 
     primary_pass()  # compile (or load from Dr.Jit's kernel cache)
     shadow_pass()
-    times = ([], [])
+    # CPU time of the process (bench/rays.py counts its tracing thread's): on a loaded machine
+    # waiting for a core is not charged. The kernels run on Dr.Jit's pool, not this thread.
+    cpu, wall = ([], []), ([], [])
     for _ in range(repeat):
-        for side, call in zip(times, (primary_pass, shadow_pass)):
+        for k, call in enumerate((primary_pass, shadow_pass)):
             dr.sync_thread()
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             call()
             dr.sync_thread()  # kernels run asynchronously: wait for this one
-            side.append(time.perf_counter() - start)
-    p, s = statistics.median(times[0]), statistics.median(times[1])
-    return {"threads": dr.thread_count(), "primary_rays": len(origins), "shadow_rays": len(so),
-            "primary_mrays_per_s": len(origins) / p / 1e6, "shadow_mrays_per_s": len(so) / s / 1e6}
+            cpu[k].append(time.process_time() - start_cpu)
+            wall[k].append(time.perf_counter() - start)
+    counts = (len(origins), len(so))
+    figures = {"threads": dr.thread_count(), "primary_rays": counts[0], "shadow_rays": counts[1]}
+    for k, kind in enumerate(("primary", "shadow")):
+        figures[f"{kind}_mrays_per_s"] = counts[k] / statistics.median(cpu[k]) / 1e6
+        figures[f"{kind}_mrays_per_wall_s"] = counts[k] / statistics.median(wall[k]) / 1e6
+    return figures
 
 
 def main(argv=None):
@@ -249,11 +257,12 @@ def main(argv=None):
     mi_scene = build_scene(scene, sensor)
     timings["load"] = time.perf_counter() - start
 
-    renders = []
+    renders, cpu = [], []
     for _ in range(args.repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         rgba, shadow_rays = render(mi_scene)
         renders.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
     timings["render"] = statistics.median(renders)
 
     start = time.perf_counter()
@@ -263,7 +272,8 @@ def main(argv=None):
     print(f"peer_mitsuba: {width}x{height}, {len(scene['tris'])} triangles, "
           + ", ".join(f"{k} {timings[k]:.3f}s" for k in timings)
           + f", primary {primary_rays} rays, shadow {shadow_rays} rays, threads "
-          f"{dr.thread_count()}, renders " + " ".join(f"{s:.3f}" for s in renders),
+          f"{dr.thread_count()}, render cpu {statistics.median(cpu):.3f}s, renders "
+          + " ".join(f"{s:.3f}" for s in renders),
           file=sys.stderr)
     if args.rays:
         origins, directions = camera_rays(camera, t, width, height)

@@ -145,8 +145,9 @@ def startup(peer: dict) -> dict:
 
 
 def mitsuba_rays(stage: Path, out: Path, repeat: int = 3) -> dict:
-    """The Mitsuba peer on one thread: its render's rays (primary + shadow) per second, and
-    the camera rays and their shadow rays traced alone (`peer_mitsuba.py --rays`)."""
+    """The Mitsuba peer on one thread: its render's rays (primary + shadow) per CPU second
+    (and per wall second), and the camera rays and their shadow rays traced alone
+    (`peer_mitsuba.py --rays`)."""
     argv = [PYTHON, str(ROOT / "bench" / "peer_mitsuba.py"), str(stage), "-o",
             str(out / "mitsuba-1.exr"), "--threads", "1", "--repeat", str(repeat), "--rays"]
     proc = subprocess.run(argv, capture_output=True, text=True)
@@ -157,15 +158,17 @@ def mitsuba_rays(stage: Path, out: Path, repeat: int = 3) -> dict:
         raise SystemExit(f"{' '.join(argv)}: no phases in its stderr:\n{proc.stderr}")
     rays = int(found["primary_rays"]) + int(found["shadow_rays"])
     render = float(found["render"])
-    return {"render_1_thread_s": render, "render_rays": rays,
-            "render_mrays_per_s": rays / render / 1e6, **json.loads(proc.stdout)}
+    cpu = float(re.search(r"render cpu ([\d.]+)s", proc.stderr)[1])
+    return {"render_1_thread_s": render, "render_1_thread_cpu_s": cpu, "render_rays": rays,
+            "render_mrays_per_s": rays / cpu / 1e6, "render_mrays_per_wall_s": rays / render / 1e6,
+            **json.loads(proc.stdout)}
 
 
 def rays_per_core(rays: dict, mitsuba: dict, in_process: dict) -> dict:
-    """Rays per second on one core: warpshade's 8-wide BVH against Embree's single-ray API
+    """Rays per CPU second on one core: warpshade's 8-wide BVH against Embree's single-ray API
     (bench/rays.py, the same rays) and Mitsuba's trace (its own camera rays and their shadow
     rays, traced alone); and whole renders on one thread, primary + shadow rays over the
-    render (warpshade's shadow rays as bench/rays.py counts them)."""
+    render's CPU seconds (warpshade's shadow rays as bench/rays.py counts them)."""
     figures = {}
     for kind in ("primary", "shadow"):
         ours = rays[f"wide_{kind}_mrays_per_s"]
@@ -174,7 +177,8 @@ def rays_per_core(rays: dict, mitsuba: dict, in_process: dict) -> dict:
                          "mitsuba_mrays_per_s": mitsuba[f"{kind}_mrays_per_s"],
                          "ratio_to_embree": ours / rays[f"embree_{kind}_mrays_per_s"],
                          "ratio_to_mitsuba": ours / mitsuba[f"{kind}_mrays_per_s"]}
-    ours = (rays["primary_rays"] + rays["shadow_rays"]) / in_process["trace_1_thread_s"] / 1e6
+    rays_traced = rays["primary_rays"] + rays["shadow_rays"]
+    ours = rays_traced / in_process["trace_1_thread_cpu_s"] / 1e6
     figures["render"] = {"warpshade_mrays_per_s": ours,
                          "mitsuba_mrays_per_s": mitsuba["render_mrays_per_s"],
                          "ratio_to_mitsuba": ours / mitsuba["render_mrays_per_s"]}
@@ -240,6 +244,12 @@ def in_process(stage: Path, repeat: int = 5) -> dict:
     one, two = alternated(lambda: renderer.render(RenderSettings(threads=1)),
                           lambda: renderer.render(RenderSettings(threads=2)), repeat)
     results = {"trace_1_thread_s": one, "trace_2_threads_s": two, "thread_speedup": one / two}
+    cpu = []  # the process's CPU seconds of a one-thread trace: what a core gives it
+    for _ in range(repeat):
+        start = time.process_time()
+        renderer.render(RenderSettings(threads=1))
+        cpu.append(time.process_time() - start)
+    results["trace_1_thread_cpu_s"] = statistics.median(cpu)
 
     # The general kernel: the scene's own geometry queries (a query for geometry that is not
     # there would read an empty BVH), with the shadow and specular code compiled in.

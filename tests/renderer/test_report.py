@@ -30,10 +30,22 @@ def results(tmp_path):
     run = json.loads((RESULTS / "performance.json").read_text())
     run["peer"].update(warpshade_s=1.5, warpshade_runs_s=[1.4, 1.5, 1.75], peer_s=4.0,
                        peer_runs_s=[3.9, 4.0, 4.25], ratio=0.376)
+    run["peer"].update(mitsuba_s=3.0, mitsuba_runs_s=[2.9, 3.0, 3.5], mitsuba_ratio=0.5,
+                       mitsuba_alpha_pixels_differing=12)
     run["rays"]["wide_primary_mrays_per_s"] = 6.789
     run["in_process"]["no_shadows_saving"] = -0.0371
+    run["startup"] = {"warpshade_s": 0.375, "source": "warpshade's start-up"}
+    run["rays_per_core"]["primary"].update(warpshade_mrays_per_s=6.0, embree_mrays_per_s=7.5,
+                                           mitsuba_mrays_per_s=5.0, ratio_to_embree=0.8,
+                                           ratio_to_mitsuba=1.2)
+    run["first_render"].update(stage="scenes/usd/cornell_box.usda", cold_s=4.5, warm_s=1.5,
+                               ratio=3.0, cold_runs_s=[4.4, 4.5, 4.6],
+                               warm_runs_s=[1.4, 1.5, 1.6])
     older = json.loads(json.dumps(run))
     del older["rays"]["wide_primary_mrays_per_s"]
+    for key in ("mitsuba_s", "mitsuba_runs_s", "mitsuba_ratio"):
+        del older["peer"][key]
+    del older["first_render"]
     older["commit"] = "abc1234"
     (tmp_path / "older").mkdir()
     (tmp_path / "performance.json").write_text(json.dumps(run))
@@ -50,8 +62,48 @@ def test_each_figure_is_the_results_files_one_column_per_run(results):
         "1.50 s (1.40–1.75) / 4.00 s (3.90–4.25): ratio **0.38**"
     assert row(text, "primary rays/s per core: 8-wide BVH") == ["6.79 M", report.NONE]
     assert row(text, "specialisation saving: no shadows") == ["-3.7%", "-3.7%"]
+    assert row(text, "whole process: warpshade / Mitsuba 3") == [
+        "1.50 s (1.40–1.75) / 3.00 s (2.90–3.50): ratio **0.50**", report.NONE]
+    assert row(text, "alpha against Mitsuba's: pixels differing") == ["12", "12"]
+    assert row(text, "first render: empty kernel cache / warm") == [
+        "4.50 s (4.40–4.60) / 1.50 s (1.40–1.60): ratio **3.00** (`cornell_box.usda`)",
+        report.NONE]
     # Kinds of result that are absent are left out.
     assert "### Other commits" not in text and "### Speed against accuracy" not in text
+
+
+def test_the_readme_headline_is_the_top_level_run(results):
+    text = report.readme_headline(results)
+    assert row(text, "whole process against the Embree + NumPy peer") == \
+        ["**0.38×** (1.50 s / 4.00 s)"]
+    assert row(text, "whole process against Mitsuba 3 (`llvm_ad_rgb`, direct lighting)") == \
+        ["**0.50×** (1.50 s / 3.00 s)"]
+    assert row(text, "start-up: process start to the first phase")[0].startswith(
+        "**0.38 s** of 1.50 s (read ")
+    assert row(text, "primary rays per core against Embree / Mitsuba 3") == \
+        ["**0.80× / 1.20×** (6.00 M/s; Embree 7.50, Mitsuba 5.00)"]
+    assert row(text, "first render after install (empty kernel cache) against a warm one, "
+                     "`cornell_box.usda`") == ["**3.00×** (4.50 s / 1.50 s)"]
+    # A top-level run of an older benchmark cannot give the headline: named, not guessed.
+    run = json.loads((results / "performance.json").read_text())
+    del run["rays_per_core"]
+    (results / "performance.json").write_text(json.dumps(run))
+    with pytest.raises(report.ReportError, match="performance.json"):
+        report.readme_headline(results)
+
+
+def test_check_names_each_stale_document(results, tmp_path, capsys):
+    doc, readme = tmp_path / "performance.md", tmp_path / "README.md"
+    for path in (doc, readme):
+        path.write_text(f"# {path.name}\n\n{report.BEGIN}\n\n{report.END}\n"
+                        f"{report.README_BEGIN}\n\n{report.README_END}\n")
+    argv = ["--results", str(results), "--doc", str(doc), "--readme", str(readme)]
+    assert report.main([*argv, "--check"]) == 1
+    assert str(doc) in capsys.readouterr().err
+    assert report.main(argv) == 0
+    assert report.main([*argv, "--check"]) == 0
+    assert "whole process against Mitsuba 3" in readme.read_text()
+    assert "### The bench stage" in doc.read_text()
 
 
 def test_the_service_table_is_the_throughput_runs():
