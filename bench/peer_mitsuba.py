@@ -54,9 +54,6 @@ class EveryLight(mi.SamplingIntegrator):
     where the emitter faces the shading normal) per delta emitter, the constant environment
     added unshadowed. AOV `shadow_rays`: how many shadow rays the pixel traced."""
 
-    def __init__(self, props):
-        super().__init__(props)
-
     def aov_names(self):
         return ["shadow_rays"]
 

@@ -161,7 +161,7 @@ def headline(result: dict) -> str:
         ["start-up: process start to the first phase",
          f"**{result['startup']['warpshade_s']:.2f} s** of {peer['warpshade_s']:.2f} s "
          f"(read {phases['read']:.2f} s, BVH {phases['build']:.2f} s, trace "
-         f"{phases['trace']:.2f} s)"],
+         f"{phases['trace']:.2f} s; measured as {result['startup']['source']})"],
     ]
     for kind in ("primary", "shadow"):
         f = per_core[kind]
