@@ -38,6 +38,10 @@ import numpy as np  # noqa: E402
 
 LIBLLVM = "/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"  # Debian 12's libllvm19
 os.environ.setdefault("DRJIT_LIBLLVM_PATH", LIBLLVM)
+if not os.path.exists(os.environ["DRJIT_LIBLLVM_PATH"]):  # else Dr.Jit falls back to LLVM 15
+    sys.exit(f"peer_mitsuba: error: {os.environ['DRJIT_LIBLLVM_PATH']} is missing: run "
+             "scripts/bench.sh (it installs Debian's libllvm19) or set DRJIT_LIBLLVM_PATH to a "
+             "libLLVM of version 16 or later")
 
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
