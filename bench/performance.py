@@ -331,7 +331,7 @@ def machine() -> dict:
 def main(argv=None) -> int:
     import scenes
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--stage", default=str(ROOT / "build" / "blob_cards.usdc"))
     parser.add_argument("--variant", choices=scenes.VARIANTS, default="cards",
                         help="the bench stage written to --stage when it is missing")
