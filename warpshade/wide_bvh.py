@@ -45,11 +45,6 @@ WIDTH = 8  # children per node
 NODE_SLOTS = 8 * WIDTH  # 6 box planes and 2 int rows of WIDTH each
 BLOCK = 4  # triangles of a leaf tested at once
 BLOCK_FLOATS = 9 * BLOCK  # a block's corners: 3 corners × 3 axes, BLOCK floats each
-# The collapse's costs, per unit of box area: a wide node's box tests, a block's triangle
-# tests (measured on bench/'s stage: the SIMD tests of 8 boxes and of 4 triangles cost
-# about the same).
-NODE_COST = 1.0
-BLOCK_COST = 1.0
 # Entries; a node pushes at most WIDTH − 1, so 36 levels fit: Warp's builders stop splitting
 # at depth 32, and a wide tree is never deeper than its binary one (plus the top node).
 STACK_SIZE = 256
@@ -59,7 +54,6 @@ _COLLAPSE = """
     using namespace wp;
     const int W = %(width)d, SLOTS = %(slots)d;
     const int BLOCK = %(block)d, BLOCK_FLOATS = %(block_floats)d;
-    const float NODE_COST = %(node_cost)rf, BLOCK_COST = %(block_cost)rf;
     Mesh m = mesh_get(mesh);
     const BVH& bvh = m.bvh;
     float* out = nodes.data + base * SLOTS;
@@ -70,9 +64,10 @@ _COLLAPSE = """
     // The SAH collapse (Ylitie, Karras and Laine 2017, without merging leaves): cost[n·W + i-1]
     // is the least expected cost of binary subtree n given at most i slots of a wide node
     // (one slot: it is a leaf, or a wide node of its own; more: it may be opened, its
-    // children sharing the slots), each node's box area standing for the chance a ray
-    // enters it. Children come before parents in reverse breadth-first order. split[n·W + i-1]
-    // is the slots n's left child takes when n is opened with i.
+    // children sharing the slots). A wide node costs its box area (the chance a ray enters
+    // it, times its box tests); the leaves cost nothing, as each is a child of one wide node
+    // in every collapse. Children come before parents in reverse breadth-first order.
+    // split[n·W + i-1] is the slots n's left child takes when n is opened with i.
     info[3] = bvh.max_nodes > binary_capacity ? 1 : 0;
     if (info[3])
         return;
@@ -96,9 +91,8 @@ _COLLAPSE = """
         const float area = dx * dy + dy * dz + dz * dx;
         float* c = cost + n * W;
         if (lo.b) {
-            const int leaf_blocks = (int(hi.i) - int(lo.i) + BLOCK - 1) / BLOCK;
             for (int i = 0; i < W; ++i)
-                c[i] = area * BLOCK_COST * leaf_blocks;
+                c[i] = 0.0f;
             continue;
         }
         const float* left = cost + lo.i * W;
@@ -114,7 +108,7 @@ _COLLAPSE = """
                 }
             }
         }
-        c[0] = area * NODE_COST + opened[W];
+        c[0] = area + opened[W];
         for (int i = 2; i <= W; ++i)
             c[i - 1] = opened[i] < c[0] ? opened[i] : c[0];
     }
@@ -206,8 +200,7 @@ _COLLAPSE = """
     info[0] = count;
     info[1] = depth;
     info[2] = block_count;
-""" % {"width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK, "block_floats": BLOCK_FLOATS,
-       "node_cost": NODE_COST, "block_cost": BLOCK_COST}
+""" % {"width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK, "block_floats": BLOCK_FLOATS}
 
 
 @wp.func_native(_COLLAPSE)
