@@ -70,7 +70,8 @@ def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     length = np.sqrt(np.einsum("...i,...i->...", v, v))
     ok = np.isfinite(length) & (length > 0)
     unit = v / np.where(ok, length, 1.0)[..., None]
-    unit[~ok] = 0.0
+    if not ok.all():
+        unit[~ok] = 0.0
     return unit, ok
 
 
@@ -139,13 +140,14 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
         face = np.repeat(np.arange(len(counts), dtype=np.int32), tris_per_face)
         first_tri = np.concatenate([[0], np.cumsum(tris_per_face, dtype=np.int32)[:-1]])
-        k = (np.arange(len(face), dtype=np.int32) - first_tri[face].astype(np.int32) + 1)
-        c0 = face_start[face]
-        c1 = c0 + k
-        c2 = c1 + 1
-        if left_handed:
-            c1, c2 = c2, c1
-        corners = np.stack([c0, c1, c2], axis=1)  # (T, 3) face-vertex indices
+        corners = np.empty((len(face), 3), np.int32)  # (T, 3) face-vertex indices
+        second, third = (2, 1) if left_handed else (1, 2)
+        corners[:, 0] = np.repeat(face_start, tris_per_face)
+        # Triangle t of its face: corner s + k, k = t − (the face's first triangle) + 1.
+        corners[:, second] = np.arange(len(face), dtype=np.int32) + np.repeat(
+            (face_start - first_tri + 1).astype(np.int32), tris_per_face)
+        corners[:, third] = corners[:, second] + 1
+        c0, c1, c2 = corners[:, 0], corners[:, 1], corners[:, 2]
         indices = fvi[corners]                      # (T, 3) point indices
 
     m = world_from_object
@@ -186,8 +188,8 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         values, normal_index = authored
         normal_from_object = np.linalg.inv(m[:3, :3]).T
         normals, ok = _normalize_rows(rows_times(values, normal_from_object.T).astype(np.float32))
-        bad = ~ok[normal_index]
-        if bad.any():
+        bad = None if ok.all() else ~ok[normal_index]
+        if bad is not None and bad.any():
             # A zero-length normal is replaced by the face normal of each triangle using it.
             diag.warn("zero-length normals are replaced by the face normal", str(prim.GetPath()))
             tris = np.nonzero(bad.any(axis=1))[0]

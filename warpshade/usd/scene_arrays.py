@@ -76,26 +76,35 @@ def concatenate_meshes(parts, part_prims, origin, mesh_count=None,
     world_parts = parts[:mesh_count]
     offsets = np.cumsum([0] + [len(p.points) for p in world_parts])
     normal_offsets = np.cumsum([0] + [len(p.normals) for p in parts])
-    points = ((np.concatenate([p.points for p in world_parts]) - origin).astype(np.float32)
-              if world_parts else np.zeros((0, 3), np.float32))
+    triangles = [len(p.indices) for p in parts]
     return Triangles(
-        points=points,
-        indices=np.concatenate([p.indices + o for p, o in zip(world_parts, offsets)]
-                               + [p.indices for p in parts[mesh_count:]], dtype=np.int32),
+        # Camera-relative in float64, then float32 (each part written into its rows).
+        points=_stacked([p.points for p in world_parts], [-origin] * mesh_count, np.float32),
+        indices=_stacked([p.indices for p in parts], list(offsets[:-1]) + [0] * (
+            len(parts) - mesh_count), np.int32),
         mesh_count=int(sum(len(p.indices) for p in world_parts)),
         normals=np.concatenate([p.normals for p in parts], dtype=np.float32),
-        normal_index=np.concatenate([p.normal_index + o for p, o in zip(parts, normal_offsets)],
-                                    dtype=np.int32),
+        normal_index=_stacked([p.normal_index for p in parts], normal_offsets[:-1], np.int32),
         material=np.concatenate([p.face_material for p in parts], dtype=np.int32),
-        double_sided=np.concatenate([np.full(len(p.indices), int(p.double_sided), np.int32)
-                                     for p in parts]),
-        prim=np.concatenate([np.full(len(p.indices), i, np.int32)
-                             for p, i in zip(parts, part_prims)]),
-        instance=np.concatenate([np.full(len(p.indices), p.instance, np.int32) for p in parts]),
+        double_sided=np.repeat(np.array([int(p.double_sided) for p in parts], np.int32),
+                               triangles),
+        prim=np.repeat(np.asarray(part_prims, np.int32), triangles),
+        instance=np.repeat(np.array([p.instance for p in parts], np.int32), triangles),
         flat=all(p.flat for p in parts),
         **_color_arrays(parts),
         **_primvar_arrays(parts, primvar_slots),
     )
+
+
+def _stacked(arrays, offsets, dtype) -> np.ndarray:
+    """(N, 3) arrays one after the other, each plus its offset, in `dtype`: what
+    np.concatenate of each `a + offset` gives, without the copies in between."""
+    out = np.empty((sum(len(a) for a in arrays), 3), dtype)
+    start = 0
+    for a, offset in zip(arrays, offsets):
+        out[start:start + len(a)] = a + offset
+        start += len(a)
+    return out
 
 
 def _primvar_arrays(parts, slots: int) -> dict:
