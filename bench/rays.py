@@ -2,7 +2,8 @@
 
 Warp is measured twice on each ray set: with `wp.Mesh`'s own binary-BVH queries
 (`wp.mesh_query_ray`, `wp.mesh_query_ray_anyhit`) and with the 8-wide BVH the renderer traces
-(`warpshade/wide_bvh.py`), alternated, on the same mesh; the two must agree on every ray.
+(`warpshade/wide_bvh.py`), on the same mesh; the two must agree on every ray. Both and
+Embree's single-ray queries are alternated (A B C A B C ...) on the same arrays.
 
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
 the renderer traces: from each primary hit facing the camera, towards every shadowed light that
@@ -189,11 +190,6 @@ def shadow_rays(scene, o, d, t, face, u, v):
             np.concatenate(tmax).astype(np.float32))
 
 
-def median_seconds(fn, repeat):
-    """Median CPU seconds of the calling thread (the one that traces) over `repeat` calls."""
-    return alternated_medians([fn], repeat)[0]
-
-
 def alternated_medians(fns, repeat):
     """Median CPU seconds of the calling thread for each of `fns`, run in turn A B A B ...
     `repeat` times. CPU time, not wall time: on a shared machine a trace that waits for the
@@ -226,6 +222,12 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
     t_out, u_out, v_out = (wp.zeros(n, dtype=float) for _ in range(3))
     face_out = wp.zeros(n, dtype=int)
 
+    embree = rtcs.EmbreeScene()
+    start = time.perf_counter()
+    TriangleMesh(embree, scene.triangles.points, scene.triangles.indices)
+    embree_build = time.perf_counter() - start
+    embree.run(o[:16], d[:16])  # commit
+
     tracers = {"wide": WideTracer(wide_bvh, mesh, tris.mesh_count)}
     if baseline:
         tracers["baseline"] = WideTracer(wide_at(baseline), mesh, tris.mesh_count)
@@ -237,7 +239,7 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
         wp.launch(closest_kernel, dim=n, inputs=[mesh.id, arrays["o"], arrays["d"], t_out,
                                                   face_out, u_out, v_out])
 
-    primary = {"warp": warp_primary} | {
+    primary = {"warp": warp_primary, "embree": lambda: embree.run(o, d)} | {
         name: (lambda t=t, out=primary_out[name]: t.primary(arrays["o"], arrays["d"], out))
         for name, t in tracers.items()}
     for fn in primary.values():
@@ -253,21 +255,14 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
     def warp_shadow():
         wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
 
-    shadow = {"warp": warp_shadow} | {
+    shadow = {"warp": warp_shadow,
+              "embree": lambda: embree.run(so, sd, dists=st.copy(), query="OCCLUDED")} | {
         name: (lambda t=t, out=shadow_out[name]: t.shadow(*s_arrays, out))
         for name, t in tracers.items()}
     for fn in shadow.values():
         fn()
     shadow_s = dict(zip(shadow, alternated_medians(list(shadow.values()), repeat)))
 
-    embree = rtcs.EmbreeScene()
-    start = time.perf_counter()
-    TriangleMesh(embree, scene.triangles.points, scene.triangles.indices)
-    embree_build = time.perf_counter() - start
-    embree.run(o[:16], d[:16])  # commit
-    embree_p = median_seconds(lambda: embree.run(o, d), repeat)
-    embree_s = median_seconds(lambda: embree.run(so, sd, dists=st.copy(), query="OCCLUDED"),
-                              repeat)
     e_hits = embree.run(so, sd, dists=st.copy(), query="OCCLUDED")
     occluded_agree = float(np.mean((np.asarray(e_hits) >= 0) == (s_out.numpy() == 1)))
     wide = tracers["wide"]
@@ -283,9 +278,11 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
         "wide_shadow_agreement": float(np.mean(shadow_out["wide"].numpy() == s_out.numpy())),
         "wide_collapse_s": wide.collapse_s,
         "wide_nodes": wide.tree.node_count[0], "wide_depth": wide.tree.depth[0],
-        "embree_primary_mrays_per_s": n / embree_p / 1e6,
+        "embree_primary_mrays_per_s": n / primary_s["embree"] / 1e6,
         "warp_shadow_mrays_per_s": len(so) / shadow_s["warp"] / 1e6,
-        "embree_shadow_mrays_per_s": len(so) / embree_s / 1e6,
+        "embree_shadow_mrays_per_s": len(so) / shadow_s["embree"] / 1e6,
+        "wide_primary_over_embree": primary_s["embree"] / primary_s["wide"],
+        "wide_shadow_over_embree": shadow_s["embree"] / shadow_s["wide"],
         "shadow_agreement": occluded_agree, "embree_build_s": embree_build,
     }
     if baseline:
