@@ -13,6 +13,7 @@ pages are answered (same_origin.py).
 """
 from __future__ import annotations
 
+import asyncio
 import hmac
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from pydantic import BaseModel, Field
 from warpshade import __version__
 
 from . import api_errors, metrics, routes_jobs, routes_scenes, routes_workers
-from .api_errors import EVERY_ROUTE, RETRY_AFTER
+from .api_errors import EVERY_ROUTE, RETRY_AFTER, BodyTimeout, error_response
 from .routes_jobs import format_log  # noqa: F401 - public: the text of a frame's log
 from .same_origin import SameOrigin
 from .settings import ServiceSettings
@@ -58,7 +59,8 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
                               "the frames.")
     app.state.settings, app.state.store = settings, store
     api_errors.install(app)
-    app.add_middleware(BodyLimit, limit=settings.max_json_bytes, streamed=("/v1/scenes",))
+    app.add_middleware(BodyLimit, limit=settings.max_json_bytes, timeout=settings.body_timeout,
+                       streamed=("/v1/scenes",))
     if settings.token is None:  # outermost: refused before any body is read
         app.add_middleware(SameOrigin)
     auth = [Depends(_token_check(settings.token))]
@@ -105,29 +107,57 @@ def create_app(settings: ServiceSettings, store: JobStore | None = None,
 
 
 class BodyLimit:
-    """Refuse a request body over `limit` bytes with a 413 naming the limit, before any route
-    reads it: the body is read here (at most `limit` + 1 bytes) and handed on. Paths in
-    `streamed` (uploads, which bound their own stream) pass untouched."""
+    """Bound every request body before any route reads it:
 
-    def __init__(self, app, limit: int, streamed: tuple[str, ...] = ()):
-        self.app, self.limit, self.streamed = app, limit, streamed
+    - a body over `limit` bytes is refused with a 413 naming the limit: the body is read here
+      (at most `limit` + 1 bytes) and handed on; paths in `streamed` (uploads, which bound
+      their own stream) pass untouched;
+    - a ``Content-Encoding`` other than identity is a 415 (bodies are never decompressed);
+    - a body whose next bytes do not come within `timeout` seconds (a Content-Length larger
+      than what is sent, a stalled upload) is a 408 saying how much came."""
+
+    def __init__(self, app, limit: int, timeout: float, streamed: tuple[str, ...] = ()):
+        self.app, self.limit, self.timeout, self.streamed = app, limit, timeout, streamed
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or scope["path"] in self.streamed:
+        if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        declared = dict(scope.get("headers") or ()).get(b"content-length", b"")
+        headers = dict(scope.get("headers") or ())
+        encoding = headers.get(b"content-encoding", b"identity").decode("latin-1")
+        if encoding.strip().lower() not in ("", "identity"):
+            return await error_response(415, f"Content-Encoding: {encoding!r}: this service "
+                                             "takes bodies uncompressed only")(
+                scope, receive, send)
+        declared = headers.get(b"content-length", b"")
+        received = {"bytes": 0, "done": False}
+
+        async def in_time():
+            """The next body message within the timeout (afterwards: as it comes, e.g. a
+            disconnect while a response streams)."""
+            if received["done"]:
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), self.timeout)
+            except asyncio.TimeoutError:
+                raise BodyTimeout(self.timeout, received["bytes"], declared.decode("latin-1"))
+            if message["type"] == "http.request":
+                received["bytes"] += len(message.get("body", b""))
+                received["done"] = not message.get("more_body", False)
+            return message
+
+        if scope["path"] in self.streamed:
+            return await self.app(scope, in_time, send)
         too_big = declared.isdigit() and int(declared) > self.limit
-        chunks, size = [], 0
-        while not too_big:
-            message = await receive()
-            if message["type"] != "http.request":
+        chunks = []
+        try:
+            while not too_big:
+                message = await in_time()
                 chunks.append(message)
-                break
-            size += len(message.get("body", b""))
-            too_big = size > self.limit
-            chunks.append(message)
-            if not message.get("more_body", False):
-                break
+                too_big = received["bytes"] > self.limit
+                if message["type"] != "http.request" or received["done"]:
+                    break
+        except BodyTimeout as error:
+            return await error.response()(scope, receive, send)
         if too_big:
             response = JSONResponse(status_code=413, content={
                 "detail": f"body: more than this service's limit of {self.limit} bytes "

@@ -7,7 +7,10 @@ responses each kind of route declares, and the handlers that make them.
 - the job store unreachable, its file gone or replaced, its file corrupt: 503 with
   ``Retry-After`` (a retried submit with the same ``Idempotency-Key`` returns the job the
   first one created);
-- a value the database cannot hold: 422 (a full disk on an upload is the route's 507).
+- a value the database cannot hold: 422 (a full disk on an upload is the route's 507);
+- a body that cannot be read as JSON at all (nested too deeply, a number of thousands of
+  digits, not UTF-8): 400 saying which; one that stops coming (`BodyTimeout`): 408; one
+  compressed: 415 (api.py's BodyLimit).
 """
 from __future__ import annotations
 
@@ -15,9 +18,12 @@ import logging
 
 import sqlalchemy as sa
 from fastapi import FastAPI
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from .errors import Conflict, InvalidRequest, NotFound
 from .store import StoreGone, store_unavailable
@@ -50,22 +56,25 @@ def _responses(*statuses: int) -> dict:
 
 
 DESCRIPTIONS = {
-    400: "malformed JSON",
+    400: "malformed JSON, or a body that cannot be read as JSON (nested too deeply, not "
+         "UTF-8); a malformed HTTP request",
+    408: "the body stopped coming (fewer bytes than its Content-Length, a stalled upload)",
     401: "the bearer token is missing or wrong (when serve has one)",
     403: "without a token: a Host that is not loopback, or an Origin that is not the service",
     404: "no such job, frame or image",
     409: "the request contradicts the job's state or another job's outputs",
     413: "the body is larger than serve's limit (max_json_bytes; an upload: --max-upload-mb)",
-    415: "without a token: a state-changing request that is neither JSON nor "
-         "application/octet-stream",
+    415: "a compressed body (Content-Encoding), or without a token: a state-changing request "
+         "that is neither JSON nor application/octet-stream",
     422: "a field out of its bounds or of the wrong type, named in detail",
+    431: "the request line and headers are over the service's limit (32 KiB)",
     503: "the job store is unreachable or unhealthy; retry after Retry-After seconds",
     507: "no space left for the upload",
 }
 # What every /v1 route may answer, and what routes of each kind add.
-EVERY_ROUTE = _responses(401, 403, 422, 503)
+EVERY_ROUTE = _responses(401, 403, 422, 431, 503)
 BY_ID = _responses(404)
-WRITES = _responses(413, 415)  # 413: a JSON body over max_json_bytes
+WRITES = _responses(408, 413, 415)  # 413: a JSON body over max_json_bytes
 CONFLICTS = _responses(409)
 SUBMIT = _responses(400, 409)
 UPLOAD = _responses(413, 507)
@@ -113,6 +122,23 @@ def install(app: FastAPI) -> None:
         first = problems[0] if problems else ("body", "invalid request")
         return error_response(status, f"{first[0]}: {first[1]}", problems)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request, error: StarletteHTTPException):
+        # FastAPI's one "There was an error parsing the body" for every reason but a JSON
+        # syntax error: say which, from the exception it was raised from.
+        if error.status_code == 400 and error.__cause__ is not None:
+            return error_response(400, f"body: {unreadable(error.__cause__)}")
+        return await http_exception_handler(request, error)
+
+    @app.exception_handler(BodyTimeout)
+    async def body_timeout(_request, error: BodyTimeout):
+        return error.response()
+
+    @app.exception_handler(ClientDisconnect)
+    async def disconnected(_request, _error):
+        return error_response(400, "body: the client closed the connection before sending "
+                                   "it all")  # never read: the client is gone
+
     @app.exception_handler(InvalidRequest)
     async def invalid_field(_request, error: InvalidRequest):
         return error_response(422, str(error), [(error.field, error.reason)])
@@ -137,6 +163,31 @@ def install(app: FastAPI) -> None:
 
     for kind in STORE_ERRORS:
         app.add_exception_handler(kind, store_error)
+
+
+def unreadable(cause: BaseException) -> str:
+    """Why a body could not be parsed as JSON, for a 400."""
+    if isinstance(cause, RecursionError):
+        return "JSON nested too deeply to read"
+    if isinstance(cause, UnicodeDecodeError):
+        return "is not UTF-8 text (JSON bodies are UTF-8; uncompressed)"
+    if isinstance(cause, ValueError) and "digits" in str(cause):
+        return f"a number too long to read ({str(cause).split(';')[0]})"
+    return f"cannot be read as JSON ({type(cause).__name__}: {cause})"
+
+
+class BodyTimeout(Exception):
+    """A request body stopped coming: nothing for `seconds` after `received` bytes (of the
+    `declared` Content-Length, when there was one)."""
+
+    def __init__(self, seconds: float, received: int, declared: str = ""):
+        super().__init__(f"no body bytes for {seconds:g} s")
+        self.seconds, self.received, self.declared = seconds, received, declared
+
+    def response(self) -> JSONResponse:
+        of = f" of the {self.declared} its Content-Length says" if self.declared else ""
+        return error_response(408, f"body: {self.received} bytes{of} came, then nothing for "
+                                   f"{self.seconds:g} s", headers={"Connection": "close"})
 
 
 def error_response(status: int, detail: str, problems=None, headers=None) -> JSONResponse:

@@ -50,6 +50,7 @@ LIMIT_FLAGS = (("--max-pixels", "max_pixels_per_frame"),
                ("--max-scene-prims", "max_scene_prims"),
                ("--max-scene-dependencies", "max_scene_dependencies"),
                ("--max-json-bytes", "max_json_bytes"),
+               ("--body-timeout", "body_timeout"),
                ("--preview-max-side", "preview_max_side"))
 
 

@@ -9,7 +9,10 @@ output template takes the frame as `####` or `$F4`, as `warpshade render -o` doe
 format field `{frame}` (`{frame:04d}`: zero-padded, at most `MAX_FRAME_PAD` digits), with
 `{job}` and `{name}`; no other fields, conversions or format specs. Each frame's path is
 normalised (`a//./b` is `a/b`), so two templates that name one file collide; names starting
-with "." are the workers' temporary files and refused.
+with "." are the workers' temporary files and refused, and so are names ending in "." or " "
+and text not in Unicode NFC (spellings that some file systems take as another name). Paths
+are then compared byte for byte: `Shots/` and `shots/` are two folders (the output volume is
+case-sensitive).
 
 The scene's assets and size are checked by service/assets.py; the work a job asks for (pixels
 a frame, rays a frame and a job) is bounded by the service's limits, each refused with a 422
@@ -21,6 +24,7 @@ import dataclasses
 import os
 import re
 import string
+import unicodedata
 from pathlib import Path, PurePosixPath
 
 from pxr import Usd
@@ -247,6 +251,15 @@ def check_output_template(template: str, name: str = "scene", frames=(1,)) -> st
     if any(part.startswith(".") for part in PurePosixPath(sample).parts):
         raise InvalidRequest("output", f"{template!r}: a name starting with '.' is reserved "
                                        "for the workers' temporary files")
+    if any(part != part.rstrip(". ") for part in PurePosixPath(sample).parts[:-1]) or \
+            PurePosixPath(sample).name != PurePosixPath(sample).name.rstrip(" "):
+        raise InvalidRequest("output", f"{template!r}: a name ending in '.' or ' ' is refused "
+                                       "(some file systems drop them, making it another "
+                                       "job's name)")
+    if unicodedata.normalize("NFC", template) != template:
+        raise InvalidRequest("output", f"{template!r} is not in Unicode normal form C (NFC): "
+                                       "two spellings of one name would be two files, or "
+                                       "one on some file systems")
     if not sample.lower().endswith(".exr"):
         raise InvalidRequest("output", f"{template!r} must end in .exr")
     encoded = sample.encode("utf-8", "surrogatepass")

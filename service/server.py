@@ -38,6 +38,7 @@ import uvicorn
 
 from warpshade.errors import WarpshadeError
 
+from . import connection
 from .api import create_app
 from .same_origin import is_loopback
 from .settings import ServiceSettings, redact_url
@@ -92,8 +93,9 @@ class Service:
         for t in threads:
             t.start()
         app = create_app(settings, self.store, on_queued=self._queued)
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False,
-                                               timeout_graceful_shutdown=5))
+        server = uvicorn.Server(uvicorn.Config(
+            app, log_level="warning", access_log=False, timeout_graceful_shutdown=5,
+            http=connection.Protocol, h11_max_incomplete_event_size=connection.MAX_HEAD_BYTES))
         (settings.data_dir / "serve.json").write_text(json.dumps(
             {"url": url, "pid": os.getpid(), "workers": settings.workers}))
         print(f"warpshade: serving {url} (data {settings.data_dir}, database "

@@ -104,6 +104,9 @@ class ServiceSettings:
                                              "key's job; after it the key is forgotten (swept) "
                                              "and a submit under it creates a new job",
                                     min=1.0, max=365 * 86400.0)
+    body_timeout: int = _field(10, "seconds a request body may pause before it is refused "
+                                   "(408): a Content-Length larger than what is sent, a stalled "
+                                   "upload", min=1, max=3600)
     preview_max_side: int = _field(1024, "longest side of a frame's preview.png (bigger frames "
                                          "are box-filtered down, read a band at a time)",
                                    min=16, max=16384)

@@ -142,6 +142,28 @@ def test_a_scene_inside_the_root_renders_its_texture(serve):
     assert done["frames"]["succeeded"] == 1
 
 
+def test_a_texture_file_that_is_no_asset_path_is_a_broken_part(serve, folders, tmp_path):
+    """`string inputs:file = "/outside/tex.png"` is no asset (the dependency walk does not
+    see it, nothing resolves or reads it): the frame renders the texture's fallback with one
+    warning, as `warpshade render` does. Before: an internal error that failed the frame."""
+    import warpshade
+    from warpshade.film import read_exr
+
+    root, outside, _ = folders
+    file_input = "asset inputs:file = @./tex.png@"
+    (root / "string_file.usda").write_text(textured("./tex.png").replace(
+        file_input, f'string inputs:file = "{outside}/tex.png"'))
+    job = submit(serve, scene="string_file.usda").json()
+    done = serve.wait_job(job["id"])
+    log = httpx.get(f"{serve.url}/v1/jobs/{job['id']}/frames/1/log").text
+    assert ("warning: textures whose file is not an asset path use the texture's fallback or "
+            "the input's value: /M diffuseColor (inputs:file is str)") in log
+    (tmp_path / "no_file.usda").write_text(textured("./tex.png").replace(file_input, ""))
+    expected = warpshade.render_file(str(tmp_path / "no_file.usda"),
+                                     warpshade.RenderSettings(resolution=tuple(RES)))
+    np.testing.assert_array_equal(read_exr(done["outputs"][0]["path"]), expected.image)
+
+
 def test_a_symlink_out_of_the_root_is_outside(serve, folders):
     response = submit(serve, scene="link.usda")
     assert response.status_code == 422
@@ -320,6 +342,15 @@ def test_chained_uploads_are_bounded_by_the_prim_limit(serve):
     ("#" * 64 + ".exr", "output: '" + "#" * 64 + ".exr': a frame token pads to at most 9"),
     ("coll/.x.{frame}.exr", "output: 'coll/.x.{frame}.exr': a name starting with '.' is "
                             "reserved for the workers' temporary files"),
+    # Names some file systems take as another: trailing dots and spaces, other Unicode forms.
+    ("coll./{frame}.exr", "output: 'coll./{frame}.exr': a name ending in '.' or ' ' is refused"),
+    ("coll /{frame}.exr", "output: 'coll /{frame}.exr': a name ending in '.' or ' ' is refused"),
+    ("cafe\u0301/{frame}.exr", "output: 'cafe\u0301/{frame}.exr' is not in Unicode normal "
+                               "form C (NFC)"),
+    ("{frame:>1000}.exr", "output: {frame:>1000} is not allowed"),
+    ("{frame.__class__}.exr", "output: unknown field {frame.__class__}"),
+    ("{0}.exr", "output: unknown field {0}"), ("{}/{frame}.exr", "output: unknown field {}"),
+    ("{{frame}}.exr", "output: must contain {frame}, #### or $F4"),
 ])
 def test_output_templates_take_only_their_fields_and_bounded_paths(serve, output, detail):
     response = submit(serve, scene="ball.usda", output=output, name="n" * 100)

@@ -17,6 +17,7 @@ import functools
 import os
 
 import numpy as np
+from pxr import Sdf
 
 from .textures import load_image
 
@@ -45,9 +46,13 @@ def dome_texture_mean(prim, time, diag) -> np.ndarray | None:
     its format is not latlong, or the file cannot be read (warned)."""
     attr = prim.GetAttribute("inputs:texture:file")
     asset = attr.Get(time) if attr else None
+    path = str(prim.GetPath())
+    if asset is not None and not isinstance(asset, Sdf.AssetPath):
+        diag.warn("dome light textures whose file is not an asset path are ignored (uniform "
+                  "ambient)", f"{path} (inputs:texture:file is {type(asset).__name__})")
+        return None
     if asset is None or not asset.path:
         return None
-    path = str(prim.GetPath())
     format_attr = prim.GetAttribute("inputs:texture:format")
     layout = str(format_attr.Get(time)) if format_attr and format_attr.Get(time) else "automatic"
     if layout not in LATLONG_FORMATS:

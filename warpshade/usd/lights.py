@@ -32,7 +32,7 @@ any light, ShapingAPI, and the dome's texture are in `shaping` and `dome`.)
 from __future__ import annotations
 
 import numpy as np
-from pxr import UsdLux
+from pxr import Sdf, UsdLux
 
 from ..errors import SceneError
 from ..scene import (GATE_SHAPING, GATE_SIDE, LIGHT_CYLINDER, LIGHT_DISK, LIGHT_DISTANT,
@@ -322,7 +322,8 @@ class LightCollector:
             area = np.linalg.norm(np.cross(axis_u, axis_v))
             kind = LIGHT_RECT
             texture = rect.GetTextureFileAttr().Get(self._time)
-            if texture is not None and texture.path:
+            if texture is not None and (getattr(texture, "path", None)
+                                        or not isinstance(texture, Sdf.AssetPath)):
                 self._diag.warn("rect light textures are ignored (uniform radiance)",
                                 str(prim.GetPath()))
         else:

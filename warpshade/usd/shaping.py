@@ -18,7 +18,7 @@ light to its −Z hemisphere, as the definitions say. IES profiles are not model
 from __future__ import annotations
 
 import numpy as np
-from pxr import UsdLux
+from pxr import Sdf, UsdLux
 
 from ..errors import SceneError
 
@@ -44,7 +44,7 @@ def read_shaping(prim, time, diag):
     shaping = UsdLux.ShapingAPI(prim)
     path = str(prim.GetPath())
     ies = shaping.GetShapingIesFileAttr().Get(time)
-    if ies is not None and ies.path:
+    if ies is not None and (getattr(ies, "path", None) or not isinstance(ies, Sdf.AssetPath)):
         diag.warn("light IES profiles (ShapingAPI ies:file) are ignored", path)
     angle = _value(prim, shaping.GetShapingConeAngleAttr(), time)
     if angle < 0.0:

@@ -17,7 +17,7 @@ import os
 import tempfile
 
 import numpy as np
-from pxr import Ar
+from pxr import Ar, Sdf
 
 from ..scene import Textures
 from .shader_graph import IDENTITY_2D, value
@@ -153,6 +153,13 @@ class TextureTable:
         get = lambda name, default: value(shader.GetInput(name), self._time,  # noqa: E731
                                           default)
         asset = get("file", None)
+        if asset is not None and not isinstance(asset, Sdf.AssetPath):
+            # A broken part: inputs:file authored as another type (a string is no asset path
+            # and is never resolved or read).
+            self._diag.warn("textures whose file is not an asset path use the texture's "
+                            "fallback or the input's value",
+                            f"{material_path} (inputs:file is {type(asset).__name__})")
+            return None
         authored = asset.path if asset is not None else ""
         color_space = str(get("sourceColorSpace", "auto"))
         wrap = (WRAP_MODES.get(str(get("wrapS", "repeat")), 0),
