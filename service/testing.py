@@ -9,6 +9,8 @@ Where PostgreSQL cannot be reached the PostgreSQL tests are skipped, except in C
 
 `PrivatePostgres` is a server of a test's own, to stop and start (an outage).
 
+`stop_process` ends a process a test started (SIGTERM, then SIGKILL).
+
 `full_volume` mounts a small tmpfs and fills it (a full output disk, or upload store).
 
 `launch_chromium` starts the headless browser of the dashboard's test and screenshot.
@@ -19,6 +21,8 @@ import atexit
 import contextlib
 import os
 import secrets
+import signal
+import subprocess
 import urllib.parse
 
 DSN_ENV = "WARPSHADE_TEST_DSN"
@@ -213,6 +217,19 @@ def _free_port() -> int:
 # -- a full disk -------------------------------------------------------------------------------
 
 @contextlib.contextmanager
+def stop_process(proc, grace: float = 30.0) -> None:
+    """End a `subprocess.Popen` the test started (a worker): SIGTERM, so that it hands its
+    frames back, then SIGKILL after `grace` seconds. Nothing when it has exited."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def full_volume(folder, size: str = "1m"):
     """`folder` (created) on a tmpfs of `size`, filled to its last byte; yields a function
     that frees the space. Yields None where mounting is refused (not root, not Linux): the

@@ -60,13 +60,8 @@ def farm(tmp_path, database_url):
         if isinstance(item, Serve):
             if item.proc.poll() is None:
                 item.stop()
-        elif item.poll() is None:
-            item.send_signal(signal.SIGTERM)
-            try:
-                item.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                item.kill()
-                item.wait()
+        else:
+            testing.stop_process(item)
 
 
 def live_ids(server: Serve) -> list[str]:

@@ -23,7 +23,7 @@ from service import testing
 from service.client import ServiceUnavailable
 from service.outputs import sha256_file
 from test_service_process import (HEARTBEAT, LEASE_TTL, MARGIN, SCENES, DirectRenders, Serve,
-                                  check_outputs, wait_until)
+                                  cancel_when, check_outputs, wait_until)
 from test_service_process import database_url, serve  # noqa: F401 - the fixtures
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="POSIX signals")
@@ -44,25 +44,6 @@ def heavy_stage(path: Path, spheres: int) -> Path:
                   '        uniform token[] xformOpOrder = ["xformOp:translate"]', '    }']
     path.write_text("\n".join(lines + ["}"]) + "\n")
     return path
-
-
-def cancel_when(server: Serve, job_id: int, ready, what: str) -> tuple[float, str]:
-    """Once `ready(frame, log)` holds for frame 1 of the job (its log as stored by the last
-    heartbeat), cancel the job; wait for the attempt to stop. Returns (seconds from the cancel
-    request to the attempt's end, its log)."""
-    def running():
-        frame = server.frame(job_id, 1)
-        return frame["state"] == "running" and ready(frame, server.client.log(job_id, 1))
-    wait_until(running, 120, what)
-    canceled_at = time.time()
-    assert server.client.action(job_id, "cancel")["state"] == "canceled"
-
-    def stopped():
-        [attempt] = server.frame(job_id, 1)["attempts"]
-        return attempt["finished_at"] and attempt
-    attempt = wait_until(stopped, 30, "the render to stop")
-    assert attempt["state"] == "stopped"
-    return attempt["finished_at"] - canceled_at, server.client.log(job_id, 1)
 
 
 @pytest.mark.slow
@@ -305,12 +286,6 @@ def test_a_standalone_worker_outlives_a_database_outage_and_renders_after_it(
             worker_id}
         assert worker.poll() is None, log_path.read_text()
     finally:
-        if worker.poll() is None:
-            worker.send_signal(signal.SIGTERM)
-            try:
-                worker.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait()
+        testing.stop_process(worker)
         server.stop()
     assert worker.returncode == 0, log_path.read_text()

@@ -419,16 +419,14 @@ def test_the_whole_service_killed_and_restarted_completes_every_job(serve, tmp_p
 
 # -- cancel of a running job ----------------------------------------------------------------
 
-LONG = {"resolution": [640, 640], "spp": 64}    # about 10 s a frame on one core
-
-
-def test_cancel_stops_a_running_render_within_one_heartbeat(serve):
-    server = serve(workers=1)
-    job_id = server.client.submit(scene="cornell_box.usda", frames="1", **LONG)["id"]
-
-    def tracing():  # a heartbeat has reported traced rows (kernels loaded, tiles running)
-        return (server.frame(job_id, 1)["progress"] or 0) > 0
-    wait_until(tracing, 60, "the render to start tracing")
+def cancel_when(server: Serve, job_id: int, ready, what: str) -> tuple[float, str]:
+    """Once `ready(frame, log)` holds for frame 1 of the job (its log as stored by the last
+    heartbeat), cancel the job; wait for the attempt to stop. Returns (seconds from the cancel
+    request to the attempt's end, its log)."""
+    def running():
+        frame = server.frame(job_id, 1)
+        return frame["state"] == "running" and ready(frame, server.client.log(job_id, 1))
+    wait_until(running, 120, what)
     canceled_at = time.time()
     assert server.client.action(job_id, "cancel")["state"] == "canceled"
 
@@ -437,12 +435,23 @@ def test_cancel_stops_a_running_render_within_one_heartbeat(serve):
         return attempt["finished_at"] and attempt
     attempt = wait_until(stopped, 30, "the render to stop")
     assert attempt["state"] == "stopped"
-    delay = attempt["finished_at"] - canceled_at
+    return attempt["finished_at"] - canceled_at, server.client.log(job_id, 1)
+
+
+
+LONG = {"resolution": [640, 640], "spp": 64}    # about 10 s a frame on one core
+
+
+def test_cancel_stops_a_running_render_within_one_heartbeat(serve):
+    server = serve(workers=1)
+    job_id = server.client.submit(scene="cornell_box.usda", frames="1", **LONG)["id"]
+    # Once a heartbeat has reported traced rows (kernels loaded, tiles running).
+    delay, log = cancel_when(server, job_id, lambda frame, log: (frame["progress"] or 0) > 0,
+                             "the render to start tracing")
     print(f"\ncancel took effect {delay:.2f}s after the request (heartbeat {HEARTBEAT:.2f}s; "
           f"the frame renders in about 10 s)")
     # One heartbeat, plus the tile in flight (640 x 16 rows at 64 spp, about 0.3 s).
     assert delay <= HEARTBEAT + MARGIN
-    log = server.client.log(job_id, 1)
     assert "no longer this attempt's" in log and "nothing published" in log
     assert not (server.data / "outputs" / str(job_id) / "cornell_box.0001.exr").exists()
     wait_until(lambda: server.live_workers()[0]["state"] == "idle", 10, "the worker idle")
