@@ -29,7 +29,11 @@ def _item_pattern(number: str, step: str) -> re.Pattern:
 
 # One item of a FRAMESPEC: times (signed, fractional), or whole frames from 0.
 _ITEM = {False: _item_pattern(r"-?\d+(?:\.\d+)?", r"\d+(?:\.\d+)?"),
-         True: _item_pattern(r"\d{1,9}", r"\d{1,9}")}
+         True: _item_pattern(r"\d+", r"\d+")}
+# Largest whole frame (and step): nine digits, within what a job's store holds (2^31 - 1).
+MAX_WHOLE_FRAME = 999_999_999
+# Largest magnitude of a time (a float64 holds every whole number up to 2^53 exactly).
+MAX_TIME = 2.0 ** 53
 
 
 def parse_framespec(text: str, *, whole: bool = False, limit: int = MAX_FRAMES) -> list[float]:
@@ -44,6 +48,13 @@ def parse_framespec(text: str, *, whole: bool = False, limit: int = MAX_FRAMES) 
             frames = " in whole frames from 0" if whole else ""
             raise SettingsError(f"{item!r} is not N, A-B or A-BxSTEP{frames} (':' or '-' "
                                 "between A and B, e.g. 101:109x2)", field="frames")
+        numbers = [match[k] for k in (1, 2, 3) if match[k] is not None]
+        largest = MAX_WHOLE_FRAME if whole else MAX_TIME
+        # Digits first: a number of thousands of digits is never converted.
+        if any(len(n.split(".")[0].lstrip("-")) > 20 or abs(float(n)) > largest
+               for n in numbers):
+            raise SettingsError(f"{item!r}: a {'frame' if whole else 'time'} or step is at "
+                                f"most {largest:.16g}", field="frames")
         start = float(match[1])
         end = float(match[2]) if match[2] is not None else start
         step = float(match[3]) if match[3] is not None else 1.0

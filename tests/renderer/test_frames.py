@@ -34,7 +34,11 @@ def test_framespec(spec, times):
     ("abc", "'abc' is not N, A-B or A-BxSTEP"), ("5:1", "'5:1' is an empty range"),
     ("1:5x0", "'1:5x0' is an empty range (step 0"), ("1:5x-1", "'1:5x-1' is not N"),
     ("1:", "'1:' is not N"), ("1,,2", "'' is not N"), ("", "'' is not a frame list"),
-    ("1:99999999", "'1:99999999' is more than 100000 frames")])
+    ("1:99999999", "'1:99999999' is more than 100000 frames"),
+    # Numbers past float64's whole numbers (before: 400 digits overflowed into an internal
+    # error), never converted when they have more than 20 digits.
+    ("0:" + "9" * 400, f"'0:{'9' * 400}': a time or step is at most 9007199254740992"),
+    ("1:2x" + "9" * 17, f"'1:2x{'9' * 17}': a time or step is at most 9007199254740992")])
 def test_bad_framespec_names_the_field_and_the_item(spec, message):
     """A library error: it names the field (`frames`), never a flag."""
     with pytest.raises(warpshade.SettingsError) as error:
@@ -52,7 +56,9 @@ def test_whole_frames(spec, frames):
 @pytest.mark.parametrize("spec, message", [
     ("-3", "'-3' is not N, A-B or A-BxSTEP in whole frames from 0"),
     ("1.5", "'1.5' is not N, A-B or A-BxSTEP in whole frames from 0"),
-    ("1:2x0.5", "'1:2x0.5' is not N"), ("1:20", "'1:20' is more than 10 frames")])
+    ("1:2x0.5", "'1:2x0.5' is not N"), ("1:20", "'1:20' is more than 10 frames"),
+    ("1:1000000000x1", "'1:1000000000x1': a frame or step is at most 999999999"),
+    ("9" * 40, f"'{'9' * 40}': a frame or step is at most 999999999")])
 def test_whole_frames_refuse_times_and_keep_their_limit(spec, message):
     with pytest.raises(warpshade.SettingsError, match="^frames: " + re.escape(message)):
         parse_framespec(spec, whole=True, limit=10)

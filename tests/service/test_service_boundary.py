@@ -382,6 +382,12 @@ def test_two_templates_naming_one_file_collide(serve):
     ({"resolution": [1920, 1080], "spp": 64, "frames": "1:1000"},
      "frames: 1920x1080 at 64 spp with up to 1 shadow rays per camera ray is up to 2.65e+11 "
      "rays for 1000 frames, more than this service's limit of 2e+11 (max_rays_per_job)"),
+    # Numbers far past any bound: refused by the request model or the FRAMESPEC, unconverted.
+    ({"frames": "1:1000000000x1"}, "frames: '1:1000000000x1': a frame or step is at most "
+                                   "999999999"),
+    ({"resolution": [10 ** 30, 10 ** 30]},
+     "resolution.0: Input should be less than or equal to 16384"),
+    ({"spp": -1}, "spp: Input should be greater than or equal to 1"),
 ])
 def test_work_over_a_limit_is_refused_at_submit_naming_it(serve, job, detail):
     response = submit(serve, scene="ball.usda", **job)
