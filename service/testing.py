@@ -214,9 +214,8 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-# -- a full disk -------------------------------------------------------------------------------
+# -- processes a test started ------------------------------------------------------------------
 
-@contextlib.contextmanager
 def stop_process(proc, grace: float = 30.0) -> None:
     """End a `subprocess.Popen` the test started (a worker): SIGTERM, so that it hands its
     frames back, then SIGKILL after `grace` seconds. Nothing when it has exited."""
@@ -230,6 +229,9 @@ def stop_process(proc, grace: float = 30.0) -> None:
         proc.wait()
 
 
+# -- a full disk -------------------------------------------------------------------------------
+
+@contextlib.contextmanager
 def full_volume(folder, size: str = "1m"):
     """`folder` (created) on a tmpfs of `size`, filled to its last byte; yields a function
     that frees the space. Yields None where mounting is refused (not root, not Linux): the
