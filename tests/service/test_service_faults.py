@@ -182,13 +182,7 @@ def test_a_standalone_worker_started_before_its_database_waits_for_it_and_render
             worker_id}
         assert worker.poll() is None, log_path.read_text()
     finally:
-        if worker.poll() is None:
-            worker.send_signal(signal.SIGTERM)
-            try:
-                worker.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait()
+        testing.stop_process(worker)
         if server is not None:
             server.stop()
     assert worker.returncode == 0, log_path.read_text()
@@ -230,13 +224,7 @@ def test_a_frame_rendered_during_a_database_outage_is_published_after_it_not_ren
         assert "the job store is unreachable" in server.client.log(job, 1)
         assert worker.poll() is None, log_path.read_text()
     finally:
-        if worker.poll() is None:
-            worker.send_signal(signal.SIGTERM)
-            try:
-                worker.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait()
+        testing.stop_process(worker)
         server.stop()
 
 
