@@ -18,6 +18,15 @@ Series
    1024-spp render with another seed: the "reference noise" line is the error between the two,
    i.e. about sqrt(2) times the reference's own error, a floor below which measured errors say
    nothing.
+   **Adaptive sampling** on the same scene and reference: ``RenderSettings(spp=ADAPTIVE_SPP,
+   adaptive=t)`` for the targets t of ``ADAPTIVE_TARGETS`` (a first pass of 4 samples, more
+   only where a pixel is uncertain; docs/contract.md, "Adaptive sampling"), labelled by t, with
+   its mean samples per pixel. The **time ratio** is the adaptive curve's time to reach the
+   error of uniform 64 spp (log-log interpolation between its two points either side of that
+   error) over uniform 64 spp's time, both from the same round-robin batch.
+1b. **The bench stage** (``bench/scenes.py``'s 1.3 M displaced triangles, five shadowed lights
+   and a dome, ``--bench-stage``), at ``BENCH_RES``: stratified N = 1, 4, 16, 64 and the adaptive
+   curve against a ``BENCH_REFERENCE_SPP`` reference (seed + 1000), with its own time ratio.
 2. **Analytic against tessellated spheres**: three ``UsdGeom.Sphere`` prims under a
    ``DistantLight`` (plus a dome ambient), 400x300, 1 spp, against the same spheres as
    ``UsdGeom.Mesh`` UV spheres of S x R segments (S around, R pole to pole; vertices on the
@@ -95,6 +104,10 @@ SHOWCASE = os.path.join(ROOT, "scenes", "usd", "showcase.usda")
 SAMPLING_RES = (320, 180)
 SAMPLING_SPP = (1, 4, 16, 64)
 REFERENCE_SPP = 1024
+ADAPTIVE_SPP = 128
+ADAPTIVE_TARGETS = (0.016, 0.008, 0.004, 0.002)
+BENCH_RES = (320, 180)
+BENCH_REFERENCE_SPP = 512
 EDGE_TOLERANCE = 1e-2
 GRADIENT_THRESHOLD = 0.05
 SPHERE_RES = (400, 300)
@@ -109,7 +122,8 @@ SECONDS_MINOR = FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" els
 
 COLUMNS = ("series", "variant", "label", "spp", "segments", "triangles", "resolution",
            "repeats", "read_s", "build_s", "trace_s", "time_s", "rmse", "edge_frac",
-           "edge_pixels", "silhouette_frac", "pixels_off", "max_abs_diff")
+           "edge_pixels", "silhouette_frac", "pixels_off", "max_abs_diff", "target",
+           "mean_spp", "time_ratio")
 
 
 # ----------------------------------------------------------------------------- errors
@@ -147,7 +161,7 @@ def timed_batch(jobs, repeats: int):
     cache (not counted), then `repeats` rounds render every job in turn (round-robin, so a
     burst of load from elsewhere spoils one round of many jobs, which the median discards,
     rather than every run of one job). settings_for_run(k) gives run k's settings;
-    reduce(image) keeps what the caller needs. Returns [(reduced per run, median seconds)]."""
+    reduce(result) keeps what the caller needs. Returns [(reduced per run, median seconds)]."""
     for stage, settings_for_run, _ in jobs:
         warpshade.render_stage(stage, settings_for_run(0))
     kept = [[] for _ in jobs]
@@ -155,7 +169,7 @@ def timed_batch(jobs, repeats: int):
     for k in range(repeats):
         for n, (stage, settings_for_run, reduce) in enumerate(jobs):
             result = warpshade.render_stage(stage, settings_for_run(k))
-            kept[n].append(reduce(result.image))
+            kept[n].append(reduce(result))
             seconds[n].append(result.seconds)
     out = []
     for runs, secs in zip(kept, seconds):
@@ -173,55 +187,112 @@ def row(**values) -> dict:
 
 # ----------------------------------------------------------------------------- series 1
 
-def sampling_series(args) -> tuple[list[dict], dict]:
-    stage = Usd.Stage.Open(SHOWCASE)
-    W, H = SAMPLING_RES
-    base = warpshade.RenderSettings(resolution=SAMPLING_RES, threads=args.threads)
-    print(f"[1/3] sampling: showcase.usda {W}x{H}, {REFERENCE_SPP}-spp reference ...",
-          flush=True)
+def sampling_series(args, stage, series: str, resolution, reference_spp: int,
+                    samplers=("stratified", "random"), grid: bool = True):
+    """Uniform N spp for each of `samplers`, the regular grid, and the adaptive curve, against
+    a `reference_spp` stratified reference: (rows, floor)."""
+    W, H = resolution
+    base = warpshade.RenderSettings(resolution=resolution, threads=args.threads)
     t0 = time.perf_counter()
-    ref_result = warpshade.render_stage(stage, base.replace(spp=REFERENCE_SPP,
+    ref_result = warpshade.render_stage(stage, base.replace(spp=reference_spp,
                                                             seed=args.seed + 1000))
     ref_seconds = time.perf_counter() - t0
     ref = ref_result.image.astype(np.float64)
-    ref2 = warpshade.render_stage(stage, base.replace(spp=REFERENCE_SPP,
+    ref2 = warpshade.render_stage(stage, base.replace(spp=reference_spp,
                                                       seed=args.seed + 2000)).image
     mask = edge_mask(ref)
     floor = {"rmse": rmse_rgb(ref2, ref), "edge_frac": edge_fraction(ref2, ref, mask),
              "ref_seconds": ref_seconds, "edge_pixels": int(mask.sum()),
-             "ref_time": ref_result.seconds["build"] + ref_result.seconds["trace"]}
-    rows = [row(series="sampling", variant="reference", label=f"{REFERENCE_SPP} spp",
-                spp=REFERENCE_SPP, resolution=f"{W}x{H}", repeats=1,
+             "ref_time": ref_result.seconds["build"] + ref_result.seconds["trace"],
+             "reference_spp": reference_spp, "resolution": resolution}
+    rows = [row(series=series, variant="reference", label=f"{reference_spp} spp",
+                spp=reference_spp, resolution=f"{W}x{H}", repeats=1,
                 read_s=ref_result.seconds["read"], build_s=ref_result.seconds["build"],
                 trace_s=ref_result.seconds["trace"], time_s=floor["ref_time"],
                 rmse=floor["rmse"], edge_frac=floor["edge_frac"], edge_pixels=floor["edge_pixels"])]
 
-    def errors(image):
-        return rmse_rgb(image, ref), edge_fraction(image, ref, mask)
+    def errors(result):
+        return rmse_rgb(result.image, ref), edge_fraction(result.image, ref, mask), \
+            float(result.samples.mean())
 
     def grid_errors(n):  # box-average each n x n block of sub-pixel centres
-        return lambda image: errors(
-            image.astype(np.float64).reshape(H, n, W, n, 4).mean(axis=(1, 3)))
+        def reduce(result):
+            image = result.image.astype(np.float64).reshape(H, n, W, n, 4).mean(axis=(1, 3))
+            return rmse_rgb(image, ref), edge_fraction(image, ref, mask), float(n * n)
+        return reduce
 
     configs, jobs = [], []
-    for sampler in ("stratified", "random"):
+    for sampler in samplers:
         for spp in SAMPLING_SPP:
-            configs.append((sampler, spp, f"{spp} spp", f"{W}x{H}"))
+            configs.append((sampler, spp, f"{spp} spp", f"{W}x{H}", ""))
             jobs.append((stage, lambda k, spp=spp, sampler=sampler: base.replace(
                 spp=spp, sampler=sampler, seed=args.seed + k), errors))
-    for spp in SAMPLING_SPP:
-        n = math.isqrt(spp)
-        configs.append(("grid", spp, f"{n}x{n} grid", f"{n * W}x{n * H}->{W}x{H}"))
-        jobs.append((stage, lambda k, n=n: base.replace(resolution=(n * W, n * H), spp=1),
-                     grid_errors(n)))
-    for (variant, spp, label, res), (errs, sec) in zip(configs, timed_batch(jobs, args.repeats)):
-        rows.append(row(series="sampling", variant=variant, label=label, spp=spp,
+    if grid:
+        for spp in SAMPLING_SPP:
+            n = math.isqrt(spp)
+            configs.append(("grid", spp, f"{n}x{n} grid", f"{n * W}x{n * H}->{W}x{H}", ""))
+            jobs.append((stage, lambda k, n=n: base.replace(resolution=(n * W, n * H), spp=1),
+                         grid_errors(n)))
+    for target in ADAPTIVE_TARGETS:
+        configs.append(("adaptive", ADAPTIVE_SPP, f"{target:g}", f"{W}x{H}", target))
+        jobs.append((stage, lambda k, target=target: base.replace(
+            spp=ADAPTIVE_SPP, adaptive=target, seed=args.seed + k), errors))
+    for (variant, spp, label, res, target), (errs, sec) in zip(
+            configs, timed_batch(jobs, args.repeats)):
+        rows.append(row(series=series, variant=variant, label=label, spp=spp,
                         resolution=res, repeats=args.repeats, read_s=sec["read"],
                         build_s=sec["build"], trace_s=sec["trace"], time_s=sec["time"],
                         rmse=float(np.mean([e[0] for e in errs])),
                         edge_frac=float(np.mean([e[1] for e in errs])),
-                        edge_pixels=int(mask.sum())))
+                        edge_pixels=int(mask.sum()), target=target,
+                        mean_spp=float(np.mean([e[2] for e in errs]))))
+    ratio = time_ratio(rows, series)
+    floor["time_ratio"] = ratio
+    for r in rows:
+        if r["variant"] == "adaptive":
+            r["time_ratio"] = "" if ratio is None else ratio
     return rows, floor
+
+
+def time_ratio(rows: list[dict], series: str, spp: int = 64) -> float | None:
+    """The adaptive curve's time to reach the RMSE of uniform stratified `spp`, over that
+    render's time: log-log interpolation between the adaptive points either side of the
+    error (None when no adaptive point reaches it)."""
+    uniform = next(r for r in rows if r["series"] == series and r["variant"] == "stratified"
+                   and r["spp"] == spp)
+    goal = uniform["rmse"]
+    curve = sorted((r["time_s"], r["rmse"]) for r in rows
+                   if r["series"] == series and r["variant"] == "adaptive")
+    for (t0, e0), (t1, e1) in zip([(None, math.inf)] + curve, curve):
+        if e1 <= goal:
+            if t0 is None or e0 == e1:
+                return t1 / uniform["time_s"]
+            f = math.log(e0 / goal) / math.log(e0 / e1)
+            return math.exp(math.log(t0) + f * math.log(t1 / t0)) / uniform["time_s"]
+    return None
+
+
+def showcase_series(args):
+    W, H = SAMPLING_RES
+    print(f"[1/4] sampling: showcase.usda {W}x{H}, {REFERENCE_SPP}-spp reference ...",
+          flush=True)
+    return sampling_series(args, Usd.Stage.Open(SHOWCASE), "sampling", SAMPLING_RES,
+                           REFERENCE_SPP)
+
+
+def bench_stage_series(args):
+    spec = importlib.util.spec_from_file_location("bench_scenes", os.path.join(HERE, "scenes.py"))
+    bench_scenes = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_scenes)
+    path = args.bench_stage
+    if not os.path.exists(path):
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        bench_scenes.write_stage(path)  # seeded: the same stage every time
+    W, H = BENCH_RES
+    print(f"[2/4] sampling: the bench stage {os.path.relpath(path, ROOT)} {W}x{H}, "
+          f"{BENCH_REFERENCE_SPP}-spp reference ...", flush=True)
+    return sampling_series(args, usd.open_stage(path), "bench-stage", BENCH_RES,
+                           BENCH_REFERENCE_SPP, samplers=("stratified",), grid=False)
 
 
 # ----------------------------------------------------------------------------- series 2
@@ -295,10 +366,10 @@ def sphere_stage(kind: str, segments: int = 0, rings: int = 0) -> Usd.Stage:
 
 def tessellation_series(args) -> list[dict]:
     W, H = SPHERE_RES
-    print(f"[2/3] spheres: analytic vs UV-sphere meshes, {W}x{H} ...", flush=True)
+    print(f"[3/4] spheres: analytic vs UV-sphere meshes, {W}x{H} ...", flush=True)
     settings = warpshade.RenderSettings(resolution=SPHERE_RES, camera="/Cam", spp=1,
                                         seed=args.seed, threads=args.threads)
-    keep = lambda image: image  # noqa: E731  (small: 400x300, deterministic at 1 spp)
+    keep = lambda result: result.image  # noqa: E731  (small: 400x300, deterministic at 1 spp)
     configs = [("analytic", 0, 0)] + [(kind, segments, rings) for kind in ("smooth", "flat")
                                       for segments, rings in SEGMENTS]
     jobs = [(sphere_stage(*config), lambda k: settings, keep) for config in configs]
@@ -335,7 +406,7 @@ def builder_series(args) -> list[dict]:
     path = args.blob
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     bench_scenes.write_stage(path, BLOB_TRIANGLES)  # seeded: same file every time
-    print(f"[3/3] BVH builders: {os.path.relpath(path, ROOT)}, {W}x{H} ...", flush=True)
+    print(f"[4/4] BVH builders: {os.path.relpath(path, ROOT)}, {W}x{H} ...", flush=True)
     settings = warpshade.RenderSettings(resolution=BLOB_RES, spp=1, seed=args.seed,
                                         threads=args.threads)
     t0 = time.perf_counter()
@@ -385,37 +456,51 @@ def write_csv(path: str, rows: list[dict]) -> None:
 
 def print_table(rows: list[dict]) -> None:
     cols = ("series", "variant", "label", "triangles", "build_s", "trace_s", "time_s", "rmse",
-            "edge_frac", "silhouette_frac", "pixels_off", "max_abs_diff")
+            "edge_frac", "mean_spp", "silhouette_frac", "pixels_off", "max_abs_diff")
     table = [cols] + [tuple(fmt(r[c]) for c in cols) for r in rows]
     widths = [max(len(t[i]) for t in table) for i in range(len(cols))]
     for k, t in enumerate(table):
         print("  ".join(s.rjust(w) if k else s.ljust(w) for s, w in zip(t, widths)))
 
 
-def plot(path: str, rows: list[dict], floor: dict, args) -> None:
-    by = lambda s, v: [r for r in rows if r["series"] == s and r["variant"] == v]  # noqa: E731
-    fig, axes = plt.subplots(2, 2, figsize=(13, 9.5))
-    W, H = SAMPLING_RES
+def plot_sampling(axes, rows: list[dict], series: str, floor: dict, title: str, args) -> None:
+    """Two panels of one sampling series: RMSE and edge pixels against time."""
+    by = lambda v: [r for r in rows if r["series"] == series and r["variant"] == v]  # noqa: E731
+    ref_spp = floor["reference_spp"]
+    W, H = floor["resolution"]
+    ratio = floor["time_ratio"]
+    reached = ("does not reach uniform 64 spp's RMSE" if ratio is None else
+               f"reaches uniform 64 spp's RMSE in {ratio:.2f}× its time")
     styles = {"stratified": dict(marker="o", color="tab:blue",
                                  label="stratified jitter (RenderSettings(spp=N))"),
               "random": dict(marker="D", color="tab:red", ls="-.",
                              label='plain random (RenderSettings(spp=N, sampler="random"))'),
               "grid": dict(marker="s", color="tab:orange", ls="--",
-                           label="regular n×n grid (n·W×n·H at 1 spp, box-averaged)")}
-    for ax, key, ylabel in ((axes[0, 0], "rmse", "RMSE over R, G, B (vs reference)"),
-                            (axes[0, 1], "edge_frac",
+                           label="regular n×n grid (n·W×n·H at 1 spp, box-averaged)"),
+              "adaptive": dict(marker="*", ms=9, color="tab:green",
+                               label=f"adaptive (spp={ADAPTIVE_SPP}, adaptive=target; label: "
+                                     f"target / mean spp): {reached}")}
+    for ax, key, ylabel in ((axes[0], "rmse", "RMSE over R, G, B (vs reference)"),
+                            (axes[1], "edge_frac",
                              f"edge pixels off by > {EDGE_TOLERANCE:g} (fraction)")):
         for variant, style in styles.items():
-            pts = by("sampling", variant)
+            pts = by(variant)
+            if not pts:
+                continue
             x = [r["time_s"] for r in pts]
             y = [max(r[key], 1e-6) for r in pts]
             ax.plot(x, y, **style)
             for r, xi, yi in zip(pts, x, y):
-                ax.annotate(f"{r['spp']}", (xi, yi), textcoords="offset points",
-                            xytext={"stratified": (6, 4), "random": (6, 4),
-                                    "grid": (6, -12)}[variant], fontsize=8,
+                text = (f"{r['label']} / {r['mean_spp']:.1f}" if variant == "adaptive"
+                        else f"{r['spp']}")
+                ax.annotate(text, (xi, yi), textcoords="offset points",
+                            xytext={"stratified": (6, 4), "random": (6, 4), "grid": (6, -12),
+                                    "adaptive": (-10, -14)}[variant], fontsize=7,
                             color=style["color"])
-        noise = f"reference noise ({REFERENCE_SPP} vs {REFERENCE_SPP} spp, other seed)"
+        if key == "rmse":
+            goal = next(r for r in by("stratified") if r["spp"] == 64)
+            ax.axhline(goal["rmse"], color="tab:blue", ls="--", lw=0.7, alpha=0.6)
+        noise = f"reference noise ({ref_spp} vs {ref_spp} spp, other seed)"
         if floor[key] > 0:
             ax.axhline(floor[key], color="grey", ls=":", lw=1, label=f"{noise}: {floor[key]:.2g}")
         else:  # nothing to draw on a log axis
@@ -426,11 +511,19 @@ def plot(path: str, rows: list[dict], floor: dict, args) -> None:
         ax.set_ylabel(ylabel)
         ax.xaxis.set_major_formatter(SECONDS)
         ax.grid(True, which="both", alpha=0.25)
-        ax.legend(fontsize=8, loc="lower left")
-    axes[0, 0].set_title(f"Samples per pixel (labels): showcase.usda {W}×{H}\n"
-                         f"error vs {REFERENCE_SPP}-spp reference", fontsize=10)
-    axes[0, 1].set_title(f"Edge pixels ({floor['edge_pixels']} of {W * H}: partial alpha or "
-                         f"RGB step > {GRADIENT_THRESHOLD:g})", fontsize=10)
+        ax.legend(fontsize=7, loc="lower left")
+    axes[0].set_title(f"Samples per pixel (labels): {title} {W}×{H}\n"
+                      f"error vs {ref_spp}-spp reference", fontsize=10)
+    axes[1].set_title(f"Edge pixels ({floor['edge_pixels']} of {W * H}: partial alpha or "
+                      f"RGB step > {GRADIENT_THRESHOLD:g})", fontsize=10)
+
+
+def plot(path: str, rows: list[dict], floors: dict, args) -> None:
+    by = lambda s, v: [r for r in rows if r["series"] == s and r["variant"] == v]  # noqa: E731
+    fig, axes = plt.subplots(3, 2, figsize=(13, 14))
+    plot_sampling(axes[0], rows, "sampling", floors["sampling"], "showcase.usda", args)
+    plot_sampling(axes[2], rows, "bench-stage", floors["bench-stage"],
+                  "the bench stage (1.3 M triangles)", args)
 
     ax = axes[1, 0]
     analytic = by("spheres", "analytic")[0]
@@ -512,26 +605,32 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1,
                         help="render threads (default: all cores)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per configuration")
+    parser.add_argument("--bench-stage", default=os.path.join(ROOT, "build", "blob.usdc"),
+                        help="the bench stage (bench/scenes.py writes it when missing)")
     parser.add_argument("--blob", default=os.path.join(ROOT, "build", "bench_blob_300k.usdc"),
                         help="where to write the generated 300k-triangle blob stage")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     start = time.perf_counter()
 
-    sampling, floor = sampling_series(args)
+    sampling, floor = showcase_series(args)
+    bench, bench_floor = bench_stage_series(args)
     spheres = tessellation_series(args)
     builders = builder_series(args)
-    rows = sampling + spheres + builders
+    rows = sampling + bench + spheres + builders
 
     csv_path = os.path.join(args.out, "accuracy.csv")
     png_path = os.path.join(args.out, "accuracy.png")
     write_csv(csv_path, rows)
-    plot(png_path, rows, floor, args)
+    plot(png_path, rows, {"sampling": floor, "bench-stage": bench_floor}, args)
     print()
     print_table(rows)
-    print(f"\nedge pixels: {floor['edge_pixels']} of {SAMPLING_RES[0] * SAMPLING_RES[1]}; "
-          f"reference: {REFERENCE_SPP} spp in {floor['ref_seconds']:.2f} s; "
-          f"total {time.perf_counter() - start:.1f} s")
+    for name, f in (("showcase.usda", floor), ("the bench stage", bench_floor)):
+        ratio = "not reached" if f["time_ratio"] is None else f"{f['time_ratio']:.3f}"
+        print(f"{name}: edge pixels {f['edge_pixels']}; reference {f['reference_spp']} spp "
+              f"in {f['ref_seconds']:.2f} s; adaptive time to uniform 64 spp's RMSE / its "
+              f"time: {ratio}")
+    print(f"total {time.perf_counter() - start:.1f} s")
     print(f"wrote {os.path.relpath(csv_path)} and {os.path.relpath(png_path)}")
     return 0
 

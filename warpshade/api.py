@@ -37,6 +37,7 @@ class RenderResult:
     stage: object = None       # the pxr Usd.Stage it was rendered from
     settings: RenderSettings | None = None  # the frame's, its time included
     rays: int = 0              # camera and shadow rays at most, as the ray budget counts them
+    samples: np.ndarray | None = None  # int32 (H, W): each pixel's samples (spp unless adaptive)
 
     @property
     def warnings(self) -> list[str]:
@@ -200,7 +201,8 @@ class StageRenderer:
         aovs = {name: self._renderer.aovs[name] for name in settings.aovs}
         seconds = {**frame.seconds, "trace": time_module.perf_counter() - t0}
         return RenderResult(image=image, scene=frame.scene, seconds=seconds, aovs=aovs,
-                            stage=self.stage, settings=settings, rays=frame.rays)
+                            stage=self.stage, settings=settings, rays=frame.rays,
+                            samples=self._renderer.samples)
 
 
 def render_file(path: str, settings: RenderSettings | None = None, **outputs) -> RenderResult:

@@ -82,6 +82,8 @@ def exr_attributes(stage, scene: Scene, settings: RenderSettings) -> dict:
         # The semantic AOV's index → label table (docs/contract.md, "AOVs").
         extra = {"warpshade:semanticTaxonomy": scene.semantics.taxonomy,
                  "warpshade:semanticLabels": json.dumps(list(scene.semantics.labels))}
+    if settings.adaptive is not None:  # uniform headers stay as they were
+        extra["warpshade:adaptive"] = f"{settings.adaptive:g}"
     if scene.lights.physical:  # classic headers stay as they were
         extra.update({"warpshade:lightUnits": "physical",
                       "warpshade:lightSamples": str(scene.lights.light_samples)})

@@ -18,7 +18,7 @@ import threading
 import numpy as np
 import warp as wp
 
-from . import runtime, triangles
+from . import adaptive, runtime, triangles
 from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
 from .cutouts import make_visible_queries
@@ -26,7 +26,7 @@ from .errors import WarpshadeError
 from .lights import LightData, light_data
 from .materials import MaterialData, material_data
 from .runtime import DEVICE
-from .sampling import stratification, stratified_point
+from .sampling import digit_table, progressive_cell, stratification, stratified_point
 from .scene import Scene
 from .settings import AOVS, RenderSettings
 from .shading import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, ShadeFeatures,
@@ -38,6 +38,11 @@ from .textures import TextureData, texture_data
 # Physical mode: the light samples' random numbers come from a stream of their own, keyed by
 # (seed, pixel, pixel sample, light), apart from the pixel jitter's.
 LIGHT_STREAM = 0x5EED
+# The scramble of the strata's order (sampling.progressive_cell): a stream of its own, keyed by
+# (seed, pixel).
+STRATA_STREAM = 0x57A7
+# Fewest pixels a refining pass of adaptive sampling hands a thread at a time.
+REFINE_PIECE = 256
 # Columns per block of pixels a tile visits in turn (render_tile).
 PIXEL_BLOCK = 16
 
@@ -59,12 +64,29 @@ AOV_NAMES = AOVS
 
 @wp.struct
 class AovData:
+    # Continuous AOVs hold their sums over the pixel's samples (the host divides).
     depth: wp.array(dtype=wp.float32)     # camera distance of the hit, 0 where missed
     normal: wp.array(dtype=wp.vec3)       # world shading normal, facing as shaded
     albedo: wp.array(dtype=wp.vec3)       # md
     position: wp.array(dtype=wp.vec3)     # hit point, camera-relative (the host adds origin)
     prim: wp.array(dtype=wp.float32)      # index into Scene.prim_paths, −1 where missed
     instance: wp.array(dtype=wp.float32)  # PointInstancer instance, −1 where none
+
+
+@wp.struct
+class PassData:
+    """One pass over the image: samples `first` .. `last` − 1 of each pixel it samples
+    (adaptive sampling renders in several passes, docs/contract.md "Adaptive sampling"; a
+    uniform render is one pass, 0 .. spp − 1, with the arrays empty)."""
+    first: int
+    last: int
+    digits: wp.array(dtype=wp.vec3i)    # the strata's order (sampling.digit_table)
+    pixels: wp.array(dtype=wp.int32)    # the pixels (j·W + i) this pass samples; empty: all
+    # Kept between passes (empty in a single pass): the RGBA sum, the sum of r² + g² + b²
+    # over the samples, and the jitter's random state after them.
+    sums: wp.array(dtype=wp.vec4)
+    squares: wp.array(dtype=wp.float32)
+    rng: wp.array(dtype=wp.uint32)
 
 
 _kernels: dict[KernelFeatures, object] = {}
@@ -93,30 +115,39 @@ def _make_render_kernel(features: KernelFeatures):
     def render_tile(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
                     lights: LightData, cam: CameraData, offset_scene: float,
                     offset_position: float, width: int, height: int, row0: int, rows: int,
-                    spp: int, nx: int, ny: int, stratified: int, seed: int,
+                    run: PassData, nx: int, ny: int, stratified: int, seed: int,
                     image: wp.array(dtype=wp.vec4), aov: AovData, textures: TextureData):
         # The tile's pixels in blocks of PIXEL_BLOCK columns × its rows, one block after the
         # other (the last one narrower): neighbouring rays visit the same BVH nodes while they
         # are still in the cache. Each pixel's value does not depend on the order.
+        # A refining pass (run.pixels given) takes pixels row0 .. row0 + launch size − 1 of
+        # its list instead.
         tid = wp.tid()
-        full_blocks = width / PIXEL_BLOCK
-        in_full = full_blocks * PIXEL_BLOCK * rows
-        block_width = int(PIXEL_BLOCK)
-        first_column = int(0)
-        local = tid
-        if tid < in_full:
-            block = tid / (PIXEL_BLOCK * rows)
-            first_column = block * PIXEL_BLOCK
-            local = tid - block * PIXEL_BLOCK * rows
+        i = int(0)
+        j = int(0)
+        if run.pixels.shape[0] > 0:
+            listed = run.pixels[row0 + tid]
+            j = listed / width
+            i = listed - j * width
         else:
-            block_width = width - full_blocks * PIXEL_BLOCK
-            first_column = full_blocks * PIXEL_BLOCK
-            local = tid - in_full
-        r = local / block_width
-        i = first_column + local - r * block_width
-        j = row0 + r
-        if j >= height:
-            return
+            full_blocks = width / PIXEL_BLOCK
+            in_full = full_blocks * PIXEL_BLOCK * rows
+            block_width = int(PIXEL_BLOCK)
+            first_column = int(0)
+            local = tid
+            if tid < in_full:
+                block = tid / (PIXEL_BLOCK * rows)
+                first_column = block * PIXEL_BLOCK
+                local = tid - block * PIXEL_BLOCK * rows
+            else:
+                block_width = width - full_blocks * PIXEL_BLOCK
+                first_column = full_blocks * PIXEL_BLOCK
+                local = tid - in_full
+            r = local / block_width
+            i = first_column + local - r * block_width
+            j = row0 + r
+            if j >= height:
+                return
         pixel = j * width + i
         eye = wp.vec3(cam.world_from_camera[0, 3], cam.world_from_camera[1, 3],
                       cam.world_from_camera[2, 3])
@@ -127,18 +158,32 @@ def _make_render_kernel(features: KernelFeatures):
         position = wp.vec3(0.0)
         prim = float(-1.0)
         instance = float(-1.0)
+        square = float(0.0)
         state = wp.rand_init(seed, pixel)
+        if run.first > 0:  # a later pass goes on from the sums and state the last one kept
+            total = run.sums[pixel]
+            square = run.squares[pixel]
+            state = run.rng[pixel]
+            if wp.static(AOVS):
+                depth = aov.depth[pixel]
+                normal = aov.normal[pixel]
+                albedo = aov.albedo[pixel]
+                position = aov.position[pixel]
+        strata_key = wp.uint32(0)
+        if wp.static(JITTER):
+            strata_key = wp.rand_init(seed + STRATA_STREAM, pixel)
         pixel_key = int(0)
         if wp.static(PHYSICAL):
             pixel_key = int(wp.rand_init(seed + LIGHT_STREAM, pixel))
-        for s in range(spp):
+        for s in range(run.first, run.last):
             sx = 0.5
             sy = 0.5
             if wp.static(JITTER):
                 sx = wp.randf(state)
                 sy = wp.randf(state)
                 if stratified != 0:
-                    cell = stratified_point(s, nx, ny, sx, sy)
+                    cell = stratified_point(progressive_cell(run.digits, strata_key, s), nx,
+                                            ny, sx, sy)
                     sx = cell[0]
                     sy = cell[1]
             x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
@@ -164,6 +209,7 @@ def _make_render_kernel(features: KernelFeatures):
                     light_key = int(wp.rand_init(pixel_key, s))
                 c = shade(g, surfaces, materials, textures, lights, surface, lift, light_key)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
+                square += wp.dot(c, c)
                 if wp.static(AOVS):
                     # Continuous AOVs are averaged like the colour; ids come from sample 0.
                     depth += hit.t
@@ -173,15 +219,19 @@ def _make_render_kernel(features: KernelFeatures):
                     if s == 0:
                         prim = float(surface.prim)
                         instance = float(surface.instance)
-        image[pixel] = total / float(spp)
+        image[pixel] = total / float(run.last)
+        if run.sums.shape[0] > 0:
+            run.sums[pixel] = total
+            run.squares[pixel] = square
+            run.rng[pixel] = state
         if wp.static(AOVS):
-            weight = 1.0 / float(spp)
-            aov.depth[pixel] = depth * weight
-            aov.normal[pixel] = normal * weight
-            aov.albedo[pixel] = albedo * weight
-            aov.position[pixel] = position * weight
-            aov.prim[pixel] = prim
-            aov.instance[pixel] = instance
+            aov.depth[pixel] = depth
+            aov.normal[pixel] = normal
+            aov.albedo[pixel] = albedo
+            aov.position[pixel] = position
+            if run.first == 0:
+                aov.prim[pixel] = prim
+                aov.instance[pixel] = instance
 
     return render_tile
 
@@ -289,9 +339,12 @@ class Renderer:
     def render(self, settings: RenderSettings, progress=None,
                features: KernelFeatures | None = None, cancel=None) -> np.ndarray:
         """Render at the scene's resolution. Returns float32 (H, W, 4) RGBA, row 0 at the top;
-        with `settings.aovs`, `self.aovs` then holds every AOV (see `AOV_NAMES`) as float32.
+        with `settings.aovs`, `self.aovs` then holds every AOV (see `AOV_NAMES`) as float32;
+        `self.samples` (H, W int32) holds each pixel's sample count (spp unless
+        `settings.adaptive`).
 
-        `progress(done_rows, total_rows)` is called from worker threads as tiles finish.
+        `progress(done, total)` is called from worker threads as tiles finish: pixels traced
+        of W·H (an adaptive render: of W·H per pass of `adaptive.passes`).
         `cancel` (anything with `is_set()`, e.g. a threading.Event) is checked before each
         tile; when set, RenderCanceled is raised once the tiles in flight finish. `features`
         overrides the scene's own kernel feature set (benchmarks use it to measure what
@@ -306,52 +359,92 @@ class Renderer:
             features = dataclasses.replace(features, aovs=True)
         kernel = render_kernel(features)
         wp.load_module(kernel.module, device=DEVICE)
-        image = wp.zeros(width * height, dtype=wp.vec4, device=DEVICE)
-        aov = _aov_buffers(width * height if features.aovs else 0)
-        nx, ny = stratification(settings.spp)
+        pixels = width * height
+        image = wp.zeros(pixels, dtype=wp.vec4, device=DEVICE)
+        aov = _aov_buffers(pixels if features.aovs else 0)
+        spp = settings.spp
+        nx, ny = stratification(spp)
+        # Uniform: one pass of spp samples. Adaptive: passes of more samples for the pixels
+        # `adaptive.refine` picks (docs/contract.md, "Adaptive sampling").
+        counts_at = adaptive.passes(spp) if settings.adaptive is not None else [spp]
+        kept = pixels if len(counts_at) > 1 else 0
+        run = PassData()
+        run.digits = wp.array(digit_table(spp), dtype=wp.vec3i, device=DEVICE)
+        run.pixels = wp.zeros(0, dtype=wp.int32, device=DEVICE)
+        run.first, run.last = 0, counts_at[0]
+        run.sums = wp.zeros(kept, dtype=wp.vec4, device=DEVICE)
+        run.squares = wp.zeros(kept, dtype=wp.float32, device=DEVICE)
+        run.rng = wp.zeros(kept, dtype=wp.uint32, device=DEVICE)
+        counts = np.full((height, width), counts_at[0], dtype=np.int32)
         rows = settings.tile_rows
         starts = list(range(0, height, rows))
+        total = pixels * len(counts_at)
         done = [0]
         done_lock = threading.Lock()
 
-        def tile(row0: int) -> None:
+        def launch(start: int, rows: int, size: int) -> None:
+            """The first pass: `rows` image rows from row `start`; a later one: pixels `start`
+            .. `start` + `size` − 1 of `run.pixels` (`rows` = 0)."""
             if cancel is not None and cancel.is_set():
                 raise RenderCanceled("render canceled")
-            count = min(rows, height - row0)
-            wp.launch(kernel, dim=count * width, device=DEVICE,
+            wp.launch(kernel, dim=size, device=DEVICE,
                       inputs=[self.geometry.data, self.surfaces, self.materials, self.lights,
-                              self.camera,
-                              self.offset_scene, self.offset_position, width, height, row0,
-                              count, settings.spp, nx, ny,
+                              self.camera, self.offset_scene, self.offset_position, width,
+                              height, start, rows, run, nx, ny,
                               int(settings.sampler == "stratified"), settings.seed, image, aov,
                               self.textures])
             if progress is not None:
                 with done_lock:
-                    done[0] += count
-                    progress(done[0], height)
+                    done[0] += size
+                    progress(done[0], total)
 
-        threads = min(settings.thread_count, len(starts))
-        if threads <= 1:
-            for row0 in starts:
-                tile(row0)
-        else:
-            pool = concurrent.futures.ThreadPoolExecutor(threads)
-            try:
-                for future in [pool.submit(tile, r) for r in starts]:
-                    future.result()
-            finally:
+        threads = settings.thread_count
+        pool = concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else None
+        try:
+            launches = [(r, min(rows, height - r), min(rows, height - r) * width)
+                        for r in starts]
+            for n, last in enumerate(counts_at):
+                if pool is None or len(launches) == 1:
+                    for args in launches:
+                        launch(*args)
+                else:
+                    for future in [pool.submit(launch, *args) for args in launches]:
+                        future.result()
+                if last == spp:
+                    break
+                refined = adaptive.refine(run.sums.numpy().reshape(height, width, 4),
+                                          run.squares.numpy().reshape(height, width), counts,
+                                          last, settings.adaptive, first=n == 0)
+                if not refined.any():
+                    break
+                counts[refined] = counts_at[n + 1]
+                # The next pass samples the refined pixels only, in row order, in pieces
+                # small enough to keep every thread busy to the end (the pass is a barrier).
+                listed = np.flatnonzero(refined).astype(np.int32)
+                run.pixels = wp.array(listed, dtype=wp.int32, device=DEVICE)
+                run.first, run.last = last, counts_at[n + 1]
+                piece = max(REFINE_PIECE, -(-len(listed) // (threads * 8)))
+                launches = [(k, 0, min(piece, len(listed) - k))
+                            for k in range(0, len(listed), piece)]
+        finally:
+            if pool is not None:
                 # On an error, a cancel or Ctrl-C, drop the tiles not started yet.
                 pool.shutdown(wait=True, cancel_futures=True)
+        if progress is not None and done[0] < total:
+            progress(total, total)  # the passes no pixel needed
+        self.samples = counts
         self.aovs = {}
         if features.aovs:
             shape = (height, width)
             hit = image.numpy().reshape(height, width, 4)[..., 3:4] > 0
+            # The continuous AOVs' means: their sums times 1 / samples, in float32.
+            weight = (np.float32(1.0) / counts.astype(np.float32))[..., None]
             self.aovs = {
-                "depth": aov.depth.numpy().reshape(shape),
-                "normal": aov.normal.numpy().reshape(shape + (3,)),
-                "albedo": aov.albedo.numpy().reshape(shape + (3,)),
+                "depth": aov.depth.numpy().reshape(shape) * weight[..., 0],
+                "normal": aov.normal.numpy().reshape(shape + (3,)) * weight,
+                "albedo": aov.albedo.numpy().reshape(shape + (3,)) * weight,
                 # World position: camera-relative plus the origin, where a ray hit.
-                "position": np.where(hit, aov.position.numpy().reshape(shape + (3,))
+                "position": np.where(hit, aov.position.numpy().reshape(shape + (3,)) * weight
                                      + self.scene.origin, 0.0).astype(np.float32),
                 "primId": aov.prim.numpy().reshape(shape),
                 "instanceId": aov.instance.numpy().reshape(shape),

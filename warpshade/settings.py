@@ -99,6 +99,11 @@ class RenderSettings:
         "its earliest time sample)", flag="--frame", metavar="TIME")
     spp: int = _setting(1, "int", "samples per pixel (1: one ray through each pixel centre)",
                         flag="--spp", metavar="N", low=1, high=MAX_SPP, job=True)
+    adaptive: float | None = _setting(
+        None, "float", "adaptive sampling: a first pass of 4 samples a pixel, then twice the "
+        "samples, up to spp, for each pixel whose standard error (of R, G, B and alpha) is "
+        "above this target, and its neighbours (default: every pixel takes spp samples)",
+        flag="--adaptive", metavar="ERROR", low=0, job=True)
     shadows: bool = _setting(False, "bool", "every light casts shadows (otherwise only lights "
                              "with ShadowAPI enabled)", flag="--shadows", job=True)
     threads: int | None = _setting(None, "int", "worker threads for tiles (default: the "

@@ -26,8 +26,9 @@ def test_every_row_is_a_field_with_a_kind_and_a_help():
         assert row.name == name and row.kind in BAD and row.help
         assert row.default == RenderSettings.__dataclass_fields__[name].default
         assert (row.flag is None) or row.flag.startswith("--")
-    assert JOB_SETTINGS == ("resolution", "camera", "spp", "shadows", "seed", "aovs",
-                            "half_aovs", "semantic_taxonomy", "light_units", "light_samples")
+    assert JOB_SETTINGS == ("resolution", "camera", "spp", "adaptive", "shadows", "seed",
+                            "aovs", "half_aovs", "semantic_taxonomy", "light_units",
+                            "light_samples")
 
 
 def test_render_has_a_flag_for_each_row_with_one_and_its_defaults_are_the_librarys():
@@ -44,17 +45,17 @@ def test_flags_set_their_fields():
                   "--spp", "4", "--shadows", "--threads", "2", "--seed", "9", "--sampler",
                   "random", "--max-rays", "1000", "--purposes", "render, proxy", "--aov",
                   "depth,normal:half", "--aov", "primId", "--no-default-light",
-                  "--light-units", "physical", "--light-samples", "8")
+                  "--light-units", "physical", "--light-samples", "8", "--adaptive", "0.01")
     assert cli.settings_from_flags(args) == RenderSettings(
         resolution=(32, 24), camera="/Cam", time=7.5, spp=4, shadows=True, threads=2, seed=9,
         sampler="random", max_rays=1000, purposes=("render", "proxy"),
         aovs=("depth", "normal", "primId"), half_aovs=("normal",), default_light=False,
-        light_units="physical", light_samples=8)
+        light_units="physical", light_samples=8, adaptive=0.01)
     job = parsed("submit", "s.usda", "--res", "32x24", "--spp", "4", "--light-units",
-                 "physical", "--frames", "1:3")
+                 "physical", "--frames", "1:3", "--adaptive", "0.02")
     assert cli.settings_from_flags(job).job_values() == {
-        "resolution": [32, 24], "spp": 4, "shadows": False, "seed": 0, "aovs": [],
-        "half_aovs": [], "semantic_taxonomy": "class", "light_units": "physical"}
+        "resolution": [32, 24], "spp": 4, "adaptive": 0.02, "shadows": False, "seed": 0,
+        "aovs": [], "half_aovs": [], "semantic_taxonomy": "class", "light_units": "physical"}
     job = parsed("submit", "s.usda", "--aov", "depth:half,semantic,depth", "--semantic-taxonomy",
                  "material")
     assert cli.settings_from_flags(job).job_values() == {
@@ -80,6 +81,7 @@ def test_a_bad_value_is_named_by_its_field_in_the_library(name):
     (("--aov", "beauty:half"), "--aov: beauty: choose from depth, normal"),
     (("--light-samples", "5000"), "--light-samples: 5000 is not a whole number from 1 to 4096"),
     (("--frame", "nan"), "--frame: nan is not a finite number"),
+    (("--adaptive", "0"), "--adaptive: 0.0 is not a finite number above 0"),
 ])
 def test_the_cli_names_the_flag(flags, message):
     with pytest.raises(cli.UsageError) as error:

@@ -451,9 +451,9 @@ def test_openapi_is_served_and_requests_reject_unknown_fields(live):
         assert path in schema["paths"], path
     request = schema["components"]["schemas"]["JobRequest"]
     assert request["additionalProperties"] is False
-    assert set(request["properties"]) == {"scene", "frames", "resolution", "spp", "camera",
-                                          "shadows", "priority", "seed", "name", "output",
-                                          "aovs", "half_aovs", "semantic_taxonomy",
+    assert set(request["properties"]) == {"scene", "frames", "resolution", "spp", "adaptive",
+                                          "camera", "shadows", "priority", "seed", "name",
+                                          "output", "aovs", "half_aovs", "semantic_taxonomy",
                                           "light_units", "light_samples", "paused"}
     assert live.http.get("/docs").status_code == 404  # no page of scripts from a CDN
     assert json.loads(live.http.get("/healthz").text)["ok"] is True
