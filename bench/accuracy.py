@@ -2,8 +2,9 @@
 
     python bench/accuracy.py --out bench/results [--seed 0] [--threads N] [--repeats 3]
 
-Writes OUT/accuracy.csv (one row per measured configuration) and OUT/accuracy.png (four panels,
-time on a log axis), and prints a summary table. About a minute on a 2-core machine.
+Writes OUT/accuracy.csv (one row per measured configuration) and OUT/accuracy.png (six panels,
+time on a log axis), and prints a summary table. About ten minutes on a 2-core machine;
+``--plot-only`` draws the PNG again from the CSV.
 
 Series
 ------
@@ -104,9 +105,9 @@ SHOWCASE = os.path.join(ROOT, "scenes", "usd", "showcase.usda")
 SAMPLING_RES = (320, 180)
 SAMPLING_SPP = (1, 4, 16, 64)
 REFERENCE_SPP = 1024
-ADAPTIVE_SPP = 128
-ADAPTIVE_TARGETS = (0.016, 0.008, 0.004, 0.002)
-BENCH_RES = (320, 180)
+ADAPTIVE_SPP = 256
+ADAPTIVE_TARGETS = (0.016, 0.008, 0.004, 0.003, 0.002)
+BENCH_RES = (480, 270)
 BENCH_REFERENCE_SPP = 512
 EDGE_TOLERANCE = 1e-2
 GRADIENT_THRESHOLD = 0.05
@@ -454,6 +455,32 @@ def write_csv(path: str, rows: list[dict]) -> None:
             writer.writerow({k: fmt(v, 6) for k, v in r.items()})
 
 
+def read_csv(path: str) -> tuple[list[dict], dict]:
+    """The rows `write_csv` wrote (numbers as numbers) and each sampling series' floor, as
+    `sampling_series` returns it: what `plot` needs to draw the chart again."""
+    def value(text: str):
+        for kind in (int, float):
+            try:
+                return kind(text)
+            except ValueError:
+                pass
+        return text
+
+    with open(path, newline="") as f:
+        rows = [{k: value(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    floors = {}
+    for r in rows:
+        if r["variant"] == "reference":
+            ratios = [a["time_ratio"] for a in rows if a["series"] == r["series"]
+                      and a["variant"] == "adaptive" and a["time_ratio"] != ""]
+            floors[r["series"]] = {
+                "rmse": r["rmse"], "edge_frac": r["edge_frac"], "edge_pixels": r["edge_pixels"],
+                "reference_spp": r["spp"], "ref_seconds": r["time_s"],
+                "resolution": tuple(int(v) for v in r["resolution"].split("x")),
+                "time_ratio": ratios[0] if ratios else None}
+    return rows, floors
+
+
 def print_table(rows: list[dict]) -> None:
     cols = ("series", "variant", "label", "triangles", "build_s", "trace_s", "time_s", "rmse",
             "edge_frac", "mean_spp", "silhouette_frac", "pixels_off", "max_abs_diff")
@@ -478,8 +505,8 @@ def plot_sampling(axes, rows: list[dict], series: str, floor: dict, title: str, 
               "grid": dict(marker="s", color="tab:orange", ls="--",
                            label="regular n×n grid (n·W×n·H at 1 spp, box-averaged)"),
               "adaptive": dict(marker="*", ms=9, color="tab:green",
-                               label=f"adaptive (spp={ADAPTIVE_SPP}, adaptive=target; label: "
-                                     f"target / mean spp): {reached}")}
+                               label=f"adaptive (spp={ADAPTIVE_SPP}, adaptive=target; "
+                                     "labels: target / mean spp)")}
     for ax, key, ylabel in ((axes[0], "rmse", "RMSE over R, G, B (vs reference)"),
                             (axes[1], "edge_frac",
                              f"edge pixels off by > {EDGE_TOLERANCE:g} (fraction)")):
@@ -499,7 +526,8 @@ def plot_sampling(axes, rows: list[dict], series: str, floor: dict, title: str, 
                             color=style["color"])
         if key == "rmse":
             goal = next(r for r in by("stratified") if r["spp"] == 64)
-            ax.axhline(goal["rmse"], color="tab:blue", ls="--", lw=0.7, alpha=0.6)
+            ax.axhline(goal["rmse"], color="tab:blue", ls="--", lw=0.7, alpha=0.6,
+                       label=f"uniform 64 spp's RMSE: adaptive {reached}")
         noise = f"reference noise ({ref_spp} vs {ref_spp} spp, other seed)"
         if floor[key] > 0:
             ax.axhline(floor[key], color="grey", ls=":", lw=1, label=f"{noise}: {floor[key]:.2g}")
@@ -510,6 +538,8 @@ def plot_sampling(axes, rows: list[dict], series: str, floor: dict, title: str, 
         ax.set_xlabel(f"render time, build + trace (s, {args.threads} threads)")
         ax.set_ylabel(ylabel)
         ax.xaxis.set_major_formatter(SECONDS)
+        ax.xaxis.set_minor_formatter(SECONDS_MINOR)
+        ax.tick_params(axis="x", which="minor", labelsize=7)
         ax.grid(True, which="both", alpha=0.25)
         ax.legend(fontsize=7, loc="lower left")
     axes[0].set_title(f"Samples per pixel (labels): {title} {W}×{H}\n"
@@ -609,9 +639,16 @@ def main(argv=None) -> int:
                         help="the bench stage (bench/scenes.py writes it when missing)")
     parser.add_argument("--blob", default=os.path.join(ROOT, "build", "bench_blob_300k.usdc"),
                         help="where to write the generated 300k-triangle blob stage")
+    parser.add_argument("--plot-only", action="store_true",
+                        help="draw OUT/accuracy.png again from OUT/accuracy.csv, rendering nothing")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     start = time.perf_counter()
+    if args.plot_only:
+        rows, floors = read_csv(os.path.join(args.out, "accuracy.csv"))
+        args.repeats = rows[-1]["repeats"]
+        plot(os.path.join(args.out, "accuracy.png"), rows, floors, args)
+        return 0
 
     sampling, floor = showcase_series(args)
     bench, bench_floor = bench_stage_series(args)

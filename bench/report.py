@@ -209,12 +209,33 @@ def service_table(data: dict) -> str:
 
 
 def accuracy_tables(rows: list[dict]) -> str:
-    """bench/accuracy.py's three series: samples per pixel, spheres, BVH builders."""
+    """bench/accuracy.py's series: samples per pixel (showcase.usda and the bench stage, with
+    adaptive sampling's time ratio), spheres, BVH builders."""
     def s(value: str) -> str:
         return f"{float(value):.3f} s"
 
-    sampling = [[r["variant"], r["label"], s(r["time_s"]), f"{float(r['rmse']):.5f}"]
-                for r in rows if r["series"] == "sampling"]
+    def samples(r: dict) -> str:
+        if r["variant"] != "adaptive":
+            return r["label"]
+        return f"≤ {r['spp']} spp, adaptive={float(r['target']):g} (mean {float(r['mean_spp']):.1f})"
+
+    def sampling_rows(series: str) -> list[list]:
+        return [[r["variant"], samples(r), s(r["time_s"]), f"{float(r['rmse']):.5f}"]
+                for r in rows if r["series"] == series]
+
+    def ratio(series: str) -> str:
+        found = [r["time_ratio"] for r in rows if r["series"] == series
+                 and r["variant"] == "adaptive" and r.get("time_ratio")]
+        return (f"adaptive sampling reaches uniform 64 spp's RMSE in "
+                f"**{float(found[0]):.2f}×** its time" if found
+                else "adaptive sampling does not reach uniform 64 spp's RMSE")
+
+    def reference(series: str) -> str:
+        return next((r["label"] for r in rows if r["series"] == series
+                     and r["variant"] == "reference"), NONE)
+
+    sampling = sampling_rows("sampling")
+    bench_stage = sampling_rows("bench-stage")
     spheres = [[r["variant"], r["segments"] or NONE, r["triangles"], s(r["time_s"]),
                 f"{float(r['rmse']):.2g}"] for r in rows if r["series"] == "spheres"]
     builders = [[r["variant"], r["triangles"], s(r["build_s"]), s(r["trace_s"]),
@@ -224,6 +245,11 @@ def accuracy_tables(rows: list[dict]) -> str:
         f"Samples per pixel (`showcase.usda`, {resolutions.get('sampling', NONE)}; RMSE against "
         "a 1024-spp render):",
         markdown_table(["sampler", "samples", "build + trace", "RMSE"], sampling),
+        f"On `showcase.usda`, {ratio('sampling')}.",
+        *([f"Samples per pixel on the bench stage ({resolutions.get('bench-stage', NONE)}; RMSE "
+           f"against a {reference('bench-stage')} render):",
+           markdown_table(["sampler", "samples", "build + trace", "RMSE"], bench_stage),
+           f"On the bench stage, {ratio('bench-stage')}."] if bench_stage else []),
         f"Analytic spheres against UV-sphere meshes ({resolutions.get('spheres', NONE)}; RMSE "
         "against the analytic render):",
         markdown_table(["sphere", "segments", "triangles", "build + trace", "RMSE"], spheres),

@@ -1,16 +1,23 @@
 """Adaptive sampling: which pixels take more samples (docs/contract.md, "Adaptive sampling").
 
 A frame renders in passes. The first gives every pixel `FIRST_SAMPLES` samples; each later
-pass doubles the samples of the pixels still uncertain, up to the frame's `spp`. A pixel is
-uncertain when the standard error of its mean (R, G, B averaged, and alpha) is above the
-target, or when a neighbour of it is (a 3 × 3 dilation: an edge that a pixel's samples missed
-is caught through the neighbour whose samples straddle it); after the first pass, also when
-its mean differs from a neighbour's by more than CONTRAST × the target (an edge along its
-side). A pixel's samples are always the first k of the uniform `spp` render's (the same
-jitter, the same progressive strata, the same order), so a pixel that takes all `spp` is bit
-for bit the uniform one's.
+pass doubles the samples of the pixels still uncertain, up to the frame's `spp`. A pixel of n
+samples is uncertain when the standard error of its mean (R, G, B averaged, and alpha), σ/√n,
+is above target · √(n / FIRST_SAMPLES): the target itself after the first pass, twice it at
+16 samples, four times at 64. That is σ/n above target/2 — a pixel goes on while one more
+sample takes off more squared error, about σ²/n², than a bar the same for every pixel — so
+the samples of the frame fall as n ∝ σ, the split that makes the image's mean squared error
+least for their number (a pixel σ times as noisy takes σ times the samples, not σ² times).
+A pixel is also refined when a neighbour of it is uncertain (a 3 × 3 dilation: an edge that a
+pixel's samples missed is caught through the neighbour whose samples straddle it), and after
+the first pass when its mean differs from a neighbour's by more than CONTRAST × the target (an
+edge along its side). A pixel's samples are always the first k of the uniform `spp` render's
+(the same jitter, the same progressive strata, the same order), so a pixel that takes all
+`spp` is bit for bit the uniform one's.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -78,11 +85,13 @@ def contrast(sums: np.ndarray, count: int) -> np.ndarray:
 def refine(sums: np.ndarray, squares: np.ndarray, counts: np.ndarray, count: int,
            target: float, first: bool = False) -> np.ndarray:
     """The pixels (H, W bool) of those holding `count` samples (`counts` == count) that the
-    next pass samples: uncertain (standard error above `target`) or next to one that is; after
+    next pass samples: uncertain (standard error above `target` · √(count / FIRST_SAMPLES))
+    or next to one that is; after
     the first pass (`first`) also those differing from a neighbour by more than
     CONTRAST × `target` (an edge along the pixel's side that its first samples all missed)."""
     holding = counts == count
-    uncertain = dilate(holding & (standard_error(sums, squares, count) > target))
+    allowed = target * math.sqrt(count / FIRST_SAMPLES)
+    uncertain = dilate(holding & (standard_error(sums, squares, count) > allowed))
     if first:
         uncertain |= contrast(sums, count) > CONTRAST * target
     return uncertain & holding

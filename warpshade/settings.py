@@ -101,8 +101,9 @@ class RenderSettings:
                         flag="--spp", metavar="N", low=1, high=MAX_SPP, job=True)
     adaptive: float | None = _setting(
         None, "float", "adaptive sampling: a first pass of 4 samples a pixel, then twice the "
-        "samples, up to spp, for each pixel whose standard error (of R, G, B and alpha) is "
-        "above this target, and its neighbours (default: every pixel takes spp samples)",
+        "samples, up to spp, for each pixel of n samples whose standard error (of R, G, B and "
+        "alpha) is above this target times √(n/4), and its neighbours (default: every pixel "
+        "takes spp samples)",
         flag="--adaptive", metavar="ERROR", low=0, job=True)
     shadows: bool = _setting(False, "bool", "every light casts shadows (otherwise only lights "
                              "with ShadowAPI enabled)", flag="--shadows", job=True)

@@ -75,6 +75,25 @@ def test_a_job_carries_render_settings_and_stores_their_json(service):
         time=103.0, threads=2, max_rays=service.max_rays_per_frame)
 
 
+def test_an_adaptive_job_carries_its_target_and_its_rays_count_its_most_samples(service):
+    request = dict(scene="cornell_box.usda", frames="1", resolution=[32, 24], spp=64,
+                   adaptive=0.01)
+    spec = jobs.make_spec(service, **request)
+    assert spec.settings == RenderSettings(resolution=(32, 24), spp=64, adaptive=0.01)
+    assert spec.render["adaptive"] == 0.01
+    assert jobs.render_settings(spec.render, 1).adaptive == 0.01
+    # An adaptive frame traces at most spp samples a pixel: the ray limit counts all of them
+    # (a first pass of 4 samples would be 32x24x4x2 = 6144 rays, within this limit).
+    limited = service.replace(max_rays_per_frame=32 * 24 * 64)
+    with pytest.raises(InvalidRequest) as refused:
+        jobs.make_spec(limited, **request)
+    assert refused.value.field == "spp"
+    assert "32x24 at 64 spp" in refused.value.reason
+    with pytest.raises(InvalidRequest) as bad:
+        jobs.make_spec(service, **{**request, "adaptive": 0})
+    assert bad.value.field == "adaptive"
+
+
 @pytest.mark.parametrize("frames, expected", [
     ("1-3", (1, 2, 3)), ("1:3", (1, 2, 3)), ("101:109x4", (101, 105, 109)),
     ("1-9x4", (1, 5, 9)), ("10,1:2", (1, 2, 10)), ("0", (0,))])
