@@ -1,9 +1,12 @@
 """warpshade: USD stages rendered with NVIDIA Warp CPU kernels and the classic
 ambient + diffuse + specular lighting sum, to OpenEXR. See docs/contract.md.
 
-The public names load on first use (PEP 562), so that `import warpshade.cli` is quick and the
-`warpshade` command handles Ctrl-C from its first moment: USD and Warp take a second to
-import, and a command that is interrupted then still ends with one line, not a traceback.
+The public names load on first use (PEP 562), and loading them loads neither USD nor Warp nor
+NumPy (those load when a stage is opened or rendered): `import warpshade` and
+`from warpshade import render_stage, RenderSettings` stay quick for pipelines that import
+warpshade and may never render, and the `warpshade` command handles Ctrl-C from its first
+moment (USD and Warp take a second to import; a command interrupted then still ends with one
+line, not a traceback).
 
 The renderer needs only warp-lang, usd-core, numpy, OpenEXR and Pillow; the render job service
 (the `service` package: `warpshade serve`, `submit`, ...) needs the `service` extra."""
@@ -20,21 +23,30 @@ _PUBLIC = {"RenderResult": "api", "StageRenderer": "api", "render_file": "api",
 __all__ = [*_PUBLIC, "__version__"]
 
 
-def __getattr__(name: str):
-    if name in _PUBLIC:
-        value = getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
-    elif not name.startswith("__"):
-        try:  # a submodule: `import warpshade; warpshade.film.read_exr(...)`
-            value = importlib.import_module(f".{name}", __name__)
-        except ModuleNotFoundError as error:
-            if error.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    else:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    globals()[name] = value
-    return value
+def lazy_names(package: str, public: dict[str, str]):
+    """A package's PEP 562 `__getattr__` and `__dir__`: each name of `public` (name → the
+    submodule that defines it) and each submodule imported on first use, then kept."""
+    namespace = importlib.import_module(package).__dict__
+
+    def __getattr__(name: str):
+        if name in public:
+            value = getattr(importlib.import_module(f".{public[name]}", package), name)
+        elif not name.startswith("__"):
+            try:  # a submodule: `import warpshade; warpshade.film.read_exr(...)`
+                value = importlib.import_module(f".{name}", package)
+            except ModuleNotFoundError as error:
+                if error.name != f"{package}.{name}":
+                    raise
+                raise AttributeError(f"module {package!r} has no attribute {name!r}") from None
+        else:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        namespace[name] = value
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted({*namespace, *public})
+
+    return __getattr__, __dir__
 
 
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_names(__name__, _PUBLIC)

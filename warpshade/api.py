@@ -4,6 +4,9 @@ One frame pipeline for every front end: `warpshade render`, `render_stage` and t
 workers all go through `StageRenderer`: `prepare` (read the stage at the frame's time, check the
 frame against the limits, bring the BVH up to date), `trace` (the pixels), then
 `RenderResult.write_exr` (the EXR, its header from `film.exr_attributes`).
+
+Importing this module loads neither USD nor Warp nor NumPy (`warpshade`'s names load it): the
+film, the reader and the renderer load when a frame is read or written.
 """
 from __future__ import annotations
 
@@ -11,17 +14,17 @@ import collections
 import dataclasses
 import os
 import time as time_module
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from . import film, usd
-from .camera import camera_matrices  # noqa: F401 - re-exported: callers import it from here
+from . import usd
 from .errors import WarpshadeError
-from .film import exr_attributes
-from .render import Renderer
-from .scene import Scene
 from .settings import RenderSettings, check_ray_budget, check_resolution
-from .usd.diagnostics import log
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .render import Renderer
+    from .scene import Scene
 
 # Origins a renderer remembers for `origin_time` (one per sequence it serves: a worker's jobs of
 # one scene); one forgotten is read again, the same.
@@ -47,7 +50,10 @@ class RenderResult:
         """Write the frame as `warpshade render` does, atomically (`film.write_exr`): float32
         R, G, B, A, the AOVs (float16 where the settings ask), the header of
         `film.exr_attributes` and any further `attributes`."""
-        header = {**exr_attributes(self.stage, self.scene, self.settings), **(attributes or {})}
+        from . import film
+
+        header = {**film.exr_attributes(self.stage, self.scene, self.settings),
+                  **(attributes or {})}
         film.write_exr(path, self.image, header,
                        film.aov_channels(self.aovs, set(self.settings.half_aovs)))
 
@@ -139,7 +145,9 @@ class StageRenderer:
                 "warpshade:renderSeconds": f"{sec['read'] + sec['build'] + sec['trace']:.3f}",
             } if header_times else None)
         if preview_path:
-            film.write_png(preview_path, result.image)
+            from .film import write_png
+
+            write_png(preview_path, result.image)
         result.seconds["write"] = time_module.perf_counter() - t0
         return result
 
@@ -172,13 +180,15 @@ class StageRenderer:
             if line not in self._warned:
                 if self.warn_once:
                     self._warned.add(line)
-                log.warning(line)
+                usd.diagnostics.log.warning(line)
         check_resolution(scene.resolution, settings.spp)
         rays = check_ray_budget(scene.resolution, settings.spp, scene.lights.shadow_rays,
                                 settings.max_rays)
         t1 = time_module.perf_counter()
         self._frame = None
         if self._renderer is None:
+            from .render import Renderer
+
             self._renderer = Renderer(scene)
             self._origin = scene.origin
             self.last_update = "built"
@@ -208,3 +218,11 @@ class StageRenderer:
 def render_file(path: str, settings: RenderSettings | None = None, **outputs) -> RenderResult:
     """Open the USD file at `path` and render it (see `render_stage`)."""
     return render_stage(usd.open_stage(path), settings, **outputs)
+
+
+def __getattr__(name: str):
+    if name == "camera_matrices":  # re-exported: callers import it from here (it loads Warp)
+        from .camera import camera_matrices
+
+        return camera_matrices
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

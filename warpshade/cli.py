@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import threading
+import time
 import traceback
 
 from . import __version__
@@ -22,6 +23,7 @@ EXIT_BROKEN_PIPE = 141    # 128 + SIGPIPE: what a shell tool killed by a closed 
 # Other packages add commands (the job service: serve, worker, submit, jobs, ...) through this
 # entry point group: each entry is a function that takes the `add_subparsers()` object.
 COMMANDS_GROUP = "warpshade.commands"
+RENDERER_COMMANDS = ("render", "warmup")
 # The flag of each field a flag sets: the settings table's, and the frame list's.
 FLAGS = {**{row.name: row.flag for row in SETTINGS.values() if row.flag},
          "half_aovs": SETTINGS["aovs"].flag, "frames": "--frames"}
@@ -36,7 +38,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(plugins: bool = True) -> argparse.ArgumentParser:
+    """The command line; with `plugins`, the commands other packages register too."""
     parser = _Parser(prog="warpshade", description="Render USD stages to OpenEXR with Warp.")
     parser.add_argument("--version", action="version", version=f"warpshade {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -66,8 +69,16 @@ def _parser() -> argparse.ArgumentParser:
     warm.add_argument("-q", "--quiet", action="store_true")
     warm.set_defaults(run=_warmup)
     render.set_defaults(run=_render)
-    _add_registered_commands(commands)
+    if plugins:
+        _add_registered_commands(commands)
     return parser
+
+
+def _plugins_needed(argv: list[str]) -> bool:
+    """Whether `argv` may name a command another package registers: not for `render` and
+    `warmup`, whose start-up then skips reading every installed package's entry points."""
+    command = next((arg for arg in argv if not arg.startswith("-")), None)
+    return command not in RENDERER_COMMANDS
 
 
 def _add_registered_commands(commands) -> None:
@@ -170,8 +181,6 @@ def _resolution(text: str):
 
 
 def _warmup(args) -> int:
-    import time
-
     from .progress import ProgressBar
     from .render import warmup
 
@@ -206,28 +215,36 @@ def _interrupts_held():
 
 
 def _render(args) -> int:
-    with _interrupts_held():  # USD's modules (and Warp) load here
-        from . import usd
+    from . import runtime
+
+    with _interrupts_held():  # the USD modules that open a stage load here
         from .api import StageRenderer
+        from .usd import open_stage
     from .frames import frame_path, has_frame_token, parse_framespec
     from .progress import ProgressBar
-    from .usd.diagnostics import Diagnostics, log
 
     settings = settings_from_flags(args)
     variants = [_variant(text) for text in args.variant]
     if args.frames is not None and args.time is not None:
         raise UsageError("--frame and --frames: give one or the other")
-    stage = usd.open_stage(args.stage, args.session_layer, variants)
+    startup = _since_process_start()
+    opened = time.perf_counter()
+    stage = open_stage(args.stage, args.session_layer, variants)
+    opened = time.perf_counter() - opened
+    with _interrupts_held():  # the rest of USD's modules, warpshade's reader and Warp
+        from .usd import find_render_settings, list_cameras, load_scene, read_products  # noqa: F401
+        from .usd.diagnostics import Diagnostics, log
     if args.list_cameras:
-        print("\n".join(usd.list_cameras(stage)))
+        print("\n".join(list_cameras(stage)))
         return 0
+    runtime.start()  # Warp's libraries and first kernels load on its thread while this one reads
 
     # What to write: -o with the flags' AOVs, else the stage's RenderProducts.
     if args.output:
         jobs = [(args.output, settings)]
     else:
         diag = Diagnostics()
-        products = usd.read_products(usd.find_render_settings(stage), settings.time or 0, diag)
+        products = read_products(find_render_settings(stage), settings.time or 0, diag)
         for line in diag.lines():
             log.warning(line)
         if not products:
@@ -274,15 +291,31 @@ def _render(args) -> int:
             if not args.quiet:
                 width, height = result.scene.resolution
                 sec = result.seconds
+                begun = "" if k or j else (
+                    f"start-up {startup:.2f}s, open {opened:.2f}s, " if startup is not None
+                    else f"open {opened:.2f}s, ")
                 print(f"warpshade: wrote {output} ({width}x{height}, {args.spp} spp, camera "
-                      f"{result.scene.camera.path}; read {sec['read']:.2f}s, "
+                      f"{result.scene.camera.path}; {begun}read {sec['read']:.2f}s, "
                       f"{renderer.last_update} BVH {sec['build']:.2f}s, trace "
                       f"{sec['trace']:.2f}s, write {sec['write']:.2f}s)", file=sys.stderr)
     return 0
 
 
+def _since_process_start() -> float | None:
+    """Seconds since this process started (the kernel's start time, in clock ticks since boot,
+    against the boot clock), or None where /proc does not say."""
+    try:
+        with open("/proc/self/stat", "rb") as stat:
+            fields = stat.read().rsplit(b")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22, starttime
+    except (OSError, ValueError, IndexError):
+        return None
+    return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - started)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = _parser(plugins=_plugins_needed(argv)).parse_args(argv)
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("warpshade: warning: %(message)s"))
     log = logging.getLogger("warpshade")

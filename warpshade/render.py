@@ -18,7 +18,7 @@ import threading
 import numpy as np
 import warp as wp
 
-from . import adaptive, runtime, triangles
+from . import adaptive, runtime
 from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
 from .camera import CameraData, camera_data, camera_ray
 from .cutouts import make_visible_queries
@@ -110,7 +110,9 @@ def _make_render_kernel(features: KernelFeatures):
     PHYSICAL = features.physical
 
     # No adjoints: a renderer needs no gradients (compiles in about half the time), and the
-    # ray queries' native snippets (wide_bvh.py) have none.
+    # ray queries' native snippets (wide_bvh.py) have none. Warp's own CPU compiler flags: with
+    # LLVM's default inlining thresholds instead (cpu_compiler_flags="-march=native") a variant
+    # compiles in about half the time but traces 13% slower on bench/'s stage.
     @wp.kernel(module="unique", enable_backward=False)
     def render_tile(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
                     lights: LightData, cam: CameraData, offset_scene: float,
@@ -269,8 +271,7 @@ def all_features() -> list[KernelFeatures]:
 def warmup(progress=None, threads: int | None = None) -> int:
     """Compile (or load from Warp's kernel cache) every tile kernel, on `threads` threads (default:
     one per core); returns how many."""
-    runtime.init()
-    triangles.warmup()
+    runtime.init()  # the kernels every render needs (runtime.fixed_modules) load there
     features = all_features()
     modules = [render_kernel(f).module for f in features]  # code generation: one thread
     # Compiling is native (Warp's clang, without the GIL): one module per core at a time.
@@ -358,7 +359,7 @@ class Renderer:
         if settings.aovs:
             features = dataclasses.replace(features, aovs=True)
         kernel = render_kernel(features)
-        wp.load_module(kernel.module, device=DEVICE)
+        runtime.load(kernel.module)  # compiled on the Warp thread on first use
         pixels = width * height
         image = wp.zeros(pixels, dtype=wp.vec4, device=DEVICE)
         aov = _aov_buffers(pixels if features.aovs else 0)

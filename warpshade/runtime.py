@@ -1,39 +1,124 @@
-"""Warp start-up: once per process, quiet, CPU. (warpshade's kernels compile without adjoints,
-set on each of them and their modules, not in Warp's global config, which belongs to the
-caller.)"""
+"""Warp start-up: once per process, quiet, CPU, on a thread of its own (the Warp thread).
+
+Starting Warp's native libraries (its LLVM among them) and loading the kernels every render
+needs (`fixed_modules`) from Warp's kernel cache, or compiling them there on a first run,
+depend on nothing in the stage. `start()` begins them on the Warp thread and returns at once,
+so that the command line reads the stage meanwhile; `init()` waits for them. Kernels load
+(`load`) on the same thread: Warp builds its precompiled header once per thread, and the main
+thread, which only waits, takes Ctrl-C at once even while a kernel compiles.
+
+Python modules with native libraries are imported by the caller of `start`, never on the Warp
+thread: two threads loading native libraries at once can deadlock in the dynamic loader
+(seen with USD's modules loading while NumPy's did).
+
+warpshade's kernels compile without adjoints, set on each of them and their modules, not in
+Warp's global config, which belongs to the caller. Importing this module does not import Warp."""
 from __future__ import annotations
 
+import concurrent.futures
 import os
 import tempfile
 import threading
 
-import warp as wp
-
 DEVICE = "cpu"
 _lock = threading.Lock()
-_ready = False
+_thread: concurrent.futures.ThreadPoolExecutor | None = None
+_started: concurrent.futures.Future | None = None
 # Printed by Warp's native library on machines without a CUDA driver; noise for a CPU renderer.
 _NATIVE_NOISE = "Could not find or load the NVIDIA CUDA driver"
 
 
-def init() -> None:
-    """Initialise Warp once. Warp's own start-up banner is silenced; anything else its native
-    library prints on stderr while starting is passed through."""
-    global _ready
+def start() -> None:
+    """Begin Warp's start-up on the Warp thread, once per process; returns at once (after
+    importing Warp, on this thread, if it is not yet)."""
+    global _started
     with _lock:
-        if _ready:
-            return
-        wp.config.log_level = wp.LOG_WARNING
-        with tempfile.TemporaryFile(mode="w+b") as captured:
-            saved = os.dup(2)
-            os.dup2(captured.fileno(), 2)
-            try:
-                wp.init()
-            finally:
-                os.dup2(saved, 2)
-                os.close(saved)
-            captured.seek(0)
-            for line in captured.read().decode(errors="replace").splitlines(keepends=True):
-                if _NATIVE_NOISE not in line:
-                    os.write(2, line.encode())
-        _ready = True
+        if _started is None:
+            import subprocess  # noqa: F401 - native modules Warp's start-up imports
+            import warp  # noqa: F401
+
+            _started = _warp_thread().submit(_start)
+
+
+def init() -> None:
+    """Wait until Warp has started (starting it if `start` was not called). Raises what the
+    start-up raised."""
+    start()
+    if threading.current_thread() is not _owner:
+        _started.result()
+
+
+def load(module) -> None:
+    """Load a Warp module for the CPU (compile it into Warp's kernel cache, or read it from
+    there) on the Warp thread, and wait for it. Raises what Warp raises."""
+    init()
+    if threading.current_thread() is _owner:
+        _load(module)
+    else:
+        _warp_thread().submit(_load, module).result()
+
+
+def fixed_modules() -> list:
+    """The Warp modules whose kernels every render launches, whatever its features: the
+    triangles' set-up (read) and the wide BVH's collapse (build)."""
+    import warp as wp
+
+    from . import triangles, wide_bvh
+
+    return [wp.get_module(triangles.__name__), wp.get_module(wide_bvh.__name__)]
+
+
+_owner: threading.Thread | None = None  # the Warp thread, once it runs
+
+
+def _forget_thread() -> None:
+    """In a forked child: the Warp thread stayed in the parent (Warp, if it had started, did
+    not), so a new one starts on first use."""
+    global _thread, _owner, _started
+    _thread = _owner = None
+    if _started is not None and not _started.done():
+        _started = None
+
+
+os.register_at_fork(after_in_child=_forget_thread)
+
+
+def _warp_thread() -> concurrent.futures.ThreadPoolExecutor:
+    global _thread
+    if _thread is None:
+        _thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="warp",
+                                                        initializer=_own)
+    return _thread
+
+
+def _own() -> None:
+    global _owner
+    _owner = threading.current_thread()
+
+
+def _load(module) -> None:
+    import warp as wp
+
+    wp.load_module(module, device=DEVICE)
+
+
+def _start() -> None:
+    """Warp's start-up: its banner silenced, anything else its native library prints on stderr
+    while starting passed through; then the kernels every render needs."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        for line in captured.read().decode(errors="replace").splitlines(keepends=True):
+            if _NATIVE_NOISE not in line:
+                os.write(2, line.encode())
+    for module in fixed_modules():
+        _load(module)

@@ -42,8 +42,3 @@ def face_normals(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, n
                   inputs=[np.ascontiguousarray(points, np.float64),
                           np.ascontiguousarray(indices, np.int32), normals, ok])
     return normals, ok.view(bool)
-
-
-def warmup() -> None:
-    runtime.init()
-    wp.load_module(_face_normals.module, device=runtime.DEVICE)

@@ -119,8 +119,32 @@ def test_cancel_stops_between_tiles():
 
 def test_the_command_starts_without_usd_or_warp():
     """`import warpshade.cli` loads neither (the public names load on first use), so the
-    command's own Ctrl-C handling is in place before they do; and they still load on use."""
+    command's own Ctrl-C handling is in place before they do; and they still load on use (the
+    reader's modules load both)."""
     check = ("import sys, warpshade.cli; heavy = {'pxr', 'warp'} & set(sys.modules); "
-             "assert not heavy, heavy; import warpshade; warpshade.render_stage; "
+             "assert not heavy, heavy; import warpshade; warpshade.usd.load_scene; "
              "assert {'pxr', 'warp'} <= set(sys.modules)")
     subprocess.run([sys.executable, "-c", check], check=True, timeout=120)
+
+
+def test_ctrl_c_while_a_kernel_compiles_ends_at_once(tmp_path):
+    """Ctrl-C while the frame's kernel compiles (a first render, Warp's kernel cache empty):
+    the compile runs on the Warp thread, so the command ends at once with one line, the
+    compile abandoned (its object file never reaches the cache), rather than seconds later
+    once the compile is done."""
+    cache, out = tmp_path / "cache", tmp_path / "frame.exr"
+    proc = subprocess.Popen([*COMMAND, "-o", str(out), "-q"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "WARP_CACHE_PATH": str(cache)})
+    # Warp compiles a module in a build folder of its own beside the module's cache folder
+    # (wp_<module>_<hash>_p<pid>_t<thread>); the tile kernel's module is render_tile's.
+    deadline = time.monotonic() + 300
+    while not list(cache.glob("*/wp_*render_tile*_p*")):
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() < deadline, "the tile kernel never started compiling"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert (proc.returncode, err) == (130, "warpshade: interrupted\n")
+    assert not out.exists()
+    assert not list(cache.glob("*/wp_*render_tile*/*.o"))  # the compile did not finish

@@ -2,11 +2,16 @@
 
 USD matrices are row-vector convention (``p_world = p_local · M``); everything leaving this
 package is column-vector convention (``world_from_object = M.T``).
-"""
-from .camera import find_render_settings
-from .opening import open_stage
-from .products import Product, read_products
-from .stage import list_cameras, load_scene
 
-__all__ = ["Product", "find_render_settings", "list_cameras", "load_scene", "open_stage",
-           "read_products"]
+The names below load on first use (`warpshade.lazy_names`): opening a stage loads only the USD
+modules that takes, so that the command line opens the stage while Warp starts on its own
+thread (`warpshade.runtime`); reading a scene loads the rest.
+"""
+from .. import lazy_names
+
+_PUBLIC = {"Product": "products", "find_render_settings": "camera", "list_cameras": "stage",
+           "load_scene": "stage", "open_stage": "opening", "read_products": "products"}
+
+__all__ = sorted(_PUBLIC)
+
+__getattr__, __dir__ = lazy_names(__name__, _PUBLIC)
