@@ -237,7 +237,7 @@ def _render(args) -> int:
     if args.list_cameras:
         print("\n".join(list_cameras(stage)))
         return 0
-    runtime.start()  # Warp's libraries and first kernels load on its thread while this one reads
+    runtime.start()  # the first kernels load on the Warp thread while this one reads the stage
 
     # What to write: -o with the flags' AOVs, else the stage's RenderProducts.
     if args.output:

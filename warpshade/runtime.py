@@ -1,15 +1,18 @@
-"""Warp start-up: once per process, quiet, CPU, on a thread of its own (the Warp thread).
+"""Warp start-up: once per process, quiet, CPU; kernels load on a thread of their own (the
+Warp thread).
 
-Starting Warp's native libraries (its LLVM among them) and loading the kernels every render
-needs (`fixed_modules`) from Warp's kernel cache, or compiling them there on a first run,
-depend on nothing in the stage. `start()` begins them on the Warp thread and returns at once,
-so that the command line reads the stage meanwhile; `init()` waits for them. Kernels load
-(`load`) on the same thread: Warp builds its precompiled header once per thread, and the main
-thread, which only waits, takes Ctrl-C at once even while a kernel compiles.
+Loading the kernels every render needs (`fixed_modules`) from Warp's kernel cache, or
+compiling them there on a first run, depends on nothing in the stage. `start()` starts Warp's
+native libraries, then begins those loads on the Warp thread and returns, so that the command
+line reads the stage meanwhile; `init()` waits for them. Every kernel loads (`load`) on the
+same thread: Warp builds its precompiled header once per thread, and the main thread, which
+only waits, takes Ctrl-C at once even while a kernel compiles.
 
-Python modules with native libraries are imported by the caller of `start`, never on the Warp
-thread: two threads loading native libraries at once can deadlock in the dynamic loader
-(seen with USD's modules loading while NumPy's did).
+Two things stay on the thread that calls `start`: Warp's own start-up, whose native output is
+filtered through a redirection of the process's stderr (another thread's message would be
+caught in it), and the import of modules with native libraries (two threads loading native
+libraries at once can deadlock in the dynamic loader, as USD's modules loading while NumPy's
+did).
 
 warpshade's kernels compile without adjoints, set on each of them and their modules, not in
 Warp's global config, which belongs to the caller. Importing this module does not import Warp."""
@@ -29,20 +32,18 @@ _NATIVE_NOISE = "Could not find or load the NVIDIA CUDA driver"
 
 
 def start() -> None:
-    """Begin Warp's start-up on the Warp thread, once per process; returns at once (after
-    importing Warp, on this thread, if it is not yet)."""
+    """Start Warp, once per process, and begin loading the kernels every render needs on the
+    Warp thread; returns without waiting for them."""
     global _started
     with _lock:
         if _started is None:
-            import subprocess  # noqa: F401 - native modules Warp's start-up imports
-            import warp  # noqa: F401
-
-            _started = _warp_thread().submit(_start)
+            _init_warp()
+            _started = _warp_thread().submit(_load_fixed)
 
 
 def init() -> None:
-    """Wait until Warp has started (starting it if `start` was not called). Raises what the
-    start-up raised."""
+    """Wait until Warp has started and the kernels every render needs are loaded (starting
+    them if `start` was not called). Raises what that raised."""
     start()
     if threading.current_thread() is not _owner:
         _started.result()
@@ -102,9 +103,9 @@ def _load(module) -> None:
     wp.load_module(module, device=DEVICE)
 
 
-def _start() -> None:
+def _init_warp() -> None:
     """Warp's start-up: its banner silenced, anything else its native library prints on stderr
-    while starting passed through; then the kernels every render needs."""
+    while starting passed through."""
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
@@ -120,5 +121,8 @@ def _start() -> None:
         for line in captured.read().decode(errors="replace").splitlines(keepends=True):
             if _NATIVE_NOISE not in line:
                 os.write(2, line.encode())
+
+
+def _load_fixed() -> None:
     for module in fixed_modules():
         _load(module)
