@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import importlib
 import os
 import time as time_module
 from typing import TYPE_CHECKING
@@ -220,9 +221,11 @@ def render_file(path: str, settings: RenderSettings | None = None, **outputs) ->
     return render_stage(usd.open_stage(path), settings, **outputs)
 
 
-def __getattr__(name: str):
-    if name == "camera_matrices":  # re-exported: callers import it from here (it loads Warp)
-        from .camera import camera_matrices
+# Re-exported (callers import them from here), loaded on first use: they load Warp and NumPy.
+_REEXPORTED = {"camera_matrices": "camera", "exr_attributes": "film"}
 
-        return camera_matrices
+
+def __getattr__(name: str):
+    if name in _REEXPORTED:
+        return getattr(importlib.import_module(f".{_REEXPORTED[name]}", __package__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -23,7 +23,7 @@ RenderSettings(spp=4, resolution=(64, 48))
 loaded()
 usd.open_stage
 loaded()
-from warpshade.api import camera_matrices
+from warpshade.api import camera_matrices, exr_attributes
 loaded()
 """
 
