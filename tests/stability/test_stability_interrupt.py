@@ -102,11 +102,12 @@ def test_cancel_stops_between_tiles():
     settings = warpshade.RenderSettings(resolution=(320, 240), tile_rows=1, threads=2)
     renderer = Renderer(usd.load_scene(stage, settings))
     cancel = threading.Event()
+    width = settings.resolution[0]
     rows_done = []
 
-    def progress(done, total):
-        rows_done.append(done)
-        if done >= 10:
+    def progress(done, total):  # pixels traced
+        rows_done.append(done // width)
+        if done >= 10 * width:
             cancel.set()
 
     with pytest.raises(RenderCanceled):
