@@ -1,7 +1,8 @@
 """UsdUVTexture images: opened through USD's asset resolver (Ar), so files inside a `.usdz`
 package read as files beside the layer do; UDIM sets (`<UDIM>` in the file name) gathered
-into one atlas; decoded with Pillow (8-bit) or OpenEXR (float) to linear RGBA, packed into
-one texel array for the kernels (`warpshade.textures`).
+into one atlas; decoded with Pillow (8-bit; 16-bit and float at full precision), OpenEXR or
+the Radiance reader (`rgbe`) to linear RGBA, packed into one texel array for the kernels
+(`warpshade.textures`).
 
 Conventions (docs/contract.md, "Textures"): st (0, 0) is the image's bottom-left corner; wrapS /
 wrapT repeat (the default, "useMetadata" included), clamp, mirror or black; sourceColorSpace
@@ -20,6 +21,7 @@ import numpy as np
 from pxr import Ar, Sdf
 
 from ..scene import Textures
+from . import rgbe
 from .shader_graph import IDENTITY_2D, value
 
 WRAP_MODES = {"repeat": 0, "useMetadata": 0, "clamp": 1, "mirror": 2, "black": 3}
@@ -61,14 +63,34 @@ def read_asset(resolved: str) -> bytes | None:
     return asset.GetBuffer() if asset else None
 
 
+# Named in the message of an image no reader here identifies.
+FORMATS_READ = "PNG, JPEG, TGA, BMP, TIFF, EXR, HDR"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# (bit depth, colour type) of the PNGs Pillow reads as 8-bit: 16-bit grey+alpha, RGB, RGBA.
+_PNG_16BIT_COLOUR = (bytes((16, 4)), bytes((16, 2)), bytes((16, 6)))
+
+
 def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np.ndarray:
     """(H, W, 4) float32 linear RGBA, row 0 at the top (alpha 1 where the image has none).
-    Raises OSError / ValueError."""
+    EXR and Radiance HDR (values as stored), 16-bit images (value / 65535) and float TIFFs are
+    linear; 8-bit images are decoded from sRGB unless `color_space` is "raw". Raises OSError / ValueError with a
+    message fit for a warning (no Python repr)."""
     data = read_asset(resolved) if data is None else data
     if data is None:
         raise OSError("cannot be opened")
     if resolved.lower().rstrip("]").endswith(".exr"):
-        from ..film import read_exr_channels
+        return _exr_image(resolved, data)
+    if rgbe.is_rgbe(data):
+        return rgbe.read_rgbe(data)
+    rgba, encoded_8bit = _pillow_image(data)
+    if encoded_8bit and color_space != "raw":
+        rgba[..., :3] = srgb_to_linear(rgba[..., :3])
+    return rgba.astype(np.float32)
+
+
+def _exr_image(resolved: str, data: bytes) -> np.ndarray:
+    from ..film import read_exr_channels
+    try:
         if os.path.isfile(resolved):
             channels = read_exr_channels(resolved)
         else:  # inside a package: OpenEXR reads files only
@@ -76,16 +98,76 @@ def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np
                 f.write(data)
                 f.flush()
                 channels = read_exr_channels(f.name)
-        names = [c for c in ("R", "G", "B") if c in channels] or sorted(channels)[:1]
-        planes = [channels[names[min(k, len(names) - 1)]].astype(np.float32) for k in range(3)]
-        alpha = channels["A"].astype(np.float32) if "A" in channels else np.ones_like(planes[0])
-        return np.stack(planes + [alpha], axis=-1)
+    except RuntimeError as error:  # OpenEXR's own message names the fault, never an object
+        raise OSError(f"not a readable EXR ({error})") from None
+    names = [c for c in ("R", "G", "B") if c in channels] or sorted(channels)[:1]
+    planes = [channels[names[min(k, len(names) - 1)]].astype(np.float32) for k in range(3)]
+    alpha = channels["A"].astype(np.float32) if "A" in channels else np.ones_like(planes[0])
+    return np.stack(planes + [alpha], axis=-1)
+
+
+def _pillow_image(data: bytes) -> tuple[np.ndarray, bool]:
+    """(H, W, 4) float RGBA in [0, 1] (float images as stored) and whether it was 8-bit
+    colour (sRGB-encoded). Pillow's convert("RGBA") clips 16-bit grey (mode I;16) and float
+    (F) images to 8 bits, and Pillow reads 16-bit colour PNGs as 8-bit: those are read here
+    at full precision."""
+    from PIL import Image, UnidentifiedImageError
+    try:
+        image = Image.open(io.BytesIO(data))
+    except UnidentifiedImageError:  # its message is the repr of our buffer
+        raise OSError(f"not an image format warpshade reads ({FORMATS_READ})") from None
+    with image:
+        if image.format == "PNG" and _png_header(data)[8:10] in _PNG_16BIT_COLOUR:
+            return _png_16bit_colour(data, image), False
+        if image.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+            grey = np.asarray(image).astype(np.float32)
+            if image.mode != "F":
+                grey /= 65535.0
+            rgba = np.ones(grey.shape + (4,), np.float32)
+            rgba[..., :3] = grey[..., None]
+            return rgba, False
+        return np.asarray(image.convert("RGBA"), np.float32) / 255.0, True
+
+
+def _png_chunks(data: bytes):
+    """(type, payload) of each chunk of a PNG."""
+    pos = len(PNG_SIGNATURE)
+    while pos + 8 <= len(data):
+        size = int.from_bytes(data[pos:pos + 4], "big")
+        yield data[pos + 4:pos + 8], data[pos + 8:pos + 8 + size]
+        pos += 12 + size
+
+
+def _png_header(data: bytes) -> bytes:
+    """The IHDR payload (width, height, bit depth, colour type, …, interlace), or b""."""
+    kind, header = next(_png_chunks(data), (b"", b""))
+    return header if kind == b"IHDR" and len(header) == 13 else b""
+
+
+def _png_16bit_colour(data: bytes, image) -> np.ndarray:
+    """A 16-bit grey+alpha, RGB or RGBA PNG at full precision: Pillow's own PNG decoder
+    (inflate, un-filter) run on the IDAT stream twice, once keeping each sample's high byte
+    and once its low byte (grey+alpha: as 8-bit RGBA, whose 4 bytes a pixel un-filter alike)."""
     from PIL import Image
-    with Image.open(io.BytesIO(data)) as image:
-        rgba = np.asarray(image.convert("RGBA"), np.float32) / 255.0
-    if color_space != "raw":
-        rgba[..., :3] = srgb_to_linear(rgba[..., :3])
-    return rgba.astype(np.float32)
+    header = _png_header(data)
+    colour_type, interlace = header[9], header[12]
+    if interlace:
+        raise OSError("interlaced 16-bit colour PNGs are not read (save it non-interlaced)")
+    stream = b"".join(payload for kind, payload in _png_chunks(data) if kind == b"IDAT")
+    size = image.size
+    channels = {4: 2, 2: 3, 6: 4}[colour_type]
+    if channels == 2:  # grey, alpha: bytes (g_hi, g_lo, a_hi, a_lo) as one RGBA8 pixel
+        raw = np.asarray(Image.frombytes("RGBA", size, stream, "zip", "RGBA"), np.uint16)
+        samples = raw[..., 0::2] * 256 + raw[..., 1::2]
+        samples = samples[..., [0, 0, 0, 1]]
+    else:
+        mode = "RGB" if channels == 3 else "RGBA"
+        high = np.asarray(Image.frombytes(mode, size, stream, "zip", f"{mode};16B"), np.uint16)
+        low = np.asarray(Image.frombytes(mode, size, stream, "zip", f"{mode};16L"), np.uint16)
+        samples = high * 256 + low
+    rgba = np.ones(samples.shape[:2] + (4,), np.float32)
+    rgba[..., :samples.shape[2]] = samples / np.float32(65535.0)
+    return rgba
 
 
 def _authored_layer(attr, time):
