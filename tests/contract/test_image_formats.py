@@ -76,13 +76,14 @@ def rle_channel(values: bytes) -> bytes:
     return bytes(out)
 
 
-def write_hdr(path, rgbe: np.ndarray, rle: bool, resolution: str | None = None,
+def write_hdr(path, rgbe: np.ndarray, rle, resolution: str | None = None,
               header: str = "FORMAT=32-bit_rle_rgbe\nEXPOSURE=1.0\n") -> None:
-    """Write (H, W, 4) RGBE bytes as stored scanlines (row 0 first)."""
+    """Write (H, W, 4) RGBE bytes as stored scanlines (row 0 first): all run-length
+    (rle True), all flat (False) or alternating ("mixed", as a reader must take them)."""
     height, width = rgbe.shape[:2]
     body = bytearray()
-    for row in rgbe:
-        if rle:
+    for k, row in enumerate(rgbe):
+        if rle is True or (rle == "mixed" and k % 2 == 0):
             body.extend((2, 2, width >> 8, width & 0xFF))
             for channel in range(4):
                 body.extend(rle_channel(row[:, channel].tobytes()))
@@ -103,7 +104,7 @@ def sky(height=24, width=40, seed=3):
     return rgb
 
 
-@pytest.mark.parametrize("rle", [True, False])
+@pytest.mark.parametrize("rle", [True, False, "mixed"])
 def test_hdr_decodes_to_the_exact_quantised_values(tmp_path, rle):
     rgbe = to_rgbe(sky())
     path = tmp_path / "sky.hdr"

@@ -59,59 +59,86 @@ def _header(data: bytes) -> tuple[tuple, int]:
     return (major_sign, major, int(count), minor_sign, minor, int(length)), line_end + 1
 
 
-def _rle_scanline(data: bytes, pos: int, length: int, line: bytearray) -> int:
-    """Decode one new-style scanline (its 4-byte start already read) at `pos` into `line`
-    (four channel planes of `length` bytes); returns the offset after it."""
-    o = 0
-    for channel_end in range(length, 4 * length + 1, length):
-        while o < channel_end:
-            count = data[pos]
-            if count > 128:      # a run: the next byte, count − 128 times
-                count -= 128
-                line[o:o + count] = data[pos + 1:pos + 2] * count
-                pos += 2
-            else:                # literal bytes
-                line[o:o + count] = data[pos + 1:pos + 1 + count]
-                pos += 1 + count
-            if count == 0 or o + count > channel_end:
-                raise ValueError("Radiance picture with a corrupt run-length scanline")
-            o += count
-    return pos
+def _runs(data: bytes, pos: int, count: int, length: int) -> tuple[list, list, list, int]:
+    """Walk the scanlines: (offsets of run-length scanlines, offsets of each of their runs'
+    count byte, (row, offset) of flat scanlines, the offset after the last). The one loop over runs
+    in Python; the bytes are moved by `_scanlines`, vectorised."""
+    rle_lines, heads, flat_lines = [], [], []
+    head = heads.append
+    rle_start = bytes((2, 2, length >> 8, length & 0xFF))
+    try:
+        for row in range(count):
+            start = data[pos:pos + 4]
+            if not (length in RLE_LENGTHS and start[:2] == b"\x02\x02" and start[2] < 128):
+                flat_lines.append((row, pos))
+                pos += 4 * length
+                continue
+            if start != rle_start:
+                raise ValueError("Radiance picture with a scanline of another length")
+            rle_lines.append(pos)
+            pos += 4
+            o = 0
+            for channel_end in range(length, 4 * length + 1, length):
+                while o < channel_end:
+                    run = data[pos]
+                    head(pos)
+                    if run > 128:    # a run: the next byte, run − 128 times
+                        o += run - 128
+                        pos += 2
+                    else:            # literal: the next `run` bytes
+                        o += run
+                        pos += 1 + run
+                if o != channel_end:
+                    raise ValueError("Radiance picture with a run across a channel's end")
+    except IndexError:
+        pos = len(data) + 1
+    if pos > len(data):
+        raise ValueError("Radiance picture truncated (fewer scanlines than its resolution "
+                         "line says)")
+    return rle_lines, heads, flat_lines, pos
 
 
 def _scanlines(data: bytes, pos: int, count: int, length: int) -> np.ndarray:
-    """(count, length, 4) uint8 RGBE, scanline by scanline as stored."""
+    """(count, length, 4) uint8 RGBE, scanline by scanline as stored. Run-length scanlines
+    are expanded together: every literal byte of the file lands, in order, in the output
+    positions of the literal runs, and every run's byte is repeated into the others."""
+    rle_lines, heads, flat_lines, end = _runs(data, pos, count, length)
+    buf = np.frombuffer(data, np.uint8)
+    is_flat = np.zeros(count, bool)
     out = np.empty((count, length, 4), np.uint8)
-    line = bytearray(4 * length)
-    rle_start = bytes((2, 2, length >> 8, length & 0xFF))
-    try:
-        for k in range(count):
-            start = data[pos:pos + 4]
-            if length in RLE_LENGTHS and start[:2] == b"\x02\x02" and start[2] < 128:
-                if start != rle_start:
-                    raise ValueError("Radiance picture with a scanline of another length")
-                pos = _rle_scanline(data, pos + 4, length, line)
-                if len(line) != 4 * length:
-                    raise IndexError
-                out[k] = np.frombuffer(line, np.uint8).reshape(4, length).T
-            else:                # flat: r, g, b, e per pixel
-                flat = data[pos:pos + 4 * length]
-                if len(flat) != 4 * length:
-                    raise IndexError
-                out[k] = np.frombuffer(flat, np.uint8).reshape(length, 4)
-                pos += 4 * length
-    except IndexError:
-        raise ValueError("Radiance picture truncated (fewer scanlines than its resolution "
-                         "line says)") from None
+    if rle_lines:
+        heads = np.asarray(heads, np.int64)
+        runs = buf[heads]
+        repeated = runs > 128
+        lengths = np.where(repeated, runs - 128, runs).astype(np.int64)
+        if not lengths.all():
+            raise ValueError("Radiance picture with a corrupt run-length scanline (a run of 0)")
+        literal_source = np.ones(end - pos, bool)   # which stored bytes are literal payload
+        literal_source[heads - pos] = False
+        literal_source[heads[repeated] + 1 - pos] = False
+        starts = np.asarray(rle_lines, np.int64) - pos
+        for k in range(4):
+            literal_source[starts + k] = False
+        for _, flat in flat_lines:
+            literal_source[flat - pos:flat - pos + 4 * length] = False
+        literal_out = np.repeat(~repeated, lengths)
+        planes = np.empty(len(literal_out), np.uint8)
+        planes[literal_out] = buf[pos:end][literal_source]
+        planes[~literal_out] = np.repeat(buf[heads[repeated] + 1], lengths[repeated])
+        is_flat[[row for row, _ in flat_lines]] = True
+        out[~is_flat] = planes.reshape(len(rle_lines), 4, length).transpose(0, 2, 1)
+    for row, flat in flat_lines:  # r, g, b, e per pixel
+        out[row] = buf[flat:flat + 4 * length].reshape(length, 4)
     return out
 
 
+# 2^(e − 136) for each exponent byte e, 0 for e = 0 (every m · 2^(e − 136) is a float32).
+_SCALE = np.concatenate([[0.0], np.ldexp(1.0, np.arange(1, 256) - 136)]).astype(np.float32)
+
+
 def decode_rgbe(rgbe: np.ndarray) -> np.ndarray:
-    """(..., 4) uint8 RGBE → (..., 3) float32 linear: m · 2^(e − 136), 0 where e = 0 (exact:
-    every such value is a float32)."""
-    exponent = rgbe[..., 3].astype(np.int32)
-    factor = np.where(exponent > 0, np.ldexp(np.float32(1.0), exponent - 136), np.float32(0.0))
-    return rgbe[..., :3].astype(np.float32) * factor[..., None].astype(np.float32)
+    """(..., 4) uint8 RGBE → (..., 3) float32 linear: m · 2^(e − 136), 0 where e = 0 (exact)."""
+    return rgbe[..., :3] * _SCALE[rgbe[..., 3]][..., None]
 
 
 def read_rgbe(data: bytes) -> np.ndarray:
