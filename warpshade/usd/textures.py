@@ -73,8 +73,8 @@ _PNG_16BIT_COLOUR = (bytes((16, 4)), bytes((16, 2)), bytes((16, 6)))
 def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np.ndarray:
     """(H, W, 4) float32 linear RGBA, row 0 at the top (alpha 1 where the image has none).
     EXR and Radiance HDR (values as stored), 16-bit images (value / 65535) and float TIFFs are
-    linear; 8-bit images are decoded from sRGB unless `color_space` is "raw". Raises OSError / ValueError with a
-    message fit for a warning (no Python repr)."""
+    linear; 8-bit images are decoded from sRGB unless `color_space` is "raw". Raises OSError /
+    ValueError with a message fit for a warning (no Python repr)."""
     data = read_asset(resolved) if data is None else data
     if data is None:
         raise OSError("cannot be opened")
@@ -108,7 +108,7 @@ def _exr_image(resolved: str, data: bytes) -> np.ndarray:
 
 def _pillow_image(data: bytes) -> tuple[np.ndarray, bool]:
     """(H, W, 4) float RGBA in [0, 1] (float images as stored) and whether it was 8-bit
-    colour (sRGB-encoded). Pillow's convert("RGBA") clips 16-bit grey (mode I;16) and float
+    (sRGB-encoded unless read raw). Pillow's convert("RGBA") clips 16-bit grey (mode I;16) and float
     (F) images to 8 bits, and Pillow reads 16-bit colour PNGs as 8-bit: those are read here
     at full precision."""
     from PIL import Image, UnidentifiedImageError
@@ -116,9 +116,12 @@ def _pillow_image(data: bytes) -> tuple[np.ndarray, bool]:
         image = Image.open(io.BytesIO(data))
     except UnidentifiedImageError:  # its message is the repr of our buffer
         raise OSError(f"not an image format warpshade reads ({FORMATS_READ})") from None
+    except Image.DecompressionBombError as error:  # not an OSError: it would end the frame
+        raise OSError(str(error)) from None
     with image:
         if image.format == "PNG" and _png_header(data)[8:10] in _PNG_16BIT_COLOUR:
             return _png_16bit_colour(data, image), False
+        # 16-bit grey (Pillow gives some 16-bit greys, e.g. PGM, as I) and float grey.
         if image.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
             grey = np.asarray(image).astype(np.float32)
             if image.mode != "F":
