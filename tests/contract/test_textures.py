@@ -111,6 +111,23 @@ def test_bilinear_midpoint_and_raw_colour_space(tmp_path):
     np.testing.assert_allclose(value[:3], bilinear(TEXELS / 255.0, ps, pt) + 0.04, atol=1e-5)
 
 
+@pytest.mark.parametrize("color_space, decoded", [("auto", False), ("sRGB", True),
+                                                   ("raw", False)])
+def test_grey_8bit_images_are_data_under_auto(tmp_path, color_space, decoded):
+    """An 8-bit grey image (mode L: a roughness or opacity map) is read linear under "auto", as
+    Hio reads it, and decoded from sRGB only when the texture says "sRGB"."""
+    stage = textured_quad(tmp_path, color_space=color_space)
+    grey = np.array([[64, 128], [192, 255]], np.uint8)
+    Image.fromarray(grey, mode="L").save(tmp_path / "checker.png")  # the texture's file
+    image = render(stage, (W, H))
+    texels = np.repeat(grey[..., None], 3, axis=-1).astype(float)
+    expected = srgb(texels) if decoded else texels / 255.0
+    for s, t in ((0.25, 0.75), (0.5, 0.5), (0.7, 0.3)):
+        value, (ps, pt) = pixel_at(image, -1.5 + 3 * s, -1.5 + 3 * t)
+        np.testing.assert_allclose(value[:3], bilinear(expected, ps, pt) + 0.04, atol=1e-5,
+                                   err_msg=f"{color_space} at st ({s}, {t})")
+
+
 @pytest.mark.parametrize("wrap", ["repeat", "clamp", "black", "mirror"])
 def test_wrap_modes(tmp_path, wrap):
     image = render(textured_quad(tmp_path, st_scale=2.0, wrap=wrap), (W, H))

@@ -6,8 +6,8 @@ the Radiance reader (`rgbe`) to linear RGBA, packed into one texel array for the
 
 Conventions (docs/contract.md, "Textures"): st (0, 0) is the image's bottom-left corner; wrapS /
 wrapT repeat (the default, "useMetadata" included), clamp, mirror or black; sourceColorSpace
-"auto" decodes 8-bit colour as sRGB (alpha stays linear) and float images as linear, "raw"
-never decodes; the result is scale · texel + bias.
+"auto" decodes 8-bit colour as sRGB (alpha stays linear), 8-bit grey, 16-bit and float images
+as linear, "sRGB" every 8-bit image, "raw" never decodes; the result is scale · texel + bias.
 """
 from __future__ import annotations
 
@@ -82,8 +82,10 @@ def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np
         return _exr_image(resolved, data)
     if rgbe.is_rgbe(data):
         return rgbe.read_rgbe(data)
-    rgba, encoded_8bit = _pillow_image(data)
-    if encoded_8bit and color_space != "raw":
+    rgba, encoded = _pillow_image(data)
+    # "auto" reads 8-bit colour as sRGB and 8-bit grey as linear, as Hio does (a roughness
+    # or opacity map is data); "sRGB" decodes every 8-bit image.
+    if encoded == "colour" and color_space != "raw" or encoded == "grey" and color_space == "sRGB":
         rgba[..., :3] = srgb_to_linear(rgba[..., :3])
     return rgba.astype(np.float32)
 
@@ -106,9 +108,9 @@ def _exr_image(resolved: str, data: bytes) -> np.ndarray:
     return np.stack(planes + [alpha], axis=-1)
 
 
-def _pillow_image(data: bytes) -> tuple[np.ndarray, bool]:
-    """(H, W, 4) float RGBA in [0, 1] (float images as stored) and whether it was 8-bit
-    (sRGB-encoded unless read raw). Pillow's convert("RGBA") clips 16-bit grey (mode I;16) and float
+def _pillow_image(data: bytes) -> tuple[np.ndarray, str]:
+    """(H, W, 4) float RGBA in [0, 1] (float images as stored) and what it was: "colour" (8-bit
+    RGB, RGBA or a palette), "grey" (8-bit grey, with or without alpha) or "" (16-bit, float). Pillow's convert("RGBA") clips 16-bit grey (mode I;16) and float
     (F) images to 8 bits, and Pillow reads 16-bit colour PNGs as 8-bit: those are read here
     at full precision."""
     from PIL import Image, UnidentifiedImageError
@@ -120,7 +122,7 @@ def _pillow_image(data: bytes) -> tuple[np.ndarray, bool]:
         raise OSError(str(error)) from None
     with image:
         if image.format == "PNG" and _png_header(data)[8:10] in _PNG_16BIT_COLOUR:
-            return _png_16bit_colour(data, image), False
+            return _png_16bit_colour(data, image), ""
         # 16-bit grey (Pillow gives some 16-bit greys, e.g. PGM, as I) and float grey.
         if image.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
             grey = np.asarray(image).astype(np.float32)
@@ -128,8 +130,9 @@ def _pillow_image(data: bytes) -> tuple[np.ndarray, bool]:
                 grey /= 65535.0
             rgba = np.ones(grey.shape + (4,), np.float32)
             rgba[..., :3] = grey[..., None]
-            return rgba, False
-        return np.asarray(image.convert("RGBA"), np.float32) / 255.0, True
+            return rgba, ""
+        kind = "grey" if image.mode in ("1", "L", "LA", "La") else "colour"
+        return np.asarray(image.convert("RGBA"), np.float32) / 255.0, kind
 
 
 def _png_chunks(data: bytes):
