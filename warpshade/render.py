@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import math
 import os
 import threading
 
@@ -89,19 +90,49 @@ class PassData:
     rng: wp.array(dtype=wp.uint32)
 
 
-_kernels: dict[KernelFeatures, object] = {}
+# A frame of at most this much work (`frame_work`) uses the quick tier. The full tier's tile
+# kernel compiles about 3 s longer (quiet 2-core machine) and traces about 13% faster (about
+# 1.2e-7 s per unit of work on two threads): up to 2e7 a quick frame's warm trace loses at
+# most 0.3 s, a tenth of the compile it saves on a first render. The README's scenes are
+# about 4e6, bench/'s stage 1.1e8.
+QUICK_WORK = 2.0e7
+# Forces a tier (a key of runtime.TIERS) for every frame of the process: for comparing the tiers'
+# images (tests, scripts/render_hashes.py), not a setting.
+TIER_ENV = "WARPSHADE_COMPILE_TIER"
+
+
+def frame_work(pixels: int, spp: int, shadow_rays: int, primitives: int) -> float:
+    """A frame's estimated trace work: its rays (pixels × spp × (1 + shadow rays per camera
+    ray)) times the depth of a BVH over its primitives (log2)."""
+    return pixels * spp * (1 + shadow_rays) * math.log2(2 + primitives)
+
+
+def compile_tier(work: float) -> str:
+    """The compile tier of a frame of `work` (`frame_work`): "quick" up to QUICK_WORK, else
+    "full"; $WARPSHADE_COMPILE_TIER overrides it. Depends on the frame alone, never on what
+    Warp's kernel cache holds, so a command's tier is the same on every machine."""
+    forced = os.environ.get(TIER_ENV)
+    if forced:
+        if forced not in runtime.TIERS:
+            raise WarpshadeError(f"${TIER_ENV}: {forced!r} is not one of "
+                                 f"{', '.join(runtime.TIERS)}")
+        return forced
+    return "quick" if work <= QUICK_WORK else "full"
+
+_kernels: dict[tuple[KernelFeatures, str], object] = {}
 _kernels_lock = threading.Lock()
 
 
-def render_kernel(features: KernelFeatures):
-    """The tile kernel for `features`, built once per process."""
+def render_kernel(features: KernelFeatures, tier: str = "full"):
+    """The tile kernel for `features` compiled in `tier` (a key of runtime.TIERS), built once
+    per process."""
     with _kernels_lock:
-        if features not in _kernels:
-            _kernels[features] = _make_render_kernel(features)
-        return _kernels[features]
+        if (features, tier) not in _kernels:
+            _kernels[features, tier] = _make_render_kernel(features, runtime.TIERS[tier])
+        return _kernels[features, tier]
 
 
-def _make_render_kernel(features: KernelFeatures):
+def _make_render_kernel(features: KernelFeatures, options: dict):
     closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
                                                  features.cutouts)
     surface_at = make_surface(features.trace, features.shade.textures)
@@ -110,10 +141,8 @@ def _make_render_kernel(features: KernelFeatures):
     PHYSICAL = features.physical
 
     # No adjoints: a renderer needs no gradients (compiles in about half the time), and the
-    # ray queries' native snippets (wide_bvh.py) have none. Warp's own CPU compiler flags: with
-    # LLVM's default inlining thresholds instead (cpu_compiler_flags="-march=native") a variant
-    # compiles in about half the time but traces 13% slower on bench/'s stage.
-    @wp.kernel(module="unique", enable_backward=False)
+    # ray queries' native snippets (wide_bvh.py) have none. The tier's options (runtime.TIERS).
+    @wp.kernel(module="unique", enable_backward=False, module_options=options)
     def render_tile(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
                     lights: LightData, cam: CameraData, offset_scene: float,
                     offset_position: float, width: int, height: int, row0: int, rows: int,
@@ -269,11 +298,12 @@ def all_features() -> list[KernelFeatures]:
 
 
 def warmup(progress=None, threads: int | None = None) -> int:
-    """Compile (or load from Warp's kernel cache) every tile kernel, on `threads` threads (default:
-    one per core); returns how many."""
+    """Compile (or load from Warp's kernel cache) every tile kernel in every compile tier
+    (runtime.TIERS: the quick ones compile in about a third of the full ones' time), on
+    `threads` threads (default: one per core); returns how many."""
     runtime.init()  # the kernels every render needs (runtime.fixed_modules) load there
-    features = all_features()
-    modules = [render_kernel(f).module for f in features]  # code generation: one thread
+    modules = [render_kernel(f, tier).module  # code generation: one thread
+               for tier in runtime.TIERS for f in all_features()]
     # Compiling is native (Warp's clang, without the GIL): one module per core at a time.
     workers = len(os.sched_getaffinity(0)) if threads is None else threads
     with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:
@@ -281,8 +311,8 @@ def warmup(progress=None, threads: int | None = None) -> int:
         for done, load in enumerate(concurrent.futures.as_completed(loads), 1):
             load.result()
             if progress is not None:
-                progress(done, len(features))
-    return len(features)
+                progress(done, len(modules))
+    return len(modules)
 
 
 def _aov_buffers(count: int) -> AovData:
@@ -358,9 +388,12 @@ class Renderer:
         features = features or self.features(settings.spp)
         if settings.aovs:
             features = dataclasses.replace(features, aovs=True)
-        kernel = render_kernel(features)
-        runtime.load(kernel.module)  # compiled on the Warp thread on first use
         pixels = width * height
+        scene = self.scene
+        work = frame_work(pixels, settings.spp, scene.lights.shadow_rays,
+                          scene.triangles.count + scene.shapes.count)
+        kernel = render_kernel(features, compile_tier(work))
+        runtime.load(kernel.module)  # compiled on the Warp thread on first use
         image = wp.zeros(pixels, dtype=wp.vec4, device=DEVICE)
         aov = _aov_buffers(pixels if features.aovs else 0)
         spp = settings.spp

@@ -15,7 +15,14 @@ libraries at once can deadlock in the dynamic loader, as USD's modules loading w
 did).
 
 warpshade's kernels compile without adjoints, set on each of them and their modules, not in
-Warp's global config, which belongs to the caller. Importing this module does not import Warp."""
+Warp's global config, which belongs to the caller. Importing this module does not import Warp.
+
+Compile tiers (docs/performance.md, "Compile tiers"): "full" is Warp's CPU default (-O2 for
+the host CPU, LLVM's inlining thresholds raised); "quick" keeps -O2 for the host CPU with
+LLVM's own thresholds: a tile kernel compiles in about a third of the time and traces about
+13% slower, to the same bits. The fixed modules compile quick (they run once per frame, and
+share Warp's precompiled header, built once per thread and set of options, with a quick tile
+kernel); a frame's tile kernel takes the tier its work calls for (render.compile_tier)."""
 from __future__ import annotations
 
 import concurrent.futures
@@ -24,6 +31,8 @@ import tempfile
 import threading
 
 DEVICE = "cpu"
+# Warp module options per compile tier.
+TIERS = {"full": {}, "quick": {"cpu_compiler_flags": "-march=native"}}
 _lock = threading.Lock()
 _thread: concurrent.futures.ThreadPoolExecutor | None = None
 _started: concurrent.futures.Future | None = None
@@ -61,12 +70,16 @@ def load(module) -> None:
 
 def fixed_modules() -> list:
     """The Warp modules whose kernels every render launches, whatever its features: the
-    triangles' set-up (read) and the wide BVH's collapse (build)."""
+    triangles' set-up (read) and the wide BVH's collapse (build), in the quick tier."""
     import warp as wp
 
     from . import triangles, wide_bvh
 
-    return [wp.get_module(triangles.__name__), wp.get_module(wide_bvh.__name__)]
+    modules = [wp.get_module(triangles.__name__), wp.get_module(wide_bvh.__name__)]
+    for module in modules:
+        if any(module.options.get(key) != value for key, value in TIERS["quick"].items()):
+            wp.set_module_options(TIERS["quick"], module=module)
+    return modules
 
 
 _owner: threading.Thread | None = None  # the Warp thread, once it runs

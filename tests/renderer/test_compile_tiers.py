@@ -1,0 +1,78 @@
+"""Compile tiers (warpshade/runtime.py TIERS, render.compile_tier): a frame's tile kernel
+compiles quick or full by the frame's work alone, and both tiers give the same bytes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import warpshade
+from warpshade import render, runtime
+from warpshade.accel import TraceFeatures
+from warpshade.errors import WarpshadeError
+
+SCENES = Path(__file__).resolve().parents[2] / "scenes" / "usd"
+
+
+@pytest.mark.parametrize("name, settings", [
+    ("cornell_box.usda", dict(spp=1)),
+    ("showcase.usda", dict(spp=4, aovs=("depth", "normal", "albedo", "primId"))),
+    ("showcase.usda", dict(spp=2, light_units="physical", light_samples=2, shadows=True)),
+])
+def test_both_tiers_render_the_same_bytes(monkeypatch, name, settings):
+    tiers = []
+    make = render.render_kernel
+    monkeypatch.setattr(render, "render_kernel",
+                        lambda features, tier: tiers.append(tier) or make(features, tier))
+    results = {}
+    for tier in runtime.TIERS:
+        monkeypatch.setenv(render.TIER_ENV, tier)
+        results[tier] = warpshade.render_file(str(SCENES / name), warpshade.RenderSettings(
+            resolution=(64, 48), **settings))
+    assert tiers == list(runtime.TIERS)
+    quick, full = results["quick"], results["full"]
+    assert quick.image.tobytes() == full.image.tobytes()
+    assert quick.aovs.keys() == full.aovs.keys()
+    for name in full.aovs:
+        assert quick.aovs[name].tobytes() == full.aovs[name].tobytes(), name
+    assert np.count_nonzero(full.image[..., 3]) > 0  # the frame shows something
+
+
+def test_the_tier_follows_the_frames_work(monkeypatch):
+    monkeypatch.delenv(render.TIER_ENV, raising=False)
+    # The README's Cornell box: 640 × 640, 1 spp, one shadowed light, 23 primitives.
+    cornell = render.frame_work(640 * 640, 1, 1, 23)
+    assert cornell == pytest.approx(640 * 640 * 2 * np.log2(25))
+    assert render.compile_tier(cornell) == "quick"
+    # bench/'s stage: 1280 × 720, five shadowed lights, 1.3 M triangles.
+    assert render.compile_tier(render.frame_work(1280 * 720, 1, 5, 1_300_000)) == "full"
+    assert render.compile_tier(render.QUICK_WORK) == "quick"
+    assert render.compile_tier(np.nextafter(render.QUICK_WORK, np.inf)) == "full"
+
+
+def test_a_small_render_uses_the_quick_tier_a_forced_one_the_full(monkeypatch):
+    tiers = []
+    make = render.render_kernel
+    monkeypatch.setattr(render, "render_kernel",
+                        lambda features, tier: tiers.append(tier) or make(features, tier))
+    monkeypatch.delenv(render.TIER_ENV, raising=False)
+    small = warpshade.RenderSettings(resolution=(32, 24))
+    warpshade.render_file(str(SCENES / "cornell_box.usda"), small)
+    monkeypatch.setenv(render.TIER_ENV, "full")
+    warpshade.render_file(str(SCENES / "cornell_box.usda"), small)
+    assert tiers == ["quick", "full"]
+    features = render.kernel_features(TraceFeatures(triangles=True, shapes=False, smooth=False),
+                                      specular=False,
+                                      textures=False, shadows=False, jitter=False,
+                                      physical=False)
+    for tier, options in runtime.TIERS.items():
+        module_options = make(features, tier).module.options
+        assert {key: module_options[key] for key in options} == options
+
+
+def test_a_forced_tier_that_does_not_exist_is_refused_naming_the_variable(monkeypatch):
+    monkeypatch.setenv(render.TIER_ENV, "fast")
+    with pytest.raises(WarpshadeError, match=r"\$WARPSHADE_COMPILE_TIER: 'fast' is not one "
+                                             r"of full, quick"):
+        render.compile_tier(1.0)
