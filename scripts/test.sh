@@ -7,7 +7,8 @@ cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[service,test]'
-.venv/bin/warpshade warmup
+# The suite's renders are small: they use the quick compile tier (docs/performance.md).
+.venv/bin/warpshade warmup --tier quick
 # The service's tests also run on PostgreSQL (a fresh database per run): start it if needed.
 export WARPSHADE_TEST_DSN="${WARPSHADE_TEST_DSN:-postgresql+psycopg://postgres@127.0.0.1:5432/postgres}"
 bash scripts/postgres.sh || echo "PostgreSQL could not be started: its tests will fail" >&2

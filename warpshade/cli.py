@@ -67,6 +67,9 @@ def _parser(plugins: bool = True) -> argparse.ArgumentParser:
                         help="no progress bar and no summary")
     warm = commands.add_parser("warmup", help="compile every render kernel into Warp's cache")
     warm.add_argument("-q", "--quiet", action="store_true")
+    warm.add_argument("--tier", choices=("quick", "full"),
+                      help="compile one compile tier only (default: both; frames of little "
+                           "work use quick, docs/performance.md \"Compile tiers\")")
     warm.set_defaults(run=_warmup)
     render.set_defaults(run=_render)
     if plugins:
@@ -186,7 +189,7 @@ def _warmup(args) -> int:
 
     bar = ProgressBar("compiling") if (sys.stderr.isatty() and not args.quiet) else None
     start = time.perf_counter()
-    count = warmup(progress=bar)
+    count = warmup(progress=bar, **({"tiers": (args.tier,)} if args.tier else {}))
     if bar is not None:
         bar.close()
     if not args.quiet:

@@ -91,11 +91,11 @@ class PassData:
 
 
 # A frame of at most this much work (`frame_work`) uses the quick tier. The full tier's tile
-# kernel compiles about 3 s longer (quiet 2-core machine) and traces about 13% faster (about
-# 1.2e-7 s per unit of work on two threads): up to 2e7 a quick frame's warm trace loses at
-# most 0.3 s, a tenth of the compile it saves on a first render. The README's scenes are
-# about 4e6, bench/'s stage 1.1e8.
-QUICK_WORK = 2.0e7
+# kernel compiles about 2.8 s longer (4.8 s against 2 s, 2-core machine) and traces about 20%
+# faster, at about 1e-7 s per unit of work on two threads: up to 1e7 a quick frame's warm
+# trace loses at most about 0.25 s, a tenth of the compile it saves on a first render. The
+# README's scenes are about 4e6, bench/'s stage 1.1e8.
+QUICK_WORK = 1.0e7
 # Forces a tier (a key of runtime.TIERS) for every frame of the process: for comparing the tiers'
 # images (tests, scripts/render_hashes.py), not a setting.
 TIER_ENV = "WARPSHADE_COMPILE_TIER"
@@ -297,13 +297,13 @@ def all_features() -> list[KernelFeatures]:
     return list(dict.fromkeys(variants))  # physical ones repeat (specular, shadows compiled in)
 
 
-def warmup(progress=None, threads: int | None = None) -> int:
-    """Compile (or load from Warp's kernel cache) every tile kernel in every compile tier
-    (runtime.TIERS: the quick ones compile in about a third of the full ones' time), on
-    `threads` threads (default: one per core); returns how many."""
+def warmup(progress=None, threads: int | None = None, tiers=tuple(runtime.TIERS)) -> int:
+    """Compile (or load from Warp's kernel cache) every tile kernel in each of `tiers`
+    (default: every compile tier of runtime.TIERS; the quick ones compile in about half the
+    full ones' time), on `threads` threads (default: one per core); returns how many."""
     runtime.init()  # the kernels every render needs (runtime.fixed_modules) load there
     modules = [render_kernel(f, tier).module  # code generation: one thread
-               for tier in runtime.TIERS for f in all_features()]
+               for tier in tiers for f in all_features()]
     # Compiling is native (Warp's clang, without the GIL): one module per core at a time.
     workers = len(os.sched_getaffinity(0)) if threads is None else threads
     with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:

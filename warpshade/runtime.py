@@ -19,8 +19,8 @@ Warp's global config, which belongs to the caller. Importing this module does no
 
 Compile tiers (docs/performance.md, "Compile tiers"): "full" is Warp's CPU default (-O2 for
 the host CPU, LLVM's inlining thresholds raised); "quick" keeps -O2 for the host CPU with
-LLVM's own thresholds: a tile kernel compiles in about a third of the time and traces about
-13% slower, to the same bits. The fixed modules compile quick (they run once per frame, and
+LLVM's own thresholds: a tile kernel compiles in about 40% of the time and traces 15-25%
+slower, to the same bits. The fixed modules compile quick (they run once per frame, and
 share Warp's precompiled header, built once per thread and set of options, with a quick tile
 kernel); a frame's tile kernel takes the tier its work calls for (render.compile_tier)."""
 from __future__ import annotations
