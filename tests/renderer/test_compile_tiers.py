@@ -76,3 +76,24 @@ def test_a_forced_tier_that_does_not_exist_is_refused_naming_the_variable(monkey
     with pytest.raises(WarpshadeError, match=r"\$WARPSHADE_COMPILE_TIER: 'fast' is not one "
                                              r"of full, quick"):
         render.compile_tier(1.0)
+
+
+def test_warmup_compiles_every_variant_in_each_tier_asked_for(monkeypatch):
+    import warp as wp
+
+    features = render.kernel_features(TraceFeatures(triangles=True, shapes=False, smooth=False),
+                                      specular=False, textures=False, shadows=False,
+                                      jitter=False, physical=False)
+    monkeypatch.setattr(render, "all_features", lambda: [features])
+    loaded = []
+    load = wp.load_module
+    monkeypatch.setattr(wp, "load_module",
+                        lambda module, device: loaded.append(module) or load(module,
+                                                                             device=device))
+    assert render.warmup(tiers=("quick",)) == 1
+    assert loaded == [render.render_kernel(features, "quick").module]
+    loaded.clear()
+    assert render.warmup() == 2
+    # Loaded on a thread per core: in any order.
+    assert sorted(map(id, loaded)) == sorted(id(render.render_kernel(features, tier).module)
+                                             for tier in runtime.TIERS)
