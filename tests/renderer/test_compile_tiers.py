@@ -85,6 +85,7 @@ def test_warmup_compiles_every_variant_in_each_tier_asked_for(monkeypatch):
                                       specular=False, textures=False, shadows=False,
                                       jitter=False, physical=False)
     monkeypatch.setattr(render, "all_features", lambda: [features])
+    runtime.init()  # the fixed modules load before the spy
     loaded = []
     load = wp.load_module
     monkeypatch.setattr(wp, "load_module",
