@@ -166,7 +166,7 @@ def test_cancel_stops_a_running_render_at_the_next_heartbeat(service):
     worker = service.worker(on_progress=on_progress)
     outcome = worker.run_one()
     assert outcome.state == "superseded"
-    assert tiles == [16]  # nothing rendered after the beat that saw the cancel
+    assert tiles == [16 * 32]  # pixels: nothing rendered after the beat that saw the cancel
     assert service.job_state(job) == "canceled"
     [attempt] = service.attempts(job, 1)
     assert attempt.state == "stopped"

@@ -26,6 +26,13 @@ COMMAND = [sys.executable, "-m", "warpshade.cli", "render", str(SCENE), "--res",
            "--spp", "16"]   # seconds of tracing on two cores
 
 
+def ctrl_c_as_at_a_terminal():
+    """The render's SIGINT as a terminal gives it (the default): a suite started in the
+    background of a non-interactive shell (`cmd &`) hands its children SIGINT ignored, and
+    Python then keeps ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Render:
     """`warpshade render` with stderr on a pseudo-terminal, so that it draws its progress bar:
     the bar's first percentage says the render is tracing, whatever the machine's speed."""
@@ -35,7 +42,7 @@ class Render:
 
         self.controller, terminal = pty.openpty()
         self.proc = subprocess.Popen([*COMMAND, "-o", str(out)], stdout=subprocess.DEVNULL,
-                                     stderr=terminal)
+                                     stderr=terminal, preexec_fn=ctrl_c_as_at_a_terminal)
         os.close(terminal)
         self.text = ""
 
@@ -89,7 +96,8 @@ def test_ctrl_c_while_the_command_starts_ends_with_one_line(tmp_path, delay):
     and write its file as though nothing was pressed."""
     out = tmp_path / "frame.exr"
     proc = subprocess.Popen([*COMMAND, "-o", str(out), "-q"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=ctrl_c_as_at_a_terminal)
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
@@ -136,7 +144,8 @@ def test_ctrl_c_while_a_kernel_compiles_ends_at_once(tmp_path):
     cache, out = tmp_path / "cache", tmp_path / "frame.exr"
     proc = subprocess.Popen([*COMMAND, "-o", str(out), "-q"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "WARP_CACHE_PATH": str(cache)})
+                            env={**os.environ, "WARP_CACHE_PATH": str(cache)},
+                            preexec_fn=ctrl_c_as_at_a_terminal)
     # Warp compiles a module in a build folder of its own beside the module's cache folder
     # (wp_<module>_<hash>_p<pid>_t<thread>); the tile kernel's module is render_tile's.
     deadline = time.monotonic() + 300
