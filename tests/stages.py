@@ -147,6 +147,24 @@ def quad(stage, path, half=1.0, z=0.0, **attrs):
     return mesh(stage, path, points, [4], [0, 1, 2, 3], **attrs)
 
 
+def half_plane_stage(ball: bool = False):
+    """A lit quad covering x < 0.05, the middle of a pixel column (columns are 0.1 wide at
+    `ortho_camera`'s 40 pixels across; a column boundary at 0.0 and 0.1); with `ball`, a sphere in
+    front of it too."""
+    stage = new_stage()
+    ortho_camera(stage)
+    m = UsdGeom.Mesh.Define(stage, "/Half")
+    m.CreatePointsAttr([(-3, -3, 0), (0.05, -3, 0), (0.05, 3, 0), (-3, 3, 0)])
+    m.CreateFaceVertexCountsAttr([4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    distant_light(stage, "/Sun", (0, 0, 1))
+    if ball:
+        sphere = UsdGeom.Sphere.Define(stage, "/Ball")
+        sphere.CreateRadiusAttr(0.8)
+        sphere.AddTranslateOp().Set((0.4, 0.2, 1.0))
+    return stage
+
+
 def render(stage, resolution, camera="/Cam", **settings) -> np.ndarray:
     """Render with the library; float64 (H, W, 4) for comparisons."""
     result = warpshade.render_stage(

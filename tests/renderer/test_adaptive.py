@@ -7,32 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
-from pxr import UsdGeom
 
 import warpshade
-from stages import distant_light, new_stage, ortho_camera, ortho_pixel_points
+from stages import half_plane_stage, ortho_pixel_points
 from warpshade import adaptive
 from warpshade.sampling import digit_table, progressive_cell, stratification, \
     stratified_prefixes
 
 W, H = 40, 30
-
-
-def half_plane_stage(ball: bool = False):
-    """A lit quad covering x < 0.05, the middle of a pixel column (columns are 0.1 wide);
-    with `ball`, a sphere in front of it too."""
-    stage = new_stage()
-    ortho_camera(stage)
-    m = UsdGeom.Mesh.Define(stage, "/Half")
-    m.CreatePointsAttr([(-3, -3, 0), (0.05, -3, 0), (0.05, 3, 0), (-3, 3, 0)])
-    m.CreateFaceVertexCountsAttr([4])
-    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    distant_light(stage, "/Sun", (0, 0, 1))
-    if ball:
-        sphere = UsdGeom.Sphere.Define(stage, "/Ball")
-        sphere.CreateRadiusAttr(0.8)
-        sphere.AddTranslateOp().Set((0.4, 0.2, 1.0))
-    return stage
 
 
 def render(stage, **settings) -> warpshade.RenderResult:

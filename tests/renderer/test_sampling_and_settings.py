@@ -6,22 +6,10 @@ import pytest
 from pxr import Gf, Sdf, UsdGeom, UsdRender
 
 import warpshade
-from stages import distant_light, new_stage, ortho_camera, ortho_pixel_points, render
+from stages import half_plane_stage, new_stage, ortho_camera, ortho_pixel_points, render
 from warpshade.render import stratification
 
 W, H = 40, 30
-
-
-def half_plane_stage():
-    """A quad covering x < 0.05 (a pixel-column boundary is at 0.0 and 0.1)."""
-    stage = new_stage()
-    ortho_camera(stage)
-    m = UsdGeom.Mesh.Define(stage, "/Half")
-    m.CreatePointsAttr([(-3, -3, 0), (0.05, -3, 0), (0.05, 3, 0), (-3, 3, 0)])
-    m.CreateFaceVertexCountsAttr([4])
-    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    distant_light(stage, "/Sun", (0, 0, 1))
-    return stage
 
 
 @pytest.mark.parametrize("spp,grid", [(1, (1, 1)), (4, (2, 2)), (6, (2, 3)), (7, (1, 7)),
