@@ -122,11 +122,15 @@ def service_commands() -> set[str]:
 
 
 def test_the_image_installs_exactly_as_ci_does():
+    """The same install; the warmup differs only in its compile tiers: CI's renders are small
+    (the quick tier), the image's workers render frames of any size (both tiers)."""
     ci = ci_install()
     assert ci == [
         "python3 -m venv .venv", ".venv/bin/python -m pip install --upgrade pip",
-        ".venv/bin/python -m pip install .", ".venv/bin/warpshade warmup"]
-    assert dockerfile_install() == ci
+        ".venv/bin/python -m pip install .", ".venv/bin/warpshade warmup --tier quick"]
+    image = dockerfile_install()
+    assert image[-1] == ".venv/bin/warpshade warmup"  # every tier
+    assert image[:-1] == ci[:-1]
     # The README's quick start is the same install, less the pip upgrade and the warmup.
     assert readme_install() == ["python3 -m venv .venv", ".venv/bin/python -m pip install ."]
 
