@@ -57,15 +57,22 @@ def test_concurrent_claimers_never_share_a_frame_and_the_last_publish_ends_the_j
     claimed: dict[int, list] = {}
     lock = threading.Lock()
     ready = threading.Barrier(6, timeout=60)  # all claim at once, none while others open
+    # Each holds its first frame until all six hold one, so every claimer takes part whatever
+    # the scheduler does (on SQLite one thread could otherwise drain the queue alone).
+    first_held = threading.Barrier(6, timeout=60)
 
     def claimer(i):
         store = JobStore(url)  # its own engine and connections: another worker process
         worker = f"w{i}"
         store.register_worker(worker, "host", i)
         ready.wait()
+        held = False
         while (claim := store.claim(worker, TTL)) is not None:
             with lock:
                 claimed.setdefault(claim.frame_id, []).append((worker, claim.attempt))
+            if not held:
+                first_held.wait()
+                held = True
             assert store.renew(claim, worker, TTL, "log", 0.5)
             assert store.publish(claim, 1, "0" * 64, 0.0, "log")
         store.worker_idle(worker)
@@ -77,7 +84,7 @@ def test_concurrent_claimers_never_share_a_frame_and_the_last_publish_ends_the_j
     assert errors == []
     assert len(claimed) == 120
     assert all(len(c) == 1 and c[0][1] == 1 for c in claimed.values())  # once, attempt 1
-    assert len({w for c in claimed.values() for w, _ in c}) > 1
+    assert len({w for c in claimed.values() for w, _ in c}) == 6
     for job_id in job_ids:
         assert setup.frame_counts([job_id]) == {job_id: {"succeeded": 40}}
         assert setup.job(job_id).finished_at is not None  # the last publish saw it done
