@@ -21,6 +21,7 @@ import contextlib
 import dataclasses
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -235,7 +236,17 @@ def _describe_exit(code: int) -> str:
 # -- the render process ----------------------------------------------------------------------
 
 def _exit_with_parent(parent_pid: int) -> None:
-    """A render process whose worker is gone (SIGKILLed) ends too, even mid-frame."""
+    """A render process whose worker is gone (SIGKILLed) ends too, even mid-frame: at once on
+    Linux (PR_SET_PDEATHSIG), so it never writes a temporary file after the restarted service
+    has cleaned up; elsewhere within half a second."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # the worker ended before the line above
+        os._exit(0)
+
     def watch():
         while os.getppid() == parent_pid:
             time.sleep(0.5)
