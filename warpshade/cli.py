@@ -189,6 +189,7 @@ def _warmup(args) -> int:
 
     bar = ProgressBar("compiling") if (sys.stderr.isatty() and not args.quiet) else None
     start = time.perf_counter()
+    _compile_bytecode()
     count = warmup(progress=bar, **({"tiers": (args.tier,)} if args.tier else {}))
     if bar is not None:
         bar.close()
@@ -196,6 +197,16 @@ def _warmup(args) -> int:
         print(f"warpshade: {count} kernels ready in {time.perf_counter() - start:.1f}s",
               file=sys.stderr)
     return 0
+
+
+def _compile_bytecode() -> None:
+    """Write warpshade's own modules' bytecode where it is missing or stale, so that no render
+    compiles them from source: Python writes it on import, but not where it was told not to
+    ($PYTHONDONTWRITEBYTECODE, set on some build machines: about 0.05 s a process). A package
+    folder that cannot be written is left as it is."""
+    import compileall
+
+    compileall.compile_dir(os.path.dirname(os.path.abspath(__file__)), quiet=2)
 
 
 @contextlib.contextmanager

@@ -98,3 +98,25 @@ def test_warmup_compiles_every_variant_in_each_tier_asked_for(monkeypatch):
     # Loaded on a thread per core: in any order.
     assert sorted(map(id, loaded)) == sorted(id(render.render_kernel(features, tier).module)
                                              for tier in runtime.TIERS)
+
+
+def test_warmup_writes_the_bytecode_python_was_told_not_to(tmp_path):
+    import importlib.util
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    package = Path(warpshade.__file__).parent
+    copy = tmp_path / "warpshade"
+    shutil.copytree(package, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    # The kernels are another test's: only the bytecode step runs here.
+    script = ("from warpshade import cli, render\n"
+              "render.warmup = lambda **tiers: 0\n"
+              "raise SystemExit(cli.main(['warmup', '-q']))\n")
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1", PYTHONPATH=str(tmp_path))
+    subprocess.run([sys.executable, "-c", script], env=env, check=True, cwd=tmp_path)
+    sources = sorted(copy.rglob("*.py"))
+    missing = [str(p.relative_to(copy)) for p in sources
+               if not Path(importlib.util.cache_from_source(str(p))).is_file()]
+    assert len(sources) > 50 and missing == []
