@@ -2,7 +2,8 @@
 
 Warp is measured twice on each ray set: with `wp.Mesh`'s own binary-BVH queries
 (`wp.mesh_query_ray`, `wp.mesh_query_ray_anyhit`) and with the 8-wide BVH the renderer traces
-(`warpshade/wide_bvh.py`), on the same mesh; the two must agree on every ray. Both and
+(`warpshade/wide_bvh.py`), on the same mesh; the two must agree on every ray. The wide
+shadow query is the renderer's, led by where the ray before it found its occluder. Both and
 Embree's single-ray queries are alternated (A B C A B C ...) on the same arrays.
 
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
@@ -89,12 +90,29 @@ def wide_kernels(wide):
 
     @wp.kernel(module="unique", enable_backward=False)
     def occluded(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
-                 root: int, origins: wp.array(dtype=wp.vec3),
+                 root: int, parents: wp.array(dtype=wp.int32),
+                 hints: wp.array(dtype=wp.int32), origins: wp.array(dtype=wp.vec3),
                  directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
                  out: wp.array(dtype=int)):
         i = wp.tid()
         overflow = int(0)
         out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i], overflow)
+
+    if hasattr(wide, "wide_any_hinted"):
+        # The renderer's shadow query: led by the hint of the last ray of its key. The rays
+        # come light by light, neighbouring pixels one after the other, so one key serves.
+        wide_any_hinted = wide.wide_any_hinted
+
+        @wp.kernel(module="unique", enable_backward=False)
+        def occluded(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                     root: int, parents: wp.array(dtype=wp.int32),
+                     hints: wp.array(dtype=wp.int32), origins: wp.array(dtype=wp.vec3),
+                     directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+                     out: wp.array(dtype=int)):
+            i = wp.tid()
+            overflow = int(0)
+            out[i] = wide_any_hinted(nodes, triangles, root, parents, hints, 0, origins[i],
+                                     directions[i], t_max[i], overflow)
 
     return closest, occluded
 
@@ -132,8 +150,10 @@ class WideTracer:
 
     def shadow(self, o, d, t_max, out):
         tree = self.tree
-        wp.launch(self.occluded, dim=len(o), inputs=[tree.nodes, tree.triangles, tree.root, o,
-                                                     d, t_max, out])
+        none = wp.zeros(1, dtype=wp.int32)  # a commit's tree from before the hints
+        wp.launch(self.occluded, dim=len(o), inputs=[
+            tree.nodes, tree.triangles, tree.root, getattr(tree, "parents", none),
+            getattr(tree, "hints", none), o, d, t_max, out])
 
 
 def camera_rays(scene):

@@ -22,7 +22,7 @@ from .runtime import DEVICE
 from .round_cones import RoundConeData, RoundConeTree, intersect_piece
 from .scene import Scene, point_bounds
 from .shapes import intersect_shape
-from .wide_bvh import WideBvh, WideHit, wide_any, wide_hit
+from .wide_bvh import WideBvh, WideHit, wide_any_hinted, wide_hit
 
 # cuBQL builds the blob of bench/ in 0.20 s against SAH's 0.52 s, and through the 8-wide
 # nodes its tree traces within 2% of SAH's (bench/accuracy.py compares the builders).
@@ -52,6 +52,8 @@ class GeometryData:
     wide_nodes: wp.array(dtype=wp.float32)
     wide_triangles: wp.array(dtype=wp.float32)  # the triangles' corners in leaf order
     wide_rows: wp.array(dtype=wp.int32)       # per leaf slot, its triangle row
+    wide_parents: wp.array(dtype=wp.int32)    # per wide node, its parent
+    wide_hints: wp.array(dtype=wp.int32)      # the shadow rays' hints (wide_any_hinted)
     shape_bvh: wp.uint64
     shape_kind: wp.array(dtype=wp.int32)
     shape_object_from_world: wp.array(dtype=wp.mat44)
@@ -168,6 +170,8 @@ class Geometry:
         data.wide_nodes = self._wide.nodes
         data.wide_triangles = self._wide.triangles
         data.wide_rows = self._wide.rows
+        data.wide_parents = self._wide.parents
+        data.wide_hints = self._wide.hints
         self._collapse_wide()
         data.meshes = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64,
                                device=DEVICE)
@@ -312,12 +316,14 @@ def mesh_closest(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: fl
 
 
 @wp.func
-def mesh_occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
-    """Whether a world triangle lies along the ray in [0, t_max)."""
+def mesh_occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float,
+                  key: int) -> bool:
+    """Whether a world triangle lies along the ray in [0, t_max); `key` names the rays this
+    one is likely occluded alike with (`occluded`)."""
     if g.wide != 0:
         overflow = int(0)
-        hit = wide_any(g.wide_nodes, g.wide_triangles, g.wide_root, origin, direction, t_max,
-                       overflow)
+        hit = wide_any_hinted(g.wide_nodes, g.wide_triangles, g.wide_root, g.wide_parents,
+                              g.wide_hints, key, origin, direction, t_max, overflow)
         if overflow == 0:
             return hit != 0
     for part in range(g.meshes.shape[0]):
@@ -390,10 +396,15 @@ def make_queries(features: TraceFeatures):
         return hit
 
     @wp.func
-    def occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> bool:
-        """Whether any surface lies along the ray in (0, t_max)."""
+    def occluded(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float,
+                 key: int) -> bool:
+        """Whether any surface lies along the ray in (0, t_max). `key` is a hint only (the
+        answer does not depend on it): rays of one key, traced one after the other, are
+        expected to be blocked by the same few triangles (the shadow rays of one light from
+        neighbouring pixels), so the triangles' query looks first where the last one of that
+        key was blocked."""
         if wp.static(TRIANGLES):
-            if mesh_occluded(g, origin, direction, t_max):
+            if mesh_occluded(g, origin, direction, t_max, key):
                 return True
         if wp.static(INSTANCES):
             iq = wp.bvh_query_ray(g.instance_bvh, origin, direction)

@@ -69,14 +69,15 @@ def make_visible_queries(closest_hit, occluded, cutouts: bool):
     @wp.func
     def visible_occluded(g: GeometryData, a: SurfaceData, materials: MaterialData,
                          textures: TextureData, origin: wp.vec3, direction: wp.vec3,
-                         t_max: float, step: float) -> bool:
-        """Whether a surface that is not cut away lies along the ray in (0, t_max)."""
+                         t_max: float, step: float, key: int) -> bool:
+        """Whether a surface that is not cut away lies along the ray in (0, t_max); `key` as
+        `accel`'s `occluded` takes it."""
         blocked = False
         if wp.static(CUTOUTS):
             blocked = visible_hit(g, a, materials, textures, origin, direction, t_max,
                                   step).found != 0
         else:
-            blocked = occluded(g, origin, direction, t_max)
+            blocked = occluded(g, origin, direction, t_max, key)
         return blocked
 
     return visible_hit, visible_occluded

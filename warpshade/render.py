@@ -238,7 +238,9 @@ def _make_render_kernel(features: KernelFeatures, options: dict):
                 light_key = int(0)
                 if wp.static(PHYSICAL):
                     light_key = int(wp.rand_init(pixel_key, s))
-                c = shade(g, surfaces, materials, textures, lights, surface, lift, light_key)
+                # The tile's own occlusion hints (its launch's pixels are traced in turn).
+                c = shade(g, surfaces, materials, textures, lights, surface, lift, light_key,
+                          row0 * lights.count)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
                 square += wp.dot(c, c)
                 if wp.static(AOVS):

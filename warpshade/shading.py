@@ -85,9 +85,11 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
 
     @wp.func
     def shadowed(g: GeometryData, a: SurfaceData, materials: MaterialData,
-                 textures: TextureData, surface: Surface, lift: float, s: LightSample) -> bool:
+                 textures: TextureData, surface: Surface, lift: float, s: LightSample,
+                 key: int) -> bool:
         """Whether something lies between the point and the light sample: a shadow ray lifted
-        to the light's side of the surface, up to the sample's end when it is bounded."""
+        to the light's side of the surface, up to the sample's end when it is bounded (`key`:
+        the occlusion query's hint, `accel`'s `occluded`)."""
         side = 1.0
         if wp.dot(surface.ng, s.direction) < 0.0:
             side = -1.0
@@ -98,14 +100,17 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
             delta = s.end - start
             t_max = wp.length(delta)
             to_light = delta / t_max
-        return occluded(g, a, materials, textures, start, to_light, t_max, lift)
+        return occluded(g, a, materials, textures, start, to_light, t_max, lift, key)
 
     @wp.func
     def shade(g: GeometryData, a: SurfaceData, materials: MaterialData,
               textures: TextureData, lights: LightData, surface: Surface, lift: float,
-              light_key: int) -> wp.vec3:
+              light_key: int, shadow_key: int) -> wp.vec3:
         """I at `surface`; `lift` is the shadow rays' offset (`shadow_lift`), `light_key` the
-        (pixel, pixel sample)'s key of the light samples' random numbers (physical units)."""
+        (pixel, pixel sample)'s key of the light samples' random numbers (physical units).
+        Light k's shadow rays take occlusion hint key `shadow_key` + k: the caller gives
+        each run of neighbouring points traced one after the other (a tile) keys of its own,
+        so that each light's hint follows its shadows across them."""
         color = wp.cw_mul(surface.ma, lights.ambient)
         if wp.dot(surface.wo, surface.n) < 0.0:
             return color  # seen from behind: diffuse and specular are 0
@@ -135,7 +140,8 @@ def make_shade(features: ShadeFeatures, occluded, shadows: bool, physical: bool)
                     # them face away, N·L < 0, and add exactly 0 either way).
                     if lights.shadowed[k] != 0 and (term[0] != 0.0 or term[1] != 0.0
                                                     or term[2] != 0.0):
-                        if shadowed(g, a, materials, textures, surface, lift, s):
+                        if shadowed(g, a, materials, textures, surface, lift, s,
+                                    shadow_key + k):
                             continue
                 color = color + term
         return color

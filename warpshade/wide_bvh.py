@@ -20,9 +20,10 @@ so that a block is tested at once in 4-lane registers with the watertight ray-tr
 once per ray): a hit's t, barycentrics and normal are bit for bit those of
 `wp.mesh_query_ray`; only which of two triangles at exactly the same t is reported may differ.
 Closest-hit queries visit children near to far; any-hit queries in slot order (sorting costs
-more than it saves there). `wp.Mesh` stays the reference the tests compare against, and the
-fallback for a tree too deep for the traversal's stack (`WideBvh.usable`), which never happens
-for the builders' depth-limited trees.
+more than it saves there); the renderer's shadow rays first walk the subtree where the last
+shadow ray of the same light was blocked (`wide_any_hinted`). `wp.Mesh` stays the reference
+the tests compare against, and the fallback for a tree too deep for the traversal's stack
+(`WideBvh.usable`), which never happens for the builders' depth-limited trees.
 
 Each node is 8·WIDTH slots of 4 bytes (four cache lines): the children's boxes as lower x,
 upper x, lower y, upper y, lower z, upper z (WIDTH floats each), then WIDTH child links and
@@ -49,6 +50,8 @@ BLOCK_FLOATS = 9 * BLOCK  # a block's corners: 3 corners × 3 axes, BLOCK floats
 # at depth 32, and a wide tree is never deeper than its binary one (plus the top node).
 STACK_SIZE = 256
 MAX_DEPTH = STACK_SIZE // (WIDTH - 1)
+# Entries of a tree's any-hit hints (`wide_any_hinted`), a power of 2: keys wrap around it.
+HINTS = 4096
 
 _COLLAPSE = """
     using namespace wp;
@@ -58,6 +61,7 @@ _COLLAPSE = """
     const BVH& bvh = m.bvh;
     float* out = nodes.data + base * SLOTS;
     int* source = scratch.data + base;
+    int* parent = parents.data + base;
     float* blocks = triangles.data + block_base * BLOCK_FLOATS;
     int* block_rows = rows.data + block_base * BLOCK;
     const float inf = __builtin_inff();
@@ -144,6 +148,7 @@ _COLLAPSE = """
     int depth = 1;
     int level_end = 1;
     source[0] = *bvh.root;
+    parent[0] = 0;  // the part's root: under the top node, or the root of all
     for (int k = 0; k < count; ++k) {
         if (k == level_end) {
             depth += 1;
@@ -186,6 +191,7 @@ _COLLAPSE = """
                 } else {
                     link[c] = base + count;
                     link[W + c] = 0;
+                    parent[count] = base + k;
                     source[count++] = child[c];
                 }
             } else {
@@ -205,14 +211,14 @@ _COLLAPSE = """
 
 @wp.func_native(_COLLAPSE)
 def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-              scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
-              triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
-              part_rows: wp.array(dtype=wp.int32), block_base: int,
+              scratch: wp.array(dtype=wp.int32), parents: wp.array(dtype=wp.int32), base: int,
+              root_width: int, triangles: wp.array(dtype=wp.float32),
+              rows: wp.array(dtype=wp.int32), part_rows: wp.array(dtype=wp.int32), block_base: int,
               orders: wp.array(dtype=wp.int32), costs: wp.array(dtype=wp.float32),
               splits: wp.array(dtype=wp.int8), binary_capacity: int,
               info: wp.array(dtype=wp.int32)):
-    """Write part `mesh`'s wide nodes from `base` on, its leaf blocks and their rows from
-    block `block_base` on; info = (node count, depth, block count, 1 if the binary tree has
+    """Write part `mesh`'s wide nodes from `base` on (and each one's parent node, 0 for its
+    root), its leaf blocks and their rows from block `block_base` on; info = (node count, depth, block count, 1 if the binary tree has
     more than `binary_capacity` nodes and nothing was written). `orders`, `costs` and
     `splits` are the SAH collapse's scratch (binary_capacity, ·W and ·W entries)."""
     ...
@@ -220,14 +226,14 @@ def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
 
 @wp.kernel
 def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
-                     scratch: wp.array(dtype=wp.int32), base: int, root_width: int,
-                     triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
-                     part_rows: wp.array(dtype=wp.int32), block_base: int,
+                     scratch: wp.array(dtype=wp.int32), parents: wp.array(dtype=wp.int32),
+                     base: int, root_width: int, triangles: wp.array(dtype=wp.float32),
+                     rows: wp.array(dtype=wp.int32), part_rows: wp.array(dtype=wp.int32), block_base: int,
                      orders: wp.array(dtype=wp.int32), costs: wp.array(dtype=wp.float32),
                      splits: wp.array(dtype=wp.int8), binary_capacity: int,
                      info: wp.array(dtype=wp.int32)):
-    _collapse(mesh, nodes, scratch, base, root_width, triangles, rows, part_rows, block_base,
-              orders, costs, splits, binary_capacity, info)
+    _collapse(mesh, nodes, scratch, parents, base, root_width, triangles, rows, part_rows,
+              block_base, orders, costs, splits, binary_capacity, info)
 
 
 # The traversal, shared by the closest-hit and any-hit queries (each visits the children its
@@ -332,6 +338,10 @@ _TRAVERSE = """
         return __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bb))
                & ((1u << B) - 1);
     };
+"""
+
+# The walk from node `root` down the tree, each node's hit children visited by `visit`.
+_WALK = """
     float best = t_max;
     int stack_node[%(stack)d];
     float stack_t[%(stack)d];
@@ -454,7 +464,7 @@ ANY_VISIT = r'''
             for (int b = first; b < last; ++b) {
                 fb tri_t, tri_u, tri_v;
                 if (watertight(blocks + b * BLOCK_FLOATS, best, tri_t, tri_u, tri_v))
-                    return 1;
+                    return %(found)s;
             }
         }
         if (top + inner_count > %(stack)d) {
@@ -471,9 +481,10 @@ ANY_VISIT = r'''
             break;
         node = stack_node[--top];'''
 
-_CLOSEST = _TRAVERSE % {
-    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK,
-    "block_floats": BLOCK_FLOATS,
+_SIZES = {"stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK,
+          "block_floats": BLOCK_FLOATS}
+
+_CLOSEST = (_TRAVERSE + _WALK) % (_SIZES | {
     "declare": "bool found = false;\n    int hit_slot = 0;",
     "visit": CLOSEST_VISIT % {"stack": STACK_SIZE},
     "finish": """t = best;
@@ -485,14 +496,34 @@ _CLOSEST = _TRAVERSE % {
                                  vec3(c[6 * B], c[7 * B], c[8 * B]) - p));
     }
     return found ? 1 : 0;""",
-}
+})
 
-_ANY = _TRAVERSE % {
-    "stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS, "block": BLOCK,
-    "block_floats": BLOCK_FLOATS,
-    "declare": "", "visit": ANY_VISIT % {"stack": STACK_SIZE},
+_ANY = (_TRAVERSE + _WALK) % (_SIZES | {
+    "declare": "", "visit": ANY_VISIT % {"stack": STACK_SIZE, "found": "1"},
     "finish": "return 0;",
-}
+})
+
+# The any-hit query led by a hint: the subtree of the parent of the node where the last ray of
+# the same key found its occluder is walked first (its root's box tests are those the whole
+# walk would make there, and every ancestor's box holds its children's, so it answers yes
+# only where the whole walk would); then, if it found nothing, the whole tree. The parent's
+# subtree rather than the node's: on bench/'s stage it leads 6% more shadow rays per second,
+# and the grandparent's 4% fewer than the parent's.
+_ANY_HINTED = _TRAVERSE % _SIZES + """
+    auto occluder_from = [&](int root) -> int {""" + _WALK % (_SIZES | {
+    "declare": "", "visit": ANY_VISIT % {"stack": STACK_SIZE, "found": "node"},
+    "finish": "return -1;"}) + """
+    };
+    int* hint = hints.data + (key & (hints.shape[0] - 1));
+    const int start = __atomic_load_n(hint, __ATOMIC_RELAXED);
+    if (start > 0 && occluder_from(start) >= 0)
+        return 1;
+    const int at = occluder_from(root);
+    const int next = at > 0 ? parents.data[at] : 0;
+    if (next != start)
+        __atomic_store_n(hint, next, __ATOMIC_RELAXED);
+    return at >= 0 ? 1 : 0;
+"""
 
 
 @wp.func_native(_CLOSEST)
@@ -512,6 +543,17 @@ def wide_any(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.flo
              root: int, origin: wp.vec3, direction: wp.vec3, t_max: float,
              overflow: wp.ref[int]) -> int:
     """1 if a triangle lies along the ray in [0, t_max), else 0 (`overflow` as above)."""
+    ...
+
+
+@wp.func_native(_ANY_HINTED)
+def wide_any_hinted(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                    root: int, parents: wp.array(dtype=wp.int32),
+                    hints: wp.array(dtype=wp.int32), key: int, origin: wp.vec3,
+                    direction: wp.vec3, t_max: float, overflow: wp.ref[int]) -> int:
+    """`wide_any`, led by `hints[key]` (the length of `hints` a power of 2; `key` wraps):
+    the parent of the node where the last occluded ray of that key found its occluder
+    (`parents`, `WideBvh.parents`), 0 for none."""
     ...
 
 
@@ -584,6 +626,9 @@ class WideBvh:
         self._scratch = wp.empty(int(sum(sizes)) + 1, dtype=wp.int32, device=DEVICE)
         self._info = [wp.zeros(4, dtype=wp.int32, device=DEVICE) for _ in meshes]
         self._triangles = triangles
+        # Per key of `wide_any_hinted`, a node of this tree (0: none); each node's parent.
+        self.hints = wp.zeros(HINTS, dtype=wp.int32, device=DEVICE)
+        self.parents = wp.zeros(len(self.nodes) // NODE_SLOTS, dtype=wp.int32, device=DEVICE)
         self.node_count = [0] * len(meshes)
         self.depth = [0] * len(meshes)
         self.block_count = [0] * len(meshes)
@@ -593,13 +638,14 @@ class WideBvh:
         `join` the parts."""
         binary = 2 * max(self._triangles[part], 1)  # a binary tree over n leaves: 2n − 1 nodes
         wp.launch(_collapse_kernel, 1, inputs=[
-            self.meshes[part].id, self.nodes, self._scratch, int(self.base[part]),
+            self.meshes[part].id, self.nodes, self._scratch, self.parents, int(self.base[part]),
             self.root_width,
             self.triangles, self.rows, self._part_rows[part], int(self.block_base[part]),
             wp.empty(binary, dtype=wp.int32, device=DEVICE),
             wp.empty(binary * WIDTH, dtype=wp.float32, device=DEVICE),
             wp.empty(binary * WIDTH, dtype=wp.int8, device=DEVICE), binary,
             self._info[part]], device=DEVICE)
+        self.hints.zero_()  # the nodes they name are rewritten
         info = [int(x) for x in self._info[part].numpy()]
         if info[3]:
             raise RuntimeError(f"part {part}'s BVH has more than {binary} nodes")

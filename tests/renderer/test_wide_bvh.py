@@ -1,7 +1,8 @@
 """The 8-wide BVH the renderer traces (warpshade/wide_bvh.py), against `wp.Mesh`'s own
 queries, the reference: the same hits (t bit for bit) on random soups, on a grid hit exactly
 through its vertices and edges, on the smallest trees, with each BVH builder; a tree too deep
-for the stack falls back to `wp.Mesh` and renders the same image."""
+for the stack falls back to `wp.Mesh` and renders the same image; the any-hit query led by a
+hint answers as the plain one whatever node the hint names."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,7 +11,8 @@ import warp as wp
 from pxr import Vt
 
 from warpshade import runtime, wide_bvh
-from warpshade.wide_bvh import NODE_SLOTS, WIDTH, WideBvh, wide_any, wide_hit
+from warpshade.wide_bvh import (NODE_SLOTS, WIDTH, WideBvh, wide_any, wide_any_hinted,
+                                wide_hit)
 
 import test_accel_split
 
@@ -296,3 +298,91 @@ def test_degenerate_trees_coincident_and_exponentially_spaced_layers(constructor
                             rng.uniform(1.0, 10.0, size=len(origins)), constructor)
     assert wide.usable and i[:, 4].mean() > 0.5
     assert_same_hits(f, i, ties_allowed=True)
+
+
+@wp.kernel
+def _hinted(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+            root: int, parents: wp.array(dtype=wp.int32), hints: wp.array(dtype=wp.int32),
+            keys: wp.array(dtype=int),
+            origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+            t_max: wp.array(dtype=float), out: wp.array2d(dtype=int)):
+    """Per ray: the hinted any hit (hint `keys[i]`; a key < 0: its own entry, set to node
+    −key first) and the plain one."""
+    i = wp.tid()
+    key = keys[i]
+    if key < 0:
+        key = i
+        hints[i] = -keys[i]
+    overflow = int(0)
+    out[i, 0] = wide_any_hinted(nodes, triangles, root, parents, hints, key, origins[i],
+                                directions[i], t_max[i], overflow)
+    out[i, 1] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i],
+                         overflow)
+    out[i, 2] = overflow
+
+
+def trace_hinted(wide, keys, origins, directions, t_max, hints=None):
+    n = len(origins)
+    out = wp.zeros((n, 3), dtype=int)
+    hints = wide.hints if hints is None else hints
+    wp.launch(_hinted, n, inputs=[wide.nodes, wide.triangles, wide.root, wide.parents, hints,
+                                  wp.array(np.asarray(keys, np.int64), dtype=int),
+                                  wp.array(np.asarray(origins, np.float32), dtype=wp.vec3),
+                                  wp.array(np.asarray(directions, np.float32), dtype=wp.vec3),
+                                  wp.array(np.asarray(t_max, np.float32), dtype=float), out])
+    return out.numpy()
+
+
+@pytest.mark.parametrize("parts", [1, 2])
+def test_an_any_hit_led_by_a_hint_answers_as_the_plain_one(parts):
+    """Shadow rays toward a point from a patch of a surface (the renderer's case: each led by
+    the node where the one before it found its occluder), and rays each led by a node of the
+    tree chosen at random (one that holds no occluder of the ray, or does): the same answer
+    as without the hint, ray for ray."""
+    from warpshade import accel
+
+    rng = np.random.default_rng(13)
+    points, indices = blob_triangles(20000)
+    pts = wp.array(points.astype(np.float32), dtype=wp.vec3)
+    rows = accel._halves(points, indices)[0] if parts == 2 else [np.arange(len(indices))]
+    meshes = [wp.Mesh(points=pts, indices=wp.array(indices[r].astype(np.int32).ravel(),
+                                                   dtype=wp.int32)) for r in rows]
+    wide = WideBvh(meshes, rows)
+    for part in range(parts):
+        wide.collapse(part)
+    wide.join()
+    nodes = np.concatenate([np.arange(b, b + c) for b, c in zip(wide.base, wide.node_count)]
+                           + ([[0]] if parts == 2 else []))
+    links = wide.nodes.numpy().reshape(-1, NODE_SLOTS)[nodes, 6 * WIDTH:7 * WIDTH].view(np.int32)
+    inner = links >= 0
+    parents = wide.parents.numpy()
+    np.testing.assert_array_equal(parents[links[inner]],  # each inner child's, but the roots'
+                                  np.where(nodes[np.nonzero(inner)[0]] == 0,
+                                           wide.base[np.searchsorted(wide.base, links[inner],
+                                                                     side="right") - 1],
+                                           nodes[np.nonzero(inner)[0]]))
+    # Coherent: from a grid below the blob, row by row, toward a light above it.
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    size = hi - lo
+    x, y = np.meshgrid(np.linspace(lo[0] - size[0], hi[0] + size[0], 100),
+                       np.linspace(lo[1] - size[1], hi[1] + size[1], 100))
+    origins = np.stack([x.ravel(), y.ravel(), np.full(x.size, lo[2] - size[2])], -1)
+    to_light = (lo + hi) / 2 + (0.1, 0.05, 2.0) * size - origins
+    t_max = np.linalg.norm(to_light, axis=1)
+    out = trace_hinted(wide, np.zeros(len(origins)), origins, to_light / t_max[:, None], t_max)
+    assert not out[:, 2].any()
+    assert 0.1 < out[:, 1].mean() < 0.9
+    np.testing.assert_array_equal(out[:, 0], out[:, 1])
+    blocked = np.flatnonzero(out[:, 1])[-1]  # an occluded ray leaves a node as the hint
+    ray = slice(blocked, blocked + 1)
+    again = trace_hinted(wide, [0], origins[ray], to_light[ray] / t_max[ray, None], t_max[ray])
+    assert again[0, 0] == 1 and wide.hints.numpy()[0] in nodes[nodes > 0]
+    # Random: every ray led by a node of its own, over every node of the tree.
+    origins, directions = sphere_rays(rng, 20000)
+    t_max = rng.uniform(2.0, 6.0, size=len(origins))
+    hints = wp.zeros(32768, dtype=wp.int32)
+    out = trace_hinted(wide, -rng.choice(nodes, size=len(origins)), origins, directions, t_max,
+                       hints)
+    assert not out[:, 2].any()
+    assert 0.2 < out[:, 1].mean() < 0.9
+    np.testing.assert_array_equal(out[:, 0], out[:, 1])
