@@ -44,6 +44,85 @@ class MeshPart:
     color_index: np.ndarray = None  # (T, 3) int32 into colors
 
 
+class _Fan:
+    """A mesh's fan triangulation in face-vertex ("corner") index space: the triangles of a
+    face whose corners start at s are (s, s+k, s+k+1), k = 1..n-2, the last two swapped for a
+    leftHanded mesh, so that they are counter-clockwise front in object space (`rewind` swaps
+    them again under a mirroring transform). Index arithmetic in int32: half the memory of
+    NumPy's default on million-face meshes.
+
+    `indices` (T, 3) are the triangles' point indices and `face` (T,) their faces. Corner
+    indices (`corners`) are made when first asked for (faceVarying attributes, smooth
+    normals): a mesh whose attributes are per point, as dense meshes' are, never needs them."""
+
+    def __init__(self, counts: np.ndarray, fvi: np.ndarray, keep: np.ndarray,
+                 left_handed: bool):
+        self.face_count, self.corner_count = len(counts), len(fvi)
+        self._left_handed, self._rewound, self._corners = left_handed, False, None
+        if np.all(counts == 3) and keep.all():
+            # All triangles (the common case for dense meshes): corner c of face f is 3f + c.
+            self._face_start = None
+            self.tris_per_face = np.ones(len(counts), np.int32)
+            self.face = np.arange(len(counts), dtype=np.int32)
+            self.indices = fvi.reshape(-1, 3)
+            if left_handed:
+                self.indices = self.indices[:, [0, 2, 1]]
+            return
+        self._face_start = np.cumsum(counts, dtype=np.int32) - counts
+        self._all_kept = bool(keep.all())
+        self.tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
+        self.face = np.repeat(np.arange(len(counts), dtype=np.int32), self.tris_per_face)
+        # Point indices straight from the corners' arithmetic: corner s of each face is looked
+        # up once per face, s + k and s + k + 1 once per triangle.
+        second, third = (2, 1) if left_handed else (1, 2)
+        fanned = self.tris_per_face > 0
+        self.indices = np.empty((len(self.face), 3), np.int32)
+        self.indices[:, 0] = np.repeat(fvi[self._face_start[fanned]], self.tris_per_face[fanned])
+        middle = self._middle_corners()
+        self.indices[:, second] = np.take(fvi, middle)
+        self.indices[:, third] = np.take(fvi[1:], middle)  # fvi[s + k + 1]
+
+    def _middle_corners(self) -> np.ndarray:
+        """(T,) corner s + k of each triangle: k = t − (its face's first triangle) + 1."""
+        if self._all_kept:
+            # Each face has two corners more than triangles, so face f's first triangle is
+            # s − 2f, and s + k = t + 2f + 1: arithmetic on `face`, no further repeat.
+            middle = np.arange(1, len(self.face) + 1, dtype=np.int32)
+            middle += self.face
+            middle += self.face
+            return middle
+        first_tri = np.cumsum(self.tris_per_face, dtype=np.int32) - self.tris_per_face
+        return np.arange(len(self.face), dtype=np.int32) + np.repeat(
+            (self._face_start - first_tri + 1).astype(np.int32), self.tris_per_face)
+
+    def object_corners(self) -> np.ndarray:
+        """(T, 3) int32 corner indices, counter-clockwise front in object space."""
+        if self._face_start is None:
+            corners = np.arange(self.corner_count, dtype=np.int32).reshape(-1, 3)
+            return corners[:, [0, 2, 1]] if self._left_handed else corners
+        corners = np.empty((len(self.face), 3), np.int32)
+        second, third = (2, 1) if self._left_handed else (1, 2)
+        middle = self._middle_corners()
+        corners[:, second] = middle
+        middle += 1
+        corners[:, third] = middle
+        corners[:, 0] = np.repeat(self._face_start, self.tris_per_face)
+        return corners
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(T, 3) int32 corner indices in the triangles' winding (`indices` = fvi[corners])."""
+        if self._corners is None:
+            corners = self.object_corners()
+            self._corners = corners[:, [0, 2, 1]] if self._rewound else corners
+        return self._corners
+
+    def rewind(self) -> None:
+        """Reverse the triangles' winding (a mirroring transform's)."""
+        self.indices = self.indices[:, [0, 2, 1]]
+        self._rewound, self._corners = not self._rewound, None
+
+
 def fail(prim, attribute: str, message: str):
     """Raise a SceneError naming the prim, its layer and the attribute at fault."""
     raise SceneError(message, layer=_layer_of(prim), prim=str(prim.GetPath()), attribute=attribute)
@@ -54,23 +133,31 @@ def _layer_of(prim) -> str | None:
     return stack[0].layer.identifier if stack else None
 
 
-def rows_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """rows (N, 3) @ matrix (3, K) in float64 (see ROWS_PER_PRODUCT)."""
-    rows = np.asarray(rows, np.float64)
-    out = np.empty((len(rows), matrix.shape[1]), np.float64)
+def rows_times(rows: np.ndarray, matrix: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """rows (N, 3) @ matrix (3, K), computed in float64 (see ROWS_PER_PRODUCT) and returned in
+    `dtype`: a float32 result is the float64 product rounded, without a float64 array of all
+    N rows (each block is taken to float64, multiplied and rounded in turn)."""
+    out = np.empty((len(rows), matrix.shape[1]), dtype)
+    rounded = np.dtype(dtype) != np.float64
+    product = np.empty((ROWS_PER_PRODUCT, matrix.shape[1])) if rounded else None
     for start in range(0, len(rows), ROWS_PER_PRODUCT):
-        end = start + ROWS_PER_PRODUCT
-        np.matmul(rows[start:end], matrix, out=out[start:end])
+        block = np.asarray(rows[start:start + ROWS_PER_PRODUCT], np.float64)
+        rows_out = out[start:start + len(block)]
+        if rounded:
+            rows_out[:] = np.matmul(block, matrix, out=product[:len(block)])
+        else:
+            np.matmul(block, matrix, out=rows_out)
     return out
 
 
-def _normalize_rows(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit rows (zero where unusable) and a mask of the rows that had a finite, non-zero
-    length."""
+def _normalize_rows(v: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rows (zero where unusable; written to `out`, which may be `v`) and a mask of the
+    rows that had a finite, non-zero length."""
     length = np.sqrt(np.einsum("...i,...i->...", v, v))
     ok = np.isfinite(length) & (length > 0)
-    unit = v / np.where(ok, length, 1.0)[..., None]
-    if not ok.all():
+    everywhere = ok.all()
+    unit = np.divide(v, (length if everywhere else np.where(ok, length, 1.0))[..., None], out=out)
+    if not everywhere:
         unit[~ok] = 0.0
     return unit, ok
 
@@ -115,8 +202,6 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         bad = fvi[(fvi < 0) | (fvi >= len(points))][0]
         fail(prim, "faceVertexIndices", f"index {bad} out of range ({len(points)} points)")
 
-    # Fan triangulation in face-vertex ("corner") index space: (s, s+k, s+k+1), k = 1..n-2.
-    # Index arithmetic in int32: half the memory of NumPy's default on million-face meshes.
     keep = counts >= 3
     if np.any(~keep):
         diag.warn("faces with fewer than 3 vertices are skipped", str(prim.GetPath()))
@@ -125,37 +210,15 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         holes = np.asarray(holes, np.int64)
         keep[holes[(holes >= 0) & (holes < len(counts))]] = False
     left_handed = mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded
-    if np.all(counts == 3) and keep.all():
-        # All triangles (the common case for dense meshes): corner c of face f is 3f + c.
-        face = np.arange(len(counts), dtype=np.int32)
-        corners = np.arange(len(fvi), dtype=np.int32).reshape(-1, 3)
-        c0, c1, c2 = corners[:, 0], corners[:, 1], corners[:, 2]
-        tris_per_face = np.ones(len(counts), np.int32)
-        indices = fvi.reshape(-1, 3)
-        if left_handed:
-            c1, c2 = c2, c1
-            corners, indices = corners[:, [0, 2, 1]], indices[:, [0, 2, 1]]
-    else:
-        face_start = np.concatenate([[0], np.cumsum(counts, dtype=np.int32)[:-1]]).astype(np.int32)
-        tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
-        face = np.repeat(np.arange(len(counts), dtype=np.int32), tris_per_face)
-        first_tri = np.concatenate([[0], np.cumsum(tris_per_face, dtype=np.int32)[:-1]])
-        corners = np.empty((len(face), 3), np.int32)  # (T, 3) face-vertex indices
-        second, third = (2, 1) if left_handed else (1, 2)
-        corners[:, 0] = np.repeat(face_start, tris_per_face)
-        # Triangle t of its face: corner s + k, k = t − (the face's first triangle) + 1.
-        corners[:, second] = np.arange(len(face), dtype=np.int32) + np.repeat(
-            (face_start - first_tri + 1).astype(np.int32), tris_per_face)
-        corners[:, third] = corners[:, second] + 1
-        c0, c1, c2 = corners[:, 0], corners[:, 1], corners[:, 2]
-        indices = fvi[corners]                      # (T, 3) point indices
+    fan = _Fan(counts, fvi, keep, left_handed)
+    face, tris_per_face = fan.face, fan.tris_per_face
 
     m = world_from_object
     if np.linalg.det(m[:3, :3]) < 0:
         # A mirroring transform reverses the world-space winding; re-wind so that the side that
         # is front in object space stays front (the front normal maps by the inverse transpose).
-        corners = corners[:, [0, 2, 1]]
-        indices = indices[:, [0, 2, 1]]
+        fan.rewind()
+    indices = fan.indices
     if np.array_equal(m, np.eye(4)):
         world_points = points
     else:
@@ -169,25 +232,25 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
     scheme = mesh.GetSubdivisionSchemeAttr().Get(time)
     authored = None
     if scheme == UsdGeom.Tokens.none:
-        authored = _authored_normals(prim, mesh, time, counts, fvi, face, corners, len(points),
-                                     posed_normals, diag)
+        authored = _authored_normals(prim, mesh, time, fan, len(points), posed_normals, diag)
     elif _has_authored_normals(prim, mesh):
         diag.warn("authored normals on subdivision surfaces are ignored (USD: normals are for "
                   "subdivisionScheme none)", str(prim.GetPath()))
     if authored is None and scheme in SMOOTH_SCHEMES:
         # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
         # triangles' cross products, front-wound) to each of its vertices.
-        o0, o1, o2 = (points[fvi[c]] for c in (c0, c1, c2))
+        o0, o1, o2 = (points[fvi[c]] for c in fan.object_corners().T)
         face_area = _sum_rows(face, np.cross(o1 - o0, o2 - o0), len(counts))
         rendered = keep & (tris_per_face > 0)
         face_of_corner = np.repeat(np.arange(len(counts)), counts)
         used = rendered[face_of_corner]
         vertex_sum = _sum_rows(fvi[used], face_area[face_of_corner[used]], len(points))
-        authored = (_normalize_rows(vertex_sum)[0], fvi[corners])
+        authored = (_normalize_rows(vertex_sum)[0], indices)
     if authored is not None:
         values, normal_index = authored
         normal_from_object = np.linalg.inv(m[:3, :3]).T
-        normals, ok = _normalize_rows(rows_times(values, normal_from_object.T).astype(np.float32))
+        normals = rows_times(values, normal_from_object.T, np.float32)
+        normals, ok = _normalize_rows(normals, out=normals)
         bad = None if ok.all() else ~ok[normal_index]
         if bad is not None and bad.any():
             # A zero-length normal is replaced by the face normal of each triangle using it.
@@ -200,29 +263,33 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         flat = False
     else:
         normals = ng
-        normal_index = np.repeat(np.arange(len(ng))[:, None], 3, axis=1)
         flat = True
 
-    face_material = np.full(len(counts), material_row, np.int32)
-    for faces, row in subset_rows:
-        faces = faces[(faces >= 0) & (faces < len(counts))]
-        face_material[faces] = row
+    if subset_rows:
+        face_material = np.full(len(counts), material_row, np.int32)
+        for faces, row in subset_rows:
+            faces = faces[(faces >= 0) & (faces < len(counts))]
+            face_material[faces] = row
+        tri_material = face_material[face]
+    else:  # one row for every triangle: a read-only view, written once into the Scene's table
+        tri_material = np.broadcast_to(np.int32(material_row), (len(face),))
     read = {}
     for slot, name in (primvars or {}).items():
-        found = _primvar_values(prim, time, name, counts, fvi, face, corners, len(points), diag)
+        found = _primvar_values(prim, time, name, fan, len(points), diag)
         if found is not None:
             read[slot] = found
-    colors, color_index = (_display_colors(prim, time, counts, fvi, face, corners, len(points),
-                                           diag) if display_colors else (None, None))
+    colors, color_index = (_display_colors(prim, time, fan, len(points), diag)
+                           if display_colors else (None, None))
     keep_tris = slice(None) if nondegenerate.all() else nondegenerate
     if flat:  # face normals of dropped triangles are not needed either
         normals = normals[keep_tris]
-        normal_index = np.repeat(np.arange(len(normals))[:, None], 3, axis=1)
+        normal_index = np.repeat(np.arange(len(normals), dtype=np.int32)[:, None], 3, axis=1)
     else:
         normal_index = normal_index[keep_tris]
     return MeshPart(points=world_points, indices=indices[keep_tris].astype(np.int32, copy=False),
-                    normals=normals.astype(np.float32), normal_index=normal_index.astype(np.int32, copy=False),
-                    face_material=face_material[face][keep_tris],
+                    normals=normals.astype(np.float32, copy=False),
+                    normal_index=normal_index.astype(np.int32, copy=False),
+                    face_material=tri_material[keep_tris],
                     double_sided=bool(mesh.GetDoubleSidedAttr().Get(time)), flat=flat,
                     primvars={slot: (values, index[keep_tris])
                               for slot, (values, index) in read.items()},
@@ -230,34 +297,33 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
                     color_index=None if color_index is None else color_index[keep_tris])
 
 
-def _display_colors(prim, time, counts, fvi, face, corners, n_points, diag):
+def _display_colors(prim, time, fan, n_points, diag):
     """primvars:displayColor per triangle corner, any interpolation: (values, index)."""
     primvar = UsdGeom.Gprim(prim).GetDisplayColorPrimvar()
     values = np.asarray(primvar.ComputeFlattened(time), np.float32).reshape(-1, 3)
-    index, needed = _interpolated_index(primvar.GetInterpolation(), counts, fvi, face, corners,
-                                        n_points)
+    index, needed = _interpolated_index(primvar.GetInterpolation(), fan, n_points)
     if index is None or len(values) < needed or not np.all(np.isfinite(values)):
         diag.warn("malformed primvars:displayColor: its first value is used",
                   str(prim.GetPath()))
-        return values[:1], np.zeros_like(corners, dtype=np.int32)
+        return values[:1], np.zeros((len(fan.face), 3), np.int32)
     return values, index.astype(np.int32)
 
 
-def _interpolated_index(interpolation, counts, fvi, face, corners, n_points):
-    """Per triangle corner, the index into a primvar's values for its interpolation, and the
-    number of values it needs; None for an unknown interpolation."""
+def _interpolated_index(interpolation, fan, n_points):
+    """Per triangle corner of `fan` (`_Fan`), the index into a primvar's values for its
+    interpolation, and the number of values it needs; None for an unknown interpolation."""
     if interpolation in ("vertex", "varying"):
-        return fvi[corners], n_points
+        return fan.indices, n_points
     if interpolation == "faceVarying":
-        return corners, len(fvi)
+        return fan.corners, fan.corner_count
     if interpolation == "uniform":
-        return np.repeat(face[:, None], 3, axis=1), len(counts)
+        return np.repeat(fan.face[:, None], 3, axis=1), fan.face_count
     if interpolation == "constant":
-        return np.zeros_like(corners), 1
+        return np.zeros((len(fan.face), 3), np.int32), 1
     return None, None
 
 
-def _primvar_values(prim, time, name, counts, fvi, face, corners, n_points, diag):
+def _primvar_values(prim, time, name, fan, n_points, diag):
     """A primvar a material source reads (a number or a vector of up to 4), as (values (V, 4)
     float32, index (T, 3)), or None with a warning when it is missing or malformed."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
@@ -268,8 +334,7 @@ def _primvar_values(prim, time, name, counts, fvi, face, corners, n_points, diag
         return None
     values = np.asarray(values)
     values = values.reshape(len(values), -1) if values.ndim >= 1 and len(values) else values
-    index, needed = _interpolated_index(primvar.GetInterpolation(), counts, fvi, face, corners,
-                                        n_points)
+    index, needed = _interpolated_index(primvar.GetInterpolation(), fan, n_points)
     if values.ndim != 2 or not 1 <= values.shape[1] <= 4 or values.dtype.kind not in "fiub" \
             or index is None or len(values) < needed or not np.all(np.isfinite(values)):
         diag.warn(f"malformed primvars:{name} is ignored (the reader's fallback is used)",
@@ -285,10 +350,11 @@ def _has_authored_normals(prim, mesh) -> bool:
     return bool(primvar and primvar.HasAuthoredValue()) or mesh.GetNormalsAttr().HasAuthoredValue()
 
 
-def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, posed, diag):
+def _authored_normals(prim, mesh, time, fan, n_points, posed, diag):
     """Authored normals as (object-space values (Q, 3), index (T, 3) per triangle corner), or
     None. primvars:normals wins over the normals attribute; `posed` replaces the winner's
-    values (a skinned mesh's, flattened)."""
+    values (a skinned mesh's, flattened). The values are USD's own array where they can be
+    (float32, read-only): `rows_times` takes them to float64 block by block."""
     primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("normals")
     if primvar and primvar.HasAuthoredValue():
         values, interpolation, attribute = (
@@ -307,8 +373,8 @@ def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, po
         diag.warn(f"{attribute} that are not an array of 3-vectors are ignored",
                   str(prim.GetPath()))
         return None
-    expected = {"vertex": n_points, "varying": n_points, "faceVarying": len(fvi),
-                "uniform": len(counts), "constant": 1}.get(interpolation)
+    expected = {"vertex": n_points, "varying": n_points, "faceVarying": fan.corner_count,
+                "uniform": fan.face_count, "constant": 1}.get(interpolation)
     if expected is None or len(values) < expected:
         needs = "an unknown interpolation" if expected is None else f"needs {expected}"
         diag.warn(f"{attribute} with {len(values)} values for {interpolation} interpolation "
@@ -316,14 +382,14 @@ def _authored_normals(prim, mesh, time, counts, fvi, face, corners, n_points, po
         return None
     if not np.all(np.isfinite(values)):
         fail(prim, attribute, "has NaN or infinite values")
-    values = values[:expected].astype(np.float64)
+    values = values[:expected]
     if interpolation in ("vertex", "varying"):
-        return values, fvi[corners]
+        return values, fan.indices
     if interpolation == "faceVarying":
-        return values, corners
+        return values, fan.corners
     if interpolation == "uniform":
-        return values, np.repeat(face[:, None], 3, axis=1)
-    return values, np.zeros_like(corners)
+        return values, np.repeat(fan.face[:, None], 3, axis=1)
+    return values, np.zeros((len(fan.face), 3), np.int32)
 
 
 def transform_part(part, world_from_part: np.ndarray):
