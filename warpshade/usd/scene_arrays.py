@@ -98,11 +98,15 @@ def concatenate_meshes(parts, part_prims, origin, mesh_count=None,
 
 def _stacked(arrays, offsets, dtype) -> np.ndarray:
     """(N, 3) arrays one after the other, each plus its offset, in `dtype`: what
-    np.concatenate of each `a + offset` gives, without the copies in between."""
+    np.concatenate of each `a + offset` gives, each sum written straight into its rows (no
+    array in between). Index offsets are added in `dtype` (int32: the same sums as in
+    int64, cast); float offsets in float64, as a float64 `a + offset` rounds to `dtype`."""
     out = np.empty((sum(len(a) for a in arrays), 3), dtype)
     start = 0
     for a, offset in zip(arrays, offsets):
-        out[start:start + len(a)] = a + offset
+        if out.dtype.kind in "iu":
+            offset = out.dtype.type(offset)
+        np.add(a, offset, out=out[start:start + len(a)], casting="unsafe")
         start += len(a)
     return out
 
