@@ -8,6 +8,7 @@ local-to-world matrix.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 from pxr import UsdGeom
@@ -63,44 +64,56 @@ class _Fan:
             # All triangles (the common case for dense meshes): corner c of face f is 3f + c.
             self._face_start = None
             self.tris_per_face = np.ones(len(counts), np.int32)
-            self.face = np.arange(len(counts), dtype=np.int32)
             self.indices = fvi.reshape(-1, 3)
             if left_handed:
                 self.indices = self.indices[:, [0, 2, 1]]
             return
-        self._face_start = np.cumsum(counts, dtype=np.int32) - counts
+        self._face_start = np.cumsum(counts, dtype=np.int32)
+        self._face_start -= counts
         self._all_kept = bool(keep.all())
-        self.tris_per_face = np.where(keep, counts - 2, 0).astype(np.int32)
-        self.face = np.repeat(np.arange(len(counts), dtype=np.int32), self.tris_per_face)
+        self.tris_per_face = counts - 2
+        if not self._all_kept:
+            self.tris_per_face[~keep] = 0
         # Point indices straight from the corners' arithmetic: corner s of each face is looked
         # up once per face, s + k and s + k + 1 once per triangle.
         second, third = (2, 1) if left_handed else (1, 2)
-        fanned = self.tris_per_face > 0
-        self.indices = np.empty((len(self.face), 3), np.int32)
-        self.indices[:, 0] = np.repeat(fvi[self._face_start[fanned]], self.tris_per_face[fanned])
+        starts, repeats = self._face_start, self.tris_per_face
+        if not self._all_kept:  # a skipped face's start may lie past the last corner
+            fanned = repeats > 0
+            starts, repeats = starts[fanned], repeats[fanned]
         middle = self._middle_corners()
+        self.indices = np.empty((len(middle), 3), np.int32)
+        self.indices[:, 0] = np.repeat(fvi[starts], repeats)
         self.indices[:, second] = np.take(fvi, middle)
         self.indices[:, third] = np.take(fvi[1:], middle)  # fvi[s + k + 1]
+
+    @functools.cached_property
+    def face(self) -> np.ndarray:
+        """(T,) int32 the face of each triangle."""
+        faces = np.arange(self.face_count, dtype=np.int32)
+        return faces if self._face_start is None else np.repeat(faces, self.tris_per_face)
 
     def _middle_corners(self) -> np.ndarray:
         """(T,) corner s + k of each triangle: k = t − (its face's first triangle) + 1."""
         if self._all_kept:
             # Each face has two corners more than triangles, so face f's first triangle is
-            # s − 2f, and s + k = t + 2f + 1: arithmetic on `face`, no further repeat.
-            middle = np.arange(1, len(self.face) + 1, dtype=np.int32)
-            middle += self.face
-            middle += self.face
+            # s − 2f, and s + k = t + 2f + 1.
+            middle = np.repeat(np.arange(1, 2 * self.face_count, 2, dtype=np.int32),
+                               self.tris_per_face)
+            middle += np.arange(len(middle), dtype=np.int32)
             return middle
-        first_tri = np.cumsum(self.tris_per_face, dtype=np.int32) - self.tris_per_face
-        return np.arange(len(self.face), dtype=np.int32) + np.repeat(
-            (self._face_start - first_tri + 1).astype(np.int32), self.tris_per_face)
+        first_tri = np.cumsum(self.tris_per_face, dtype=np.int32)
+        triangles = int(first_tri[-1])
+        first_tri -= self.tris_per_face
+        return np.arange(triangles, dtype=np.int32) + np.repeat(
+            self._face_start - first_tri + 1, self.tris_per_face)
 
     def object_corners(self) -> np.ndarray:
         """(T, 3) int32 corner indices, counter-clockwise front in object space."""
         if self._face_start is None:
             corners = np.arange(self.corner_count, dtype=np.int32).reshape(-1, 3)
             return corners[:, [0, 2, 1]] if self._left_handed else corners
-        corners = np.empty((len(self.face), 3), np.int32)
+        corners = np.empty((len(self.indices), 3), np.int32)
         second, third = (2, 1) if self._left_handed else (1, 2)
         middle = self._middle_corners()
         corners[:, second] = middle
@@ -211,7 +224,6 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         keep[holes[(holes >= 0) & (holes < len(counts))]] = False
     left_handed = mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded
     fan = _Fan(counts, fvi, keep, left_handed)
-    face, tris_per_face = fan.face, fan.tris_per_face
 
     m = world_from_object
     if np.linalg.det(m[:3, :3]) < 0:
@@ -240,8 +252,8 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
         # triangles' cross products, front-wound) to each of its vertices.
         o0, o1, o2 = (points[fvi[c]] for c in fan.object_corners().T)
-        face_area = _sum_rows(face, np.cross(o1 - o0, o2 - o0), len(counts))
-        rendered = keep & (tris_per_face > 0)
+        face_area = _sum_rows(fan.face, np.cross(o1 - o0, o2 - o0), len(counts))
+        rendered = keep & (fan.tris_per_face > 0)
         face_of_corner = np.repeat(np.arange(len(counts)), counts)
         used = rendered[face_of_corner]
         vertex_sum = _sum_rows(fvi[used], face_area[face_of_corner[used]], len(points))
@@ -270,9 +282,9 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         for faces, row in subset_rows:
             faces = faces[(faces >= 0) & (faces < len(counts))]
             face_material[faces] = row
-        tri_material = face_material[face]
+        tri_material = face_material[fan.face]
     else:  # one row for every triangle: a read-only view, written once into the Scene's table
-        tri_material = np.broadcast_to(np.int32(material_row), (len(face),))
+        tri_material = np.broadcast_to(np.int32(material_row), (len(indices),))
     read = {}
     for slot, name in (primvars or {}).items():
         found = _primvar_values(prim, time, name, fan, len(points), diag)
@@ -305,7 +317,7 @@ def _display_colors(prim, time, fan, n_points, diag):
     if index is None or len(values) < needed or not np.all(np.isfinite(values)):
         diag.warn("malformed primvars:displayColor: its first value is used",
                   str(prim.GetPath()))
-        return values[:1], np.zeros((len(fan.face), 3), np.int32)
+        return values[:1], np.zeros(fan.indices.shape, np.int32)
     return values, index.astype(np.int32)
 
 
@@ -319,7 +331,7 @@ def _interpolated_index(interpolation, fan, n_points):
     if interpolation == "uniform":
         return np.repeat(fan.face[:, None], 3, axis=1), fan.face_count
     if interpolation == "constant":
-        return np.zeros((len(fan.face), 3), np.int32), 1
+        return np.zeros(fan.indices.shape, np.int32), 1
     return None, None
 
 
@@ -389,7 +401,7 @@ def _authored_normals(prim, mesh, time, fan, n_points, posed, diag):
         return values, fan.corners
     if interpolation == "uniform":
         return values, np.repeat(fan.face[:, None], 3, axis=1)
-    return values, np.zeros((len(fan.face), 3), np.int32)
+    return values, np.zeros(fan.indices.shape, np.int32)
 
 
 def transform_part(part, world_from_part: np.ndarray):
