@@ -157,8 +157,9 @@ class Geometry:
         self._part_indices = [None] * len(rows)  # the meshes point into these arrays
 
         def build(k: int) -> wp.Mesh:
-            # Gathering a part's corners runs here too: NumPy's indexing releases the GIL.
-            part = indices if len(rows) == 1 else indices[rows[k]]
+            # Gathering a part's corners runs here too: NumPy's take releases the GIL (and
+            # copies whole rows, over twice as fast as indexing with an array).
+            part = indices if len(rows) == 1 else np.take(indices, rows[k], axis=0)
             self._part_indices[k] = device_array(part, wp.int32)
             return wp.Mesh(points=self._points, indices=self._part_indices[k],
                            bvh_constructor=self.bvh_constructor, bvh_leaf_size=BVH_LEAF_SIZE)
@@ -175,7 +176,7 @@ class Geometry:
         self._collapse_wide()
         data.meshes = wp.array(np.array([m.id for m in self.meshes], np.uint64), dtype=wp.uint64,
                                device=DEVICE)
-        data.mesh_rows = wp.array(np.concatenate(rows), dtype=wp.int32, device=DEVICE)
+        data.mesh_rows = device_array(np.concatenate(rows), wp.int32)
         data.mesh_row_base = wp.array(np.cumsum([0] + [len(r) for r in rows[:-1]],
                                                 dtype=np.int32), dtype=wp.int32, device=DEVICE)
 
@@ -227,9 +228,13 @@ class Geometry:
 def device_array(a: np.ndarray, dtype) -> wp.array:
     """`a` as a Warp array of `dtype` (multi-column arrays flattened for scalar dtypes). On
     the CPU device a contiguous array is shared, not copied; an index array broadcast from
-    one row (every corner at entry 0, no mesh has the attribute) becomes zeros."""
+    one row (every corner at entry 0, no mesh has the attribute) becomes zeros: on the CPU
+    NumPy's (calloc: pages the operating system maps as zeros when first read, none written
+    here, where wp.zeros writes every byte)."""
     if dtype == wp.int32 and a.ndim > 1 and a.size and a.strides[0] == 0 and not a[0].any():
-        return wp.zeros(a.size, dtype=dtype, device=DEVICE)
+        if DEVICE != "cpu":
+            return wp.zeros(a.size, dtype=dtype, device=DEVICE)
+        a = np.zeros(a.size, np.int32)
     if dtype == wp.int32 or dtype == wp.float32:
         a = a.reshape(-1)
     return wp.array(np.ascontiguousarray(a), dtype=dtype, device=DEVICE,
@@ -241,15 +246,19 @@ def _halves(points: np.ndarray, indices: np.ndarray, box=None):
     upper; default: the points' box): ([rows below, rows above], axis, split value)."""
     lo, hi = point_bounds(points) if box is None else box
     axis = int(np.argmax(hi - lo))
-    column = points[:, axis]
-    centroid = column[indices[:, 0]] + column[indices[:, 1]] + column[indices[:, 2]]
+    # Three times the centroid, summed corner by corner in the points' dtype, in one array
+    # (the column taken out of the interleaved points once, for the gathers).
+    column = np.ascontiguousarray(points[:, axis])
+    centroid = np.take(column, indices[:, 0])
+    centroid += np.take(column, indices[:, 1])
+    centroid += np.take(column, indices[:, 2])
     half = len(centroid) // 2
     split = np.partition(centroid, half)[half]
     below = centroid < split
     if not below.any() or below.all():  # all centroids equal along the axis
         below = np.arange(len(centroid)) < half
-    return ([np.flatnonzero(below).astype(np.int32), np.flatnonzero(~below).astype(np.int32)],
-            axis, float(split) / 3.0)
+    rows = np.arange(len(centroid), dtype=np.int32)
+    return [rows[below], rows[~below]], axis, float(split) / 3.0
 
 
 def _parts(points: np.ndarray, indices: np.ndarray):
