@@ -91,18 +91,34 @@ def test_interrupted_render_leaves_the_destination_untouched(tmp_path, sig):
 
 @pytest.mark.parametrize("delay", [0.1, 0.25, 0.4, 0.6, 0.9])
 def test_ctrl_c_while_the_command_starts_ends_with_one_line(tmp_path, delay):
-    """Ctrl-C while Python, USD and Warp load (the first second or so). USD's module loader
+    """Ctrl-C while USD and Warp load (the first second or so). USD's module loader
     turns an interrupt into a warning and loads on, so without care the render would finish
     and write its file as though nothing was pressed."""
     out = tmp_path / "frame.exr"
+    started = time.monotonic()
     proc = subprocess.Popen([*COMMAND, "-o", str(out), "-q"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True,
                             preexec_fn=ctrl_c_as_at_a_terminal)
-    time.sleep(delay)
+    # Not before USD's library loads: until the command's first lines run (Python's own start-up,
+    # some 0.05 s, longer on a busy machine) Ctrl-C ends it as any Python program.
+    wait_until_mapped(proc, "libusd")
+    time.sleep(max(0.0, delay - (time.monotonic() - started)))
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert (proc.returncode, err) == (130, "warpshade: interrupted\n")
     assert os.listdir(tmp_path) == []
+
+
+def wait_until_mapped(proc, library: str, timeout: float = 60) -> None:
+    """Wait until the process has loaded a shared library whose file name holds `library`."""
+    deadline = time.monotonic() + timeout
+    while True:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, f"{library} not loaded in {timeout}s"
+        with open(f"/proc/{proc.pid}/maps") as maps:
+            if library in maps.read():
+                return
+        time.sleep(0.005)
 
 
 def test_cancel_stops_between_tiles():
