@@ -1,12 +1,44 @@
 """What importing warpshade loads: a pipeline that imports it, or its public names, and never
 renders loads neither USD nor Warp nor NumPy (they load when a stage is opened or rendered, and
-still do)."""
+still do); and what rendering loads: the readers and kernel functions of the features the stage
+has, not those of the features it lacks."""
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
 
 HEAVY = ("pxr", "warp", "numpy")
+# The modules of features a stage of meshes lacks: Points and BasisCurves, tet meshes,
+# skinning (and UsdSkel), Radiance pictures and the semantic AOV's labels (UsdSemantics).
+FEATURE_MODULES = ("warpshade.usd.points", "warpshade.usd.curves", "warpshade.usd.tet_meshes",
+                   "warpshade.usd.skinning", "pxr.UsdSkel", "warpshade.usd.rgbe",
+                   "pxr.UsdSemantics")
+# A lit quad seen by a camera; `{more}` adds prims.
+STAGE = """#usda 1.0
+def Camera "Cam"
+{{
+    double3 xformOp:translate = (0, 0, 5)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}}
+def Mesh "Quad"
+{{
+    int[] faceVertexCounts = [4]
+    int[] faceVertexIndices = [0, 1, 2, 3]
+    point3f[] points = [(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)]
+}}
+def DistantLight "Sun"
+{{
+}}
+{more}
+"""
+# Renders the stage given on the command line, then prints the FEATURE_MODULES loaded.
+RENDER = f"""
+import sys
+from warpshade.cli import main
+assert main(["render", sys.argv[1], "-o", sys.argv[2], "--res", "16x12", "-q"]) == 0
+print(sorted(set(sys.modules) & set({FEATURE_MODULES!r})))
+"""
 
 # Prints the heavy top-level packages loaded after each step, one line a step.
 CHECK = f"""
@@ -35,3 +67,18 @@ def test_importing_warpshade_and_its_public_names_loads_no_usd_warp_or_numpy():
                    "[]",                  # its public names, usd, a RenderSettings
                    "['pxr']",             # opening a stage loads USD alone
                    "['numpy', 'pxr', 'warp']"]  # the camera's matrices are Warp's
+
+
+def feature_modules_loaded(tmp_path, more: str = "") -> list[str]:
+    stage = tmp_path / "stage.usda"
+    stage.write_text(STAGE.format(more=more))
+    return ast.literal_eval(subprocess.run([sys.executable, "-c", RENDER, str(stage),
+                                            str(tmp_path / "out.exr")], capture_output=True,
+                                           text=True, timeout=600, check=True).stdout)
+
+
+def test_rendering_meshes_loads_no_module_of_a_feature_the_stage_lacks(tmp_path):
+    assert feature_modules_loaded(tmp_path) == []
+    # A stage with points loads their reader (so the names above are modules that load).
+    points = 'def Points "Dots"\n{\n    point3f[] points = [(0, 0, 1)]\n}'
+    assert feature_modules_loaded(tmp_path, points) == ["warpshade.usd.points"]

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from pxr import UsdSemantics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +44,8 @@ class SemanticLabels:
 
     def label(self, prim) -> str | None:
         """The first label of the nearest labelled prim, `prim` itself or an ancestor."""
+        from pxr import UsdSemantics  # only for a render that asks for the semantic AOV
+
         path = str(prim.GetPath())
         if path not in self._nearest:
             own = None

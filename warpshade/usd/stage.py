@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade, UsdSkel
+from pxr import Sdf, Tf, Usd, UsdGeom, UsdRender, UsdShade
 
 from ..errors import SceneError
 from ..scene import Camera, Scene
@@ -17,24 +17,24 @@ from ..settings import DEFAULT_LIGHT_SAMPLES, DEFAULT_LIGHT_UNITS, RenderSetting
 from . import camera as cameras
 from .consistency import READ_ERRORS, prim_problem
 from .diagnostics import Diagnostics, log, usd_diagnostics
-from .curves import read_basis_curves
 from .geometry import MeshPart, read_mesh, transform_part
 from .lights import LightCollector, is_light
 from .materials import MaterialTable
 from .opening import first_line
-from .points import read_points
 from .round_cones import move_part, pack
 from .scene_arrays import (concatenate_meshes, instance_arrays, instance_bounds, shape_arrays,
                            world_bounds)
 from .semantics import SemanticLabels
 from .shapes import SHAPE_TYPES, read_shape
-from .skinning import Skinning
-from .tet_meshes import read_tet_mesh
 
 # The one warning for every prim skipped for its inconsistent data (docs/contract.md).
 BROKEN_PRIMS = "prims with inconsistent data are skipped"
-# Gprims drawn as round cones (round_cones.py), with their readers.
-ROUND_CONE_READERS = ((UsdGeom.Points, read_points), (UsdGeom.BasisCurves, read_basis_curves))
+# Gprims drawn as round cones (round_cones.py); their readers (`points`, `curves`) load with
+# the first one met, as the readers of tet meshes (`tet_meshes`) and skinned meshes
+# (`skinning`) do: a stage of plain meshes never loads them.
+ROUND_CONE_TYPES = (UsdGeom.Points, UsdGeom.BasisCurves)
+# UsdSkel's schemas, named: `prim.IsA(UsdSkel.Root)` would load UsdSkel for every stage.
+SKEL_ROOT, SKEL_BINDING_API = "SkelRoot", "SkelBindingAPI"
 # A prototype used at least this often is kept once and placed per instance (two levels);
 # below it, instances are flattened into the one world-space BVH.
 TWO_LEVEL_MIN_USES = 2
@@ -173,7 +173,7 @@ class _Traversal:
         self.xforms = UsdGeom.XformCache(time)
         self.materials = MaterialTable(time, diag)
         self.lights = LightCollector(time, settings.shadows, diag)
-        self.skinning = Skinning(time, self.xforms, diag)
+        self._skinning = None  # `skinning()`: made at the first SkelRoot or bound mesh
         self.semantics = SemanticLabels(settings, time, diag)  # read if the AOV is asked for
         self.mesh_parts, self.shape_parts, self.prim_paths, self.part_prims = [], [], [], []
         self.round_parts = []  # (RoundConePart, prim index): Points and BasisCurves
@@ -186,6 +186,14 @@ class _Traversal:
         self._proto_index: dict[str, int] = {}
         self._proto_meshes: dict = {}
         self._proto_uses: dict[str, int] = {}
+
+    def skinning(self):
+        """The walk's `skinning.Skinning`, made on first use."""
+        if self._skinning is None:
+            from .skinning import Skinning
+
+            self._skinning = Skinning(self.time, self.xforms, self.diag)
+        return self._skinning
 
     def world(self, prim) -> np.ndarray:
         return np.array(self.xforms.GetLocalToWorldTransform(prim), np.float64).T
@@ -240,8 +248,8 @@ class _Traversal:
             if imageable.ComputePurpose() not in self.purposes:
                 iterator.PruneChildren()  # so is a guide or proxy purpose
                 return
-        if prim.IsA(UsdSkel.Root):
-            self.skinning.add_root(prim)  # its skinned meshes are posed as they are read
+        if prim.IsA(SKEL_ROOT):
+            self.skinning().add_root(prim)  # its skinned meshes are posed as they are read
         if prim.IsInstance() and to_world is None and self._native_instance(prim):
             iterator.PruneChildren()  # drawn by two levels
         elif prim.IsA(UsdGeom.PointInstancer):
@@ -250,7 +258,7 @@ class _Traversal:
         elif prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.TetMesh) \
                 or any(prim.IsA(t) for t in SHAPE_TYPES):
             self._gprim(prim, to_world, instance)
-        elif any(prim.IsA(t) for t, _ in ROUND_CONE_READERS):
+        elif any(prim.IsA(t) for t in ROUND_CONE_TYPES):
             self._round_cones(prim, to_world, instance)
         elif prim.IsA(UsdGeom.Gprim):
             self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
@@ -292,7 +300,11 @@ class _Traversal:
         when its data is inconsistent."""
         try:
             if prim.IsA(UsdGeom.Mesh):
-                posed = self.skinning.pose(prim, world)
+                # Skinned: a target of a SkelRoot met, or bound (its root is found above it);
+                # a stage with neither never makes a `Skinning`.
+                posed = None
+                if self._skinning is not None or prim.HasAPI(SKEL_BINDING_API):
+                    posed = self.skinning().pose(prim, world)
                 if posed is not None:
                     world = posed.world_from_object
                 row, subset_rows = rows[0], rows[1:]
@@ -309,6 +321,8 @@ class _Traversal:
                                  colors, posed)
                 return part if part is not None and len(part.indices) else None
             if prim.IsA(UsdGeom.TetMesh):
+                from .tet_meshes import read_tet_mesh
+
                 return read_tet_mesh(prim, self.time, world, rows[0], self.diag)
             return read_shape(prim, self.time, world, rows[0])
         except SceneError as error:
@@ -355,7 +369,10 @@ class _Traversal:
         row = self.materials.for_prim(prim)
         key = ("round cones", str(prim.GetPath()), row)
         if key not in self._read_parts:
-            read = next(r for t, r in ROUND_CONE_READERS if prim.IsA(t))
+            if prim.IsA(UsdGeom.Points):
+                from .points import read_points as read
+            else:
+                from .curves import read_basis_curves as read
             self._read_parts[key] = read(prim, self.time, self.world(prim), row,
                                          self.materials.interpolates_display_color(row), self.diag)
         part = self._read_parts[key]
@@ -467,7 +484,7 @@ class _Traversal:
         if not proto or self._uses(proto) < TWO_LEVEL_MIN_USES:
             return False
         meshes = self._meshes_only(proto)
-        if not meshes or any(m.HasAPI(UsdSkel.BindingAPI) for m in meshes):
+        if not meshes or any(m.HasAPI(SKEL_BINDING_API) for m in meshes):
             return False  # skinned meshes are posed per instance, through its proxies
         world = self.world(prim)  # prototype prims are placed relative to the prototype root
         for mesh_prim in meshes:

@@ -21,7 +21,6 @@ import numpy as np
 from pxr import Ar, Sdf
 
 from ..scene import Textures
-from . import rgbe
 from .shader_graph import IDENTITY_2D, value
 
 WRAP_MODES = {"repeat": 0, "useMetadata": 0, "clamp": 1, "mirror": 2, "black": 3}
@@ -75,6 +74,8 @@ def load_image(resolved: str, color_space: str, data: bytes | None = None) -> np
     EXR and Radiance HDR (values as stored), 16-bit images (value / 65535) and float TIFFs are
     linear; 8-bit images are decoded from sRGB unless `color_space` is "raw". Raises OSError /
     ValueError with a message fit for a warning (no Python repr)."""
+    from . import rgbe  # as Pillow and OpenEXR: with the first image read
+
     data = read_asset(resolved) if data is None else data
     if data is None:
         raise OSError("cannot be opened")
