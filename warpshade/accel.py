@@ -7,7 +7,7 @@ Two queries, two names (pbrt's Intersect / IntersectP): `closest_hit` for camera
 returns a `Hit` (t, kind, primitive, barycentrics: what the surface record is made from, see
 `surface`), and `occluded` (any hit, stops at the first occluder) for shadow rays. Both are
 generated per scene feature set, so a scene without triangles or without shapes never tests
-them.
+them (nor, without shapes, loads their module).
 """
 from __future__ import annotations
 
@@ -21,7 +21,6 @@ import warp as wp
 from .runtime import DEVICE
 from .round_cones import RoundConeData, RoundConeTree, intersect_piece
 from .scene import Scene, point_bounds
-from .shapes import intersect_shape
 from .wide_bvh import WideBvh, WideHit, wide_any_hinted, wide_hit
 
 # cuBQL builds the blob of bench/ in 0.20 s against SAH's 0.52 s, and through the 8-wide
@@ -345,6 +344,11 @@ def make_queries(features: TraceFeatures):
     """Build (closest_hit, occluded) Warp functions specialised for `features`."""
     TRIANGLES, SHAPES, INSTANCES = features.triangles, features.shapes, features.instances
     ROUND_CONES = features.round_cones
+    # The analytic shapes' functions load with the first kernel that traces shapes. Without
+    # them the name stays unbound: Warp compiles no untaken `wp.static` branch and leaves a
+    # name bound to nothing out of the kernel's hash.
+    if SHAPES:
+        from .shapes import intersect_shape
 
     @wp.func
     def triangle_hit(row: int, instance: int, t: float, u: float, v: float) -> Hit:

@@ -24,7 +24,6 @@ from .accel import (HIT_ROUND_CONE, HIT_SHAPE, HIT_TRIANGLE, GeometryData, Hit, 
 from .materials import Corners, MaterialData, Primvars, preview_inputs
 from .round_cones import piece_color, piece_normal, piece_parameter
 from .scene import Scene
-from .shapes import shape_normal
 from .textures import TextureData
 
 
@@ -133,6 +132,8 @@ def make_surface(trace: TraceFeatures, textures: bool):
     """The Warp function turning a closest hit into its `Surface`, for the kernel's features."""
     TRIANGLES, SHAPES, SMOOTH = trace.triangles, trace.shapes, trace.smooth
     INSTANCES, TEXTURES, ROUND_CONES = trace.instances, textures, trace.round_cones
+    if SHAPES:  # else unbound, as in `accel.make_queries`: only shapes load `shapes`
+        from .shapes import shape_normal
 
     @wp.func
     def world_triangle(a: SurfaceData, row: int, u: float, v: float, s: Surface) -> Surface:

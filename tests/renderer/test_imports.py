@@ -9,11 +9,12 @@ import subprocess
 import sys
 
 HEAVY = ("pxr", "warp", "numpy")
-# The modules of features a stage of meshes lacks: Points and BasisCurves, tet meshes,
-# skinning (and UsdSkel), Radiance pictures and the semantic AOV's labels (UsdSemantics).
-FEATURE_MODULES = ("warpshade.usd.points", "warpshade.usd.curves", "warpshade.usd.tet_meshes",
-                   "warpshade.usd.skinning", "pxr.UsdSkel", "warpshade.usd.rgbe",
-                   "pxr.UsdSemantics")
+# The modules of features a stage of meshes lacks: analytic shapes (their Warp functions and
+# bounds), Points and BasisCurves, tet meshes, skinning (and UsdSkel), Radiance pictures and
+# the semantic AOV's labels (UsdSemantics).
+FEATURE_MODULES = ("warpshade.shapes", "warpshade.usd.points", "warpshade.usd.curves",
+                   "warpshade.usd.tet_meshes", "warpshade.usd.skinning", "pxr.UsdSkel",
+                   "warpshade.usd.rgbe", "pxr.UsdSemantics")
 # A lit quad seen by a camera; `{more}` adds prims.
 STAGE = """#usda 1.0
 def Camera "Cam"
@@ -79,6 +80,7 @@ def feature_modules_loaded(tmp_path, more: str = "") -> list[str]:
 
 def test_rendering_meshes_loads_no_module_of_a_feature_the_stage_lacks(tmp_path):
     assert feature_modules_loaded(tmp_path) == []
-    # A stage with points loads their reader (so the names above are modules that load).
-    points = 'def Points "Dots"\n{\n    point3f[] points = [(0, 0, 1)]\n}'
-    assert feature_modules_loaded(tmp_path, points) == ["warpshade.usd.points"]
+    # A stage with a sphere and points loads their modules (the names above are modules that
+    # load), the sphere's in its reader and its kernels.
+    more = 'def Sphere "Ball"\n{\n}\ndef Points "Dots"\n{\n    point3f[] points = [(0, 0, 1)]\n}'
+    assert feature_modules_loaded(tmp_path, more) == ["warpshade.shapes", "warpshade.usd.points"]

@@ -14,7 +14,6 @@ import numpy as np
 from pxr import UsdGeom
 
 from ..scene import SHAPE_CAPSULE, SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_PLANE, SHAPE_SPHERE
-from ..shapes import object_bounds
 from .geometry import fail
 
 
@@ -137,6 +136,8 @@ def read_shape(prim, time, world_from_object: np.ndarray, material_row: int) -> 
 def shape_world_bounds(part: ShapePart) -> tuple[np.ndarray, np.ndarray]:
     """World AABB of the shape's object-space box through its matrix (it encloses the shape
     under any affine transform)."""
+    from ..shapes import object_bounds  # with its Warp functions: only a stage with shapes
+
     lower, upper = object_bounds(part.kind, part.params)
     corners = np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T
     world = corners @ part.world_from_object[:3, :3].T + part.world_from_object[:3, 3]
