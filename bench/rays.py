@@ -88,6 +88,12 @@ def wide_kernels(wide):
             u_out[i] = h.u
             v_out[i] = h.v
 
+    # The renderer's shadow query, led by the hint of the last ray of its key (the rays come
+    # light by light, neighbouring pixels one after the other, so one key serves); a commit
+    # from before the hints has the plain any-hit query only.
+    HINTED = hasattr(wide, "wide_any_hinted")
+    wide_any_hinted = getattr(wide, "wide_any_hinted", None)
+
     @wp.kernel(module="unique", enable_backward=False)
     def occluded(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
                  root: int, parents: wp.array(dtype=wp.int32),
@@ -96,23 +102,12 @@ def wide_kernels(wide):
                  out: wp.array(dtype=int)):
         i = wp.tid()
         overflow = int(0)
-        out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i], overflow)
-
-    if hasattr(wide, "wide_any_hinted"):
-        # The renderer's shadow query: led by the hint of the last ray of its key. The rays
-        # come light by light, neighbouring pixels one after the other, so one key serves.
-        wide_any_hinted = wide.wide_any_hinted
-
-        @wp.kernel(module="unique", enable_backward=False)
-        def occluded(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
-                     root: int, parents: wp.array(dtype=wp.int32),
-                     hints: wp.array(dtype=wp.int32), origins: wp.array(dtype=wp.vec3),
-                     directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
-                     out: wp.array(dtype=int)):
-            i = wp.tid()
-            overflow = int(0)
+        if wp.static(HINTED):
             out[i] = wide_any_hinted(nodes, triangles, root, parents, hints, 0, origins[i],
                                      directions[i], t_max[i], overflow)
+        else:
+            out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i],
+                              overflow)
 
     return closest, occluded
 

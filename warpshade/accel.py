@@ -231,8 +231,6 @@ def device_array(a: np.ndarray, dtype) -> wp.array:
     NumPy's (calloc: pages the operating system maps as zeros when first read, none written
     here, where wp.zeros writes every byte)."""
     if dtype == wp.int32 and a.ndim > 1 and a.size and a.strides[0] == 0 and not a[0].any():
-        if DEVICE != "cpu":
-            return wp.zeros(a.size, dtype=dtype, device=DEVICE)
         a = np.zeros(a.size, np.int32)
     if dtype == wp.int32 or dtype == wp.float32:
         a = a.reshape(-1)

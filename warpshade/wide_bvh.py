@@ -218,8 +218,9 @@ def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
               splits: wp.array(dtype=wp.int8), binary_capacity: int,
               info: wp.array(dtype=wp.int32)):
     """Write part `mesh`'s wide nodes from `base` on (and each one's parent node, 0 for its
-    root), its leaf blocks and their rows from block `block_base` on; info = (node count, depth, block count, 1 if the binary tree has
-    more than `binary_capacity` nodes and nothing was written). `orders`, `costs` and
+    root), its leaf blocks and their rows from block `block_base` on; info = (node count,
+    depth, block count, 1 if the binary tree has more than `binary_capacity` nodes and nothing
+    was written). `orders`, `costs` and
     `splits` are the SAH collapse's scratch (binary_capacity, ·W and ·W entries)."""
     ...
 
@@ -228,7 +229,8 @@ def _collapse(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
 def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
                      scratch: wp.array(dtype=wp.int32), parents: wp.array(dtype=wp.int32),
                      base: int, root_width: int, triangles: wp.array(dtype=wp.float32),
-                     rows: wp.array(dtype=wp.int32), part_rows: wp.array(dtype=wp.int32), block_base: int,
+                     rows: wp.array(dtype=wp.int32), part_rows: wp.array(dtype=wp.int32),
+                     block_base: int,
                      orders: wp.array(dtype=wp.int32), costs: wp.array(dtype=wp.float32),
                      splits: wp.array(dtype=wp.int8), binary_capacity: int,
                      info: wp.array(dtype=wp.int32)):

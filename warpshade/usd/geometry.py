@@ -60,7 +60,8 @@ class _Fan:
                  left_handed: bool):
         self.face_count, self.corner_count = len(counts), len(fvi)
         self._left_handed, self._rewound, self._corners = left_handed, False, None
-        if np.all(counts == 3) and keep.all():
+        self._all_kept = bool(keep.all())
+        if np.all(counts == 3) and self._all_kept:
             # All triangles (the common case for dense meshes): corner c of face f is 3f + c.
             self._face_start = None
             self.tris_per_face = np.ones(len(counts), np.int32)
@@ -70,7 +71,6 @@ class _Fan:
             return
         self._face_start = np.cumsum(counts, dtype=np.int32)
         self._face_start -= counts
-        self._all_kept = bool(keep.all())
         self.tris_per_face = counts - 2
         if not self._all_kept:
             self.tris_per_face[~keep] = 0
