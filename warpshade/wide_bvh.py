@@ -18,10 +18,13 @@ tree's order into blocks of BLOCK (4) triangles whose corners lie side by side p
 so that a block is tested at once in 4-lane registers with the watertight ray-triangle test of
 `wp::intersect_ray_tri_woop`, operation for operation in each lane (its per-ray shear set up
 once per ray): a hit's t, barycentrics and normal are bit for bit those of
-`wp.mesh_query_ray`; only which of two triangles at exactly the same t is reported may differ.
-Closest-hit queries visit children near to far; any-hit queries in slot order (sorting costs
-more than it saves there); the renderer's shadow rays first walk the subtree where the last
-shadow ray of the same light was blocked (`wide_any_hinted`). `wp.Mesh` stays the reference
+`wp.mesh_query_ray`; only which of two triangles at exactly the same t is reported may differ
+(the wide queries report the lowest leaf slot among them, whatever order they visit the boxes
+in: TIE_SLACK). Closest-hit queries visit children near to far; any-hit queries in slot order
+(sorting costs more than it saves there); the renderer's shadow rays first walk the subtree
+where the last shadow ray of the same light was blocked (`wide_any_hinted`); its camera rays
+are traced in packets of PACKET coherent rays, one walk for the packet
+(`wide_closest_packet`, each ray's hit bit for bit `wide_closest`'s). `wp.Mesh` stays the reference
 the tests compare against, and the fallback for a tree too deep for the traversal's stack
 (`WideBvh.usable`), which never happens for the builders' depth-limited trees.
 
@@ -52,6 +55,18 @@ STACK_SIZE = 256
 MAX_DEPTH = STACK_SIZE // (WIDTH - 1)
 # Entries of a tree's any-hit hints (`wide_any_hinted`), a power of 2: keys wrap around it.
 HINTS = 4096
+# Rays of a packet (`wide_closest_packet`): 8 neighbouring pixels of a row.
+PACKET = 8
+# How far beyond a ray's best t, relative to it, the closest-hit queries still enter boxes: a
+# triangle at exactly the best t (a tie) is never culled by a box entry rounded past it, so
+# the lowest slot among equal t wins whatever order the boxes are visited in.
+TIE_SLACK = 2.0 ** -20
+_SLACK = f"{TIE_SLACK.hex()}f"
+# From how many rays of a packet on a leaf its triangles are tested one at a time, all rays
+# at once (fewer: ray by ray, a block of triangles at once).
+LEAF_RAYS = 3
+# From how many rays on a node every lane is tested (the rays going one way on every axis).
+ALL_RAYS = 5
 
 _COLLAPSE = """
     using namespace wp;
@@ -238,23 +253,15 @@ def _collapse_kernel(mesh: wp.uint64, nodes: wp.array(dtype=wp.float32),
               block_base, orders, costs, splits, binary_capacity, info)
 
 
-# The traversal, shared by the closest-hit and any-hit queries (each visits the children its
-# own way: CLOSEST_VISIT, ANY_VISIT): the ray's set-up, the block test and a node's box test.
-_TRAVERSE = """
+# What every query shares: the vector types, the slab's min and max, the prefetch, and the
+# block test for a ray's shear.
+_SHARED = """
     using namespace wp;
     const int W = %(width)d, SLOTS = %(slots)d, BLOCK_FLOATS = %(block_floats)d;
     typedef float fw __attribute__((ext_vector_type(%(width)d)));
     typedef int iw __attribute__((ext_vector_type(%(width)d)));
     const float* all = nodes.data;
     const float* blocks = triangles.data;
-    const vec3 d = mesh_query_ray_safe_dir(direction);
-    const float rx = 1.0f / d[0], ry = 1.0f / d[1], rz = 1.0f / d[2];
-    const int near_x = rx >= 0.0f ? 0 : W, near_y = ry >= 0.0f ? 2 * W : 3 * W;
-    const int near_z = rz >= 0.0f ? 4 * W : 5 * W;
-    const int far_x = near_x ^ W, far_y = near_y ^ W, far_z = near_z ^ W;
-    const fw ox = origin[0], oy = origin[1], oz = origin[2];
-    const fw irx = rx, iry = ry, irz = rz;
-    const fw zero = 0.0f;
     // The slab test's max and min as one instruction each (x86's maxps: the second operand
     // where either is NaN), not IEEE maxNum's NaN handling: no slab distance is NaN, as no
     // direction component is 0 (mesh_query_ray_safe_dir).
@@ -267,6 +274,95 @@ _TRAVERSE = """
         for (int k = 0; k < SLOTS * 4; k += 64)
             __builtin_prefetch(line + k);
     };
+    // A block's BLOCK triangles at once, lane by lane the same operations (so the same
+    // floats): the lanes that hit in [0, best) (or [0, best] if `inclusive`) as bits, with
+    // their t and barycentrics; the ray's shear (kx, ky, kz; Sx, Sy, Sz) and origin passed in.
+    typedef float fb __attribute__((ext_vector_type(%(block)d)));
+    typedef int ib __attribute__((ext_vector_type(%(block)d)));
+    typedef bool bb __attribute__((ext_vector_type(%(block)d)));
+    const int B = %(block)d;
+    auto lane_row = [](const float* block, int r) -> fb {
+        fb x;
+        __builtin_memcpy(&x, block + r * B, sizeof(fb));
+        return x;
+    };
+    auto diff_products = [](auto a, auto b, auto c, auto d) {  // wp::diff_product per lane
+        const auto cd = c * d;
+        const auto diff = __builtin_elementwise_fma(a, b, -cd);
+        const auto error = __builtin_elementwise_fma(-c, d, cd);
+        return diff + error;
+    };
+    // The test proper, lane by lane: over a block's triangles for one ray (fb), or over a
+    // packet's rays for one triangle (fw); the corners' coordinates in the ray's (kx, ky, kz)
+    // order. The same source is the same floats in either (contractions included).
+    auto woop = [&](auto pax, auto pay, auto paz, auto pbx, auto pby, auto pbz, auto pcx,
+                    auto pcy, auto pcz, auto okx, auto oky, auto okz, auto skx, auto sky,
+                    auto skz, auto best, bool inclusive, auto& t, auto& u, auto& v) {
+        typedef decltype(okx) F;
+        typedef decltype(okx < okx) I;
+        const F az = paz - okz, bz = pbz - okz;
+        const F cz = pcz - okz;
+        const F Ax = (pax - okx) - skx * az;
+        const F Ay = (pay - oky) - sky * az;
+        const F Bx = (pbx - okx) - skx * bz;
+        const F By = (pby - oky) - sky * bz;
+        const F Cx = (pcx - okx) - skx * cz;
+        const F Cy = (pcy - oky) - sky * cz;
+        F U = diff_products(Cx, By, Cy, Bx);
+        F V = diff_products(Ax, Cy, Ay, Cx);
+        F W = diff_products(Bx, Ay, By, Ax);
+        const I zero = (U == 0.0f) | (V == 0.0f) | (W == 0.0f);
+        if (__builtin_reduce_or(zero)) {  // on an edge or vertex: again in double precision
+            for (int lane = 0; lane < int(sizeof(F) / sizeof(float)); ++lane) {
+                if (!zero[lane])
+                    continue;
+                U[lane] = (float)((double)Cx[lane] * (double)By[lane]
+                                  - (double)Cy[lane] * (double)Bx[lane]);
+                V[lane] = (float)((double)Ax[lane] * (double)Cy[lane]
+                                  - (double)Ay[lane] * (double)Cx[lane]);
+                W[lane] = (float)((double)Bx[lane] * (double)Ay[lane]
+                                  - (double)By[lane] * (double)Ax[lane]);
+            }
+        }
+        const I outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f))
+                          & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
+        const F det = U + V + W;
+        const F T = U * (skz * az) + V * (skz * bz) + W * (skz * cz);
+        // xorf(T, sign_mask(det)) < 0: T and det of opposite signs, the hit behind the ray.
+        const I signed_t = __builtin_bit_cast(I, T)
+                           ^ (__builtin_bit_cast(I, det) & (I)(int)0x80000000);
+        const I behind = __builtin_bit_cast(F, signed_t) < 0.0f;
+        const F rcp_det = 1.0f / det;
+        t = T * rcp_det;
+        u = U * rcp_det;
+        v = V * rcp_det;
+        const I in_range = inclusive ? (I)(t <= best) : (I)(t < best);
+        return (I)(~outside & (det != 0.0f) & ~behind & in_range & (t >= 0.0f));
+    };
+    auto watertight_ray = [&](const float* block, float best, bool inclusive, int kx, int ky,
+                              int kz, fb okx, fb oky, fb okz, fb skx, fb sky, fb skz,
+                              fb& t, fb& u, fb& v) -> unsigned {
+        const ib hit = woop(lane_row(block, kx), lane_row(block, ky), lane_row(block, kz),
+                            lane_row(block, 3 + kx), lane_row(block, 3 + ky),
+                            lane_row(block, 3 + kz), lane_row(block, 6 + kx),
+                            lane_row(block, 6 + ky), lane_row(block, 6 + kz), okx, oky, okz,
+                            skx, sky, skz, (fb)best, inclusive, t, u, v);
+        return __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bb))
+               & ((1u << B) - 1);
+    };
+"""
+
+# One ray's traversal, shared by the closest-hit and any-hit queries (each visits the
+# children its own way: CLOSEST_VISIT, ANY_VISIT): the ray's set-up and block test.
+_RAY = """
+    const vec3 d = mesh_query_ray_safe_dir(direction);
+    const float rx = 1.0f / d[0], ry = 1.0f / d[1], rz = 1.0f / d[2];
+    const int near_x = rx >= 0.0f ? 0 : W, near_y = ry >= 0.0f ? 2 * W : 3 * W;
+    const int near_z = rz >= 0.0f ? 4 * W : 5 * W;
+    const int far_x = near_x ^ W, far_y = near_y ^ W, far_z = near_z ^ W;
+    const fw ox = origin[0], oy = origin[1], oz = origin[2];
+    const fw irx = rx, iry = ry, irz = rz;
+    const fw zero = 0.0f;
     // wp::intersect_ray_tri_woop's watertight test (Woop, Benthin and Wald 2013), operation
     // for operation, with its per-ray shear set up once here rather than per triangle.
     const int kz = max_dim(direction);
@@ -280,67 +376,16 @@ _TRAVERSE = """
     const float Sx = direction[kx] / direction[kz];
     const float Sy = direction[ky] / direction[kz];
     const float Sz = 1.0f / direction[kz];
-    // A block's BLOCK triangles at once, lane by lane the same operations (so the same
-    // floats): the lanes that hit in [0, best) as bits, with their t and barycentrics.
-    typedef float fb __attribute__((ext_vector_type(%(block)d)));
-    typedef int ib __attribute__((ext_vector_type(%(block)d)));
-    typedef bool bb __attribute__((ext_vector_type(%(block)d)));
-    const int B = %(block)d;
     const fb okx = origin[kx], oky = origin[ky], okz = origin[kz];
     const fb skx = Sx, sky = Sy, skz = Sz;
-    auto lane_row = [](const float* block, int r) -> fb {
-        fb x;
-        __builtin_memcpy(&x, block + r * B, sizeof(fb));
-        return x;
-    };
-    auto diff_products = [](fb a, fb b, fb c, fb d) -> fb {  // wp::diff_product per lane
-        const fb cd = c * d;
-        const fb diff = __builtin_elementwise_fma(a, b, -cd);
-        const fb error = __builtin_elementwise_fma(-c, d, cd);
-        return diff + error;
-    };
-    auto watertight = [&](const float* block, float best, fb& t, fb& u, fb& v) -> unsigned {
-        const fb az = lane_row(block, kz) - okz, bz = lane_row(block, 3 + kz) - okz;
-        const fb cz = lane_row(block, 6 + kz) - okz;
-        const fb Ax = (lane_row(block, kx) - okx) - skx * az;
-        const fb Ay = (lane_row(block, ky) - oky) - sky * az;
-        const fb Bx = (lane_row(block, 3 + kx) - okx) - skx * bz;
-        const fb By = (lane_row(block, 3 + ky) - oky) - sky * bz;
-        const fb Cx = (lane_row(block, 6 + kx) - okx) - skx * cz;
-        const fb Cy = (lane_row(block, 6 + ky) - oky) - sky * cz;
-        fb U = diff_products(Cx, By, Cy, Bx);
-        fb V = diff_products(Ax, Cy, Ay, Cx);
-        fb W = diff_products(Bx, Ay, By, Ax);
-        const ib zero = (U == 0.0f) | (V == 0.0f) | (W == 0.0f);
-        if (__builtin_reduce_or(zero)) {  // on an edge or vertex: again in double precision
-            for (int lane = 0; lane < B; ++lane) {
-                if (!zero[lane])
-                    continue;
-                U[lane] = (float)((double)Cx[lane] * (double)By[lane]
-                                  - (double)Cy[lane] * (double)Bx[lane]);
-                V[lane] = (float)((double)Ax[lane] * (double)Cy[lane]
-                                  - (double)Ay[lane] * (double)Cx[lane]);
-                W[lane] = (float)((double)Bx[lane] * (double)Ay[lane]
-                                  - (double)By[lane] * (double)Ax[lane]);
-            }
-        }
-        const ib outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f))
-                           & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
-        const fb det = U + V + W;
-        const fb T = U * (skz * az) + V * (skz * bz) + W * (skz * cz);
-        // xorf(T, sign_mask(det)) < 0: T and det of opposite signs, the hit behind the ray.
-        const ib signed_t = __builtin_bit_cast(ib, T)
-                            ^ (__builtin_bit_cast(ib, det) & (ib)(int)0x80000000);
-        const ib behind = __builtin_bit_cast(fb, signed_t) < 0.0f;
-        const fb rcp_det = 1.0f / det;
-        t = T * rcp_det;
-        u = U * rcp_det;
-        v = V * rcp_det;
-        const ib hit = ~outside & (det != 0.0f) & ~behind & (t < best) & (t >= 0.0f);
-        return __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bb))
-               & ((1u << B) - 1);
+    auto watertight = [&](const float* block, float best, bool inclusive, fb& t, fb& u,
+                          fb& v) -> unsigned {
+        return watertight_ray(block, best, inclusive, kx, ky, kz, okx, oky, okz, skx, sky,
+                              skz, t, u, v);
     };
 """
+
+_TRAVERSE = _SHARED + _RAY
 
 # The walk from node `root` down the tree, each node's hit children visited by `visit`.
 _WALK = """
@@ -360,12 +405,12 @@ _WALK = """
         __builtin_memcpy(&fy, box + far_y, sizeof(fw));
         __builtin_memcpy(&lz, box + near_z, sizeof(fw));
         __builtin_memcpy(&fz, box + far_z, sizeof(fw));
-        // The slabs, the ray's [0, best) range folded in: enter == best is let through (a
-        // box visited for nothing, never a box missed).
+        // The slabs, the ray's range folded in (up to `%(limit)s`: enter == limit is let
+        // through, a box visited for nothing, never a box missed).
         const fw enter = larger(larger((lx - ox) * irx, (ly - oy) * iry),
                                 larger((lz - oz) * irz, zero));
         const fw leave = smaller(smaller((fx - ox) * irx, (fy - oy) * iry),
-                                 smaller((fz - oz) * irz, (fw)best));
+                                 smaller((fz - oz) * irz, (fw)%(limit)s));
         const iw hit = enter <= leave;
         typedef bool bw __attribute__((ext_vector_type(%(width)d)));
         unsigned lanes = __builtin_bit_cast(unsigned char, __builtin_convertvector(hit, bw));
@@ -379,8 +424,8 @@ _WALK = """
 # A node's hit children in a closest-hit query.
 CLOSEST_VISIT = r'''
         // The leaves among the hit children are tested at once, the inner ones visited near to
-        // far (pushed far first); a stack entry whose box starts beyond the closest hit so far
-        // is dropped.
+        // far (pushed far first); a stack entry whose box starts beyond the reach of the
+        // closest hit so far (TIE_SLACK) is dropped.
         int inner[W];
         float inner_t[W];
         int inner_count = 0;
@@ -404,7 +449,8 @@ CLOSEST_VISIT = r'''
             const int last = first + link[W + c];
             for (int b = first; b < last; ++b) {
                 fb tri_t, tri_u, tri_v;
-                unsigned hits = watertight(blocks + b * BLOCK_FLOATS, best, tri_t, tri_u, tri_v);
+                unsigned hits = watertight(blocks + b * BLOCK_FLOATS, best, true, tri_t, tri_u,
+                                           tri_v);
                 if (!hits)
                     continue;
                 int lane = __builtin_ctz(hits);  // the nearest, the first of equals
@@ -413,11 +459,15 @@ CLOSEST_VISIT = r'''
                     if (tri_t[other] < tri_t[lane])
                         lane = other;
                 }
-                best = tri_t[lane];
-                found = true;
-                hit_slot = b * B + lane;
-                u = tri_u[lane];
-                v = tri_v[lane];
+                const int slot = b * B + lane;  // the lowest slot wins a tie in t
+                if (tri_t[lane] < best || (found && slot < hit_slot)) {
+                    best = tri_t[lane];
+                    reach = best + best * %(slack)s;
+                    found = true;
+                    hit_slot = slot;
+                    u = tri_u[lane];
+                    v = tri_v[lane];
+                }
             }
         }
         if (top + inner_count > %(stack)d) {
@@ -430,7 +480,7 @@ CLOSEST_VISIT = r'''
                 stack_t[top] = inner_t[c];
                 ++top;
             }
-            if (inner_t[0] < best) {
+            if (inner_t[0] <= reach) {
                 node = inner[0];
                 continue;
             }
@@ -438,7 +488,7 @@ CLOSEST_VISIT = r'''
         bool next = false;
         while (top > 0) {
             --top;
-            if (stack_t[top] < best) {
+            if (stack_t[top] <= reach) {
                 node = stack_node[top];
                 next = true;
                 break;
@@ -465,7 +515,7 @@ ANY_VISIT = r'''
             const int last = first + link[W + c];
             for (int b = first; b < last; ++b) {
                 fb tri_t, tri_u, tri_v;
-                if (watertight(blocks + b * BLOCK_FLOATS, best, tri_t, tri_u, tri_v))
+                if (watertight(blocks + b * BLOCK_FLOATS, best, false, tri_t, tri_u, tri_v))
                     return %(found)s;
             }
         }
@@ -487,8 +537,10 @@ _SIZES = {"stack": STACK_SIZE, "width": WIDTH, "slots": NODE_SLOTS, "block": BLO
           "block_floats": BLOCK_FLOATS}
 
 _CLOSEST = (_TRAVERSE + _WALK) % (_SIZES | {
-    "declare": "bool found = false;\n    int hit_slot = 0;",
-    "visit": CLOSEST_VISIT % {"stack": STACK_SIZE},
+    "declare": f"bool found = false;\n    int hit_slot = 0;\n"
+               f"    float reach = t_max + t_max * {_SLACK};",
+    "limit": "reach",
+    "visit": CLOSEST_VISIT % {"stack": STACK_SIZE, "slack": _SLACK},
     "finish": """t = best;
     if (found) {
         row = rows.data[hit_slot];
@@ -501,7 +553,8 @@ _CLOSEST = (_TRAVERSE + _WALK) % (_SIZES | {
 })
 
 _ANY = (_TRAVERSE + _WALK) % (_SIZES | {
-    "declare": "", "visit": ANY_VISIT % {"stack": STACK_SIZE, "found": "1"},
+    "declare": "", "limit": "best",
+    "visit": ANY_VISIT % {"stack": STACK_SIZE, "found": "1"},
     "finish": "return 0;",
 })
 
@@ -513,7 +566,8 @@ _ANY = (_TRAVERSE + _WALK) % (_SIZES | {
 # and the grandparent's 4% fewer than the parent's.
 _ANY_HINTED = _TRAVERSE % _SIZES + """
     auto occluder_from = [&](int root) -> int {""" + _WALK % (_SIZES | {
-    "declare": "", "visit": ANY_VISIT % {"stack": STACK_SIZE, "found": "node"},
+    "declare": "", "limit": "best",
+    "visit": ANY_VISIT % {"stack": STACK_SIZE, "found": "node"},
     "finish": "return -1;"}) + """
     };
     int* hint = hints.data + (key & (hints.shape[0] - 1));
@@ -526,6 +580,280 @@ _ANY_HINTED = _TRAVERSE % _SIZES + """
         __atomic_store_n(hint, next, __ATOMIC_RELAXED);
     return at >= 0 ? 1 : 0;
 """
+
+
+# The closest-hit query for a packet of up to PACKET coherent rays (neighbouring camera
+# pixels): the tree is walked once for the packet, each node's boxes loaded once and tested
+# ray by ray as `wide_closest` tests them (the same floats), a child taking the mask of the
+# rays that hit it, visited near to far by the nearest entry among its rays; a stack entry
+# keeps that entry and drops the rays that found a hit nearer since. A leaf's blocks are
+# asked for before its node's leaves are tested; a leaf is tested ray by ray with the block
+# test, or, reached by LEAF_RAYS rays or more of the same shear axes, triangle by triangle for
+# all of them at once (`woop` over rays): either way every (ray, triangle) t, u, v is
+# `wide_closest`'s. Among triangles at exactly the same t the lowest slot wins in both
+# queries, and both let through boxes up to TIE_SLACK beyond the best t, so that the winner
+# does not depend on the visiting order.
+_CLOSEST_PACKET = _SHARED % _SIZES + r"""
+    const int P = %(packet)d, STACK = %(stack)d;
+    typedef float fp __attribute__((ext_vector_type(%(packet)d)));
+    typedef int ip __attribute__((ext_vector_type(%(packet)d)));
+    typedef bool bp __attribute__((ext_vector_type(%(packet)d)));
+    typedef %(mask)s packet_bits;
+    const fw zero = 0.0f;
+    const float inf = __builtin_inff();
+    const unsigned active = unsigned(lanes) & ((1u << P) - 1);
+    if (!active)
+        return 0;
+    // Each ray's set-up, as in _RAY (lanes not traced copy a traced ray's, never reported),
+    // one float of each vector per ray.
+    fp ox, oy, oz, rx, ry, rz, okx, oky, okz, sx, sy, sz, best, hit_u = 0.0f, hit_v = 0.0f;
+    int near_x[P], near_y[P], near_z[P];
+    int kx[P], ky[P], kz[P];
+    ip ray_bit;
+    const int spare = __builtin_ctz(active);
+    for (int r = 0; r < P; ++r) {
+        const int i = first + (((active >> r) & 1) ? r : spare);
+        const vec3 origin = origins.data[i], direction = directions.data[i];
+        const vec3 d = mesh_query_ray_safe_dir(direction);
+        ray_bit[r] = 1 << r;
+        ox[r] = origin[0]; oy[r] = origin[1]; oz[r] = origin[2];
+        rx[r] = 1.0f / d[0]; ry[r] = 1.0f / d[1]; rz[r] = 1.0f / d[2];
+        near_x[r] = rx[r] >= 0.0f ? 0 : W;
+        near_y[r] = ry[r] >= 0.0f ? 2 * W : 3 * W;
+        near_z[r] = rz[r] >= 0.0f ? 4 * W : 5 * W;
+        const int z = max_dim(direction);
+        int x = z + 1 == 3 ? 0 : z + 1;
+        int y = x + 1 == 3 ? 0 : x + 1;
+        if (direction[z] < 0.0f) {
+            const int swap = x;
+            x = y;
+            y = swap;
+        }
+        kx[r] = x; ky[r] = y; kz[r] = z;
+        sx[r] = direction[x] / direction[z];
+        sy[r] = direction[y] / direction[z];
+        sz[r] = 1.0f / direction[z];
+        okx[r] = origin[x]; oky[r] = origin[y]; okz[r] = origin[z];
+        best[r] = t_max.data[i];
+    }
+    fp reach = best + best * %(slack)s;
+    // Whether every ray has the same shear axes (a camera's neighbouring pixels nearly
+    // always): then a leaf is tested one triangle at a time for all its rays at once.
+    bool same_axes = true;
+    for (int r = 1; r < P; ++r)
+        same_axes = same_axes && kx[r] == kx[0] && ky[r] == ky[0] && kz[r] == kz[0];
+    const int ax = kx[0], ay = ky[0], az = kz[0];
+    bool same_signs = true;  // the rays' near planes the same on every axis
+    for (int r = 1; r < P; ++r)
+        same_signs = same_signs && near_x[r] == near_x[0] && near_y[r] == near_y[0]
+                     && near_z[r] == near_z[0];
+    ip hit_slot = 0, found = 0;
+    auto bits = [](iw m) -> unsigned {  // a child's lane as bit
+        typedef bool bw __attribute__((ext_vector_type(%(width)d)));
+        return __builtin_bit_cast(unsigned char, __builtin_convertvector(m, bw));
+    };
+    auto ray_bits = [](ip m) -> unsigned {  // a ray's lane as bit
+        return __builtin_bit_cast(packet_bits, __builtin_convertvector(m, bp));
+    };
+    auto lanes_of = [&](unsigned m) -> ip { return (ray_bit & (int)m) != 0; };
+    int stack_node[STACK];
+    unsigned stack_rays[STACK];
+    float stack_t[STACK];  // the nearest entry distance of its rays
+    int top = 0;
+    int node = root;
+    unsigned rays = active;
+    while (true) {
+        const float* box = all + node * SLOTS;
+        const int* link = (const int*)(box + 6 * W);
+        // The node's boxes, `wide_closest`'s slab test (the same floats); per child, the rays
+        // that hit it (bit r of lane c) and the nearest of their entries.
+        iw child_rays = 0;
+        fw nearest = inf;
+        // Ray r's test of the node's children at once, their planes near and far for it.
+        auto test_ray = [&](int r, fw lx, fw fx, fw ly, fw fy, fw lz, fw fz, iw traced) {
+            const fw Ox = ox[r], Oy = oy[r], Oz = oz[r];
+            const fw Rx = rx[r], Ry = ry[r], Rz = rz[r];
+            const fw enter = larger(larger((lx - Ox) * Rx, (ly - Oy) * Ry),
+                                    larger((lz - Oz) * Rz, zero));
+            const fw leave = smaller(smaller((fx - Ox) * Rx, (fy - Oy) * Ry),
+                                     smaller((fz - Oz) * Rz, (fw)reach[r]));
+            const iw hit = (enter <= leave) & traced;
+            child_rays |= hit & (iw)(1 << r);
+            nearest = hit ? smaller(nearest, enter) : nearest;
+        };
+        if (same_signs && __builtin_popcount(rays) >= %(all_rays)d) {
+            // Most rays, one way: the planes loaded once, every lane tested (straight
+            // code), the rays not traced masked.
+            fw lx, fx, ly, fy, lz, fz;
+            __builtin_memcpy(&lx, box + near_x[0], sizeof(fw));
+            __builtin_memcpy(&fx, box + (near_x[0] ^ W), sizeof(fw));
+            __builtin_memcpy(&ly, box + near_y[0], sizeof(fw));
+            __builtin_memcpy(&fy, box + (near_y[0] ^ W), sizeof(fw));
+            __builtin_memcpy(&lz, box + near_z[0], sizeof(fw));
+            __builtin_memcpy(&fz, box + (near_z[0] ^ W), sizeof(fw));
+#pragma unroll
+            for (int r = 0; r < P; ++r)
+                test_ray(r, lx, fx, ly, fy, lz, fz, (iw)(-(int)((rays >> r) & 1)));
+        } else {  // few rays, or rays going different ways: each its own planes
+            for (unsigned m = rays; m; m &= m - 1) {
+                const int r = __builtin_ctz(m);
+                fw lx, fx, ly, fy, lz, fz;
+                __builtin_memcpy(&lx, box + near_x[r], sizeof(fw));
+                __builtin_memcpy(&fx, box + (near_x[r] ^ W), sizeof(fw));
+                __builtin_memcpy(&ly, box + near_y[r], sizeof(fw));
+                __builtin_memcpy(&fy, box + (near_y[r] ^ W), sizeof(fw));
+                __builtin_memcpy(&lz, box + near_z[r], sizeof(fw));
+                __builtin_memcpy(&fz, box + (near_z[r] ^ W), sizeof(fw));
+                test_ray(r, lx, fx, ly, fy, lz, fz, (iw)(-1));
+            }
+        }
+        int inner[W], inner_lane[W];
+        float inner_t[W];
+        int inner_count = 0;
+        unsigned leaf_lanes = 0;
+        for (unsigned l = bits(child_rays != 0); l; l &= l - 1) {
+            const int c = __builtin_ctz(l);
+            const int child = link[c];
+            if (child >= 0) {
+                prefetch(child);
+                int at = inner_count++;  // insertion by the rays' nearest entry, nearest first
+                while (at > 0 && inner_t[at - 1] > nearest[c]) {
+                    inner[at] = inner[at - 1];
+                    inner_lane[at] = inner_lane[at - 1];
+                    inner_t[at] = inner_t[at - 1];
+                    --at;
+                }
+                inner[at] = child;
+                inner_lane[at] = c;
+                inner_t[at] = nearest[c];
+                continue;
+            }
+            // A leaf's blocks are asked for at once, and tested once all are on their way.
+            leaf_lanes |= 1u << c;
+            const char* line = (const char*)(blocks + (-child - 1) * BLOCK_FLOATS);
+            for (int k = 0; k < link[W + c] * BLOCK_FLOATS * 4; k += 64)
+                __builtin_prefetch(line + k);
+        }
+        for (unsigned l = leaf_lanes; l; l &= l - 1) {
+            const int c = __builtin_ctz(l);
+            const int child = link[c];
+            // A leaf: its rays test its blocks; the lowest slot wins a tie in t (the nearest
+            // and the first of equals, then against the best so far).
+            const int first_block = -child - 1;
+            const int last = first_block + link[W + c];
+            const unsigned leaf_rays = unsigned(child_rays[c]);
+            if (same_axes && __builtin_popcount(leaf_rays) >= %(leaf_rays)d) {
+                // Many rays: triangle by triangle, the rays at once.
+                const ip traced = lanes_of(leaf_rays);
+                for (int b = first_block; b < last; ++b) {
+                    const float* block = blocks + b * BLOCK_FLOATS;
+                    for (int j = 0; j < B; ++j) {
+                        auto corner = [&](int row) -> fp { return block[row * B + j]; };
+                        fp tri_t, tri_u, tri_v;
+                        const ip hit = woop(corner(ax), corner(ay), corner(az), corner(3 + ax),
+                                            corner(3 + ay), corner(3 + az), corner(6 + ax),
+                                            corner(6 + ay), corner(6 + az), okx, oky, okz,
+                                            sx, sy, sz, best, true, tri_t, tri_u, tri_v);
+                        const int slot = b * B + j;
+                        const ip take = hit & traced
+                                        & ((tri_t < best) | (found & (slot < hit_slot)));
+                        if (!__builtin_reduce_or(take))
+                            continue;
+                        best = take ? tri_t : best;
+                        hit_u = take ? tri_u : hit_u;
+                        hit_v = take ? tri_v : hit_v;
+                        hit_slot = take ? (ip)slot : hit_slot;
+                        found |= take;
+                    }
+                }
+                reach = best + best * %(slack)s;
+                continue;
+            }
+            for (unsigned m = leaf_rays; m; m &= m - 1) {
+                const int r = __builtin_ctz(m);
+                for (int b = first_block; b < last; ++b) {
+                    fb tri_t, tri_u, tri_v;
+                    unsigned hits = watertight_ray(blocks + b * BLOCK_FLOATS, best[r], true,
+                                                   kx[r], ky[r], kz[r], okx[r], oky[r],
+                                                   okz[r], sx[r], sy[r], sz[r], tri_t, tri_u,
+                                                   tri_v);
+                    if (!hits)
+                        continue;
+                    int lane = __builtin_ctz(hits);
+                    for (hits &= hits - 1; hits; hits &= hits - 1) {
+                        const int other = __builtin_ctz(hits);
+                        if (tri_t[other] < tri_t[lane])
+                            lane = other;
+                    }
+                    const int slot = b * B + lane;
+                    if (tri_t[lane] < best[r] || (found[r] && slot < hit_slot[r])) {
+                        best[r] = tri_t[lane];
+                        reach[r] = best[r] + best[r] * %(slack)s;
+                        found[r] = -1;
+                        hit_slot[r] = slot;
+                        hit_u[r] = tri_u[lane];
+                        hit_v[r] = tri_v[lane];
+                    }
+                }
+            }
+        }
+        if (top + inner_count > STACK) {
+            overflow = 1;  // cannot happen for a tree of at most MAX_DEPTH levels
+            break;
+        }
+        // A child's rays that enter its box beyond their reach now are dropped.
+        auto still = [&](unsigned m, float e) -> unsigned { return m & ray_bits(e <= reach); };
+        for (int k = inner_count - 1; k > 0; --k) {
+            const int c = inner_lane[k];
+            stack_node[top] = inner[k];
+            stack_rays[top] = unsigned(child_rays[c]);
+            stack_t[top] = inner_t[k];
+            ++top;
+        }
+        if (inner_count > 0) {
+            const int c = inner_lane[0];
+            rays = still(unsigned(child_rays[c]), inner_t[0]);
+            if (rays) {
+                node = inner[0];
+                continue;
+            }
+        }
+        bool next = false;
+        while (top > 0) {
+            --top;
+            rays = still(stack_rays[top], stack_t[top]);
+            if (rays) {
+                node = stack_node[top];
+                next = true;
+                break;
+            }
+        }
+        if (!next)
+            break;
+    }
+    const unsigned found_bits = ray_bits(found) & active;
+    for (unsigned m = active; m; m &= m - 1) {
+        const int r = __builtin_ctz(m);
+        const int i = first + r;
+        t_out.data[i] = best[r];
+        found_out.data[i] = (found_bits >> r) & 1;
+        if ((found_bits >> r) & 1) {
+            const int slot = hit_slot[r];
+            u_out.data[i] = hit_u[r];
+            v_out.data[i] = hit_v[r];
+            row_out.data[i] = rows.data[slot];
+            if (normal_out.shape[0] == 0)
+                continue;
+            const float* c = blocks + (slot / B) * BLOCK_FLOATS + slot %% B;
+            const vec3 p(c[0], c[B], c[2 * B]);
+            normal_out.data[i] = normalize(cross(vec3(c[3 * B], c[4 * B], c[5 * B]) - p,
+                                                 vec3(c[6 * B], c[7 * B], c[8 * B]) - p));
+        }
+    }
+    return int(found_bits);
+""" % {"packet": PACKET, "stack": STACK_SIZE, "width": WIDTH, "slack": _SLACK,
+       "leaf_rays": LEAF_RAYS, "all_rays": ALL_RAYS,
+       "mask": {8: "unsigned char", 16: "unsigned short"}[PACKET]}
 
 
 @wp.func_native(_CLOSEST)
@@ -556,6 +884,24 @@ def wide_any_hinted(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype
     """`wide_any`, led by `hints[key]` (the length of `hints` a power of 2; `key` wraps):
     the parent of the node where the last occluded ray of that key found its occluder
     (`parents`, `WideBvh.parents`), 0 for none."""
+    ...
+
+
+@wp.func_native(_CLOSEST_PACKET)
+def wide_closest_packet(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                        rows: wp.array(dtype=wp.int32), root: int,
+                        origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                        first: int, lanes: int, t_max: wp.array(dtype=float),
+                        found_out: wp.array(dtype=wp.int32), t_out: wp.array(dtype=float),
+                        u_out: wp.array(dtype=float), v_out: wp.array(dtype=float),
+                        normal_out: wp.array(dtype=wp.vec3), row_out: wp.array(dtype=wp.int32),
+                        overflow: wp.ref[int]) -> int:
+    """`wide_closest` for the rays `first + k` of `origins`, `directions` and `t_max` whose
+    bit k (k < PACKET) is set in `lanes`, traced together (coherent rays gain): each one's
+    found (1 or 0) and t (its t_max if none) at index `first + k` of the outputs, its u, v,
+    unit normal (not if `normal_out` is empty) and row there where found, bit for bit
+    `wide_closest`'s; the lanes not set are neither read nor written. Returns the found rays
+    as bits; `overflow` as `wide_closest`'s (then every lane's answer is incomplete)."""
     ...
 
 

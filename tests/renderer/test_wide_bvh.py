@@ -11,8 +11,8 @@ import warp as wp
 from pxr import Vt
 
 from warpshade import runtime, wide_bvh
-from warpshade.wide_bvh import (NODE_SLOTS, WIDTH, WideBvh, wide_any, wide_any_hinted,
-                                wide_hit)
+from warpshade.wide_bvh import (NODE_SLOTS, PACKET, WIDTH, WideBvh, wide_any, wide_any_hinted,
+                                wide_closest_packet, wide_hit)
 
 import test_accel_split
 
@@ -386,3 +386,160 @@ def test_an_any_hit_led_by_a_hint_answers_as_the_plain_one(parts):
     assert not out[:, 2].any()
     assert 0.2 < out[:, 1].mean() < 0.9
     np.testing.assert_array_equal(out[:, 0], out[:, 1])
+
+
+@wp.kernel
+def _packets(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+             rows: wp.array(dtype=wp.int32), root: int, origins: wp.array(dtype=wp.vec3),
+             directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+             lanes: wp.array(dtype=wp.int32), found: wp.array(dtype=wp.int32),
+             t: wp.array(dtype=float), u: wp.array(dtype=float), v: wp.array(dtype=float),
+             normal: wp.array(dtype=wp.vec3), row: wp.array(dtype=wp.int32),
+             bits: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    k = wp.tid()
+    full = int(0)
+    bits[k] = wide_closest_packet(nodes, triangles, rows, root, origins, directions,
+                                  k * PACKET, lanes[k], t_max, found, t, u, v, normal, row,
+                                  full)
+    overflow[k] = full
+
+
+@wp.kernel
+def _singles(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+             rows: wp.array(dtype=wp.int32), root: int, origins: wp.array(dtype=wp.vec3),
+             directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+             found: wp.array(dtype=wp.int32), t: wp.array(dtype=float),
+             u: wp.array(dtype=float), v: wp.array(dtype=float),
+             normal: wp.array(dtype=wp.vec3), row: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    h = wide_hit(nodes, triangles, rows, root, origins[i], directions[i], t_max[i])
+    found[i] = h.found
+    t[i] = h.t
+    if h.found != 0:
+        u[i] = h.u
+        v[i] = h.v
+        normal[i] = h.normal
+        row[i] = h.row
+
+
+def assert_packets_match_single_rays(points, indices, origins, directions, t_max, lanes):
+    """`wide_closest_packet` on packets of PACKET consecutive rays (`lanes`: the traced ones
+    of each) gives each traced ray `wide_closest`'s found, t, u, v, normal and row, bit for
+    bit, leaves the lanes not traced as they were, and returns the found lanes as bits.
+    Returns the tree and the single-ray answers (found, t, row)."""
+    mesh = wp.Mesh(points=wp.array(np.asarray(points, np.float32), dtype=wp.vec3),
+                   indices=wp.array(np.asarray(indices, np.int32).ravel(), dtype=wp.int32))
+    wide = WideBvh([mesh], [np.arange(len(indices))])
+    wide.collapse(0)
+    wide.join()
+    n = len(origins)
+    assert n % PACKET == 0 and len(lanes) == n // PACKET
+    rays = [wp.array(np.asarray(origins, np.float32), dtype=wp.vec3),
+            wp.array(np.asarray(directions, np.float32), dtype=wp.vec3),
+            wp.array(np.asarray(t_max, np.float32), dtype=float)]
+
+    def outputs():  # found, t, u, v, normal, row; -7 where nothing is written
+        return [wp.full(n, -7, dtype=wp.int32), wp.full(n, -7.0, dtype=float),
+                wp.full(n, -7.0, dtype=float), wp.full(n, -7.0, dtype=float),
+                wp.full(n, wp.vec3(-7.0), dtype=wp.vec3), wp.full(n, -7, dtype=wp.int32)]
+
+    tree = [wide.nodes, wide.triangles, wide.rows, wide.root]
+    single, packed = outputs(), outputs()
+    bits = wp.zeros(len(lanes), dtype=wp.int32)
+    overflow = wp.zeros(len(lanes), dtype=wp.int32)
+    wp.launch(_singles, n, inputs=tree + rays + single)
+    wp.launch(_packets, len(lanes), inputs=tree + rays
+              + [wp.array(np.asarray(lanes, np.int32), dtype=wp.int32)] + packed
+              + [bits, overflow])
+    single = [a.numpy() for a in single]
+    packed = [a.numpy() for a in packed]
+    assert not overflow.numpy().any()
+    traced = ((np.asarray(lanes)[:, None] >> np.arange(PACKET)) & 1).astype(bool).ravel()
+    for name, a, b in zip(["found", "t", "u", "v", "normal", "row"], single, packed):
+        np.testing.assert_array_equal(b[traced], a[traced], err_msg=name)
+        assert (b[~traced] == -7).all(), name
+    np.testing.assert_array_equal(
+        bits.numpy(), ((single[0].reshape(-1, PACKET) == 1) & traced.reshape(-1, PACKET))
+        @ (1 << np.arange(PACKET)))
+    return wide, single[0], single[1], single[5]
+
+
+def coherent_packets(rng, packets, target, spread, lanes_spread):
+    """Packets of PACKET rays from one eye, each packet towards a point near `target` (within
+    `spread`), its rays fanned within `lanes_spread` of that direction."""
+    eye = np.asarray(target) + rng.normal(size=3) * 0.1 + (0.3, -0.2, 6.0)
+    aims = np.asarray(target) + rng.uniform(-spread, spread, size=(packets, 3)) * (1, 1, 0)
+    aims = np.repeat(aims, PACKET, axis=0) + rng.normal(size=(packets * PACKET, 3)) \
+        * lanes_spread
+    directions = aims - eye
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    return np.broadcast_to(eye, directions.shape), directions
+
+
+def test_packets_give_the_single_ray_hits_on_a_soup():
+    """Coherent packets (one eye, neighbouring directions), diverging ones (rays that share
+    nothing, shear axes that differ within a packet), per-lane t_max (some end before their
+    hit), rays that miss, and packets with lanes not traced (none, some, all)."""
+    rng = np.random.default_rng(17)
+    points = rng.normal(size=(6000, 3))
+    indices = rng.integers(0, len(points), size=(20000, 3))
+    o1, d1 = coherent_packets(rng, 1500, (0.0, 0.0, 0.0), 3.0, 0.002)
+    o2, d2 = unit_rays(rng, 1500 * PACKET)
+    origins, directions = np.concatenate([o1, o2]), np.concatenate([d1, d2])
+    t_max = np.where(rng.uniform(size=len(origins)) < 0.2, rng.uniform(0.5, 8.0,
+                                                                         len(origins)), 1e30)
+    lanes = np.full(len(origins) // PACKET, (1 << PACKET) - 1)
+    lanes[::3] = rng.integers(0, 1 << PACKET, size=len(lanes[::3]))
+    lanes[1::7] = 0
+    _, found, _, _ = assert_packets_match_single_rays(points, indices, origins, directions, t_max,
+                                                   lanes)
+    assert 0.2 < found[:len(o1)].mean() < 0.9 and 0.2 < found[len(o1):].mean() < 0.9
+
+
+def test_packets_break_ties_as_single_rays_through_a_grid_s_edges_and_vertices():
+    """A flat grid hit through its vertices and edge midpoints (two or more triangles at
+    exactly the same t): packets straight down and packets from an eye above (lanes half a
+    cell apart), and the same rays in packets of other rays, each give the single-ray
+    query's triangle (both take the lowest slot among those hit at that t)."""
+    k = 64
+    x, y = np.meshgrid(np.arange(k + 1, dtype=float), np.arange(k + 1, dtype=float))
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    v = np.arange((k + 1) * (k + 1)).reshape(k + 1, k + 1)
+    a, b, c, d = v[:-1, :-1].ravel(), v[:-1, 1:].ravel(), v[1:, 1:].ravel(), v[1:, :-1].ravel()
+    indices = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    sx, sy = np.meshgrid(np.arange(1, 2 * k) / 2, np.arange(1, 2 * k, dtype=float) / 2)
+    targets = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], axis=1)
+    targets = targets[:len(targets) // PACKET * PACKET]
+    down = np.tile([0.0, 0.0, -1.0], (len(targets), 1))
+    eye = np.array([k / 2 + 0.25, k / 2 - 0.5, 40.0])
+    slanted = targets - eye
+    slanted /= np.linalg.norm(slanted, axis=1, keepdims=True)
+    origins = np.concatenate([targets + (0.0, 0.0, 5.0), np.broadcast_to(eye, targets.shape)])
+    directions = np.concatenate([down, slanted])
+    lanes = np.full(len(origins) // PACKET, (1 << PACKET) - 1)
+    wide, found, t, row = assert_packets_match_single_rays(points, indices, origins,
+                                                           directions,
+                                                           np.full(len(origins), 1e30), lanes)
+    # Every ray straight down hits; slanted rays exactly through a vertex may slip through
+    # (132 of 16 129 here: as many in wp.Mesh's query).
+    assert found[:len(targets)].all() and found.mean() > 0.99
+    np.testing.assert_array_equal(t[:len(targets)], 5.0)
+    # The same rays in other packets (other neighbours, so other visiting orders): the same
+    # triangles.
+    order = np.random.default_rng(3).permutation(len(origins))
+    _, found_again, t_again, row_again = assert_packets_match_single_rays(
+        points, indices, origins[order], directions[order], np.full(len(origins), 1e30), lanes)
+    np.testing.assert_array_equal(row_again, row[order])
+    # Straight down, the reported triangle's closed area holds the point (x, y) (exact: the
+    # corners and points are halves), and every point has two or more such triangles.
+    q = targets[:, :2]
+    corners = points[indices[row[:len(targets)]]][..., :2]
+
+    def cross(p, a, b):
+        return (a[..., 0] - p[..., 0]) * (b[..., 1] - p[..., 1]) \
+            - (a[..., 1] - p[..., 1]) * (b[..., 0] - p[..., 0])
+
+    w = np.stack([cross(corners[:, 1], corners[:, 2], q), cross(corners[:, 2], corners[:, 0], q),
+                  cross(corners[:, 0], corners[:, 1], q)], -1)
+    assert ((w >= 0).all(-1) | (w <= 0).all(-1)).all()
+    assert (w == 0).any(-1).all()  # on an edge of the triangle: shared with another
