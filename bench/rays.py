@@ -4,7 +4,10 @@ Warp is measured twice on each ray set: with `wp.Mesh`'s own binary-BVH queries
 (`wp.mesh_query_ray`, `wp.mesh_query_ray_anyhit`) and with the 8-wide BVH the renderer traces
 (`warpshade/wide_bvh.py`), on the same mesh; the two must agree on every ray. The wide
 shadow query is the renderer's, led by where the ray before it found its occluder. Both and
-Embree's single-ray queries are alternated (A B C A B C ...) on the same arrays.
+Embree's single-ray queries are alternated (A B C A B C ...) on the same arrays. The camera
+rays are traced once more as the renderer's packets (`wide_closest_packet`, PACKET_COLUMNS ×
+PACKET_ROWS neighbouring pixels each, the packets row by row), alternated with the rest, and
+must give every ray the single-ray query's hit.
 
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
 the renderer traces: from each primary hit facing the camera, towards every shadowed light that
@@ -37,7 +40,8 @@ import warp as wp
 from warpshade import RenderSettings, runtime, usd
 from warpshade.accel import BVH_CONSTRUCTOR, BVH_LEAF_SIZE
 from warpshade import wide_bvh
-from warpshade.render import OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION
+from warpshade.render import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, PACKET_COLUMNS,
+                              PACKET_ROWS)
 from warpshade.scene import LIGHT_POINT
 
 wp.set_module_options({"enable_backward": False})  # the wide queries have no adjoints
@@ -109,7 +113,29 @@ def wide_kernels(wide):
             out[i] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i],
                               overflow)
 
-    return closest, occluded
+    # The camera rays as packets of neighbouring pixels (a commit from before the packets
+    # has none).
+    PACKETS = hasattr(wide, "wide_closest_packet")
+    wide_closest_packet = getattr(wide, "wide_closest_packet", None)
+    PACKET = getattr(wide, "PACKET", 1)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def closest_packets(nodes: wp.array(dtype=wp.float32),
+                        triangles: wp.array(dtype=wp.float32), rows: wp.array(dtype=wp.int32),
+                        root: int, origins: wp.array(dtype=wp.vec3),
+                        directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+                        lanes: wp.array(dtype=wp.int32), found: wp.array(dtype=wp.int32),
+                        t_out: wp.array(dtype=float), u_out: wp.array(dtype=float),
+                        v_out: wp.array(dtype=float), normal_out: wp.array(dtype=wp.vec3),
+                        row_out: wp.array(dtype=wp.int32)):
+        k = wp.tid()
+        overflow = int(0)
+        if wp.static(PACKETS):
+            wide_closest_packet(nodes, triangles, rows, root, origins, directions, k * PACKET,
+                                lanes[k], t_max, found, t_out, u_out, v_out, normal_out,
+                                row_out, overflow)
+
+    return closest, occluded, (closest_packets if PACKETS else None), PACKET
 
 
 def wide_at(commit: str):
@@ -131,7 +157,7 @@ class WideTracer:
     """A wide BVH module's tree over one mesh and its kernels, tracing a fixed ray set."""
 
     def __init__(self, wide, mesh: wp.Mesh, triangles: int):
-        self.closest, self.occluded = wide_kernels(wide)
+        self.closest, self.occluded, self.closest_packets, self.packet = wide_kernels(wide)
         self.tree = wide.WideBvh([mesh], [np.arange(triangles)])
         start = time.perf_counter()
         self.tree.collapse(0)
@@ -142,6 +168,14 @@ class WideTracer:
         tree = self.tree
         wp.launch(self.closest, dim=len(o), inputs=[tree.nodes, tree.triangles, tree.rows,
                                                     tree.root, o, d, *out])
+
+    def packets(self, o, d, t_max, lanes, out):
+        """Rays in packets (`packet_order`), `lanes` the traced rays of each; `out`: found, t,
+        u, v, normal, row, in the same order."""
+        tree = self.tree
+        wp.launch(self.closest_packets, dim=len(lanes),
+                  inputs=[tree.nodes, tree.triangles, tree.rows, tree.root, o, d, t_max, lanes,
+                          *out])
 
     def shadow(self, o, d, t_max, out):
         tree = self.tree
@@ -164,6 +198,16 @@ def camera_rays(scene):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = np.broadcast_to(m[:3, 3], d.shape)
     return o.astype(np.float32), d.astype(np.float32)
+
+
+def packet_order(width, height):
+    """The renderer's packets of camera rays: blocks of PACKET_COLUMNS × PACKET_ROWS pixels,
+    row by row; per lane its pixel (row-major), −1 past the image's edge."""
+    i, j = np.meshgrid(np.arange(PACKET_COLUMNS), np.arange(PACKET_ROWS))
+    bi, bj = np.meshgrid(np.arange(0, width, PACKET_COLUMNS), np.arange(0, height, PACKET_ROWS))
+    x = bi.reshape(-1, 1) + i.reshape(1, -1)
+    y = bj.reshape(-1, 1) + j.reshape(1, -1)
+    return np.where((x < width) & (y < height), y * width + x, -1).ravel()
 
 
 def shadow_rays(scene, o, d, t, face, u, v):
@@ -254,9 +298,25 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
         wp.launch(closest_kernel, dim=n, inputs=[mesh.id, arrays["o"], arrays["d"], t_out,
                                                   face_out, u_out, v_out])
 
+    # The same rays in packets of neighbouring pixels (a lane past the edge repeats pixel 0,
+    # not traced).
+    order = packet_order(*scene.resolution)
+    packed = np.maximum(order, 0)
+    packet_in = [wp.array(o[packed], dtype=wp.vec3), wp.array(d[packed], dtype=wp.vec3),
+                 wp.full(len(order), 1.0e30, dtype=float),
+                 wp.array(((order.reshape(-1, wide_bvh.PACKET) >= 0)
+                           << np.arange(wide_bvh.PACKET)).sum(1).astype(np.int32),
+                          dtype=wp.int32)]
+    m = len(order)
+    packet_out = {name: [wp.zeros(m, dtype=wp.int32), wp.zeros(m, dtype=float),
+                         wp.zeros(m, dtype=float), wp.zeros(m, dtype=float),
+                         wp.zeros(m, dtype=wp.vec3), wp.zeros(m, dtype=wp.int32)]
+                  for name, t in tracers.items() if t.closest_packets is not None}
     primary = {"warp": warp_primary, "embree": lambda: embree.run(o, d)} | {
         name: (lambda t=t, out=primary_out[name]: t.primary(arrays["o"], arrays["d"], out))
-        for name, t in tracers.items()}
+        for name, t in tracers.items()} | {
+        f"{name}_packets": (lambda t=tracers[name], out=out: t.packets(*packet_in, out))
+        for name, out in packet_out.items()}
     for fn in primary.values():
         fn()  # compile / load
     primary_s = dict(zip(primary, alternated_medians(list(primary.values()), repeat)))
@@ -300,6 +360,20 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
         "wide_shadow_over_embree": shadow_s["embree"] / shadow_s["wide"],
         "shadow_agreement": occluded_agree, "embree_build_s": embree_build,
     }
+    if "wide" in packet_out:
+        inside = order >= 0
+        found, t, u, v, _, row = (a.numpy()[inside][np.argsort(order[inside])]
+                                  for a in packet_out["wide"])
+        single = [a.numpy() for a in primary_out["wide"]]
+        hit = single[1] >= 0
+        results |= {
+            "wide_packets_primary_mrays_per_s": n / primary_s["wide_packets"] / 1e6,
+            "packets_over_single": primary_s["wide"] / primary_s["wide_packets"],
+            "packets_same_hits": float(np.mean((found == 1) == hit)),
+            "packets_same_t_u_v_row": float(np.mean(
+                (np.where(found == 1, row, -1) == single[1])
+                & (~hit | ((t == single[0]) & (u == single[2]) & (v == single[3]))))),
+        }
     if baseline:
         base, new = primary_out["baseline"], primary_out["wide"]
         results |= {

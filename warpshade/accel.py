@@ -81,6 +81,29 @@ class Hit:
     v: float
 
 
+@wp.func
+def no_hit(t_max: float) -> Hit:
+    """No surface in (0, t_max)."""
+    hit = Hit()
+    hit.found = 0
+    hit.t = t_max
+    hit.instance = -1
+    return hit
+
+
+@wp.func
+def triangle_hit(row: int, instance: int, t: float, u: float, v: float) -> Hit:
+    hit = Hit()
+    hit.found = 1
+    hit.t = t
+    hit.kind = HIT_TRIANGLE
+    hit.primitive = row
+    hit.instance = instance
+    hit.u = u
+    hit.v = v
+    return hit
+
+
 @dataclasses.dataclass(frozen=True)
 class TraceFeatures:
     """What the tracer must test; each flag is a compile-time constant of the kernels."""
@@ -90,6 +113,13 @@ class TraceFeatures:
     smooth: bool  # some triangles carry interpolated normals
     instances: bool = False  # two-level instanced prototype meshes
     round_cones: bool = False  # Points and BasisCurves
+
+    @property
+    def triangles_only(self) -> bool:
+        """World triangles and nothing else: `closest_hit` is then the wide BVH's query
+        alone (or wp.Mesh's where the tree is too deep), which `wide_closest_packet` answers
+        alike."""
+        return self.triangles and not (self.shapes or self.instances or self.round_cones)
 
 
 class Geometry:
@@ -349,18 +379,6 @@ def make_queries(features: TraceFeatures):
         from .shapes import intersect_shape
 
     @wp.func
-    def triangle_hit(row: int, instance: int, t: float, u: float, v: float) -> Hit:
-        hit = Hit()
-        hit.found = 1
-        hit.t = t
-        hit.kind = HIT_TRIANGLE
-        hit.primitive = row
-        hit.instance = instance
-        hit.u = u
-        hit.v = v
-        return hit
-
-    @wp.func
     def analytic_hit(kind: int, primitive: int, t: float) -> Hit:
         """A hit on a shape or a round cone: world geometry, no barycentrics."""
         hit = triangle_hit(primitive, -1, t, 0.0, 0.0)
@@ -370,10 +388,7 @@ def make_queries(features: TraceFeatures):
     @wp.func
     def closest_hit(g: GeometryData, origin: wp.vec3, direction: wp.vec3, t_max: float) -> Hit:
         """Closest surface along the ray in (0, t_max); hit.found = 0 if none."""
-        hit = Hit()
-        hit.found = 0
-        hit.t = t_max
-        hit.instance = -1
+        hit = no_hit(t_max)
         if wp.static(TRIANGLES):
             mq = mesh_closest(g, origin, direction, hit.t)
             if mq.found != 0:

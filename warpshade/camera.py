@@ -77,6 +77,16 @@ def camera_ray(cam: CameraData, x_ndc: float, y_ndc: float) -> Ray:
     return ray
 
 
+@wp.func
+def pixel_ray(cam: CameraData, width: int, height: int, i: int, j: int, sx: float,
+              sy: float) -> Ray:
+    """The camera ray through pixel (i, j) of a width × height image (row 0 at the top) at
+    sub-pixel position (sx, sy) in [0, 1)²: every camera ray of a frame is made here."""
+    x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
+    y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
+    return camera_ray(cam, x_ndc, y_ndc)
+
+
 def camera_data(camera: Camera) -> CameraData:
     data = CameraData()
     data.world_from_camera = wp.mat44(*np.asarray(camera.world_from_camera, np.float32).ravel())

@@ -2,11 +2,14 @@
 of rows launched from a thread pool (one Warp CPU launch runs on one core; launches from
 several Python threads run in parallel).
 
-Per pixel sample: `camera.camera_ray` → `accel` closest hit → `surface` record →
+Per pixel sample: `camera.pixel_ray` → `accel` closest hit → `surface` record →
 `shading` light loop (its shadow rays through `accel`'s any-hit query) → the pixel's average and
 its AOVs. Kernels are generated per feature set (triangles, shapes, smooth normals, shadows,
 specular, textures, jittered samples, physical light units) so that a scene pays only for what
-it uses.
+it uses. With one sample per pixel on world triangles alone, in the full tier (`camera_packets`),
+a tile's camera rays are first traced in packets of PACKET_COLUMNS × PACKET_ROWS pixels
+(`wide_bvh.wide_closest_packet`, about 1.2 times the rays per second on bench/'s stage), and
+the tile reads each pixel's hit: the same hit, bit for bit.
 """
 from __future__ import annotations
 
@@ -14,14 +17,16 @@ import concurrent.futures
 import dataclasses
 import math
 import os
+import queue
 import threading
 
 import numpy as np
 import warp as wp
 
 from . import adaptive, runtime
-from .accel import BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries
-from .camera import CameraData, camera_data, camera_ray
+from .accel import (BVH_CONSTRUCTOR, Geometry, GeometryData, TraceFeatures, make_queries,
+                    no_hit, triangle_hit)
+from .camera import CameraData, Ray, camera_data, pixel_ray
 from .cutouts import make_visible_queries
 from .errors import WarpshadeError
 from .lights import LightData, light_data
@@ -34,6 +39,7 @@ from .shading import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, ShadeFeat
                       make_shade, shadow_lift)
 from .surface import SurfaceData, make_surface, surface_data
 from .textures import TextureData, texture_data
+from .wide_bvh import PACKET, wide_closest_packet
 
 
 # Physical mode: the light samples' random numbers come from a stream of their own, keyed by
@@ -46,6 +52,11 @@ STRATA_STREAM = 0x57A7
 REFINE_PIECE = 256
 # Columns per block of pixels a tile visits in turn (render_tile).
 PIXEL_BLOCK = 16
+# The pixels of a packet of camera rays (wide_bvh.PACKET of them, traced together).
+PACKET_COLUMNS = 4
+PACKET_ROWS = 2
+assert PACKET_COLUMNS * PACKET_ROWS == PACKET and PIXEL_BLOCK % PACKET_COLUMNS == 0
+BLOCK_PACKETS = PIXEL_BLOCK // PACKET_COLUMNS  # packets across a block
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +107,11 @@ class PassData:
 # trace loses at most about 0.25 s, a tenth of the compile it saves on a first render. The
 # README's scenes are about 4e6, bench/'s stage 1.1e8.
 QUICK_WORK = 1.0e7
+# The compile tiers whose frames trace their camera rays in packets (camera_packets). Not the
+# quick one: a quick frame's trace is too short to repay the compile (the packet kernel about
+# 0.7 s and its tile kernel 0.3 s more, 2-core machine, against about 1.5 s for the quick tile
+# kernel alone).
+PACKET_TIERS = ("full",)
 # Forces a tier (a key of runtime.TIERS) for every frame of the process: for comparing the tiers'
 # images (tests, scripts/render_hashes.py), not a setting.
 TIER_ENV = "WARPSHADE_COMPILE_TIER"
@@ -123,22 +139,143 @@ _kernels: dict[tuple[KernelFeatures, str], object] = {}
 _kernels_lock = threading.Lock()
 
 
+@wp.struct
+class CameraHits:
+    """A tile's camera rays through the pixel centres and their closest hits, traced in
+    packets before the tile (`packet_kernel`): a packet covers PACKET_COLUMNS × PACKET_ROWS
+    pixels, the packets of a block of PIXEL_BLOCK columns row by row, one block after the
+    other (as the tile visits its pixels: neighbouring packets meet the same nodes while they
+    are in the cache); lane k of packet p at entry p·PACKET + k (`camera_entry`)."""
+    origins: wp.array(dtype=wp.vec3)  # the rays (camera.pixel_ray's)
+    directions: wp.array(dtype=wp.vec3)
+    t_min: wp.array(dtype=float)
+    t_max: wp.array(dtype=float)
+    found: wp.array(dtype=wp.int32)   # 1, 0, or −1: not answered (the stack ran out)
+    t: wp.array(dtype=float)
+    u: wp.array(dtype=float)
+    v: wp.array(dtype=float)
+    normal: wp.array(dtype=wp.vec3)   # none: the tile makes its surface record
+    row: wp.array(dtype=wp.int32)     # the triangle's row
+    traced: int                       # 1: the tile's camera hits are here
+
+
+def camera_hits(entries: int, traced: int) -> CameraHits:
+    """Room for `entries` camera hits (0 and `traced` 0: none, the tile traces its own)."""
+    hits = CameraHits()
+    hits.origins = wp.empty(entries, dtype=wp.vec3, device=DEVICE)
+    hits.directions = wp.empty(entries, dtype=wp.vec3, device=DEVICE)
+    hits.t_min = wp.empty(entries, dtype=float, device=DEVICE)
+    hits.t_max = wp.empty(entries, dtype=float, device=DEVICE)
+    hits.found = wp.empty(entries, dtype=wp.int32, device=DEVICE)
+    hits.t = wp.empty(entries, dtype=float, device=DEVICE)
+    hits.u = wp.empty(entries, dtype=float, device=DEVICE)
+    hits.v = wp.empty(entries, dtype=float, device=DEVICE)
+    hits.normal = wp.empty(0, dtype=wp.vec3, device=DEVICE)
+    hits.row = wp.empty(entries, dtype=wp.int32, device=DEVICE)
+    hits.traced = traced
+    return hits
+
+
+def packet_entries(width: int, rows: int) -> int:
+    """The `CameraHits` entries of a tile of `rows` rows of `width` pixels (whole blocks)."""
+    return -(-width // PIXEL_BLOCK) * BLOCK_PACKETS * -(-rows // PACKET_ROWS) * PACKET
+
+
+@wp.func
+def packed_ray(hits: CameraHits, entry: int) -> Ray:
+    """The camera ray of `entry` as `trace_packets` made it."""
+    ray = Ray()
+    ray.origin = hits.origins[entry]
+    ray.direction = hits.directions[entry]
+    ray.t_min = hits.t_min[entry]
+    ray.t_max = hits.t_max[entry]
+    return ray
+
+
+@wp.func
+def camera_entry(rows: int, row0: int, i: int, j: int) -> int:
+    """Pixel (i, j)'s entry in the `CameraHits` of the tile of `rows` rows from row `row0`."""
+    r = j - row0
+    column = i % PIXEL_BLOCK
+    packet = (i / PIXEL_BLOCK) * BLOCK_PACKETS * ((rows + PACKET_ROWS - 1) / PACKET_ROWS) \
+        + (r / PACKET_ROWS) * BLOCK_PACKETS + column / PACKET_COLUMNS
+    return packet * PACKET + (r % PACKET_ROWS) * PACKET_COLUMNS + column % PACKET_COLUMNS
+
+
+def camera_packets(features: KernelFeatures, tier: str) -> bool:
+    """Whether a frame of `features` compiled in `tier` traces its camera rays in packets
+    before each tile: one sample per pixel (its centre), world triangles only, no cut-outs
+    (`closest_hit` is then the wide BVH's query, which `wide_closest_packet` answers alike,
+    bit for bit), in a tier of PACKET_TIERS."""
+    return (tier in PACKET_TIERS and features.trace.triangles_only and not features.cutouts
+            and not features.jitter)
+
+
+_packet_kernels: dict[str, object] = {}
+
+
+def packet_kernel(tier: str = "full"):
+    """The kernel that traces a tile's camera rays in packets, compiled in `tier` (as the
+    tile kernel is: the same camera rays), built once per process."""
+    with _kernels_lock:
+        if tier not in _packet_kernels:
+            _packet_kernels[tier] = _make_packet_kernel(runtime.TIERS[tier])
+        return _packet_kernels[tier]
+
+
+def _make_packet_kernel(options: dict):
+    @wp.kernel(module="unique", enable_backward=False, module_options=options)
+    def trace_packets(g: GeometryData, cam: CameraData, width: int, height: int, row0: int,
+                      rows: int, hits: CameraHits):
+        # Packet p of the tile's (CameraHits' order): its pixels' rays (those in the
+        # image), then their hits.
+        p = wp.tid()
+        in_block = BLOCK_PACKETS * ((rows + PACKET_ROWS - 1) / PACKET_ROWS)
+        block = p / in_block
+        local = p - block * in_block
+        first = p * PACKET
+        lanes = int(0)
+        for k in range(PACKET):
+            i = block * PIXEL_BLOCK + (local % BLOCK_PACKETS) * PACKET_COLUMNS \
+                + k % PACKET_COLUMNS
+            j = row0 + (local / BLOCK_PACKETS) * PACKET_ROWS + k / PACKET_COLUMNS
+            if i < width and j < row0 + rows:
+                ray = pixel_ray(cam, width, height, i, j, 0.5, 0.5)
+                hits.origins[first + k] = ray.origin
+                hits.directions[first + k] = ray.direction
+                hits.t_min[first + k] = ray.t_min
+                hits.t_max[first + k] = ray.t_max
+                lanes = lanes | (1 << k)
+        overflow = int(0)
+        wide_closest_packet(g.wide_nodes, g.wide_triangles, g.wide_rows, g.wide_root,
+                            hits.origins, hits.directions, first, lanes, hits.t_max,
+                            hits.found, hits.t, hits.u, hits.v, hits.normal, hits.row,
+                            overflow)
+        if overflow != 0:
+            for k in range(PACKET):
+                hits.found[first + k] = -1
+
+    return trace_packets
+
+
 def render_kernel(features: KernelFeatures, tier: str = "full"):
     """The tile kernel for `features` compiled in `tier` (a key of runtime.TIERS), built once
     per process."""
     with _kernels_lock:
         if (features, tier) not in _kernels:
-            _kernels[features, tier] = _make_render_kernel(features, runtime.TIERS[tier])
+            _kernels[features, tier] = _make_render_kernel(features, tier)
         return _kernels[features, tier]
 
 
-def _make_render_kernel(features: KernelFeatures, options: dict):
+def _make_render_kernel(features: KernelFeatures, tier: str):
+    options = runtime.TIERS[tier]
     closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
                                                  features.cutouts)
     surface_at = make_surface(features.trace, features.shade.textures)
     shade = make_shade(features.shade, occluded, features.shadows, features.physical)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
     PHYSICAL = features.physical
+    PACKETS = camera_packets(features, tier)
 
     # No adjoints: a renderer needs no gradients (compiles in about half the time), and the
     # ray queries' native snippets (wide_bvh.py) have none. The tier's options (runtime.TIERS).
@@ -147,7 +284,8 @@ def _make_render_kernel(features: KernelFeatures, options: dict):
                     lights: LightData, cam: CameraData, offset_scene: float,
                     offset_position: float, width: int, height: int, row0: int, rows: int,
                     run: PassData, nx: int, ny: int, stratified: int, seed: int,
-                    image: wp.array(dtype=wp.vec4), aov: AovData, textures: TextureData):
+                    image: wp.array(dtype=wp.vec4), aov: AovData, textures: TextureData,
+                    packed: CameraHits):
         # The tile's pixels in blocks of PIXEL_BLOCK columns × its rows, one block after the
         # other (the last one narrower): neighbouring rays visit the same BVH nodes while they
         # are still in the cache. Each pixel's value does not depend on the order.
@@ -217,11 +355,25 @@ def _make_render_kernel(features: KernelFeatures, options: dict):
                                             ny, sx, sy)
                     sx = cell[0]
                     sy = cell[1]
-            x_ndc = 2.0 * (float(i) + sx) / float(width) - 1.0
-            y_ndc = 1.0 - 2.0 * (float(j) + sy) / float(height)
-            ray = camera_ray(cam, x_ndc, y_ndc)
-            hit = closest_hit(g, surfaces, materials, textures, ray.origin, ray.direction,
-                              ray.t_max, offset_scene)
+            # The camera ray and its closest hit, traced in its packet before the tile where
+            # it was.
+            answered = int(-1)
+            entry = int(0)
+            ray = Ray()
+            if wp.static(PACKETS):
+                if packed.traced != 0:
+                    entry = camera_entry(rows, row0, i, j)
+                    answered = packed.found[entry]
+                    ray = packed_ray(packed, entry)
+            if answered < 0:
+                ray = pixel_ray(cam, width, height, i, j, sx, sy)
+            hit = no_hit(ray.t_max)
+            if answered == 1:
+                hit = triangle_hit(packed.row[entry], -1, packed.t[entry], packed.u[entry],
+                                   packed.v[entry])
+            elif answered < 0:
+                hit = closest_hit(g, surfaces, materials, textures, ray.origin, ray.direction,
+                                  ray.t_max, offset_scene)
             if hit.found != 0 and hit.t < ray.t_min:
                 # Near clipping: the closest surface from the near limit on (only such rays
                 # trace twice, so an unclipped frame keeps its hits bit for bit).
@@ -300,12 +452,14 @@ def all_features() -> list[KernelFeatures]:
 
 
 def warmup(progress=None, threads: int | None = None, tiers=tuple(runtime.TIERS)) -> int:
-    """Compile (or load from Warp's kernel cache) every tile kernel in each of `tiers`
+    """Compile (or load from Warp's kernel cache) every tile kernel in each of `tiers`, and
+    the camera packets' kernel in those of PACKET_TIERS
     (default: every compile tier of runtime.TIERS; the quick ones compile in about half the
     full ones' time), on `threads` threads (default: one per core); returns how many."""
     runtime.init()  # the kernels every render needs (runtime.fixed_modules) load there
     modules = [render_kernel(f, tier).module  # code generation: one thread
                for tier in tiers for f in all_features()]
+    modules += [packet_kernel(tier).module for tier in tiers if tier in PACKET_TIERS]
     # Compiling is native (Warp's clang, without the GIL): one module per core at a time.
     workers = len(os.sched_getaffinity(0)) if threads is None else threads
     with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:
@@ -394,8 +548,18 @@ class Renderer:
         scene = self.scene
         work = frame_work(pixels, settings.spp, scene.lights.shadow_rays,
                           scene.triangles.count + scene.shapes.count)
-        kernel = render_kernel(features, compile_tier(work))
+        tier = compile_tier(work)
+        kernel = render_kernel(features, tier)
         runtime.load(kernel.module)  # compiled on the Warp thread on first use
+        # The first pass's camera rays, traced in packets before each tile where they can be
+        # (camera_packets; a tree too deep for the wide BVH's stack cannot): one buffer per
+        # tile in flight.
+        packets = camera_packets(features, tier) and self.geometry.data.wide != 0
+        if packets:
+            tracer = packet_kernel(tier)
+            runtime.load(tracer.module)
+        unpacked = camera_hits(0, 0)
+        free_hits: queue.SimpleQueue = queue.SimpleQueue()
         image = wp.zeros(pixels, dtype=wp.vec4, device=DEVICE)
         aov = _aov_buffers(pixels if features.aovs else 0)
         spp = settings.spp
@@ -423,18 +587,31 @@ class Renderer:
             .. `start` + `size` − 1 of `run.pixels` (`rows` = 0)."""
             if cancel is not None and cancel.is_set():
                 raise RenderCanceled("render canceled")
-            wp.launch(kernel, dim=size, device=DEVICE,
-                      inputs=[self.geometry.data, self.surfaces, self.materials, self.lights,
-                              self.camera, self.offset_scene, self.offset_position, width,
-                              height, start, rows, run, nx, ny,
-                              int(settings.sampler == "stratified"), settings.seed, image, aov,
-                              self.textures])
+            hits = unpacked
+            if packets and rows > 0:
+                hits = free_hits.get()
+                wp.launch(tracer, dim=packet_entries(width, rows) // PACKET, device=DEVICE,
+                          inputs=[self.geometry.data, self.camera, width, height, start, rows,
+                                  hits])
+            try:
+                wp.launch(kernel, dim=size, device=DEVICE,
+                          inputs=[self.geometry.data, self.surfaces, self.materials,
+                                  self.lights, self.camera, self.offset_scene,
+                                  self.offset_position, width, height, start, rows, run, nx,
+                                  ny, int(settings.sampler == "stratified"), settings.seed,
+                                  image, aov, self.textures, hits])
+            finally:
+                if hits is not unpacked:
+                    free_hits.put(hits)
             if progress is not None:
                 with done_lock:
                     done[0] += size
                     progress(done[0], total)
 
         threads = settings.thread_count
+        if packets:
+            for _ in range(max(threads, 1)):
+                free_hits.put(camera_hits(packet_entries(width, rows), 1))
         pool = concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else None
         try:
             launches = [(r, min(rows, height - r), min(rows, height - r) * width)

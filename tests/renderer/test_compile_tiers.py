@@ -94,10 +94,12 @@ def test_warmup_compiles_every_variant_in_each_tier_asked_for(monkeypatch):
     assert render.warmup(tiers=("quick",)) == 1
     assert loaded == [render.render_kernel(features, "quick").module]
     loaded.clear()
-    assert render.warmup() == 2
-    # Loaded on a thread per core: in any order.
-    assert sorted(map(id, loaded)) == sorted(id(render.render_kernel(features, tier).module)
-                                             for tier in runtime.TIERS)
+    # Every tier, and the camera packets' kernel of the full one (render.PACKET_TIERS); loaded
+    # on a thread per core: in any order.
+    assert render.warmup() == 3
+    assert sorted(map(id, loaded)) == sorted(
+        [id(render.render_kernel(features, tier).module) for tier in runtime.TIERS]
+        + [id(render.packet_kernel("full").module)])
 
 
 def test_warmup_writes_the_bytecode_python_was_told_not_to(tmp_path):
