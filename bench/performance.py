@@ -168,11 +168,17 @@ def rays_per_core(rays: dict, mitsuba: dict, in_process: dict) -> dict:
     """Rays per CPU second on one core: warpshade's 8-wide BVH against Embree's single-ray API
     (bench/rays.py, the same rays) and Mitsuba's trace (its own camera rays and their shadow
     rays, traced alone); and whole renders on one thread, primary + shadow rays over the
-    render's CPU seconds (warpshade's shadow rays as bench/rays.py counts them)."""
+    render's CPU seconds (warpshade's shadow rays as bench/rays.py counts them). warpshade's
+    primary figure is its camera rays as the renderer traces them on the bench stage (a frame
+    of 1 spp on triangles alone, full tier): in packets (`render.camera_packets`); the
+    single-ray query's figure is kept beside it."""
     figures = {}
     for kind in ("primary", "shadow"):
         ours = rays[f"wide_{kind}_mrays_per_s"]
-        figures[kind] = {"warpshade_mrays_per_s": ours,
+        single = ours
+        if kind == "primary" and "wide_packets_primary_mrays_per_s" in rays:
+            ours = rays["wide_packets_primary_mrays_per_s"]
+        figures[kind] = {"warpshade_mrays_per_s": ours, "single_ray_mrays_per_s": single,
                          "embree_mrays_per_s": rays[f"embree_{kind}_mrays_per_s"],
                          "mitsuba_mrays_per_s": mitsuba[f"{kind}_mrays_per_s"],
                          "ratio_to_embree": ours / rays[f"embree_{kind}_mrays_per_s"],

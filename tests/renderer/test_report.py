@@ -60,7 +60,8 @@ def test_each_figure_is_the_results_files_one_column_per_run(results):
     assert row(text, "commit")[1] == "abc1234"
     assert row(text, "whole process: warpshade / peer")[0] == \
         "1.50 s (1.40–1.75) / 4.00 s (3.90–4.25): ratio **0.38**"
-    assert row(text, "primary rays/s per core: 8-wide BVH") == ["6.79 M", report.NONE]
+    assert row(text, "primary rays/s per core: 8-wide BVH, one at a time") == ["6.79 M",
+                                                                             report.NONE]
     assert row(text, "specialisation saving: no shadows") == ["-3.7%", "-3.7%"]
     assert row(text, "whole process: warpshade / Mitsuba 3") == [
         "1.50 s (1.40–1.75) / 3.00 s (2.90–3.50): ratio **0.50**", report.NONE]
@@ -135,3 +136,24 @@ def test_a_results_file_not_as_the_benchmark_writes_it_is_named(results):
 
 def test_the_committed_page_has_the_committed_results_tables(capsys):
     assert report.main(["--check"]) == 0, capsys.readouterr().err
+
+
+def test_the_primary_figure_is_the_camera_rays_as_the_renderer_traces_them():
+    """bench/performance.py's per-core primary figure: the packets' rate where bench/rays.py
+    measured it (the renderer traces the bench stage's camera rays in packets), the single-ray
+    rate beside it; a run from before the packets keeps the single-ray rate."""
+    import performance  # bench/performance.py
+
+    rays = {"wide_primary_mrays_per_s": 8.0, "embree_primary_mrays_per_s": 7.0,
+            "wide_shadow_mrays_per_s": 9.0, "embree_shadow_mrays_per_s": 6.0,
+            "wide_packets_primary_mrays_per_s": 12.0, "primary_rays": 10, "shadow_rays": 30}
+    mitsuba = {"primary_mrays_per_s": 10.0, "shadow_mrays_per_s": 12.0,
+               "render_mrays_per_s": 8.0}
+    figures = performance.rays_per_core(rays, mitsuba, {"trace_1_thread_cpu_s": 1e-5})
+    assert figures["primary"]["warpshade_mrays_per_s"] == 12.0
+    assert figures["primary"]["single_ray_mrays_per_s"] == 8.0
+    assert figures["primary"]["ratio_to_mitsuba"] == pytest.approx(1.2)
+    assert figures["shadow"]["warpshade_mrays_per_s"] == 9.0
+    del rays["wide_packets_primary_mrays_per_s"]
+    assert performance.rays_per_core(rays, mitsuba, {"trace_1_thread_cpu_s": 1e-5})[
+        "primary"]["ratio_to_embree"] == pytest.approx(8.0 / 7.0)
