@@ -168,9 +168,14 @@ def headline(result: dict) -> str:
     ]
     for kind in ("primary", "shadow"):
         f = per_core[kind]
+        # The camera rays as the renderer traces them there: in packets (bench/performance.py).
+        ours = f["warpshade_mrays_per_s"]
+        packets = kind == "primary" and f.get("single_ray_mrays_per_s", ours) != ours
+        how = (f" in packets of 4×2; one at a time {f['single_ray_mrays_per_s']:.2f}"
+               if packets else "")
         rows.append([f"{kind} rays per core against Embree / Mitsuba 3",
                      f"**{f['ratio_to_embree']:.2f}× / {f['ratio_to_mitsuba']:.2f}×** "
-                     f"({f['warpshade_mrays_per_s']:.2f} M/s; Embree "
+                     f"({f['warpshade_mrays_per_s']:.2f} M/s{how}; Embree "
                      f"{f['embree_mrays_per_s']:.2f}, Mitsuba {f['mitsuba_mrays_per_s']:.2f})"])
     rows.append([f"first render after install (empty kernel cache) against a warm one, "
                  f"`{Path(first['stage']).name}`",

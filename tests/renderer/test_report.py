@@ -35,7 +35,8 @@ def results(tmp_path):
     run["rays"]["wide_primary_mrays_per_s"] = 6.789
     run["in_process"]["no_shadows_saving"] = -0.0371
     run["startup"] = {"warpshade_s": 0.375, "source": "warpshade's start-up"}
-    run["rays_per_core"]["primary"].update(warpshade_mrays_per_s=6.0, embree_mrays_per_s=7.5,
+    run["rays_per_core"]["primary"].update(warpshade_mrays_per_s=6.0, single_ray_mrays_per_s=4.5,
+                                           embree_mrays_per_s=7.5,
                                            mitsuba_mrays_per_s=5.0, ratio_to_embree=0.8,
                                            ratio_to_mitsuba=1.2)
     run["first_render"].update(stage="scenes/usd/cornell_box.usda", cold_s=4.5, warm_s=1.5,
@@ -82,11 +83,18 @@ def test_the_readme_headline_is_the_top_level_run(results):
     assert row(text, "start-up: process start to the first phase")[0].startswith(
         "**0.38 s** of 1.50 s (read ")
     assert row(text, "primary rays per core against Embree / Mitsuba 3") == \
-        ["**0.80× / 1.20×** (6.00 M/s; Embree 7.50, Mitsuba 5.00)"]
+        ["**0.80× / 1.20×** (6.00 M/s in packets of 4×2; one at a time 4.50; Embree 7.50, "
+         "Mitsuba 5.00)"]
     assert row(text, "first render after install (empty kernel cache) against a warm one, "
                      "`cornell_box.usda`") == ["**3.00×** (4.50 s / 1.50 s)"]
-    # A top-level run of an older benchmark cannot give the headline: named, not guessed.
+    # A run from before the packets: the single-ray figure alone.
     run = json.loads((results / "performance.json").read_text())
+    del run["rays_per_core"]["primary"]["single_ray_mrays_per_s"]
+    (results / "performance.json").write_text(json.dumps(run))
+    assert row(report.readme_headline(results),
+               "primary rays per core against Embree / Mitsuba 3") == \
+        ["**0.80× / 1.20×** (6.00 M/s; Embree 7.50, Mitsuba 5.00)"]
+    # A top-level run of an older benchmark cannot give the headline: named, not guessed.
     del run["rays_per_core"]
     (results / "performance.json").write_text(json.dumps(run))
     with pytest.raises(report.ReportError, match="performance.json"):
