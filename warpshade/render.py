@@ -6,10 +6,12 @@ Per pixel sample: `camera.pixel_ray` → `accel` closest hit → `surface` recor
 `shading` light loop (its shadow rays through `accel`'s any-hit query) → the pixel's average and
 its AOVs. Kernels are generated per feature set (triangles, shapes, smooth normals, shadows,
 specular, textures, jittered samples, physical light units) so that a scene pays only for what
-it uses. With one sample per pixel on world triangles alone, in the full tier (`camera_packets`),
-a tile's camera rays are first traced in packets of PACKET_COLUMNS × PACKET_ROWS pixels
-(`wide_bvh.wide_closest_packet`, about 1.2 times the rays per second on bench/'s stage), and
-the tile reads each pixel's hit: the same hit, bit for bit.
+it uses. On world triangles alone, in the full tier (`camera_packets`), a tile's camera rays of
+the first pass (up to PACKET_RAYS rays a tile) are first made and traced in packets of
+PACKET_COLUMNS × PACKET_ROWS pixels, sample by sample (`wide_bvh.wide_closest_packet`, about
+1.2 times the rays per second on bench/'s stage), and the tile reads each sample's ray and hit:
+the same ray (`sampling.pixel_sample` places a jittered sample for both), the same hit, bit
+for bit.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from .errors import WarpshadeError
 from .lights import LightData, light_data
 from .materials import MaterialData, material_data
 from .runtime import DEVICE
-from .sampling import digit_table, progressive_cell, stratification, stratified_point
+from .sampling import digit_table, pixel_sample, stratification
 from .scene import Scene
 from .settings import AOVS, RenderSettings
 from .shading import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, ShadeFeatures,
@@ -57,6 +59,10 @@ PACKET_COLUMNS = 4
 PACKET_ROWS = 2
 assert PACKET_COLUMNS * PACKET_ROWS == PACKET and PIXEL_BLOCK % PACKET_COLUMNS == 0
 BLOCK_PACKETS = PIXEL_BLOCK // PACKET_COLUMNS  # packets across a block
+# The most camera rays of a tile's first pass traced in packets, for more than one sample a
+# pixel: its CameraHits hold them all (52 bytes a ray: 26 MiB at most; 25 samples of a tile of
+# 16 rows of 1280 pixels). A pass of more traces in the tile.
+PACKET_RAYS = 1 << 19
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,11 +147,13 @@ _kernels_lock = threading.Lock()
 
 @wp.struct
 class CameraHits:
-    """A tile's camera rays through the pixel centres and their closest hits, traced in
+    """A tile's camera rays and their closest hits, for each sample of the pass, traced in
     packets before the tile (`packet_kernel`): a packet covers PACKET_COLUMNS × PACKET_ROWS
     pixels, the packets of a block of PIXEL_BLOCK columns row by row, one block after the
     other (as the tile visits its pixels: neighbouring packets meet the same nodes while they
-    are in the cache); lane k of packet p at entry p·PACKET + k (`camera_entry`)."""
+    are in the cache); lane k of packet p for sample s of the pass's n (from run.first) at
+    entry (p·n + s)·PACKET + k (`camera_entry`): a packet's samples one after the other, as
+    the tile reads them."""
     origins: wp.array(dtype=wp.vec3)  # the rays (camera.pixel_ray's)
     directions: wp.array(dtype=wp.vec3)
     t_min: wp.array(dtype=float)
@@ -156,12 +164,16 @@ class CameraHits:
     v: wp.array(dtype=float)
     normal: wp.array(dtype=wp.vec3)   # none: the tile makes its surface record
     row: wp.array(dtype=wp.int32)     # the triangle's row
+    states: wp.array(dtype=wp.uint32)  # the pixels' random states, one sample's entries
     traced: int                       # 1: the tile's camera hits are here
 
 
-def camera_hits(entries: int, traced: int) -> CameraHits:
-    """Room for `entries` camera hits (0 and `traced` 0: none, the tile traces its own)."""
+def camera_hits(entries: int, traced: int, samples: int = 1) -> CameraHits:
+    """Room for `samples` × `entries` camera hits (0 and `traced` 0: none, the tile traces its
+    own)."""
     hits = CameraHits()
+    states = entries
+    entries *= samples
     hits.origins = wp.empty(entries, dtype=wp.vec3, device=DEVICE)
     hits.directions = wp.empty(entries, dtype=wp.vec3, device=DEVICE)
     hits.t_min = wp.empty(entries, dtype=float, device=DEVICE)
@@ -172,6 +184,7 @@ def camera_hits(entries: int, traced: int) -> CameraHits:
     hits.v = wp.empty(entries, dtype=float, device=DEVICE)
     hits.normal = wp.empty(0, dtype=wp.vec3, device=DEVICE)
     hits.row = wp.empty(entries, dtype=wp.int32, device=DEVICE)
+    hits.states = wp.empty(states, dtype=wp.uint32, device=DEVICE)
     hits.traced = traced
     return hits
 
@@ -193,22 +206,24 @@ def packed_ray(hits: CameraHits, entry: int) -> Ray:
 
 
 @wp.func
-def camera_entry(rows: int, row0: int, i: int, j: int) -> int:
-    """Pixel (i, j)'s entry in the `CameraHits` of the tile of `rows` rows from row `row0`."""
+def camera_entry(rows: int, row0: int, i: int, j: int, samples: int, sample: int) -> int:
+    """Pixel (i, j)'s entry for `sample` of the pass's `samples` in the `CameraHits` of the
+    tile of `rows` rows from row `row0`."""
     r = j - row0
     column = i % PIXEL_BLOCK
     packet = (i / PIXEL_BLOCK) * BLOCK_PACKETS * ((rows + PACKET_ROWS - 1) / PACKET_ROWS) \
         + (r / PACKET_ROWS) * BLOCK_PACKETS + column / PACKET_COLUMNS
-    return packet * PACKET + (r % PACKET_ROWS) * PACKET_COLUMNS + column % PACKET_COLUMNS
+    return (packet * samples + sample) * PACKET + (r % PACKET_ROWS) * PACKET_COLUMNS \
+        + column % PACKET_COLUMNS
 
 
 def camera_packets(features: KernelFeatures, tier: str) -> bool:
     """Whether a frame of `features` compiled in `tier` traces its camera rays in packets
-    before each tile: one sample per pixel (its centre), world triangles only, no cut-outs
-    (`closest_hit` is then the wide BVH's query, which `wide_closest_packet` answers alike,
-    bit for bit), in a tier of PACKET_TIERS."""
-    return (tier in PACKET_TIERS and features.trace.triangles_only and not features.cutouts
-            and not features.jitter)
+    before each tile: world triangles only, no cut-outs (`closest_hit` is then the wide BVH's
+    query, which `wide_closest_packet` answers alike, bit for bit), in a tier of
+    PACKET_TIERS. Only the first pass's tiles do (of PACKET_RAYS rays at most, unless one
+    sample a pixel)."""
+    return (tier in PACKET_TIERS and features.trace.triangles_only and not features.cutouts)
 
 
 _packet_kernels: dict[str, object] = {}
@@ -226,9 +241,11 @@ def packet_kernel(tier: str = "full"):
 def _make_packet_kernel(options: dict):
     @wp.kernel(module="unique", enable_backward=False, module_options=options)
     def trace_packets(g: GeometryData, cam: CameraData, width: int, height: int, row0: int,
-                      rows: int, hits: CameraHits):
-        # Packet p of the tile's (CameraHits' order): its pixels' rays (those in the
-        # image), then their hits.
+                      rows: int, run: PassData, nx: int, ny: int, jitter: int,
+                      stratified: int, seed: int, hits: CameraHits):
+        # Packet p of the tile's (CameraHits' order), sample by sample of the pass: its
+        # pixels' rays (those in the image; each sample's position as render_tile draws it,
+        # from the same random state), then their hits.
         p = wp.tid()
         in_block = BLOCK_PACKETS * ((rows + PACKET_ROWS - 1) / PACKET_ROWS)
         block = p / in_block
@@ -240,20 +257,35 @@ def _make_packet_kernel(options: dict):
                 + k % PACKET_COLUMNS
             j = row0 + (local / BLOCK_PACKETS) * PACKET_ROWS + k / PACKET_COLUMNS
             if i < width and j < row0 + rows:
-                ray = pixel_ray(cam, width, height, i, j, 0.5, 0.5)
-                hits.origins[first + k] = ray.origin
-                hits.directions[first + k] = ray.direction
-                hits.t_min[first + k] = ray.t_min
-                hits.t_max[first + k] = ray.t_max
                 lanes = lanes | (1 << k)
-        overflow = int(0)
-        wide_closest_packet(g.wide_nodes, g.wide_triangles, g.wide_rows, g.wide_root,
-                            hits.origins, hits.directions, first, lanes, hits.t_max,
-                            hits.found, hits.t, hits.u, hits.v, hits.normal, hits.row,
-                            overflow)
-        if overflow != 0:
+                hits.states[first + k] = wp.rand_init(seed, j * width + i)
+        for s in range(run.first, run.last):
+            at = (p * (run.last - run.first) + s - run.first) * PACKET
             for k in range(PACKET):
-                hits.found[first + k] = -1
+                if (lanes >> k) & 1 != 0:
+                    i = block * PIXEL_BLOCK + (local % BLOCK_PACKETS) * PACKET_COLUMNS \
+                        + k % PACKET_COLUMNS
+                    j = row0 + (local / BLOCK_PACKETS) * PACKET_ROWS + k / PACKET_COLUMNS
+                    position = wp.vec2(0.5, 0.5)
+                    if jitter != 0:
+                        state = hits.states[first + k]
+                        position, state = pixel_sample(
+                            state, wp.rand_init(seed + STRATA_STREAM, j * width + i),
+                            run.digits, s, stratified, nx, ny)
+                        hits.states[first + k] = state
+                    ray = pixel_ray(cam, width, height, i, j, position[0], position[1])
+                    hits.origins[at + k] = ray.origin
+                    hits.directions[at + k] = ray.direction
+                    hits.t_min[at + k] = ray.t_min
+                    hits.t_max[at + k] = ray.t_max
+            overflow = int(0)
+            wide_closest_packet(g.wide_nodes, g.wide_triangles, g.wide_rows, g.wide_root,
+                                hits.origins, hits.directions, at, lanes, hits.t_max,
+                                hits.found, hits.t, hits.u, hits.v, hits.normal, hits.row,
+                                overflow)
+            if overflow != 0:
+                for k in range(PACKET):
+                    hits.found[at + k] = -1
 
     return trace_packets
 
@@ -344,28 +376,32 @@ def _make_render_kernel(features: KernelFeatures, tier: str):
         pixel_key = int(0)
         if wp.static(PHYSICAL):
             pixel_key = int(wp.rand_init(seed + LIGHT_STREAM, pixel))
+        in_packets = int(0)
+        if wp.static(PACKETS):
+            in_packets = packed.traced
+            if in_packets != 0:
+                # The pass's rays were made before the tile, from this pixel's random state:
+                # the state after them.
+                state = packed.states[camera_entry(rows, row0, i, j, 1, 0)]
         for s in range(run.first, run.last):
-            sx = 0.5
-            sy = 0.5
-            if wp.static(JITTER):
-                sx = wp.randf(state)
-                sy = wp.randf(state)
-                if stratified != 0:
-                    cell = stratified_point(progressive_cell(run.digits, strata_key, s), nx,
-                                            ny, sx, sy)
-                    sx = cell[0]
-                    sy = cell[1]
-            # The camera ray and its closest hit, traced in its packet before the tile where
-            # it was.
+            # The camera ray and its closest hit: made and traced in its packet before the
+            # tile (found −1: the packet's stack ran out, the tile traces the ray), or here.
             answered = int(-1)
             entry = int(0)
             ray = Ray()
-            if wp.static(PACKETS):
-                if packed.traced != 0:
-                    entry = camera_entry(rows, row0, i, j)
-                    answered = packed.found[entry]
-                    ray = packed_ray(packed, entry)
-            if answered < 0:
+            if in_packets != 0:
+                entry = camera_entry(rows, row0, i, j, run.last - run.first, s - run.first)
+                answered = packed.found[entry]
+                ray = packed_ray(packed, entry)
+            else:
+                sx = 0.5
+                sy = 0.5
+                if wp.static(JITTER):
+                    at = wp.vec2(0.0)
+                    at, state = pixel_sample(state, strata_key, run.digits, s, stratified,
+                                             nx, ny)
+                    sx = at[0]
+                    sy = at[1]
                 ray = pixel_ray(cam, width, height, i, j, sx, sy)
             hit = no_hit(ray.t_max)
             if answered == 1:
@@ -551,15 +587,6 @@ class Renderer:
         tier = compile_tier(work)
         kernel = render_kernel(features, tier)
         runtime.load(kernel.module)  # compiled on the Warp thread on first use
-        # The first pass's camera rays, traced in packets before each tile where they can be
-        # (camera_packets; a tree too deep for the wide BVH's stack cannot): one buffer per
-        # tile in flight.
-        packets = camera_packets(features, tier) and self.geometry.data.wide != 0
-        if packets:
-            tracer = packet_kernel(tier)
-            runtime.load(tracer.module)
-        unpacked = camera_hits(0, 0)
-        free_hits: queue.SimpleQueue = queue.SimpleQueue()
         image = wp.zeros(pixels, dtype=wp.vec4, device=DEVICE)
         aov = _aov_buffers(pixels if features.aovs else 0)
         spp = settings.spp
@@ -577,6 +604,17 @@ class Renderer:
         run.rng = wp.zeros(kept, dtype=wp.uint32, device=DEVICE)
         counts = np.full((height, width), counts_at[0], dtype=np.int32)
         rows = settings.tile_rows
+        # The first pass's camera rays, traced in packets before each tile where they can be
+        # (camera_packets; a tree too deep for the wide BVH's stack cannot; refining passes
+        # of adaptive sampling trace in the tile): one buffer per tile in flight.
+        packets = (camera_packets(features, tier) and self.geometry.data.wide != 0
+                   and (counts_at[0] == 1
+                        or counts_at[0] * packet_entries(width, rows) <= PACKET_RAYS))
+        if packets:
+            tracer = packet_kernel(tier)
+            runtime.load(tracer.module)
+        unpacked = camera_hits(0, 0)
+        free_hits: queue.SimpleQueue = queue.SimpleQueue()
         starts = list(range(0, height, rows))
         total = pixels * len(counts_at)
         done = [0]
@@ -592,7 +630,8 @@ class Renderer:
                 hits = free_hits.get()
                 wp.launch(tracer, dim=packet_entries(width, rows) // PACKET, device=DEVICE,
                           inputs=[self.geometry.data, self.camera, width, height, start, rows,
-                                  hits])
+                                  run, nx, ny, int(features.jitter),
+                                  int(settings.sampler == "stratified"), settings.seed, hits])
             try:
                 wp.launch(kernel, dim=size, device=DEVICE,
                           inputs=[self.geometry.data, self.surfaces, self.materials,
@@ -611,7 +650,7 @@ class Renderer:
         threads = settings.thread_count
         if packets:
             for _ in range(max(threads, 1)):
-                free_hits.put(camera_hits(packet_entries(width, rows), 1))
+                free_hits.put(camera_hits(packet_entries(width, rows), 1, counts_at[0]))
         pool = concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else None
         try:
             launches = [(r, min(rows, height - r), min(rows, height - r) * width)

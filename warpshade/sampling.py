@@ -89,3 +89,19 @@ def progressive_cell(digits: wp.array(dtype=wp.vec3i), key: wp.uint32, s: int) -
         low += d * below
         below *= base
     return y * nx + x
+
+
+@wp.func
+def pixel_sample(state: wp.uint32, key: wp.uint32, digits: wp.array(dtype=wp.vec3i), s: int,
+                 stratified: int, nx: int, ny: int):
+    """Pixel sample `s`'s position in the pixel, in [0, 1)², and the pixel's random state
+    after it: two draws from `state`, moved into the sample's cell of the nx × ny grid
+    (`progressive_cell`, scrambled by the pixel's `key`) when `stratified` is not 0. Every
+    jittered camera ray's position is made here (render's tile and camera packets alike)."""
+    x = wp.randf(state)
+    y = wp.randf(state)
+    if stratified != 0:
+        cell = stratified_point(progressive_cell(digits, key, s), nx, ny, x, y)
+        x = cell[0]
+        y = cell[1]
+    return wp.vec2(x, y), state

@@ -1,8 +1,9 @@
 """A frame's camera rays traced in packets before each tile (render.camera_packets): the same
 bytes as each pixel tracing its own, with near clipping (the clipped rays traced again in the
 tile), clipping planes, AOVs, an image whose edges cut packets and blocks, odd tiles and
-threads; frames of several samples per pixel, with analytic shapes or in the quick compile
-tier trace in the tile."""
+threads; jittered frames (stratified and random samplers), every sample from the pixel's
+random state, and the first pass of adaptive sampling; frames of more than PACKET_RAYS rays a
+tile, with analytic shapes or in the quick compile tier trace in the tile."""
 from __future__ import annotations
 
 import numpy as np
@@ -103,11 +104,47 @@ def test_packets_render_the_bytes_each_pixel_traces_alone(monkeypatch, resolutio
         assert np.any(whole.image != packed.image)
 
 
-@pytest.mark.parametrize("settings, sphere, tier", [
-    (dict(spp=4), False, "full"), (dict(), True, "full"), (dict(), False, "quick")])
-def test_jittered_frames_shapes_and_quick_frames_trace_in_the_tile(monkeypatch, settings,
-                                                                    sphere, tier):
+@pytest.mark.parametrize("spp, sampler, threads, tile_rows", [
+    (2, "stratified", 2, 5), (4, "stratified", 1, 16), (9, "stratified", 2, 7),
+    (16, "random", 1, 5), (3, "random", 2, 16)])
+def test_jittered_frames_trace_every_sample_in_packets(monkeypatch, spp, sampler, threads,
+                                                       tile_rows):
+    # Every sample's ray from the pixel's random state, as the tile draws it: the same bytes,
+    # AOVs included; near clipping re-traces in the tile.
+    (packed, alone), launches = render_both(
+        monkeypatch, blob_stage(near=4.0), resolution=(37, 29), spp=spp, sampler=sampler,
+        seed=7, threads=threads, tile_rows=tile_rows, aovs=("depth", "normal", "primId"))
+    assert launches == [-(-29 // tile_rows), 0]
+    assert_same_frames(packed, alone)
+    # The samples are jittered: a frame of the pixel centres differs.
+    centres = warpshade.render_stage(blob_stage(near=4.0), warpshade.RenderSettings(
+        camera="/Cam", resolution=(37, 29), threads=threads, tile_rows=tile_rows))
+    assert np.any(centres.image != packed.image)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_adaptive_first_pass_in_packets_leaves_the_refining_passes_their_state(monkeypatch,
+                                                                             threads):
+    # The first pass (4 samples) in packets, the refining ones in the tile from the random
+    # state the first kept: the same bytes and sample counts as without packets.
+    (packed, alone), launches = render_both(
+        monkeypatch, blob_stage(), resolution=(40, 30), spp=32, adaptive=0.002, seed=3,
+        threads=threads, tile_rows=8, aovs=("depth", "albedo"))
+    assert launches == [4, 0]
+    assert_same_frames(packed, alone)
+    np.testing.assert_array_equal(packed.samples, alone.samples)
+    # Some pixels stopped after the first pass, some were refined.
+    assert packed.samples.min() == 4 and packed.samples.max() > 4, packed.samples.max()
+
+
+@pytest.mark.parametrize("settings, sphere, tier, packets", [
+    (dict(spp=4), False, "full", 2), (dict(spp=5), False, "full", 0), (dict(), True, "full", 0),
+    (dict(), False, "quick", 0)])
+def test_many_samples_shapes_and_quick_frames_trace_in_the_tile(monkeypatch, settings,
+                                                                 sphere, tier, packets):
+    # A tile of 40 × 16 pixels has 768 entries a sample: 4 samples fit in 3072 rays, 5 do not.
+    monkeypatch.setattr(render, "PACKET_RAYS", 3072)
     (first, second), launches = render_both(monkeypatch, blob_stage(sphere=sphere), tier,
-                                            resolution=(40, 30), **settings)
-    assert launches == [0, 0]
+                                            resolution=(40, 30), tile_rows=16, **settings)
+    assert launches == [packets, 0]
     assert_same_frames(first, second)
