@@ -169,15 +169,20 @@ def sphere_rays(rng, n):
     return origins, directions / np.linalg.norm(directions, axis=1, keepdims=True)
 
 
-def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
-    """Rays straight down (two zero direction components) exactly through the vertices and
-    edge midpoints of a flat grid: watertight in both, with the same t."""
-    k = 64
+def unit_grid(k: int):
+    """A flat k × k grid of unit squares in z = 0, two triangles each: (points, indices)."""
     x, y = np.meshgrid(np.arange(k + 1, dtype=float), np.arange(k + 1, dtype=float))
     points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
     v = np.arange((k + 1) * (k + 1)).reshape(k + 1, k + 1)
     a, b, c, d = v[:-1, :-1].ravel(), v[:-1, 1:].ravel(), v[1:, 1:].ravel(), v[1:, :-1].ravel()
-    indices = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return points, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
+    """Rays straight down (two zero direction components) exactly through the vertices and
+    edge midpoints of a flat grid: watertight in both, with the same t."""
+    k = 64
+    points, indices = unit_grid(k)
     sx, sy = np.meshgrid(np.arange(0.5, 2 * k - 0.5) / 2, np.arange(0.5, 2 * k - 0.5) / 2)
     origins = np.stack([sx.ravel(), sy.ravel(), np.full(sx.size, 5.0)], axis=1)
     directions = np.tile([0.0, 0.0, -1.0], (len(origins), 1))
@@ -502,11 +507,7 @@ def test_packets_break_ties_as_single_rays_through_a_grid_s_edges_and_vertices()
     cell apart), and the same rays in packets of other rays, each give the single-ray
     query's triangle (both take the lowest slot among those hit at that t)."""
     k = 64
-    x, y = np.meshgrid(np.arange(k + 1, dtype=float), np.arange(k + 1, dtype=float))
-    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
-    v = np.arange((k + 1) * (k + 1)).reshape(k + 1, k + 1)
-    a, b, c, d = v[:-1, :-1].ravel(), v[:-1, 1:].ravel(), v[1:, 1:].ravel(), v[1:, :-1].ravel()
-    indices = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    points, indices = unit_grid(k)
     sx, sy = np.meshgrid(np.arange(1, 2 * k) / 2, np.arange(1, 2 * k, dtype=float) / 2)
     targets = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], axis=1)
     targets = targets[:len(targets) // PACKET * PACKET]
