@@ -582,18 +582,9 @@ _ANY_HINTED = _TRAVERSE % _SIZES + """
 """
 
 
-# The closest-hit query for a packet of up to PACKET coherent rays (neighbouring camera
-# pixels): the tree is walked once for the packet, each node's boxes loaded once and tested
-# ray by ray as `wide_closest` tests them (the same floats), a child taking the mask of the
-# rays that hit it, visited near to far by the nearest entry among its rays; a stack entry
-# keeps that entry and drops the rays that found a hit nearer since. A leaf's blocks are
-# asked for before its node's leaves are tested; a leaf is tested ray by ray with the block
-# test, or, reached by LEAF_RAYS rays or more of the same shear axes, triangle by triangle for
-# all of them at once (`woop` over rays): either way every (ray, triangle) t, u, v is
-# `wide_closest`'s. Among triangles at exactly the same t the lowest slot wins in both
-# queries, and both let through boxes up to TIE_SLACK beyond the best t, so that the winner
-# does not depend on the visiting order.
-_CLOSEST_PACKET = _SHARED % _SIZES + r"""
+# What both packet queries share: the rays' set-up and what they have in common (shear axes,
+# near planes).
+_PACKET_RAYS = r"""
     const int P = %(packet)d, STACK = %(stack)d;
     typedef float fp __attribute__((ext_vector_type(%(packet)d)));
     typedef int ip __attribute__((ext_vector_type(%(packet)d)));
@@ -606,7 +597,7 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
         return 0;
     // Each ray's set-up, as in _RAY (lanes not traced copy a traced ray's, never reported),
     // one float of each vector per ray.
-    fp ox, oy, oz, rx, ry, rz, okx, oky, okz, sx, sy, sz, best, hit_u = 0.0f, hit_v = 0.0f;
+    fp ox, oy, oz, rx, ry, rz, okx, oky, okz, sx, sy, sz, best;
     int near_x[P], near_y[P], near_z[P];
     int kx[P], ky[P], kz[P];
     ip ray_bit;
@@ -636,7 +627,6 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
         okx[r] = origin[x]; oky[r] = origin[y]; okz[r] = origin[z];
         best[r] = t_max.data[i];
     }
-    fp reach = best + best * %(slack)s;
     // Whether every ray has the same shear axes (a camera's neighbouring pixels nearly
     // always): then a leaf is tested one triangle at a time for all its rays at once.
     bool same_axes = true;
@@ -647,7 +637,6 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
     for (int r = 1; r < P; ++r)
         same_signs = same_signs && near_x[r] == near_x[0] && near_y[r] == near_y[0]
                      && near_z[r] == near_z[0];
-    ip hit_slot = 0, found = 0;
     auto bits = [](iw m) -> unsigned {  // a child's lane as bit
         typedef bool bw __attribute__((ext_vector_type(%(width)d)));
         return __builtin_bit_cast(unsigned char, __builtin_convertvector(m, bw));
@@ -656,17 +645,16 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
         return __builtin_bit_cast(packet_bits, __builtin_convertvector(m, bp));
     };
     auto lanes_of = [&](unsigned m) -> ip { return (ray_bit & (int)m) != 0; };
-    int stack_node[STACK];
-    unsigned stack_rays[STACK];
-    float stack_t[STACK];  // the nearest entry distance of its rays
-    int top = 0;
-    int node = root;
-    unsigned rays = active;
-    while (true) {
-        const float* box = all + node * SLOTS;
-        const int* link = (const int*)(box + 6 * W);
-        // The node's boxes, `wide_closest`'s slab test (the same floats); per child, the rays
-        // that hit it (bit r of lane c) and the nearest of their entries.
+"""
+
+_PACKET_SIZES = {"packet": PACKET, "stack": STACK_SIZE, "width": WIDTH, "slack": _SLACK,
+                 "leaf_rays": LEAF_RAYS, "all_rays": ALL_RAYS,
+                 "mask": {8: "unsigned char", 16: "unsigned short"}[PACKET]}
+
+# A node's boxes tested for the packet's rays `rays`, each ray up to its `limit`.
+_PACKET_NODE = r"""
+        // The node's boxes, the single-ray query's slab test (the same floats); per child,
+        // the rays that hit it (bit r of lane c) and the nearest of their entries.
         iw child_rays = 0;
         fw nearest = inf;
         // Ray r's test of the node's children at once, their planes near and far for it.
@@ -676,7 +664,7 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
             const fw enter = larger(larger((lx - Ox) * Rx, (ly - Oy) * Ry),
                                     larger((lz - Oz) * Rz, zero));
             const fw leave = smaller(smaller((fx - Ox) * Rx, (fy - Oy) * Ry),
-                                     smaller((fz - Oz) * Rz, (fw)reach[r]));
+                                     smaller((fz - Oz) * Rz, (fw)%(limit)s[r]));
             const iw hit = (enter <= leave) & traced;
             child_rays |= hit & (iw)(1 << r);
             nearest = hit ? smaller(nearest, enter) : nearest;
@@ -707,6 +695,33 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
                 test_ray(r, lx, fx, ly, fy, lz, fz, (iw)(-1));
             }
         }
+"""
+
+# The closest-hit query for a packet of up to PACKET coherent rays (neighbouring camera
+# pixels): the tree is walked once for the packet, each node's boxes loaded once and tested
+# ray by ray as `wide_closest` tests them (the same floats), a child taking the mask of the
+# rays that hit it, visited near to far by the nearest entry among its rays; a stack entry
+# keeps that entry and drops the rays that found a hit nearer since. A leaf's blocks are
+# asked for before its node's leaves are tested; a leaf is tested ray by ray with the block
+# test, or, reached by LEAF_RAYS rays or more of the same shear axes, triangle by triangle for
+# all of them at once (`woop` over rays): either way every (ray, triangle) t, u, v is
+# `wide_closest`'s. Among triangles at exactly the same t the lowest slot wins in both
+# queries, and both let through boxes up to TIE_SLACK beyond the best t, so that the winner
+# does not depend on the visiting order.
+_CLOSEST_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
+    fp hit_u = 0.0f, hit_v = 0.0f;
+    fp reach = best + best * %(slack)s;
+    ip hit_slot = 0, found = 0;
+    int stack_node[STACK];
+    unsigned stack_rays[STACK];
+    float stack_t[STACK];  // the nearest entry distance of its rays
+    int top = 0;
+    int node = root;
+    unsigned rays = active;
+    while (true) {
+        const float* box = all + node * SLOTS;
+        const int* link = (const int*)(box + 6 * W);
+%(node)s
         int inner[W], inner_lane[W];
         float inner_t[W];
         int inner_count = 0;
@@ -851,9 +866,148 @@ _CLOSEST_PACKET = _SHARED % _SIZES + r"""
         }
     }
     return int(found_bits);
-""" % {"packet": PACKET, "stack": STACK_SIZE, "width": WIDTH, "slack": _SLACK,
-       "leaf_rays": LEAF_RAYS, "all_rays": ALL_RAYS,
-       "mask": {8: "unsigned char", 16: "unsigned short"}[PACKET]}
+""") % (_PACKET_SIZES | {"node": _PACKET_NODE % {"limit": "reach", "all_rays": ALL_RAYS}})
+
+
+# The any-hit query for a packet of up to PACKET rays (the shadow rays of neighbouring pixels
+# towards one light): the tree is walked once for the packet, each node's boxes loaded once and
+# tested ray by ray as `wide_any` tests them (the same floats, each ray up to its t_max), a
+# child taking the mask of the rays that hit it, the inner children visited in slot order as
+# `wide_any` visits them. A leaf is tested ray by ray with the block test or, reached by
+# LEAF_RAYS rays or more of the same shear axes, triangle by triangle for all of them at once
+# (`woop` over rays): every (ray, triangle) answer is `wide_any`'s. A ray found occluded leaves
+# the packet at once (a stack entry's rays are those it was pushed with, less the ones found
+# occluded since); the walk ends when none is left. Whether a ray is occluded does not depend
+# on the order of the walk (any triangle hit in [0, t_max) answers yes, and each ray enters
+# every box its single-ray query enters), so each ray's answer is `wide_any`'s. Led by a hint
+# as `wide_any_hinted`: the hint's subtree first for all the rays, then the whole tree for those
+# it did not find occluded, the hint then the parent of the node where the whole tree's walk
+# found its last occluder (0 if it found none).
+_ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
+    unsigned occluded = 0;
+    bool full = false;  // the stack ran out
+    int stack_node[STACK];
+    unsigned stack_rays[STACK];
+    // The walk from node `start` for the rays `rays`: adds those it finds occluded to
+    // `occluded`; returns the node where it found the last of them (the parent of its leaf),
+    // or -1 for none.
+    auto occluders_from = [&](int start, unsigned rays) -> int {
+        int found_at = -1;
+        int top = 0;
+        int node = start;
+        while (true) {
+            const float* box = all + node * SLOTS;
+            const int* link = (const int*)(box + 6 * W);
+%(node)s
+            int inner[W], inner_lane[W];
+            int inner_count = 0;
+            unsigned leaf_lanes = 0;
+            for (unsigned l = bits(child_rays != 0); l; l &= l - 1) {
+                const int c = __builtin_ctz(l);
+                const int child = link[c];
+                if (child >= 0) {
+                    prefetch(child);
+                    inner[inner_count] = child;
+                    inner_lane[inner_count++] = c;
+                    continue;
+                }
+                // A leaf's blocks are asked for at once, and tested once all are on their way.
+                leaf_lanes |= 1u << c;
+                const char* line = (const char*)(blocks + (-child - 1) * BLOCK_FLOATS);
+                for (int k = 0; k < link[W + c] * BLOCK_FLOATS * 4; k += 64)
+                    __builtin_prefetch(line + k);
+            }
+            for (unsigned l = leaf_lanes; l; l &= l - 1) {
+                const int c = __builtin_ctz(l);
+                const int first_block = -link[c] - 1;
+                const int last = first_block + link[W + c];
+                const unsigned leaf_rays = unsigned(child_rays[c]) & ~occluded;
+                if (!leaf_rays)
+                    continue;
+                unsigned blocked = 0;
+                if (same_axes && __builtin_popcount(leaf_rays) >= %(leaf_rays)d) {
+                    // Many rays: triangle by triangle, the rays not yet occluded at once.
+                    ip open = lanes_of(leaf_rays);
+                    for (int b = first_block; b < last && __builtin_reduce_or(open); ++b) {
+                        const float* block = blocks + b * BLOCK_FLOATS;
+                        for (int j = 0; j < B; ++j) {
+                            auto corner = [&](int row) -> fp { return block[row * B + j]; };
+                            fp tri_t, tri_u, tri_v;
+                            const ip hit = woop(corner(ax), corner(ay), corner(az),
+                                                corner(3 + ax), corner(3 + ay), corner(3 + az),
+                                                corner(6 + ax), corner(6 + ay), corner(6 + az),
+                                                okx, oky, okz, sx, sy, sz, best, false, tri_t,
+                                                tri_u, tri_v) & open;
+                            if (__builtin_reduce_or(hit))
+                                open &= ~hit;
+                        }
+                    }
+                    blocked = leaf_rays & ~ray_bits(open);
+                } else {
+                    for (unsigned m = leaf_rays; m; m &= m - 1) {
+                        const int r = __builtin_ctz(m);
+                        for (int b = first_block; b < last; ++b) {
+                            fb tri_t, tri_u, tri_v;
+                            if (watertight_ray(blocks + b * BLOCK_FLOATS, best[r], false, kx[r],
+                                               ky[r], kz[r], okx[r], oky[r], okz[r], sx[r],
+                                               sy[r], sz[r], tri_t, tri_u, tri_v)) {
+                                blocked |= 1u << r;
+                                break;
+                            }
+                        }
+                    }
+                }
+                if (blocked) {
+                    occluded |= blocked;
+                    found_at = node;
+                }
+            }
+            if (!(active & ~occluded))
+                return found_at;  // every ray occluded
+            if (top + inner_count > STACK) {
+                full = true;  // cannot happen for a tree of at most MAX_DEPTH levels
+                return found_at;
+            }
+            for (int k = inner_count - 1; k > 0; --k) {
+                stack_node[top] = inner[k];
+                stack_rays[top++] = unsigned(child_rays[inner_lane[k]]);
+            }
+            if (inner_count > 0) {
+                rays = unsigned(child_rays[inner_lane[0]]) & ~occluded;
+                if (rays) {
+                    node = inner[0];
+                    continue;
+                }
+            }
+            bool next = false;
+            while (top > 0) {
+                --top;
+                rays = stack_rays[top] & ~occluded;
+                if (rays) {
+                    node = stack_node[top];
+                    next = true;
+                    break;
+                }
+            }
+            if (!next)
+                return found_at;
+        }
+    };
+    int* hint = hints.data + (key & (hints.shape[0] - 1));
+    const int start = __atomic_load_n(hint, __ATOMIC_RELAXED);
+    if (start > 0)
+        occluders_from(start, active);
+    const unsigned rest = active & ~occluded;
+    if (rest && !full) {
+        const int at = occluders_from(root, rest);
+        const int next = at > 0 ? parents.data[at] : 0;
+        if (next != start && !full)
+            __atomic_store_n(hint, next, __ATOMIC_RELAXED);
+    }
+    if (full)
+        overflow = 1;
+    return int(occluded);
+""") % (_PACKET_SIZES | {"node": _PACKET_NODE % {"limit": "best", "all_rays": ALL_RAYS}})
 
 
 @wp.func_native(_CLOSEST)
@@ -904,6 +1058,21 @@ def wide_closest_packet(nodes: wp.array(dtype=wp.float32), triangles: wp.array(d
     as bits; `overflow` as `wide_closest`'s (then every lane's answer is incomplete)."""
     ...
 
+
+@wp.func_native(_ANY_PACKET)
+def wide_any_packet(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                    root: int, parents: wp.array(dtype=wp.int32), hints: wp.array(dtype=wp.int32),
+                    key: int, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                    first: int, lanes: int, t_max: wp.array(dtype=float),
+                    overflow: wp.ref[int]) -> int:
+    """`wide_any_hinted` for the rays `first + k` of `origins`, `directions` and `t_max` whose
+    bit k (k < PACKET) is set in `lanes`, traced together (coherent rays gain: shadow rays of
+    neighbouring pixels towards one light), led by `hints[key]` as it is: the occluded rays
+    as bits, each ray's bit `wide_any`'s answer; the lanes not set are never read. The hint
+    becomes the parent of the node where the last ray not occluded within the hint's subtree
+    found its occluder (0 where none did). `overflow` is set when the stack ran out (then the
+    answers are incomplete)."""
+    ...
 
 @wp.struct
 class WideHit:

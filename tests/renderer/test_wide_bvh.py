@@ -11,8 +11,8 @@ import warp as wp
 from pxr import Vt
 
 from warpshade import runtime, wide_bvh
-from warpshade.wide_bvh import (NODE_SLOTS, PACKET, WIDTH, WideBvh, wide_any, wide_any_hinted,
-                                wide_closest_packet, wide_hit)
+from warpshade.wide_bvh import (HINTS, NODE_SLOTS, PACKET, WIDTH, WideBvh, wide_any,
+                                wide_any_hinted, wide_any_packet, wide_closest_packet, wide_hit)
 
 import test_accel_split
 
@@ -312,7 +312,7 @@ def _hinted(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.floa
             origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
             t_max: wp.array(dtype=float), out: wp.array2d(dtype=int)):
     """Per ray: the hinted any hit (hint `keys[i]`; a key < 0: its own entry, set to node
-    −key first) and the plain one."""
+    −key first), the plain one, the overflow and the hint after the ray."""
     i = wp.tid()
     key = keys[i]
     if key < 0:
@@ -324,11 +324,12 @@ def _hinted(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.floa
     out[i, 1] = wide_any(nodes, triangles, root, origins[i], directions[i], t_max[i],
                          overflow)
     out[i, 2] = overflow
+    out[i, 3] = hints[key & (hints.shape[0] - 1)]
 
 
 def trace_hinted(wide, keys, origins, directions, t_max, hints=None):
     n = len(origins)
-    out = wp.zeros((n, 3), dtype=int)
+    out = wp.zeros((n, 4), dtype=int)
     hints = wide.hints if hints is None else hints
     wp.launch(_hinted, n, inputs=[wide.nodes, wide.triangles, wide.root, wide.parents, hints,
                                   wp.array(np.asarray(keys, np.int64), dtype=int),
@@ -338,17 +339,12 @@ def trace_hinted(wide, keys, origins, directions, t_max, hints=None):
     return out.numpy()
 
 
-@pytest.mark.parametrize("parts", [1, 2])
-def test_an_any_hit_led_by_a_hint_answers_as_the_plain_one(parts):
-    """Shadow rays toward a point from a patch of a surface (the renderer's case: each led by
-    the node where the one before it found its occluder), and rays each led by a node of the
-    tree chosen at random (one that holds no occluder of the ray, or does): the same answer
-    as without the hint, ray for ray."""
+def tree_of(points, indices, parts=1):
+    """The wide tree over the triangles, in one part, or two (accel.py's halves) joined
+    under a top node."""
     from warpshade import accel
 
-    rng = np.random.default_rng(13)
-    points, indices = blob_triangles(20000)
-    pts = wp.array(points.astype(np.float32), dtype=wp.vec3)
+    pts = wp.array(np.asarray(points, np.float32), dtype=wp.vec3)
     rows = accel._halves(points, indices)[0] if parts == 2 else [np.arange(len(indices))]
     meshes = [wp.Mesh(points=pts, indices=wp.array(indices[r].astype(np.int32).ravel(),
                                                    dtype=wp.int32)) for r in rows]
@@ -356,8 +352,25 @@ def test_an_any_hit_led_by_a_hint_answers_as_the_plain_one(parts):
     for part in range(parts):
         wide.collapse(part)
     wide.join()
-    nodes = np.concatenate([np.arange(b, b + c) for b, c in zip(wide.base, wide.node_count)]
-                           + ([[0]] if parts == 2 else []))
+    return wide
+
+
+def tree_nodes(wide):
+    """Every node of the tree (the top node among them when there are several parts)."""
+    return np.concatenate([np.arange(b, b + c) for b, c in zip(wide.base, wide.node_count)]
+                          + ([[0]] if len(wide.meshes) > 1 else []))
+
+
+@pytest.mark.parametrize("parts", [1, 2])
+def test_an_any_hit_led_by_a_hint_answers_as_the_plain_one(parts):
+    """Shadow rays toward a point from a patch of a surface (the renderer's case: each led by
+    the node where the one before it found its occluder), and rays each led by a node of the
+    tree chosen at random (one that holds no occluder of the ray, or does): the same answer
+    as without the hint, ray for ray."""
+    rng = np.random.default_rng(13)
+    points, indices = blob_triangles(20000)
+    wide = tree_of(points, indices, parts)
+    nodes = tree_nodes(wide)
     links = wide.nodes.numpy().reshape(-1, NODE_SLOTS)[nodes, 6 * WIDTH:7 * WIDTH].view(np.int32)
     inner = links >= 0
     parents = wide.parents.numpy()
@@ -544,3 +557,207 @@ def test_packets_break_ties_as_single_rays_through_a_grid_s_edges_and_vertices()
                   cross(corners[:, 0], corners[:, 1], q)], -1)
     assert ((w >= 0).all(-1) | (w <= 0).all(-1)).all()
     assert (w == 0).any(-1).all()  # on an edge of the triangle: shared with another
+
+
+@wp.kernel
+def _any_packets(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
+                 root: int, parents: wp.array(dtype=wp.int32), hints: wp.array(dtype=wp.int32),
+                 keys: wp.array(dtype=int), origins: wp.array(dtype=wp.vec3),
+                 directions: wp.array(dtype=wp.vec3), t_max: wp.array(dtype=float),
+                 lanes: wp.array(dtype=wp.int32), bits: wp.array(dtype=wp.int32),
+                 after: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    """Per packet k (rays k·PACKET + lane): wide_any_packet led by hint `keys[k]` (a key < 0:
+    the packet's own entry k, set to node −key first), and that hint after it."""
+    k = wp.tid()
+    key = keys[k]
+    if key < 0:
+        key = k
+        hints[k] = -keys[k]
+    full = int(0)
+    bits[k] = wide_any_packet(nodes, triangles, root, parents, hints, key, origins, directions,
+                              k * PACKET, lanes[k], t_max, full)
+    after[k] = hints[key & (hints.shape[0] - 1)]
+    overflow[k] = full
+
+
+def trace_any_packets(wide, origins, directions, t_max, lanes, keys=None, hints=None):
+    """`_any_packets` over packets of PACKET consecutive rays (keys 0 and the tree's own
+    hints by default): each ray's bit (traced lanes only) and each packet's hint after it."""
+    packets = len(lanes)
+    keys = np.zeros(packets) if keys is None else keys
+    hints = wide.hints if hints is None else hints
+    bits, after, overflow = (wp.zeros(packets, dtype=wp.int32) for _ in range(3))
+    wp.launch(_any_packets, packets, inputs=[
+        wide.nodes, wide.triangles, wide.root, wide.parents, hints,
+        wp.array(np.asarray(keys, np.int64), dtype=int),
+        wp.array(np.asarray(origins, np.float32), dtype=wp.vec3),
+        wp.array(np.asarray(directions, np.float32), dtype=wp.vec3),
+        wp.array(np.asarray(t_max, np.float32), dtype=float),
+        wp.array(np.asarray(lanes, np.int32), dtype=wp.int32), bits, after, overflow])
+    assert not overflow.numpy().any()
+    return ((bits.numpy()[:, None] >> np.arange(PACKET)) & 1).ravel(), after.numpy()
+
+
+def lane_bits(lanes):
+    """Per ray of packets with traced `lanes`, whether it is traced."""
+    return ((np.asarray(lanes)[:, None] >> np.arange(PACKET)) & 1).astype(bool).ravel()
+
+
+def assert_any_packets_match_single_rays(wide, origins, directions, t_max, lanes, keys=None,
+                                         hints=None):
+    """`wide_any_packet` on packets of PACKET consecutive rays (`lanes`: the traced ones of
+    each; `keys` and `hints` as `trace_any_packets` takes them) answers `wide_any` for every
+    traced ray (its bit), and sets no bit of a lane not traced. Returns `wide_any`'s answers."""
+    assert len(origins) == len(lanes) * PACKET
+    single = trace_hinted(wide, np.zeros(len(origins)), origins, directions, t_max,
+                          wp.zeros(HINTS, dtype=wp.int32))
+    assert not single[:, 2].any()
+    plain = single[:, 1]
+    bits, _ = trace_any_packets(wide, origins, directions, t_max, lanes, keys, hints)
+    np.testing.assert_array_equal(bits, plain * lane_bits(lanes))
+    return plain
+
+
+def patch_packets(lo, hi, z, columns, rows):
+    """Points of a columns × rows grid over [lo, hi] in x, y at height z, in packets of 4 × 2
+    neighbours (the renderer's pixels of a packet), packet after packet."""
+    x, y = np.meshgrid(np.linspace(lo[0], hi[0], columns), np.linspace(lo[1], hi[1], rows))
+    grid = np.stack([x, y, np.full(x.shape, z)], -1)  # rows × columns
+    blocks = grid.reshape(rows // 2, 2, columns // 4, 4, 3).transpose(0, 2, 1, 3, 4)
+    return blocks.reshape(-1, 3)
+
+
+@pytest.mark.parametrize("parts", [1, 2])
+def test_shadow_packets_towards_a_light_answer_as_single_rays(parts):
+    """The renderer's shadow packets: 4 × 2 neighbouring points of a patch through the blob
+    (some inside it, some outside) towards a point light (each ray up to the light, some
+    ending early) and towards a distant light (unbounded), some lanes not traced; led by the
+    hint of the packet before (as the renderer traces them) and by hints naming every node of
+    the tree at random: the occluded rays are `wide_any`'s, ray by ray."""
+    rng = np.random.default_rng(19)
+    points, indices = blob_triangles(20000)
+    wide = tree_of(points, indices, parts)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    size = hi - lo
+    origins = patch_packets(lo - 0.3 * size, hi + 0.3 * size, (lo[2] + hi[2]) / 2, 128, 64)
+    light = (lo + hi) / 2 + (0.1, 0.05, 2.0) * size
+    to_light = light - origins
+    distance = np.linalg.norm(to_light, axis=1)
+    early = rng.uniform(size=len(origins)) < 0.2
+    t_point = np.where(early, distance * rng.uniform(0.2, 1.0, len(origins)), distance)
+    sun = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    lanes = np.full(len(origins) // PACKET, (1 << PACKET) - 1)
+    lanes[::3] = rng.integers(0, 1 << PACKET, size=len(lanes[::3]))
+    lanes[1::7] = 0
+    nodes = tree_nodes(wide)
+    for directions, t_max in [(to_light / distance[:, None], t_point),
+                              (np.broadcast_to(sun, origins.shape), np.full(len(origins), 1e30))]:
+        occluded = assert_any_packets_match_single_rays(wide, origins, directions, t_max, lanes)
+        assert 0.2 < occluded.mean() < 0.8
+        assert_any_packets_match_single_rays(
+            wide, origins, directions, t_max, lanes, keys=-rng.choice(nodes, size=len(lanes)),
+            hints=wp.zeros(1 << 15, dtype=wp.int32))
+
+
+def test_diverging_packets_answer_as_single_rays():
+    """Packets of rays that share nothing (shear axes and near planes that differ within a
+    packet) and coherent packets from one eye, on a soup, each ray up to its own t_max (some
+    end before their hit), some lanes not traced."""
+    rng = np.random.default_rng(23)
+    points = rng.normal(size=(6000, 3))
+    indices = rng.integers(0, len(points), size=(20000, 3))
+    wide = tree_of(points, indices)
+    o1, d1 = coherent_packets(rng, 1500, (0.0, 0.0, 0.0), 3.0, 0.002)
+    o2, d2 = unit_rays(rng, 1500 * PACKET)
+    origins, directions = np.concatenate([o1, o2]), np.concatenate([d1, d2])
+    t_max = np.where(rng.uniform(size=len(origins)) < 0.5,
+                     rng.uniform(0.5, 8.0, len(origins)), 1e30)
+    lanes = np.full(len(origins) // PACKET, (1 << PACKET) - 1)
+    lanes[::3] = rng.integers(0, 1 << PACKET, size=len(lanes[::3]))
+    lanes[1::7] = 0
+    occluded = assert_any_packets_match_single_rays(wide, origins, directions, t_max, lanes)
+    assert 0.2 < occluded[:len(o1)].mean() < 0.9 and 0.2 < occluded[len(o1):].mean() < 0.9
+
+
+def test_shadow_packets_through_a_grid_s_edges_and_vertices():
+    """A flat grid's vertices, edge midpoints and cell centres (where two or more triangles
+    meet: watertight or not): packets straight down onto them, slanted from an eye above,
+    and leaving from them upwards (a hit at t = 0 counts): `wide_any`'s answers, and every
+    ray straight down or from the grid occluded."""
+    k = 64
+    points, indices = unit_grid(k)
+    wide = tree_of(points, indices)
+    sx, sy = np.meshgrid(np.arange(1, 2 * k) / 2, np.arange(1, 2 * k, dtype=float) / 2)
+    targets = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], axis=1)
+    targets = targets[:len(targets) // PACKET * PACKET]
+    down = np.tile([0.0, 0.0, -1.0], (len(targets), 1))
+    eye = np.array([k / 2 + 0.25, k / 2 - 0.5, 40.0])
+    slanted = targets - eye
+    slanted /= np.linalg.norm(slanted, axis=1, keepdims=True)
+    up = np.tile([0.1, 0.2, 1.0] / np.linalg.norm([0.1, 0.2, 1.0]), (len(targets), 1))
+    origins = np.concatenate([targets + (0.0, 0.0, 5.0), np.broadcast_to(eye, targets.shape),
+                              targets])
+    directions = np.concatenate([down, slanted, up])
+    lanes = np.full(len(origins) // PACKET, (1 << PACKET) - 1)
+    occluded = assert_any_packets_match_single_rays(wide, origins, directions,
+                                                    np.full(len(origins), 10.0 * k), lanes)
+    n = len(targets)
+    assert occluded[:n].all() and occluded[2 * n:].all()
+    assert occluded[n:2 * n].mean() > 0.99  # slanted rays exactly through a vertex may slip
+
+
+def test_shadow_packets_end_before_a_triangle_at_t_max():
+    """Rays towards points inside a grid's triangles (one triangle each), each ending at its
+    hit's t (as `wide_hit` finds it) exactly, one float before it, one float after it, or a
+    millionth beyond: [0, t_max) excludes t_max, so the first two are not occluded, the last
+    is; one float after, the box test (its entry rounded past the triangle's t) may cull the
+    hit, in both queries alike."""
+    rng = np.random.default_rng(29)
+    k = 16
+    points, indices = unit_grid(k)
+    n = 512 * PACKET
+    cells = rng.integers(0, k, size=(n, 2)).astype(float)
+    # Inside triangle (a, b, c) or (a, c, d) of the cell, a tenth of a cell from its edges.
+    inside = np.where(rng.uniform(size=(n, 1)) < 0.5, (0.7, 0.2), (0.2, 0.7))
+    targets = np.concatenate([cells + inside, np.zeros((n, 1))], axis=1)
+    origins = targets + np.concatenate([rng.uniform(-2.0, 2.0, (n, 2)),
+                                        rng.uniform(1.0, 3.0, (n, 1))], axis=1)
+    directions = targets - origins
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    wide, f, i = trace_both(points, indices, origins, directions, np.full(n, 1e30))
+    assert i[:, 0].all()
+    t = f[:, 0].astype(np.float32)
+    case = rng.integers(0, 4, size=n)
+    t_max = np.select([case == 0, case == 1, case == 2],
+                      [t, np.nextafter(t, np.float32(0)), np.nextafter(t, np.float32(np.inf))],
+                      t + t * np.float32(1e-6)).astype(np.float32)
+    lanes = np.full(n // PACKET, (1 << PACKET) - 1)
+    occluded = assert_any_packets_match_single_rays(wide, origins, directions, t_max, lanes)
+    np.testing.assert_array_equal(occluded[case != 2], case[case != 2] == 3)
+    assert occluded[case == 2].mean() > 0.9
+
+
+def test_one_ray_packets_lead_the_hint_as_single_rays_do():
+    """Packets of one ray, traced in turn under one key, walk the tree as `wide_any_hinted`
+    walks it alone: the same hint after every ray (and the same answers)."""
+    points, indices = blob_triangles(20000)
+    wide = tree_of(points, indices)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    size = hi - lo
+    origins = patch_packets(lo - 0.3 * size, hi + 0.3 * size, (lo[2] + hi[2]) / 2, 64, 32)
+    to_light = (lo + hi) / 2 + (0.1, 0.05, 2.0) * size - origins
+    t_max = np.linalg.norm(to_light, axis=1)
+    directions = to_light / t_max[:, None]
+    single = trace_hinted(wide, np.zeros(len(origins)), origins, directions, t_max,
+                          wp.zeros(HINTS, dtype=wp.int32))
+    lone = np.arange(len(origins)) * PACKET + np.arange(len(origins)) % PACKET
+    spread = [np.zeros((len(origins) * PACKET,) + a.shape[1:]) for a in (origins, t_max)]
+    spread[0][lone], spread[1][lone] = origins, t_max
+    spread_directions = np.zeros_like(spread[0])
+    spread_directions[lone] = directions
+    bits, after = trace_any_packets(wide, spread[0], spread_directions, spread[1],
+                                    1 << (np.arange(len(origins)) % PACKET),
+                                    hints=wp.zeros(HINTS, dtype=wp.int32))
+    np.testing.assert_array_equal(bits[lone], single[:, 1])
+    np.testing.assert_array_equal(after, single[:, 3])
+    assert 0.2 < single[:, 1].mean() < 0.8 and len(np.unique(single[:, 3])) > 10
