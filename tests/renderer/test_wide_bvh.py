@@ -707,21 +707,27 @@ def test_shadow_packets_through_a_grid_s_edges_and_vertices():
 
 
 def test_shadow_packets_end_before_a_triangle_at_t_max():
-    """Rays towards points inside a grid's triangles (one triangle each), each ending at its
-    hit's t (as `wide_hit` finds it) exactly, one float before it, one float after it, or a
-    millionth beyond: [0, t_max) excludes t_max, so the first two are not occluded, the last
-    is; one float after, the box test (its entry rounded past the triangle's t) may cull the
-    hit, in both queries alike."""
+    """Packets of rays from nearby origins towards nearby points inside one of a grid's
+    triangles (so that a leaf meets many rays of a packet, and every ray one triangle), each
+    ending at its hit's t (as `wide_hit` finds it) exactly, one float before it, one float
+    after it, or a millionth beyond: [0, t_max) excludes t_max, so the first two are not
+    occluded, the last is; one float after, the box test (its entry rounded past the
+    triangle's t) may cull the hit, in both queries alike."""
     rng = np.random.default_rng(29)
     k = 16
     points, indices = unit_grid(k)
-    n = 512 * PACKET
-    cells = rng.integers(0, k, size=(n, 2)).astype(float)
+    packets = 512
+    n = packets * PACKET
+    cells = rng.integers(0, k, size=(packets, 2)).astype(float)
     # Inside triangle (a, b, c) or (a, c, d) of the cell, a tenth of a cell from its edges.
-    inside = np.where(rng.uniform(size=(n, 1)) < 0.5, (0.7, 0.2), (0.2, 0.7))
-    targets = np.concatenate([cells + inside, np.zeros((n, 1))], axis=1)
-    origins = targets + np.concatenate([rng.uniform(-2.0, 2.0, (n, 2)),
-                                        rng.uniform(1.0, 3.0, (n, 1))], axis=1)
+    inside = np.where(rng.uniform(size=(packets, 1)) < 0.5, (0.7, 0.2), (0.2, 0.7))
+    targets = np.repeat(cells + inside, PACKET, axis=0) \
+        + rng.uniform(-0.05, 0.05, size=(n, 2))
+    targets = np.concatenate([targets, np.zeros((n, 1))], axis=1)
+    eyes = np.repeat(np.concatenate([rng.uniform(-2.0, 2.0, (packets, 2)),
+                                     rng.uniform(1.0, 3.0, (packets, 1))], axis=1), PACKET, 0)
+    origins = np.repeat(cells + inside, PACKET, axis=0) @ np.eye(2, 3) + eyes \
+        + rng.normal(size=(n, 3)) * 0.01
     directions = targets - origins
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     wide, f, i = trace_both(points, indices, origins, directions, np.full(n, 1e30))
