@@ -7,7 +7,10 @@ shadow query is the renderer's, led by where the ray before it found its occlude
 Embree's single-ray queries are alternated (A B C A B C ...) on the same arrays. The camera
 rays are traced once more as the renderer's packets (`wide_closest_packet`, PACKET_COLUMNS ×
 PACKET_ROWS neighbouring pixels each, the packets row by row), alternated with the rest, and
-must give every ray the single-ray query's hit.
+must give every ray the single-ray query's hit. The shadow rays are traced once more as the
+renderer's packets (`wide_any_packet`: the same pixels a packet, the packets in the renderer's
+order, light by light within a packet, the lanes those pixels whose ray to the light exists),
+alternated with the single-ray shadow query, and must give every ray its answer.
 
 The primary rays are the camera rays of the stage (pixel centres); the shadow rays are the ones
 the renderer traces: from each primary hit facing the camera, towards every shadowed light that
@@ -40,8 +43,8 @@ import warp as wp
 from warpshade import RenderSettings, runtime, usd
 from warpshade.accel import BVH_CONSTRUCTOR, BVH_LEAF_SIZE
 from warpshade import wide_bvh
-from warpshade.render import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, PACKET_COLUMNS,
-                              PACKET_ROWS)
+from warpshade.render import (BLOCK_PACKETS, OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION,
+                              PACKET_COLUMNS, PACKET_ROWS, PIXEL_BLOCK)
 from warpshade.scene import LIGHT_POINT
 
 wp.set_module_options({"enable_backward": False})  # the wide queries have no adjoints
@@ -135,7 +138,26 @@ def wide_kernels(wide):
                                 lanes[k], t_max, found, t_out, u_out, v_out, normal_out,
                                 row_out, overflow)
 
-    return closest, occluded, (closest_packets if PACKETS else None), PACKET
+    # The shadow rays as packets, each led by the hint of its key (a commit from before the
+    # shadow packets has none).
+    ANY_PACKETS = hasattr(wide, "wide_any_packet")
+    wide_any_packet = getattr(wide, "wide_any_packet", None)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def occluded_packets(nodes: wp.array(dtype=wp.float32),
+                         triangles: wp.array(dtype=wp.float32), root: int,
+                         parents: wp.array(dtype=wp.int32), hints: wp.array(dtype=wp.int32),
+                         origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                         t_max: wp.array(dtype=float), lanes: wp.array(dtype=wp.int32),
+                         keys: wp.array(dtype=int), out: wp.array(dtype=wp.int32)):
+        k = wp.tid()
+        overflow = int(0)
+        if wp.static(ANY_PACKETS):
+            out[k] = wide_any_packet(nodes, triangles, root, parents, hints, keys[k], origins,
+                                     directions, k * PACKET, lanes[k], t_max, overflow)
+
+    return (closest, occluded, (closest_packets if PACKETS else None),
+            (occluded_packets if ANY_PACKETS else None), PACKET)
 
 
 def wide_at(commit: str):
@@ -157,7 +179,8 @@ class WideTracer:
     """A wide BVH module's tree over one mesh and its kernels, tracing a fixed ray set."""
 
     def __init__(self, wide, mesh: wp.Mesh, triangles: int):
-        self.closest, self.occluded, self.closest_packets, self.packet = wide_kernels(wide)
+        (self.closest, self.occluded, self.closest_packets, self.occluded_packets,
+         self.packet) = wide_kernels(wide)
         self.tree = wide.WideBvh([mesh], [np.arange(triangles)])
         start = time.perf_counter()
         self.tree.collapse(0)
@@ -176,6 +199,13 @@ class WideTracer:
         wp.launch(self.closest_packets, dim=len(lanes),
                   inputs=[tree.nodes, tree.triangles, tree.rows, tree.root, o, d, t_max, lanes,
                           *out])
+
+    def shadow_packets(self, o, d, t_max, lanes, keys, out):
+        """Shadow rays in packets (`shadow_packets`): per packet, its occluded lanes as bits."""
+        tree = self.tree
+        wp.launch(self.occluded_packets, dim=len(lanes),
+                  inputs=[tree.nodes, tree.triangles, tree.root, tree.parents, tree.hints, o, d,
+                          t_max, lanes, keys, out])
 
     def shadow(self, o, d, t_max, out):
         tree = self.tree
@@ -210,7 +240,45 @@ def packet_order(width, height):
     return np.where((x < width) & (y < height), y * width + x, -1).ravel()
 
 
+def tile_packet_order(width, height, tile_rows):
+    """The renderer's packets of a frame (render.camera_entry's order, one sample): tiles of
+    `tile_rows` rows, in each the blocks of PIXEL_BLOCK columns in turn, in a block the packets
+    of PACKET_COLUMNS × PACKET_ROWS pixels row by row. Returns per lane its pixel (row-major),
+    −1 past the tile's or the image's edge, and per packet its tile's first row."""
+    k = np.arange(PACKET_COLUMNS * PACKET_ROWS)
+    order, starts = [], []
+    for row0 in range(0, height, tile_rows):
+        rows = min(tile_rows, height - row0)
+        in_block = BLOCK_PACKETS * -(-rows // PACKET_ROWS)
+        block, local = np.divmod(np.arange(-(-width // PIXEL_BLOCK) * in_block), in_block)
+        i = (block * PIXEL_BLOCK + local % BLOCK_PACKETS * PACKET_COLUMNS)[:, None] \
+            + k % PACKET_COLUMNS
+        j = (row0 + local // BLOCK_PACKETS * PACKET_ROWS)[:, None] + k // PACKET_COLUMNS
+        order.append(np.where((i < width) & (j < row0 + rows), j * width + i, -1).ravel())
+        starts.append(np.full(len(block), row0))
+    return np.concatenate(order), np.concatenate(starts)
+
+
+def shadow_packets(order, row0, pixels, lights, light_count):
+    """The shadow rays (ray r from pixel `pixels[r]` towards light `lights[r]`) as the
+    renderer traces them in packets: per packet of `order` (per lane its pixel, −1 for none;
+    `row0`: per packet its tile's first row), light by light, the lanes whose pixel has a ray
+    towards that light. Returns per lane its ray (−1: none), and per packet its lanes as bits
+    and its hint key (the renderer's: the tile's first row × `light_count` + light)."""
+    shadowed = np.unique(lights)
+    ray_of = np.full((light_count, max(order.max(), pixels.max()) + 1), -1)
+    ray_of[lights, pixels] = np.arange(len(pixels))
+    packets = order.reshape(-1, wide_bvh.PACKET)
+    rays = ray_of[shadowed][:, np.maximum(packets, 0)]  # light × packet × lane
+    rays = np.where(packets >= 0, rays, -1).transpose(1, 0, 2)
+    keys = row0[:, None] * light_count + shadowed[None, :]
+    lanes = ((rays >= 0) << np.arange(wide_bvh.PACKET)).sum(axis=2)
+    return rays.reshape(-1), lanes.reshape(-1).astype(np.int32), keys.reshape(-1)
+
+
 def shadow_rays(scene, o, d, t, face, u, v):
+    """The renderer's shadow rays of the camera rays' hits, light by light (origins,
+    directions, t_max), and each one's pixel and light."""
     tris = scene.triangles
     hit = face >= 0
     p = (o[hit] + t[hit, None] * d[hit]).astype(np.float64)
@@ -223,7 +291,7 @@ def shadow_rays(scene, o, d, t, face, u, v):
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     front = np.einsum("ij,ij->i", -d[hit], n) >= 0
     lift = OFFSET_SCENE_FRACTION * scene.extent + OFFSET_POSITION_FRACTION * np.abs(p).max(1)
-    origins, dirs, tmax = [], [], []
+    origins, dirs, tmax, pixels, light = [], [], [], [], []
     lights = scene.lights
     for k in range(lights.count):
         if not lights.shadowed[k]:
@@ -245,8 +313,11 @@ def shadow_rays(scene, o, d, t, face, u, v):
         origins.append(start[facing])
         dirs.append(direction[facing])
         tmax.append(limit[facing])
+        pixels.append(np.flatnonzero(hit)[facing])
+        light.append(np.full(int(facing.sum()), k))
     return (np.concatenate(origins).astype(np.float32), np.concatenate(dirs).astype(np.float32),
-            np.concatenate(tmax).astype(np.float32))
+            np.concatenate(tmax).astype(np.float32), np.concatenate(pixels),
+            np.concatenate(light))
 
 
 def alternated_medians(fns, repeat):
@@ -320,8 +391,8 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
     for fn in primary.values():
         fn()  # compile / load
     primary_s = dict(zip(primary, alternated_medians(list(primary.values()), repeat)))
-    so, sd, st = shadow_rays(scene, o, d, t_out.numpy(), face_out.numpy(), u_out.numpy(),
-                             v_out.numpy())
+    so, sd, st, s_pixels, s_lights = shadow_rays(scene, o, d, t_out.numpy(), face_out.numpy(),
+                                                 u_out.numpy(), v_out.numpy())
     s_arrays = [wp.array(so, dtype=wp.vec3), wp.array(sd, dtype=wp.vec3),
                 wp.array(st, dtype=float)]
     s_out = wp.zeros(len(so), dtype=int)
@@ -330,10 +401,22 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
     def warp_shadow():
         wp.launch(occluded_kernel, dim=len(so), inputs=[mesh.id, *s_arrays, s_out])
 
+    # The same rays in the renderer's packets (a lane without a ray repeats ray 0, not traced).
+    tile_rows = RenderSettings().tile_rows
+    s_rays, s_lanes, s_keys = shadow_packets(*tile_packet_order(*scene.resolution, tile_rows),
+                                             s_pixels, s_lights, scene.lights.count)
+    s_packed = np.maximum(s_rays, 0)
+    s_packet_in = [wp.array(so[s_packed], dtype=wp.vec3), wp.array(sd[s_packed], dtype=wp.vec3),
+                   wp.array(st[s_packed], dtype=float), wp.array(s_lanes, dtype=wp.int32),
+                   wp.array(s_keys, dtype=int)]
+    s_packet_out = {name: wp.zeros(len(s_lanes), dtype=wp.int32)
+                    for name, t in tracers.items() if t.occluded_packets is not None}
     shadow = {"warp": warp_shadow,
               "embree": lambda: embree.run(so, sd, dists=st.copy(), query="OCCLUDED")} | {
         name: (lambda t=t, out=shadow_out[name]: t.shadow(*s_arrays, out))
-        for name, t in tracers.items()}
+        for name, t in tracers.items()} | {
+        f"{name}_packets": (lambda t=tracers[name], out=out: t.shadow_packets(*s_packet_in, out))
+        for name, out in s_packet_out.items()}
     for fn in shadow.values():
         fn()
     shadow_s = dict(zip(shadow, alternated_medians(list(shadow.values()), repeat)))
@@ -373,6 +456,18 @@ def measure(stage_path: str, repeat: int = 3, baseline: str | None = None) -> di
             "packets_same_t_u_v_row": float(np.mean(
                 (np.where(found == 1, row, -1) == single[1])
                 & (~hit | ((t == single[0]) & (u == single[2]) & (v == single[3]))))),
+        }
+    if "wide" in s_packet_out:
+        traced = s_rays >= 0
+        bits = (s_packet_out["wide"].numpy()[:, None] >> np.arange(wide_bvh.PACKET)) & 1
+        packet_occluded = np.zeros(len(so), dtype=int)
+        packet_occluded[s_rays[traced]] = bits.ravel()[traced]
+        results |= {
+            "wide_shadow_packets_mrays_per_s": len(so) / shadow_s["wide_packets"] / 1e6,
+            "shadow_packets_over_single": shadow_s["wide"] / shadow_s["wide_packets"],
+            "shadow_packets_rays_per_packet": float(traced.sum() / (s_lanes != 0).sum()),
+            "shadow_packets_same_answers": float(np.mean(packet_occluded
+                                                         == shadow_out["wide"].numpy())),
         }
     if baseline:
         base, new = primary_out["baseline"], primary_out["wide"]

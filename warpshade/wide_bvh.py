@@ -595,48 +595,68 @@ _PACKET_RAYS = r"""
     const unsigned active = unsigned(lanes) & ((1u << P) - 1);
     if (!active)
         return 0;
-    // Each ray's set-up, as in _RAY (lanes not traced copy a traced ray's, never reported),
-    // one float of each vector per ray.
-    fp ox, oy, oz, rx, ry, rz, okx, oky, okz, sx, sy, sz, best;
-    int near_x[P], near_y[P], near_z[P];
-    int kx[P], ky[P], kz[P];
-    ip ray_bit;
+    // Each ray's set-up, as in _RAY, for the rays at once (the lanes not traced copy a traced
+    // ray's, never reported): the same floats, as a division is correctly rounded and a
+    // comparison or choice exact in every lane.
+    float given[7][P];  // origin, direction, t_max
     const int spare = __builtin_ctz(active);
     for (int r = 0; r < P; ++r) {
         const int i = first + (((active >> r) & 1) ? r : spare);
         const vec3 origin = origins.data[i], direction = directions.data[i];
-        const vec3 d = mesh_query_ray_safe_dir(direction);
-        ray_bit[r] = 1 << r;
-        ox[r] = origin[0]; oy[r] = origin[1]; oz[r] = origin[2];
-        rx[r] = 1.0f / d[0]; ry[r] = 1.0f / d[1]; rz[r] = 1.0f / d[2];
-        near_x[r] = rx[r] >= 0.0f ? 0 : W;
-        near_y[r] = ry[r] >= 0.0f ? 2 * W : 3 * W;
-        near_z[r] = rz[r] >= 0.0f ? 4 * W : 5 * W;
-        const int z = max_dim(direction);
-        int x = z + 1 == 3 ? 0 : z + 1;
-        int y = x + 1 == 3 ? 0 : x + 1;
-        if (direction[z] < 0.0f) {
-            const int swap = x;
-            x = y;
-            y = swap;
+        for (int a = 0; a < 3; ++a) {
+            given[a][r] = origin[a];
+            given[3 + a][r] = direction[a];
         }
-        kx[r] = x; ky[r] = y; kz[r] = z;
-        sx[r] = direction[x] / direction[z];
-        sy[r] = direction[y] / direction[z];
-        sz[r] = 1.0f / direction[z];
-        okx[r] = origin[x]; oky[r] = origin[y]; okz[r] = origin[z];
-        best[r] = t_max.data[i];
+        given[6][r] = t_max.data[i];
     }
+    auto row = [&](int k) -> fp {
+        fp x;
+        __builtin_memcpy(&x, given[k], sizeof(fp));
+        return x;
+    };
+    const fp ox = row(0), oy = row(1), oz = row(2);
+    const fp dx = row(3), dy = row(4), dz = row(5);
+    fp best = row(6);
+    const fp tiny = 1.0e-20f;  // mesh_query_ray_safe_dir's for a zero component
+    const fp rx = 1.0f / (dx == 0.0f ? tiny : dx), ry = 1.0f / (dy == 0.0f ? tiny : dy);
+    const fp rz = 1.0f / (dz == 0.0f ? tiny : dz);
+    // The shear axes: kz the largest |direction| (max_dim: the first of equals), then the
+    // next two, swapped where the direction along kz is negative.
+    auto magnitude = [](fp x) -> fp {
+        return __builtin_bit_cast(fp, __builtin_bit_cast(ip, x) & 0x7fffffff);
+    };
+    const fp adx = magnitude(dx), ady = magnitude(dy), adz = magnitude(dz);
+    const ip y_larger = ady > adx;
+    const ip kzv = adz > (y_larger ? ady : adx) ? (ip)2 : (y_larger & 1);
+    auto pick = [](ip k, fp x, fp y, fp z) -> fp { return k == 0 ? x : (k == 1 ? y : z); };
+    const fp dkz = pick(kzv, dx, dy, dz);
+    const ip next_x = kzv == 2 ? (ip)0 : kzv + 1;
+    const ip next_y = next_x == 2 ? (ip)0 : next_x + 1;
+    const ip kxv = dkz < 0.0f ? next_y : next_x, kyv = dkz < 0.0f ? next_x : next_y;
+    const fp sx = pick(kxv, dx, dy, dz) / dkz, sy = pick(kyv, dx, dy, dz) / dkz;
+    const fp sz = 1.0f / dkz;
+    const fp okx = pick(kxv, ox, oy, oz), oky = pick(kyv, ox, oy, oz);
+    const fp okz = pick(kzv, ox, oy, oz);
+    int near_x[P], near_y[P], near_z[P];
+    int kx[P], ky[P], kz[P];
+    const ip near_xv = rx >= 0.0f ? (ip)0 : (ip)W, near_yv = ry >= 0.0f ? (ip)(2 * W) : (ip)(3 * W);
+    const ip near_zv = rz >= 0.0f ? (ip)(4 * W) : (ip)(5 * W);
+    __builtin_memcpy(near_x, &near_xv, sizeof(ip));
+    __builtin_memcpy(near_y, &near_yv, sizeof(ip));
+    __builtin_memcpy(near_z, &near_zv, sizeof(ip));
+    __builtin_memcpy(kx, &kxv, sizeof(ip));
+    __builtin_memcpy(ky, &kyv, sizeof(ip));
+    __builtin_memcpy(kz, &kzv, sizeof(ip));
+    ip ray_bit;
+    for (int r = 0; r < P; ++r)
+        ray_bit[r] = 1 << r;
     // Whether every ray has the same shear axes (a camera's neighbouring pixels nearly
     // always): then a leaf is tested one triangle at a time for all its rays at once.
-    bool same_axes = true;
-    for (int r = 1; r < P; ++r)
-        same_axes = same_axes && kx[r] == kx[0] && ky[r] == ky[0] && kz[r] == kz[0];
     const int ax = kx[0], ay = ky[0], az = kz[0];
-    bool same_signs = true;  // the rays' near planes the same on every axis
-    for (int r = 1; r < P; ++r)
-        same_signs = same_signs && near_x[r] == near_x[0] && near_y[r] == near_y[0]
-                     && near_z[r] == near_z[0];
+    const bool same_axes = !__builtin_reduce_or((kxv != ax) | (kyv != ay) | (kzv != az));
+    // The rays' near planes the same on every axis.
+    const bool same_signs = !__builtin_reduce_or((near_xv != near_x[0]) | (near_yv != near_y[0])
+                                                 | (near_zv != near_z[0]));
     auto bits = [](iw m) -> unsigned {  // a child's lane as bit
         typedef bool bw __attribute__((ext_vector_type(%(width)d)));
         return __builtin_bit_cast(unsigned char, __builtin_convertvector(m, bw));
@@ -651,7 +671,14 @@ _PACKET_SIZES = {"packet": PACKET, "stack": STACK_SIZE, "width": WIDTH, "slack":
                  "leaf_rays": LEAF_RAYS, "all_rays": ALL_RAYS,
                  "mask": {8: "unsigned char", 16: "unsigned short"}[PACKET]}
 
-# A node's boxes tested for the packet's rays `rays`, each ray up to its `limit`.
+# Most rays, one way: every lane tested (straight code), the rays not traced masked.
+_ALL_LANES = r"""
+#pragma unroll
+            for (int r = 0; r < P; ++r)
+                test_ray(r, lx, fx, ly, fy, lz, fz, (iw)(-(int)((rays >> r) & 1)));"""
+
+# A node's boxes tested for the packet's rays `rays`, each ray up to its `limit`; when
+# `coherent_when` holds (the rays' near planes the same on every axis), by `coherent`.
 _PACKET_NODE = r"""
         // The node's boxes, the single-ray query's slab test (the same floats); per child,
         // the rays that hit it (bit r of lane c) and the nearest of their entries.
@@ -669,19 +696,15 @@ _PACKET_NODE = r"""
             child_rays |= hit & (iw)(1 << r);
             nearest = hit ? smaller(nearest, enter) : nearest;
         };
-        if (same_signs && __builtin_popcount(rays) >= %(all_rays)d) {
-            // Most rays, one way: the planes loaded once, every lane tested (straight
-            // code), the rays not traced masked.
-            fw lx, fx, ly, fy, lz, fz;
+        if (%(coherent_when)s) {
+            fw lx, fx, ly, fy, lz, fz;  // the planes near and far for every ray
             __builtin_memcpy(&lx, box + near_x[0], sizeof(fw));
             __builtin_memcpy(&fx, box + (near_x[0] ^ W), sizeof(fw));
             __builtin_memcpy(&ly, box + near_y[0], sizeof(fw));
             __builtin_memcpy(&fy, box + (near_y[0] ^ W), sizeof(fw));
             __builtin_memcpy(&lz, box + near_z[0], sizeof(fw));
             __builtin_memcpy(&fz, box + (near_z[0] ^ W), sizeof(fw));
-#pragma unroll
-            for (int r = 0; r < P; ++r)
-                test_ray(r, lx, fx, ly, fy, lz, fz, (iw)(-(int)((rays >> r) & 1)));
+%(coherent)s
         } else {  // few rays, or rays going different ways: each its own planes
             for (unsigned m = rays; m; m &= m - 1) {
                 const int r = __builtin_ctz(m);
@@ -695,6 +718,56 @@ _PACKET_NODE = r"""
                 test_ray(r, lx, fx, ly, fy, lz, fz, (iw)(-1));
             }
         }
+"""
+
+# Rays going one way: the children that some ray of the packet may hit, by an interval test
+# over the packet's bounds (`packet_bounds`), and those children's boxes tested for all the
+# rays at once, each ray's slab test the single-ray query's (the same floats). The bounds
+# cannot miss a child a ray hits: a rounded difference or product is monotonic in each operand
+# (the product's for the other operand of one sign: here every ray's reciprocal direction has
+# the same sign on an axis), so a ray's entry is no less than the one bound's entry, computed
+# with the same operations from the planes and the extreme origins and reciprocals, and its
+# exit no more than the other's.
+_CANDIDATES = r"""
+            const fw enter_bound = larger(
+                larger(smaller((lx - near_o[0]) * r_lo[0], (lx - near_o[0]) * r_hi[0]),
+                       smaller((ly - near_o[1]) * r_lo[1], (ly - near_o[1]) * r_hi[1])),
+                larger(smaller((lz - near_o[2]) * r_lo[2], (lz - near_o[2]) * r_hi[2]), zero));
+            const fw leave_bound = smaller(
+                smaller(larger((fx - far_o[0]) * r_lo[0], (fx - far_o[0]) * r_hi[0]),
+                        larger((fy - far_o[1]) * r_lo[1], (fy - far_o[1]) * r_hi[1])),
+                smaller(larger((fz - far_o[2]) * r_lo[2], (fz - far_o[2]) * r_hi[2]),
+                        (fw)t_bound));
+            const ip traced = lanes_of(rays);
+            for (unsigned maybe = bits(enter_bound <= leave_bound); maybe; maybe &= maybe - 1) {
+                const int c = __builtin_ctz(maybe);
+                const fp enter = most(most(((fp)lx[c] - ox) * rx, ((fp)ly[c] - oy) * ry),
+                                      most(((fp)lz[c] - oz) * rz, (fp)0.0f));
+                const fp leave = least(least(((fp)fx[c] - ox) * rx, ((fp)fy[c] - oy) * ry),
+                                       least(((fp)fz[c] - oz) * rz, best));
+                child_rays[c] = int(ray_bits((enter <= leave) & traced));
+            }"""
+
+# The packet's bounds for `_CANDIDATES` (the lanes not traced are copies of traced ones): per
+# axis, the origin that enters a box's near plane last and the one that leaves its far plane
+# last, the least and most reciprocal direction; the longest range.
+_PACKET_BOUNDS = r"""
+    auto most = [](fp a, fp b) -> fp { return a > b ? a : b; };  // `larger`, over rays
+    auto least = [](fp a, fp b) -> fp { return a < b ? a : b; };
+    float near_o[3], far_o[3], r_lo[3], r_hi[3];
+    {
+        const fp o3[3] = {ox, oy, oz}, r3[3] = {rx, ry, rz};
+        for (int a = 0; a < 3; ++a) {
+            const float o_min = __builtin_reduce_min(o3[a]);
+            const float o_max = __builtin_reduce_max(o3[a]);
+            const bool positive = r3[a][0] >= 0.0f;
+            near_o[a] = positive ? o_max : o_min;
+            far_o[a] = positive ? o_min : o_max;
+            r_lo[a] = __builtin_reduce_min(r3[a]);
+            r_hi[a] = __builtin_reduce_max(r3[a]);
+        }
+    }
+    const float t_bound = __builtin_reduce_max(best);
 """
 
 # The closest-hit query for a packet of up to PACKET coherent rays (neighbouring camera
@@ -866,7 +939,9 @@ _CLOSEST_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
         }
     }
     return int(found_bits);
-""") % (_PACKET_SIZES | {"node": _PACKET_NODE % {"limit": "reach", "all_rays": ALL_RAYS}})
+""") % (_PACKET_SIZES | {"node": _PACKET_NODE % {
+    "limit": "reach", "coherent_when": f"same_signs && __builtin_popcount(rays) >= {ALL_RAYS}",
+    "coherent": _ALL_LANES}})
 
 
 # The any-hit query for a packet of up to PACKET rays (the shadow rays of neighbouring pixels
@@ -883,7 +958,7 @@ _CLOSEST_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
 # as `wide_any_hinted`: the hint's subtree first for all the rays, then the whole tree for those
 # it did not find occluded, the hint then the parent of the node where the whole tree's walk
 # found its last occluder (0 if it found none).
-_ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
+_ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + _PACKET_BOUNDS + r"""
     unsigned occluded = 0;
     bool full = false;  // the stack ran out
     int stack_node[STACK];
@@ -1007,7 +1082,8 @@ _ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
     if (full)
         overflow = 1;
     return int(occluded);
-""") % (_PACKET_SIZES | {"node": _PACKET_NODE % {"limit": "best", "all_rays": ALL_RAYS}})
+""") % (_PACKET_SIZES | {"node": _PACKET_NODE % {
+    "limit": "best", "coherent_when": "same_signs", "coherent": _CANDIDATES}})
 
 
 @wp.func_native(_CLOSEST)
