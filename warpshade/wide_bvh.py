@@ -598,25 +598,36 @@ _PACKET_RAYS = r"""
     // Each ray's set-up, as in _RAY, for the rays at once (the lanes not traced copy a traced
     // ray's, never reported): the same floats, as a division is correctly rounded and a
     // comparison or choice exact in every lane.
-    float given[7][P];  // origin, direction, t_max
-    const int spare = __builtin_ctz(active);
-    for (int r = 0; r < P; ++r) {
-        const int i = first + (((active >> r) & 1) ? r : spare);
-        const vec3 origin = origins.data[i], direction = directions.data[i];
-        for (int a = 0; a < 3; ++a) {
-            given[a][r] = origin[a];
-            given[3 + a][r] = direction[a];
+    fp ox, oy, oz, dx, dy, dz, best;
+    if (active == (1u << P) - 1) {
+        // A full packet: its rays' vectors read as they lie (x y z x y z ...), then sorted
+        // by axis (gathers are slower).
+        static_assert(P == 8, "the shuffles sort 8 rays");
+        auto axes = [&](const vec3* v, fp& x, fp& y, fp& z) {
+            fp a, b, c;
+            __builtin_memcpy(&a, v, sizeof(fp));
+            __builtin_memcpy(&b, (const float*)v + P, sizeof(fp));
+            __builtin_memcpy(&c, (const float*)v + 2 * P, sizeof(fp));
+            x = __builtin_shufflevector(__builtin_shufflevector(a, b, 0, 3, 6, 9, 12, 15, -1, -1),
+                                        c, 0, 1, 2, 3, 4, 5, 10, 13);
+            y = __builtin_shufflevector(__builtin_shufflevector(a, b, 1, 4, 7, 10, 13, -1, -1, -1),
+                                        c, 0, 1, 2, 3, 4, 8, 11, 14);
+            z = __builtin_shufflevector(__builtin_shufflevector(a, b, 2, 5, 8, 11, 14, -1, -1, -1),
+                                        c, 0, 1, 2, 3, 4, 9, 12, 15);
+        };
+        axes(origins.data + first, ox, oy, oz);
+        axes(directions.data + first, dx, dy, dz);
+        __builtin_memcpy(&best, t_max.data + first, sizeof(fp));
+    } else {
+        const int spare = __builtin_ctz(active);
+        for (int r = 0; r < P; ++r) {
+            const int i = first + (((active >> r) & 1) ? r : spare);
+            const vec3 origin = origins.data[i], direction = directions.data[i];
+            ox[r] = origin[0]; oy[r] = origin[1]; oz[r] = origin[2];
+            dx[r] = direction[0]; dy[r] = direction[1]; dz[r] = direction[2];
+            best[r] = t_max.data[i];
         }
-        given[6][r] = t_max.data[i];
     }
-    auto row = [&](int k) -> fp {
-        fp x;
-        __builtin_memcpy(&x, given[k], sizeof(fp));
-        return x;
-    };
-    const fp ox = row(0), oy = row(1), oz = row(2);
-    const fp dx = row(3), dy = row(4), dz = row(5);
-    fp best = row(6);
     const fp tiny = 1.0e-20f;  // mesh_query_ray_safe_dir's for a zero component
     const fp rx = 1.0f / (dx == 0.0f ? tiny : dx), ry = 1.0f / (dy == 0.0f ? tiny : dy);
     const fp rz = 1.0f / (dz == 0.0f ? tiny : dz);
@@ -741,10 +752,13 @@ _CANDIDATES = r"""
             const ip traced = lanes_of(rays);
             for (unsigned maybe = bits(enter_bound <= leave_bound); maybe; maybe &= maybe - 1) {
                 const int c = __builtin_ctz(maybe);
-                const fp enter = most(most(((fp)lx[c] - ox) * rx, ((fp)ly[c] - oy) * ry),
-                                      most(((fp)lz[c] - oz) * rz, (fp)0.0f));
-                const fp leave = least(least(((fp)fx[c] - ox) * rx, ((fp)fy[c] - oy) * ry),
-                                       least(((fp)fz[c] - oz) * rz, best));
+                auto plane = [&](int at) -> fp { return box[at + c]; };  // from the node
+                const fp enter = most(most((plane(near_x[0]) - ox) * rx,
+                                           (plane(near_y[0]) - oy) * ry),
+                                      most((plane(near_z[0]) - oz) * rz, (fp)0.0f));
+                const fp leave = least(least((plane(near_x[0] ^ W) - ox) * rx,
+                                             (plane(near_y[0] ^ W) - oy) * ry),
+                                       least((plane(near_z[0] ^ W) - oz) * rz, best));
                 child_rays[c] = int(ray_bits((enter <= leave) & traced));
             }"""
 
