@@ -24,7 +24,8 @@ in: TIE_SLACK). Closest-hit queries visit children near to far; any-hit queries 
 (sorting costs more than it saves there); the renderer's shadow rays first walk the subtree
 where the last shadow ray of the same light was blocked (`wide_any_hinted`); its camera rays
 are traced in packets of PACKET coherent rays, one walk for the packet
-(`wide_closest_packet`, each ray's hit bit for bit `wide_closest`'s). `wp.Mesh` stays the reference
+(`wide_closest_packet`, each ray's hit bit for bit `wide_closest`'s), and so can its shadow
+rays (`wide_any_packet`, each ray's answer `wide_any`'s). `wp.Mesh` stays the reference
 the tests compare against, and the fallback for a tree too deep for the traversal's stack
 (`WideBvh.usable`), which never happens for the builders' depth-limited trees.
 
@@ -55,7 +56,7 @@ STACK_SIZE = 256
 MAX_DEPTH = STACK_SIZE // (WIDTH - 1)
 # Entries of a tree's any-hit hints (`wide_any_hinted`), a power of 2: keys wrap around it.
 HINTS = 4096
-# Rays of a packet (`wide_closest_packet`): 8 neighbouring pixels of a row.
+# Rays of a packet (`wide_closest_packet`, `wide_any_packet`): 8 neighbouring pixels.
 PACKET = 8
 # How far beyond a ray's best t, relative to it, the closest-hit queries still enter boxes: a
 # triangle at exactly the best t (a tie) is never culled by a box entry rounded past it, so
@@ -650,7 +651,8 @@ _PACKET_RAYS = r"""
     const fp okz = pick(kzv, ox, oy, oz);
     int near_x[P], near_y[P], near_z[P];
     int kx[P], ky[P], kz[P];
-    const ip near_xv = rx >= 0.0f ? (ip)0 : (ip)W, near_yv = ry >= 0.0f ? (ip)(2 * W) : (ip)(3 * W);
+    const ip near_xv = rx >= 0.0f ? (ip)0 : (ip)W;
+    const ip near_yv = ry >= 0.0f ? (ip)(2 * W) : (ip)(3 * W);
     const ip near_zv = rz >= 0.0f ? (ip)(4 * W) : (ip)(5 * W);
     __builtin_memcpy(near_x, &near_xv, sizeof(ip));
     __builtin_memcpy(near_y, &near_yv, sizeof(ip));
@@ -731,14 +733,14 @@ _PACKET_NODE = r"""
         }
 """
 
-# Rays going one way: the children that some ray of the packet may hit, by an interval test
-# over the packet's bounds (`packet_bounds`), and those children's boxes tested for all the
-# rays at once, each ray's slab test the single-ray query's (the same floats). The bounds
-# cannot miss a child a ray hits: a rounded difference or product is monotonic in each operand
-# (the product's for the other operand of one sign: here every ray's reciprocal direction has
-# the same sign on an axis), so a ray's entry is no less than the one bound's entry, computed
-# with the same operations from the planes and the extreme origins and reciprocals, and its
-# exit no more than the other's.
+# Rays going one way: the children some ray of the packet may hit, by one interval test over
+# the packet's bounds (_PACKET_BOUNDS), then only those children's boxes tested, for all the
+# rays at once, each ray's slab test the single-ray query's (the same floats). The interval
+# test never drops a child a ray hits: rounding is monotonic, so a rounded difference or
+# product is monotonic in each operand (a product in one operand while the other keeps its
+# sign, as every ray's reciprocal direction has the same sign on an axis here); computed with
+# the same operations from the extreme origins and reciprocals, the bound's entry into a box
+# is no later than any ray's, and its exit no earlier.
 _CANDIDATES = r"""
             const fw enter_bound = larger(
                 larger(smaller((lx - near_o[0]) * r_lo[0], (lx - near_o[0]) * r_hi[0]),
@@ -960,8 +962,9 @@ _CLOSEST_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
 
 # The any-hit query for a packet of up to PACKET rays (the shadow rays of neighbouring pixels
 # towards one light): the tree is walked once for the packet, each node's boxes loaded once and
-# tested ray by ray as `wide_any` tests them (the same floats, each ray up to its t_max), a
-# child taking the mask of the rays that hit it, the inner children visited in slot order as
+# tested for each ray as `wide_any` tests them (the same floats, each ray up to its t_max; for
+# rays going one way, only the children the packet's bounds may hit: _CANDIDATES), a child
+# taking the mask of the rays that hit it, the inner children visited in slot order as
 # `wide_any` visits them. A leaf is tested ray by ray with the block test or, reached by
 # LEAF_RAYS rays or more of the same shear axes, triangle by triangle for all of them at once
 # (`woop` over rays): every (ray, triangle) answer is `wide_any`'s. A ray found occluded leaves
@@ -1151,18 +1154,21 @@ def wide_closest_packet(nodes: wp.array(dtype=wp.float32), triangles: wp.array(d
 
 @wp.func_native(_ANY_PACKET)
 def wide_any_packet(nodes: wp.array(dtype=wp.float32), triangles: wp.array(dtype=wp.float32),
-                    root: int, parents: wp.array(dtype=wp.int32), hints: wp.array(dtype=wp.int32),
-                    key: int, origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
+                    root: int, parents: wp.array(dtype=wp.int32),
+                    hints: wp.array(dtype=wp.int32), key: int,
+                    origins: wp.array(dtype=wp.vec3), directions: wp.array(dtype=wp.vec3),
                     first: int, lanes: int, t_max: wp.array(dtype=float),
                     overflow: wp.ref[int]) -> int:
     """`wide_any_hinted` for the rays `first + k` of `origins`, `directions` and `t_max` whose
-    bit k (k < PACKET) is set in `lanes`, traced together (coherent rays gain: shadow rays of
-    neighbouring pixels towards one light), led by `hints[key]` as it is: the occluded rays
-    as bits, each ray's bit `wide_any`'s answer; the lanes not set are never read. The hint
-    becomes the parent of the node where the last ray not occluded within the hint's subtree
-    found its occluder (0 where none did). `overflow` is set when the stack ran out (then the
-    answers are incomplete)."""
+    bit k (k < PACKET) is set in `lanes`, traced together (coherent rays gain: the shadow rays
+    of neighbouring pixels towards one light), led by `hints[key]`: the occluded rays as
+    bits, each ray's bit `wide_any`'s answer; the lanes not set are neither read nor written.
+    The hint then names the parent of the node where the walk of the whole tree (for the rays
+    the hint's subtree did not find occluded) found its last occluder, 0 where it found none,
+    and is left as it was where the hint's subtree found every ray occluded. `overflow` is set
+    when the stack ran out (then the answers are incomplete)."""
     ...
+
 
 @wp.struct
 class WideHit:

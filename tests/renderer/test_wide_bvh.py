@@ -2,7 +2,8 @@
 queries, the reference: the same hits (t bit for bit) on random soups, on a grid hit exactly
 through its vertices and edges, on the smallest trees, with each BVH builder; a tree too deep
 for the stack falls back to `wp.Mesh` and renders the same image; the any-hit query led by a
-hint answers as the plain one whatever node the hint names."""
+hint answers as the plain one whatever node the hint names; packets of rays get each ray's
+single-ray answer (closest hits bit for bit, any-hit answers ray by ray)."""
 from __future__ import annotations
 
 import numpy as np
