@@ -980,10 +980,10 @@ _ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + _PACKET_BOUNDS + r"""
     bool full = false;  // the stack ran out
     int stack_node[STACK];
     unsigned stack_rays[STACK];
-    // The walk from node `start` for the rays `rays`: adds those it finds occluded to
-    // `occluded`; returns the node where it found the last of them (the parent of its leaf),
-    // or -1 for none.
-    auto occluders_from = [&](int start, unsigned rays) -> int {
+    // The walk from node `start` for the rays `rays`, but for the subtree of node `walked`:
+    // adds those it finds occluded to `occluded`; returns the node where it found the last of
+    // them (the parent of its leaf), or -1 for none.
+    auto occluders_from = [&](int start, unsigned rays, int walked) -> int {
         int found_at = -1;
         int top = 0;
         int node = start;
@@ -998,6 +998,8 @@ _ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + _PACKET_BOUNDS + r"""
                 const int c = __builtin_ctz(l);
                 const int child = link[c];
                 if (child >= 0) {
+                    if (child == walked)
+                        continue;
                     prefetch(child);
                     inner[inner_count] = child;
                     inner_lane[inner_count++] = c;
@@ -1087,11 +1089,14 @@ _ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + _PACKET_BOUNDS + r"""
     };
     int* hint = hints.data + (key & (hints.shape[0] - 1));
     const int start = __atomic_load_n(hint, __ATOMIC_RELAXED);
+    // The hint's subtree for every ray, then the rest of the tree for those left: the rays
+    // that walk it have walked the hint's subtree whole (and found nothing there).
     if (start > 0)
-        occluders_from(start, active);
+        occluders_from(start, active, -1);
     const unsigned rest = active & ~occluded;
     if (rest && !full) {
-        const int at = occluders_from(root, rest);
+        const int walked = start > 0 ? start : -1;
+        const int at = walked == root ? -1 : occluders_from(root, rest, walked);
         const int next = at > 0 ? parents.data[at] : 0;
         if (next != start && !full)
             __atomic_store_n(hint, next, __ATOMIC_RELAXED);
