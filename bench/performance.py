@@ -134,13 +134,17 @@ def _phase_medians(phases: list[dict]) -> dict:
 
 
 def startup(peer: dict) -> dict:
-    """Start-up, process start to the first phase: warpshade's own start-up figure where the
-    CLI reports it, else the part of the whole process outside its phases (an upper bound: it
-    holds opening the stage and the exit too); the Mitsuba peer's import phase beside it."""
+    """Start-up, process start to the read of the stage less its open (every import, Warp's
+    start): warpshade's own start-up figure where the CLI reports it, else the part of the
+    whole process outside its phases (an upper bound: it holds opening the stage and the exit
+    too); the Mitsuba peer's import phase beside it. Before 2026-12-21 the CLI reported its
+    start-up before the open, without the imports that follow it (about 0.45 s on bench/'s
+    stage): the "measured as" line of such a run says "warpshade's start-up"."""
     phases = peer["warpshade_phases_s"]
     reported = "startup" in phases
     return {"warpshade_s": phases["startup"] if reported else phases["other"],
-            "source": "warpshade's start-up" if reported else "whole process minus phases",
+            "source": ("the CLI's start-up, imports included" if reported
+                       else "whole process minus phases"),
             "mitsuba_import_s": peer["mitsuba_phases_s"]["import"]}
 
 

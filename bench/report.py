@@ -103,7 +103,7 @@ FIGURES = [
     ("Mitsuba's rays: shadow", field("peer.mitsuba_shadow_rays", ",d")),
     ("alpha against Mitsuba's: pixels differing", field("peer.mitsuba_alpha_pixels_differing",
                                                         ",d")),
-    ("start-up: process start to the first phase", field("startup.warpshade_s", ".2f", " s")),
+    ("start-up: process start to the read (less the stage's open)", field("startup.warpshade_s", ".2f", " s")),
     ("start-up: measured as", field("startup.source", "")),
     ("primary rays/s per core: 8-wide BVH, one at a time",
      field("rays.wide_primary_mrays_per_s", ".2f", " M")),
@@ -161,7 +161,7 @@ def headline(result: dict) -> str:
         ["whole process against Mitsuba 3 (`llvm_ad_rgb`, direct lighting)",
          f"**{peer['mitsuba_ratio']:.2f}×** ({peer['warpshade_s']:.2f} s / "
          f"{peer['mitsuba_s']:.2f} s)"],
-        ["start-up: process start to the first phase",
+        ["start-up: process start to the read (less the stage's open)",
          f"**{result['startup']['warpshade_s']:.2f} s** of {peer['warpshade_s']:.2f} s "
          f"(read {phases['read']:.2f} s, BVH {phases['build']:.2f} s, trace "
          f"{phases['trace']:.2f} s; measured as {result['startup']['source']})"],

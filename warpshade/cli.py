@@ -241,7 +241,6 @@ def _render(args) -> int:
     variants = [_variant(text) for text in args.variant]
     if args.frames is not None and args.time is not None:
         raise UsageError("--frame and --frames: give one or the other")
-    startup = _since_process_start()
     opened = time.perf_counter()
     stage = open_stage(args.stage, args.session_layer, variants)
     opened = time.perf_counter() - opened
@@ -252,6 +251,12 @@ def _render(args) -> int:
         print("\n".join(list_cameras(stage)))
         return 0
     runtime.start()  # the first kernels load on the Warp thread while this one reads the stage
+    # Start-up: from process start to the frame's first phase (its read), less the stage's
+    # open (a phase of its own): Python, every import (pxr, NumPy, Warp, warpshade's modules)
+    # and Warp's start.
+    startup = _since_process_start()
+    if startup is not None:
+        startup = max(0.0, startup - opened)
 
     # What to write: -o with the flags' AOVs, else the stage's RenderProducts.
     if args.output:

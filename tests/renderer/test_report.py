@@ -80,7 +80,7 @@ def test_the_readme_headline_is_the_top_level_run(results):
         ["**0.38×** (1.50 s / 4.00 s)"]
     assert row(text, "whole process against Mitsuba 3 (`llvm_ad_rgb`, direct lighting)") == \
         ["**0.50×** (1.50 s / 3.00 s)"]
-    assert row(text, "start-up: process start to the first phase")[0].startswith(
+    assert row(text, "start-up: process start to the read (less the stage's open)")[0].startswith(
         "**0.38 s** of 1.50 s (read ")
     assert row(text, "primary rays per core against Embree / Mitsuba 3") == \
         ["**0.80× / 1.20×** (6.00 M/s in packets of 4×2; one at a time 4.50; Embree 7.50, "
