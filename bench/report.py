@@ -113,6 +113,8 @@ FIGURES = [
      field("rays.warp_primary_mrays_per_s", ".2f", " M")),
     ("primary rays/s per core: Embree", field("rays.embree_primary_mrays_per_s", ".2f", " M")),
     ("shadow rays/s per core: 8-wide BVH", field("rays.wide_shadow_mrays_per_s", ".2f", " M")),
+    ("shadow rays/s per core: 8-wide BVH, packets of 4×2 (not the renderer's: see Tried and "
+     "dropped)", field("rays.wide_shadow_packets_mrays_per_s", ".2f", " M")),
     ("shadow rays/s per core: wp.mesh_query_ray_anyhit",
      field("rays.warp_shadow_mrays_per_s", ".2f", " M")),
     ("shadow rays/s per core: Embree", field("rays.embree_shadow_mrays_per_s", ".2f", " M")),
