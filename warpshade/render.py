@@ -38,8 +38,8 @@ from .sampling import digit_table, pixel_sample, stratification
 from .scene import Scene
 from .settings import AOVS, RenderSettings
 from .shading import (OFFSET_POSITION_FRACTION, OFFSET_SCENE_FRACTION, ShadeFeatures,
-                      make_shade, shadow_lift)
-from .surface import SurfaceData, make_surface, surface_data
+                      ShadowRays, make_packet_shadows, make_shade, shadow_lift)
+from .surface import Surface, SurfaceData, make_surface, surface_data
 from .textures import TextureData, texture_data
 from .wide_bvh import PACKET, wide_closest_packet
 
@@ -166,13 +166,23 @@ class CameraHits:
     row: wp.array(dtype=wp.int32)     # the triangle's row
     states: wp.array(dtype=wp.uint32)  # the pixels' random states, one sample's entries
     traced: int                       # 1: the tile's camera hits are here
+    # A frame shaded in packets (`shade_packets`): found 2 where the hit is shaded, its I
+    # in `color`; per packet lane of the tile (index p·PACKET + k), its surface record, its
+    # shadow rays towards one light at a time and which lights' rays were traced and are
+    # blocked (bits). Else empty.
+    color: wp.array(dtype=wp.vec3)
+    surfaces: wp.array(dtype=Surface)
+    shadows: ShadowRays
+    lights_traced: wp.array(dtype=wp.int32)
+    lights_blocked: wp.array(dtype=wp.int32)
 
 
-def camera_hits(entries: int, traced: int, samples: int = 1) -> CameraHits:
+def camera_hits(entries: int, traced: int, samples: int = 1, shaded: bool = False) -> CameraHits:
     """Room for `samples` × `entries` camera hits (0 and `traced` 0: none, the tile traces its
-    own)."""
+    own), and with `shaded` for their shading in packets (`shade_packets`)."""
     hits = CameraHits()
     states = entries
+    lanes = entries if shaded else 0
     entries *= samples
     hits.origins = wp.empty(entries, dtype=wp.vec3, device=DEVICE)
     hits.directions = wp.empty(entries, dtype=wp.vec3, device=DEVICE)
@@ -186,6 +196,14 @@ def camera_hits(entries: int, traced: int, samples: int = 1) -> CameraHits:
     hits.row = wp.empty(entries, dtype=wp.int32, device=DEVICE)
     hits.states = wp.empty(states, dtype=wp.uint32, device=DEVICE)
     hits.traced = traced
+    hits.color = wp.empty(entries if shaded else 0, dtype=wp.vec3, device=DEVICE)
+    hits.surfaces = wp.empty(lanes, dtype=Surface, device=DEVICE)
+    hits.shadows = ShadowRays()
+    hits.shadows.origins = wp.empty(lanes, dtype=wp.vec3, device=DEVICE)
+    hits.shadows.directions = wp.empty(lanes, dtype=wp.vec3, device=DEVICE)
+    hits.shadows.t_max = wp.empty(lanes, dtype=float, device=DEVICE)
+    hits.lights_traced = wp.empty(lanes, dtype=wp.int32, device=DEVICE)
+    hits.lights_blocked = wp.empty(lanes, dtype=wp.int32, device=DEVICE)
     return hits
 
 
@@ -226,26 +244,90 @@ def camera_packets(features: KernelFeatures, tier: str) -> bool:
     return (tier in PACKET_TIERS and features.trace.triangles_only and not features.cutouts)
 
 
-_packet_kernels: dict[str, object] = {}
+def shade_packets(features: KernelFeatures) -> bool:
+    """Whether a frame of `features` whose camera rays go in packets (`camera_packets`) also
+    shades its hits there, the shadow rays of a packet's points towards each light traced
+    together (`shading.make_packet_shadows`): where some light casts shadows, in classic units
+    (a delta light's one sample each; `Renderer.render` also wants at most MAX_PACKET_LIGHTS
+    lights, one bit each), without AOVs (which want the surface record in the tile). The
+    tile then reads each hit's I."""
+    return features.shadows and not features.physical and not features.aovs
 
 
-def packet_kernel(tier: str = "full"):
+# The most lights a frame shaded in packets has: each light one bit of a point's `traced` and
+# `blocked` (int32).
+MAX_PACKET_LIGHTS = 32
+
+_packet_kernels: dict[tuple[KernelFeatures | None, str], object] = {}
+
+
+def packet_kernel(tier: str = "full", features: KernelFeatures | None = None):
     """The kernel that traces a tile's camera rays in packets, compiled in `tier` (as the
-    tile kernel is: the same camera rays), built once per process."""
+    tile kernel is: the same camera rays), and with `features` also shades their hits
+    (`shade_packets`), built once per process."""
     with _kernels_lock:
-        if tier not in _packet_kernels:
-            _packet_kernels[tier] = _make_packet_kernel(runtime.TIERS[tier])
-        return _packet_kernels[tier]
+        if (features, tier) not in _packet_kernels:
+            _packet_kernels[features, tier] = _make_packet_kernel(runtime.TIERS[tier], features)
+        return _packet_kernels[features, tier]
 
 
-def _make_packet_kernel(options: dict):
+def _make_packet_kernel(options: dict, features: KernelFeatures | None):
+    SHADE = features is not None
+    if SHADE:
+        closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
+                                                     features.cutouts)
+        surface_at = make_surface(features.trace, features.shade.textures)
+        shade = make_shade(features.shade, occluded, features.shadows, features.physical)
+        packet_shadows = make_packet_shadows(features.shade)
+
+        @wp.func
+        def shade_packet(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
+                         textures: TextureData, lights: LightData, lift_scene: float,
+                         lift_position: float, eye: wp.vec3, hits: CameraHits, at: int,
+                         first: int, lanes: int, key: int):
+            """The lanes of the packet at entry `at` whose camera ray hit, unclipped: their
+            I (`shade`, given their shadows traced in packets) at their entries, found 2.
+            `first`: the packet's lanes in `hits.surfaces`, `hits.shadows`, `hits.blocked`."""
+            # The lanes in loops that are not unrolled (`while`, not `range(PACKET)`): eight
+            # inlined copies of the surface record and the light loop would fill the
+            # instruction cache.
+            ready = int(0)
+            k = int(0)
+            while k < PACKET:
+                e = at + k
+                if (lanes >> k) & 1 != 0 and hits.found[e] == 1 and hits.t[e] >= hits.t_min[e]:
+                    hit = triangle_hit(hits.row[e], -1, hits.t[e], hits.u[e], hits.v[e])
+                    hits.surfaces[first + k] = surface_at(g, surfaces, materials, textures, hit,
+                                                          hits.origins[e], hits.directions[e])
+                    ready = ready | (1 << k)
+                k += 1
+            if ready == 0:
+                return
+            packet_shadows(g, lights, hits.surfaces, first, ready, lift_scene,
+                           lift_position, eye, hits.shadows, hits.lights_traced,
+                           hits.lights_blocked, key)
+            k = int(0)
+            while k < PACKET:
+                if (ready >> k) & 1 != 0:
+                    surface = hits.surfaces[first + k]
+                    lift = shadow_lift(lift_scene, lift_position, surface.p, eye)
+                    hits.color[at + k] = shade(g, surfaces, materials, textures, lights,
+                                               surface, lift, 0, key,
+                                               hits.lights_traced[first + k],
+                                               hits.lights_blocked[first + k])
+                    hits.found[at + k] = 2
+                k += 1
+
     @wp.kernel(module="unique", enable_backward=False, module_options=options)
-    def trace_packets(g: GeometryData, cam: CameraData, width: int, height: int, row0: int,
-                      rows: int, run: PassData, nx: int, ny: int, jitter: int,
+    def trace_packets(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
+                      lights: LightData, textures: TextureData, cam: CameraData,
+                      offset_scene: float, offset_position: float, width: int, height: int,
+                      row0: int, rows: int, run: PassData, nx: int, ny: int, jitter: int,
                       stratified: int, seed: int, hits: CameraHits):
         # Packet p of the tile's (CameraHits' order), sample by sample of the pass: its
         # pixels' rays (those in the image; each sample's position as render_tile draws it,
-        # from the same random state), then their hits.
+        # from the same random state), then their hits (and, shaded in packets, their I:
+        # the tile's own light keys and shadow hint keys).
         p = wp.tid()
         in_block = BLOCK_PACKETS * ((rows + PACKET_ROWS - 1) / PACKET_ROWS)
         block = p / in_block
@@ -286,6 +368,12 @@ def _make_packet_kernel(options: dict):
             if overflow != 0:
                 for k in range(PACKET):
                     hits.found[at + k] = -1
+            elif wp.static(SHADE):
+                eye = wp.vec3(cam.world_from_camera[0, 3], cam.world_from_camera[1, 3],
+                              cam.world_from_camera[2, 3])
+                shade_packet(g, surfaces, materials, textures, lights, offset_scene,
+                             offset_position, eye, hits, at, first, lanes,
+                             row0 * lights.count)
 
     return trace_packets
 
@@ -392,6 +480,11 @@ def _make_render_kernel(features: KernelFeatures, tier: str):
             if in_packets != 0:
                 entry = camera_entry(rows, row0, i, j, run.last - run.first, s - run.first)
                 answered = packed.found[entry]
+                if answered == 2:  # shaded in its packet: its I is all the tile needs
+                    c = packed.color[entry]
+                    total = total + wp.vec4(c[0], c[1], c[2], 1.0)
+                    square += wp.dot(c, c)
+                    continue
                 ray = packed_ray(packed, entry)
             else:
                 sx = 0.5
@@ -428,7 +521,7 @@ def _make_render_kernel(features: KernelFeatures, tier: str):
                     light_key = int(wp.rand_init(pixel_key, s))
                 # The tile's own occlusion hints (its launch's pixels are traced in turn).
                 c = shade(g, surfaces, materials, textures, lights, surface, lift, light_key,
-                          row0 * lights.count)
+                          row0 * lights.count, 0, 0)
                 total = total + wp.vec4(c[0], c[1], c[2], 1.0)
                 square += wp.dot(c, c)
                 if wp.static(AOVS):
@@ -610,8 +703,10 @@ class Renderer:
         packets = (camera_packets(features, tier) and self.geometry.data.wide != 0
                    and (counts_at[0] == 1
                         or counts_at[0] * packet_entries(width, rows) <= PACKET_RAYS))
+        shaded = (packets and shade_packets(features)
+                  and scene.lights.count <= MAX_PACKET_LIGHTS)
         if packets:
-            tracer = packet_kernel(tier)
+            tracer = packet_kernel(tier, features if shaded else None)
             runtime.load(tracer.module)
         unpacked = camera_hits(0, 0)
         free_hits: queue.SimpleQueue = queue.SimpleQueue()
@@ -629,8 +724,10 @@ class Renderer:
             if packets and rows > 0:
                 hits = free_hits.get()
                 wp.launch(tracer, dim=packet_entries(width, rows) // PACKET, device=DEVICE,
-                          inputs=[self.geometry.data, self.camera, width, height, start, rows,
-                                  run, nx, ny, int(features.jitter),
+                          inputs=[self.geometry.data, self.surfaces, self.materials,
+                                  self.lights, self.textures, self.camera, self.offset_scene,
+                                  self.offset_position, width, height, start, rows, run, nx,
+                                  ny, int(features.jitter),
                                   int(settings.sampler == "stratified"), settings.seed, hits])
             try:
                 wp.launch(kernel, dim=size, device=DEVICE,
@@ -650,7 +747,8 @@ class Renderer:
         threads = settings.thread_count
         if packets:
             for _ in range(max(threads, 1)):
-                free_hits.put(camera_hits(packet_entries(width, rows), 1, counts_at[0]))
+                free_hits.put(camera_hits(packet_entries(width, rows), 1, counts_at[0],
+                                          shaded))
         pool = concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else None
         try:
             launches = [(r, min(rows, height - r), min(rows, height - r) * width)

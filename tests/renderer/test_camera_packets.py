@@ -3,16 +3,20 @@ bytes as each pixel tracing its own, with near clipping (the clipped rays traced
 tile), clipping planes, AOVs, an image whose edges cut packets and blocks, odd tiles and
 threads; jittered frames (stratified and random samplers), every sample from the pixel's
 random state, and the first pass of adaptive sampling; frames of more than PACKET_RAYS rays a
-tile, with analytic shapes or in the quick compile tier trace in the tile."""
+tile, with analytic shapes or in the quick compile tier trace in the tile. Frames with shadows
+in classic units are shaded in the packets too, each packet's shadow rays towards a light
+traced together: the same bytes again, for every kind of light, gated ones and specular; more
+lights than a packet's bits, physical units and AOVs are shaded in the tile."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import warp as wp
-from pxr import Gf, UsdGeom
+from pxr import Gf, UsdGeom, UsdLux
 
 import warpshade
-from stages import distant_light, mesh, new_stage, perspective_camera, quad, sphere_light
+from stages import (bind, distant_light, dome_light, mesh, new_stage, perspective_camera,
+                    phong_material, quad, sphere_light)
 from warpshade import render
 
 from test_wide_bvh import blob_triangles
@@ -46,6 +50,35 @@ def blob_stage(near=None, planes=None, sphere=False):
         ball = UsdGeom.Sphere.Define(stage, "/Ball")
         ball.CreateRadiusAttr(0.4)
         ball.AddTranslateOp().Set((1.2, -0.8, 0.6))
+    return stage
+
+
+def lit_stage(lights=4):
+    """`blob_stage` with a specular blob, `lights` shadowed lights (a distant one, sphere
+    lights, a one-sided rect light, a shaped one), an unshadowed lamp and a dome."""
+    stage = blob_stage()
+    stage.RemovePrim("/Sun")
+    stage.RemovePrim("/Lamp")
+    shiny = phong_material(stage, "/Shiny", ambient=(0.05, 0.05, 0.05), diffuse=(0.6, 0.4, 0.3),
+                           specular=(0.5, 0.5, 0.5), shininess=30.0)
+    bind(UsdGeom.Mesh.Get(stage, "/Blob"), shiny)
+    distant_light(stage, "/Sun", (0.3, 1.0, 0.5), intensity=0.6, shadow=True)
+    for k in range(lights - 1):
+        if k == 1:
+            rect = UsdLux.RectLight.Define(stage, "/Rect")
+            rect.AddTranslateOp().Set(Gf.Vec3d(1.5, 2.5, 1.5))
+            rect.AddRotateXOp().Set(-80.0)
+            rect.CreateIntensityAttr(0.5)
+            UsdLux.ShadowAPI.Apply(rect.GetPrim()).CreateShadowEnableAttr(True)
+            continue
+        light = sphere_light(stage, f"/Lamp{k}", (2.0 * np.cos(k), 2.5, 2.0 * np.sin(k)),
+                             intensity=0.3, shadow=True)
+        if k == 2:
+            shaping = UsdLux.ShapingAPI.Apply(light.GetPrim())
+            shaping.CreateShapingConeAngleAttr(40.0)
+            shaping.CreateShapingFocusAttr(2.0)
+    sphere_light(stage, "/Fill", (-2.0, 1.0, 3.0), intensity=0.2)
+    dome_light(stage, intensity=0.1)
     return stage
 
 
@@ -148,3 +181,57 @@ def test_many_samples_shapes_and_quick_frames_trace_in_the_tile(monkeypatch, set
                                             resolution=(40, 30), tile_rows=16, **settings)
     assert launches == [packets, 0]
     assert_same_frames(first, second)
+
+
+def shaded_in_packets(monkeypatch):
+    """The feature sets the frames' packet kernels shade, as they are asked for."""
+    shaded = []
+    kernel = render.packet_kernel
+
+    def recorded(tier="full", features=None):
+        shaded.append(features)
+        return kernel(tier, features)
+
+    monkeypatch.setattr(render, "packet_kernel", recorded)
+    return shaded
+
+
+@pytest.mark.parametrize("lights, settings", [
+    (4, dict(resolution=(67, 45), tile_rows=5, threads=2)),
+    (4, dict(resolution=(40, 30), spp=4, seed=5, threads=1, tile_rows=16)),
+    (6, dict(resolution=(48, 36), tile_rows=7, threads=2)),
+    (2, dict(resolution=(40, 30), spp=16, adaptive=0.002, seed=3, threads=2, tile_rows=8)),
+])
+def test_shadowed_frames_shade_in_packets_to_the_same_bytes(monkeypatch, lights, settings):
+    shaded = shaded_in_packets(monkeypatch)
+    (packed, alone), launches = render_both(monkeypatch, lit_stage(lights), **settings)
+    assert launches[0] > 0 and launches[1] == 0
+    assert len(shaded) == 1 and shaded[0] is not None and shaded[0].shadows
+    assert_same_frames(packed, alone)
+    np.testing.assert_array_equal(packed.samples, alone.samples)
+    # The shadows are there: the frame without them is brighter where a light is blocked (and
+    # nowhere darker, but for adaptive sampling's other sample counts).
+    stage = lit_stage(lights)
+    for prim in stage.Traverse():
+        if prim.HasAPI(UsdLux.ShadowAPI):
+            UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Set(False)
+    unshadowed = warpshade.render_stage(stage, warpshade.RenderSettings(camera="/Cam",
+                                                                        **settings))
+    brighter = unshadowed.image[..., :3].sum(-1) - packed.image[..., :3].sum(-1)
+    assert (brighter > 1e-3).mean() > 0.05 and (brighter < -1e-3).mean() < 0.01
+
+
+@pytest.mark.parametrize("case", ["more lights than bits", "physical units", "AOVs"])
+def test_frames_packets_cannot_shade_shade_in_the_tile(monkeypatch, case):
+    settings = dict(resolution=(40, 30), tile_rows=8, threads=2)
+    if case == "physical units":
+        settings["light_units"] = "physical"
+    elif case == "AOVs":
+        settings["aovs"] = ("depth", "normal", "albedo", "primId")
+    else:
+        monkeypatch.setattr(render, "MAX_PACKET_LIGHTS", 3)
+    shaded = shaded_in_packets(monkeypatch)
+    (packed, alone), launches = render_both(monkeypatch, lit_stage(4), **settings)
+    assert launches == [4, 0]  # the camera rays still go in packets
+    assert shaded == [None]
+    assert_same_frames(packed, alone)
