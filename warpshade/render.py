@@ -11,7 +11,10 @@ the first pass (up to PACKET_RAYS rays a tile) are first made and traced in pack
 PACKET_COLUMNS × PACKET_ROWS pixels, sample by sample (`wide_bvh.wide_closest_packet`, about
 1.2 times the rays per second on bench/'s stage), and the tile reads each sample's ray and hit:
 the same ray (`sampling.pixel_sample` places a jittered sample for both), the same hit, bit
-for bit.
+for bit. A frame with shadows in classic units is shaded there too (`shade_packets`): each
+hit's surface record, the packet's shadow rays towards each light traced together
+(`shading.make_packet_shadows`), `shade` given their answers; a uniform frame's packets then
+finish their pixels, and a tile they finished whole is not launched.
 """
 from __future__ import annotations
 
@@ -175,6 +178,9 @@ class CameraHits:
     shadows: ShadowRays
     lights_traced: wp.array(dtype=wp.int32)
     lights_blocked: wp.array(dtype=wp.int32)
+    # A pass the packets finish (`trace_packets`' `finish`): how many of its packets have a
+    # pixel they did not (the tile then renders the tile).
+    unfinished: wp.array(dtype=wp.int32)
 
 
 def camera_hits(entries: int, traced: int, samples: int = 1, shaded: bool = False) -> CameraHits:
@@ -204,6 +210,7 @@ def camera_hits(entries: int, traced: int, samples: int = 1, shaded: bool = Fals
     hits.shadows.t_max = wp.empty(lanes, dtype=float, device=DEVICE)
     hits.lights_traced = wp.empty(lanes, dtype=wp.int32, device=DEVICE)
     hits.lights_blocked = wp.empty(lanes, dtype=wp.int32, device=DEVICE)
+    hits.unfinished = wp.zeros(1 if shaded else 0, dtype=wp.int32, device=DEVICE)
     return hits
 
 
@@ -323,11 +330,13 @@ def _make_packet_kernel(options: dict, features: KernelFeatures | None):
                       lights: LightData, textures: TextureData, cam: CameraData,
                       offset_scene: float, offset_position: float, width: int, height: int,
                       row0: int, rows: int, run: PassData, nx: int, ny: int, jitter: int,
-                      stratified: int, seed: int, hits: CameraHits):
+                      stratified: int, seed: int, hits: CameraHits,
+                      image: wp.array(dtype=wp.vec4), finish: int):
         # Packet p of the tile's (CameraHits' order), sample by sample of the pass: its
         # pixels' rays (those in the image; each sample's position as render_tile draws it,
         # from the same random state), then their hits (and, shaded in packets, their I:
-        # the tile's own light keys and shadow hint keys).
+        # the tile's own light keys and shadow hint keys). With `finish` (a uniform pass,
+        # shaded in packets), its pixels too where every sample was shaded here or missed.
         p = wp.tid()
         in_block = BLOCK_PACKETS * ((rows + PACKET_ROWS - 1) / PACKET_ROWS)
         block = p / in_block
@@ -374,6 +383,31 @@ def _make_packet_kernel(options: dict, features: KernelFeatures | None):
                 shade_packet(g, surfaces, materials, textures, lights, offset_scene,
                              offset_position, eye, hits, at, first, lanes,
                              row0 * lights.count)
+        if wp.static(SHADE):
+            if finish != 0:
+                # The pixel as the tile makes it (render_tile: the same sum, sample by sample,
+                # over the same I, then the mean); a pixel with a sample left to the tile
+                # (clipped, or the packet's stack ran out) leaves the tile to render its tile.
+                done = int(1)
+                k = int(0)
+                while k < PACKET:
+                    if (lanes >> k) & 1 != 0:
+                        total = wp.vec4(0.0, 0.0, 0.0, 0.0)
+                        for s in range(run.first, run.last):
+                            e = (p * (run.last - run.first) + s - run.first) * PACKET + k
+                            answered = hits.found[e]
+                            if answered == 2:
+                                c = hits.color[e]
+                                total = total + wp.vec4(c[0], c[1], c[2], 1.0)
+                            elif answered != 0:
+                                done = 0
+                        i = block * PIXEL_BLOCK + (local % BLOCK_PACKETS) * PACKET_COLUMNS \
+                            + k % PACKET_COLUMNS
+                        j = row0 + (local / BLOCK_PACKETS) * PACKET_ROWS + k / PACKET_COLUMNS
+                        image[j * width + i] = total / float(run.last)
+                    k += 1
+                if done == 0:
+                    wp.atomic_add(hits.unfinished, 0, 1)
 
     return trace_packets
 
@@ -705,6 +739,9 @@ class Renderer:
                         or counts_at[0] * packet_entries(width, rows) <= PACKET_RAYS))
         shaded = (packets and shade_packets(features)
                   and scene.lights.count <= MAX_PACKET_LIGHTS)
+        # A uniform render shaded in packets: the packets finish their pixels, and a tile whose
+        # packets finished every pixel needs no tile launch.
+        finish = shaded and len(counts_at) == 1
         if packets:
             tracer = packet_kernel(tier, features if shaded else None)
             runtime.load(tracer.module)
@@ -721,21 +758,27 @@ class Renderer:
             if cancel is not None and cancel.is_set():
                 raise RenderCanceled("render canceled")
             hits = unpacked
+            finished = False
             if packets and rows > 0:
                 hits = free_hits.get()
+                if finish:
+                    hits.unfinished.zero_()
                 wp.launch(tracer, dim=packet_entries(width, rows) // PACKET, device=DEVICE,
                           inputs=[self.geometry.data, self.surfaces, self.materials,
                                   self.lights, self.textures, self.camera, self.offset_scene,
                                   self.offset_position, width, height, start, rows, run, nx,
                                   ny, int(features.jitter),
-                                  int(settings.sampler == "stratified"), settings.seed, hits])
+                                  int(settings.sampler == "stratified"), settings.seed, hits,
+                                  image, int(finish)])
+                finished = finish and int(hits.unfinished.numpy()[0]) == 0
             try:
-                wp.launch(kernel, dim=size, device=DEVICE,
-                          inputs=[self.geometry.data, self.surfaces, self.materials,
-                                  self.lights, self.camera, self.offset_scene,
-                                  self.offset_position, width, height, start, rows, run, nx,
-                                  ny, int(settings.sampler == "stratified"), settings.seed,
-                                  image, aov, self.textures, hits])
+                if not finished:
+                    wp.launch(kernel, dim=size, device=DEVICE,
+                              inputs=[self.geometry.data, self.surfaces, self.materials,
+                                      self.lights, self.camera, self.offset_scene,
+                                      self.offset_position, width, height, start, rows, run,
+                                      nx, ny, int(settings.sampler == "stratified"),
+                                      settings.seed, image, aov, self.textures, hits])
             finally:
                 if hits is not unpacked:
                     free_hits.put(hits)

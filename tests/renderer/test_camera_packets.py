@@ -6,7 +6,9 @@ random state, and the first pass of adaptive sampling; frames of more than PACKE
 tile, with analytic shapes or in the quick compile tier trace in the tile. Frames with shadows
 in classic units are shaded in the packets too, each packet's shadow rays towards a light
 traced together: the same bytes again, for every kind of light, gated ones and specular; more
-lights than a packet's bits, physical units and AOVs are shaded in the tile."""
+lights than a packet's bits, physical units and AOVs are shaded in the tile. A uniform frame
+shaded in packets finishes its pixels there too: a tile whose every pixel the packets finished
+is not launched at all; one with a clipped ray is."""
 from __future__ import annotations
 
 import numpy as np
@@ -235,3 +237,33 @@ def test_frames_packets_cannot_shade_shade_in_the_tile(monkeypatch, case):
     assert launches == [4, 0]  # the camera rays still go in packets
     assert shaded == [None]
     assert_same_frames(packed, alone)
+
+
+@pytest.mark.parametrize("near, spp", [(None, 1), (None, 4), (4.0, 1)])
+def test_packets_finish_their_pixels_and_the_tile_renders_only_what_they_left(monkeypatch,
+                                                                            near, spp):
+    tiles = []
+    launch = wp.launch
+
+    def counted(kernel, *args, **kwargs):
+        if "render_tile" in kernel.key:
+            tiles.append(kwargs["inputs"][9])  # the tile's first row
+        return launch(kernel, *args, **kwargs)
+
+    stage = lit_stage(3)
+    if near is not None:  # through the blob: those rays are traced again in the tile
+        UsdGeom.Camera.Get(stage, "/Cam").CreateClippingRangeAttr(Gf.Vec2f(near, 1.0e6))
+    monkeypatch.setenv(render.TIER_ENV, "full")
+    settings = warpshade.RenderSettings(camera="/Cam", resolution=(48, 40), tile_rows=8,
+                                        threads=2, spp=spp, seed=2)
+    monkeypatch.setattr(wp, "launch", counted)
+    packed = warpshade.render_stage(stage, settings)
+    launched = list(tiles)
+    monkeypatch.setattr(render, "camera_packets", lambda features, tier: False)
+    alone = warpshade.render_stage(stage, settings)
+    assert_same_frames(packed, alone)
+    assert len(tiles) == len(launched) + 5  # without packets, every tile
+    if near is None:
+        assert launched == []  # the packets finished every pixel
+    else:
+        assert launched, "the clipped rays are the tile's"
