@@ -173,15 +173,18 @@ def rays_per_core(rays: dict, mitsuba: dict, in_process: dict) -> dict:
     (bench/rays.py, the same rays) and Mitsuba's trace (its own camera rays and their shadow
     rays, traced alone); and whole renders on one thread, primary + shadow rays over the
     render's CPU seconds (warpshade's shadow rays as bench/rays.py counts them). warpshade's
-    primary figure is its camera rays as the renderer traces them on the bench stage (a frame
-    of 1 spp on triangles alone, full tier): in packets (`render.camera_packets`); the
-    single-ray query's figure is kept beside it."""
+    figures are its rays as the renderer traces them on the bench stage (a frame of 1 spp on
+    triangles alone, full tier, shadows in classic units): in packets, the camera rays'
+    (`render.camera_packets`) and the shadow rays' (`render.shade_packets`); the single-ray
+    query's figure is kept beside each."""
+    packed = {"primary": "wide_packets_primary_mrays_per_s",
+              "shadow": "wide_shadow_packets_mrays_per_s"}
     figures = {}
     for kind in ("primary", "shadow"):
         ours = rays[f"wide_{kind}_mrays_per_s"]
         single = ours
-        if kind == "primary" and "wide_packets_primary_mrays_per_s" in rays:
-            ours = rays["wide_packets_primary_mrays_per_s"]
+        if packed[kind] in rays:
+            ours = rays[packed[kind]]
         figures[kind] = {"warpshade_mrays_per_s": ours, "single_ray_mrays_per_s": single,
                          "embree_mrays_per_s": rays[f"embree_{kind}_mrays_per_s"],
                          "mitsuba_mrays_per_s": mitsuba[f"{kind}_mrays_per_s"],

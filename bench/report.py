@@ -113,8 +113,8 @@ FIGURES = [
      field("rays.warp_primary_mrays_per_s", ".2f", " M")),
     ("primary rays/s per core: Embree", field("rays.embree_primary_mrays_per_s", ".2f", " M")),
     ("shadow rays/s per core: 8-wide BVH", field("rays.wide_shadow_mrays_per_s", ".2f", " M")),
-    ("shadow rays/s per core: 8-wide BVH, packets of 4×2 (not the renderer's: see Tried and "
-     "dropped)", field("rays.wide_shadow_packets_mrays_per_s", ".2f", " M")),
+    ("shadow rays/s per core: 8-wide BVH, packets of 4×2 (the renderer's shadow rays here)",
+     field("rays.wide_shadow_packets_mrays_per_s", ".2f", " M")),
     ("shadow rays/s per core: wp.mesh_query_ray_anyhit",
      field("rays.warp_shadow_mrays_per_s", ".2f", " M")),
     ("shadow rays/s per core: Embree", field("rays.embree_shadow_mrays_per_s", ".2f", " M")),
@@ -170,9 +170,9 @@ def headline(result: dict) -> str:
     ]
     for kind in ("primary", "shadow"):
         f = per_core[kind]
-        # The camera rays as the renderer traces them there: in packets (bench/performance.py).
+        # The rays as the renderer traces them there: in packets (bench/performance.py).
         ours = f["warpshade_mrays_per_s"]
-        packets = kind == "primary" and f.get("single_ray_mrays_per_s", ours) != ours
+        packets = f.get("single_ray_mrays_per_s", ours) != ours
         how = (f" in packets of 4×2; one at a time {f['single_ray_mrays_per_s']:.2f}"
                if packets else "")
         rows.append([f"{kind} rays per core against Embree / Mitsuba 3",

@@ -39,6 +39,9 @@ def results(tmp_path):
                                            embree_mrays_per_s=7.5,
                                            mitsuba_mrays_per_s=5.0, ratio_to_embree=0.8,
                                            ratio_to_mitsuba=1.2)
+    run["rays_per_core"]["shadow"].update(warpshade_mrays_per_s=12.0, single_ray_mrays_per_s=8.0,
+                                          embree_mrays_per_s=6.0, mitsuba_mrays_per_s=10.0,
+                                          ratio_to_embree=2.0, ratio_to_mitsuba=1.2)
     run["first_render"].update(stage="scenes/usd/cornell_box.usda", cold_s=4.5, warm_s=1.5,
                                ratio=3.0, cold_runs_s=[4.4, 4.5, 4.6],
                                warm_runs_s=[1.4, 1.5, 1.6])
@@ -85,6 +88,9 @@ def test_the_readme_headline_is_the_top_level_run(results):
     assert row(text, "primary rays per core against Embree / Mitsuba 3") == \
         ["**0.80× / 1.20×** (6.00 M/s in packets of 4×2; one at a time 4.50; Embree 7.50, "
          "Mitsuba 5.00)"]
+    assert row(text, "shadow rays per core against Embree / Mitsuba 3") == \
+        ["**2.00× / 1.20×** (12.00 M/s in packets of 4×2; one at a time 8.00; Embree 6.00, "
+         "Mitsuba 10.00)"]
     assert row(text, "first render after install (empty kernel cache) against a warm one, "
                      "`cornell_box.usda`") == ["**3.00×** (4.50 s / 1.50 s)"]
     # A run from before the packets: the single-ray figure alone.
@@ -146,22 +152,27 @@ def test_the_committed_page_has_the_committed_results_tables(capsys):
     assert report.main(["--check"]) == 0, capsys.readouterr().err
 
 
-def test_the_primary_figure_is_the_camera_rays_as_the_renderer_traces_them():
-    """bench/performance.py's per-core primary figure: the packets' rate where bench/rays.py
-    measured it (the renderer traces the bench stage's camera rays in packets), the single-ray
-    rate beside it; a run from before the packets keeps the single-ray rate."""
+def test_the_per_core_figures_are_the_rays_as_the_renderer_traces_them():
+    """bench/performance.py's per-core figures: the packets' rates where bench/rays.py
+    measured them (the renderer traces the bench stage's camera rays and shadow rays in
+    packets), the single-ray rates beside them; a run from before the packets keeps the
+    single-ray rates."""
     import performance  # bench/performance.py
 
     rays = {"wide_primary_mrays_per_s": 8.0, "embree_primary_mrays_per_s": 7.0,
             "wide_shadow_mrays_per_s": 9.0, "embree_shadow_mrays_per_s": 6.0,
-            "wide_packets_primary_mrays_per_s": 12.0, "primary_rays": 10, "shadow_rays": 30}
+            "wide_packets_primary_mrays_per_s": 12.0, "wide_shadow_packets_mrays_per_s": 15.0,
+            "primary_rays": 10, "shadow_rays": 30}
     mitsuba = {"primary_mrays_per_s": 10.0, "shadow_mrays_per_s": 12.0,
                "render_mrays_per_s": 8.0}
     figures = performance.rays_per_core(rays, mitsuba, {"trace_1_thread_cpu_s": 1e-5})
     assert figures["primary"]["warpshade_mrays_per_s"] == 12.0
     assert figures["primary"]["single_ray_mrays_per_s"] == 8.0
     assert figures["primary"]["ratio_to_mitsuba"] == pytest.approx(1.2)
-    assert figures["shadow"]["warpshade_mrays_per_s"] == 9.0
-    del rays["wide_packets_primary_mrays_per_s"]
-    assert performance.rays_per_core(rays, mitsuba, {"trace_1_thread_cpu_s": 1e-5})[
-        "primary"]["ratio_to_embree"] == pytest.approx(8.0 / 7.0)
+    assert figures["shadow"]["warpshade_mrays_per_s"] == 15.0
+    assert figures["shadow"]["single_ray_mrays_per_s"] == 9.0
+    assert figures["shadow"]["ratio_to_mitsuba"] == pytest.approx(1.25)
+    del rays["wide_packets_primary_mrays_per_s"], rays["wide_shadow_packets_mrays_per_s"]
+    before = performance.rays_per_core(rays, mitsuba, {"trace_1_thread_cpu_s": 1e-5})
+    assert before["primary"]["ratio_to_embree"] == pytest.approx(8.0 / 7.0)
+    assert before["shadow"]["ratio_to_embree"] == pytest.approx(9.0 / 6.0)
