@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import hashlib
 import math
 import os
 import queue
@@ -270,21 +271,48 @@ _packet_kernels: dict[tuple[KernelFeatures | None, str], object] = {}
 
 def packet_kernel(tier: str = "full", features: KernelFeatures | None = None):
     """The kernel that traces a tile's camera rays in packets, compiled in `tier` (as the
-    tile kernel is: the same camera rays), and with `features` also shades their hits
-    (`shade_packets`), built once per process."""
+    tile kernel is: the same camera rays), built once per process; with `features` it also
+    shades their hits (`shade_packets`), and is built with the tile kernel of `features`, in
+    its Warp module (`render_kernel`)."""
+    if features is not None:
+        render_kernel(features, tier)
     with _kernels_lock:
         if (features, tier) not in _packet_kernels:
-            _packet_kernels[features, tier] = _make_packet_kernel(runtime.TIERS[tier], features)
+            # The plain one; or, where the tile kernel was built without the packets (a
+            # caller's own choice of features), a shading one in a module of its own.
+            _packet_kernels[features, tier] = _make_packet_kernel(
+                runtime.TIERS[tier], "unique",
+                *(_frame_functions(features)[1:] if features is not None else (None, None)),
+                features)
         return _packet_kernels[features, tier]
 
 
-def _make_packet_kernel(options: dict, features: KernelFeatures | None):
+def _frame_functions(features: KernelFeatures):
+    """The closest-hit query, the surface record and the lighting sum of `features`, as
+    the kernels call them: (closest_hit, surface_at, shade)."""
+    closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
+                                                 features.cutouts)
+    return (closest_hit, make_surface(features.trace, features.shade.textures),
+            make_shade(features.shade, occluded, features.shadows, features.physical))
+
+
+def _kernel(function, module, options: dict):
+    """`function` as a Warp kernel without adjoints (a renderer needs no gradients: it
+    compiles in about half the time, and the ray queries' native snippets have none), in
+    `module` (a Warp module, its options set by the caller) or a module of its own compiled
+    with `options` ("unique")."""
+    if module == "unique":
+        return wp.kernel(function, enable_backward=False, module="unique",
+                         module_options=options)
+    return wp.kernel(function, enable_backward=False, module=module)
+
+
+def _make_packet_kernel(options: dict, module="unique", surface_at=None, shade=None,
+                        features: KernelFeatures | None = None):
+    """The packets' kernel; with `features`, `surface_at` and `shade` (the tile kernel's
+    functions), in `module`, it shades too (`shade_packets`)."""
     SHADE = features is not None
     if SHADE:
-        closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
-                                                     features.cutouts)
-        surface_at = make_surface(features.trace, features.shade.textures)
-        shade = make_shade(features.shade, occluded, features.shadows, features.physical)
         packet_shadows = make_packet_shadows(features.shade)
 
         @wp.func
@@ -325,7 +353,6 @@ def _make_packet_kernel(options: dict, features: KernelFeatures | None):
                     hits.found[at + k] = 2
                 k += 1
 
-    @wp.kernel(module="unique", enable_backward=False, module_options=options)
     def trace_packets(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
                       lights: LightData, textures: TextureData, cam: CameraData,
                       offset_scene: float, offset_position: float, width: int, height: int,
@@ -409,7 +436,7 @@ def _make_packet_kernel(options: dict, features: KernelFeatures | None):
                 if done == 0:
                     wp.atomic_add(hits.unfinished, 0, 1)
 
-    return trace_packets
+    return _kernel(trace_packets, module, options)
 
 
 def render_kernel(features: KernelFeatures, tier: str = "full"):
@@ -423,17 +450,21 @@ def render_kernel(features: KernelFeatures, tier: str = "full"):
 
 def _make_render_kernel(features: KernelFeatures, tier: str):
     options = runtime.TIERS[tier]
-    closest_hit, occluded = make_visible_queries(*make_queries(features.trace),
-                                                 features.cutouts)
-    surface_at = make_surface(features.trace, features.shade.textures)
-    shade = make_shade(features.shade, occluded, features.shadows, features.physical)
+    closest_hit, surface_at, shade = _frame_functions(features)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
     PHYSICAL = features.physical
     PACKETS = camera_packets(features, tier)
+    # Frames that shade in packets: the tile kernel and the packets' in one Warp module (one
+    # hash, one compile, their shared functions generated and compiled once), named for the
+    # feature set and tier. The tier's options (runtime.TIERS).
+    module = "unique"
+    if PACKETS and shade_packets(features):
+        digest = hashlib.sha1(repr((features, tier)).encode()).hexdigest()[:16]
+        module = wp.get_module(f"warpshade_frame_{digest}")
+        wp.set_module_options(options, module=module)
+        _packet_kernels[features, tier] = _make_packet_kernel(options, module, surface_at,
+                                                              shade, features)
 
-    # No adjoints: a renderer needs no gradients (compiles in about half the time), and the
-    # ray queries' native snippets (wide_bvh.py) have none. The tier's options (runtime.TIERS).
-    @wp.kernel(module="unique", enable_backward=False, module_options=options)
     def render_tile(g: GeometryData, surfaces: SurfaceData, materials: MaterialData,
                     lights: LightData, cam: CameraData, offset_scene: float,
                     offset_position: float, width: int, height: int, row0: int, rows: int,
@@ -581,7 +612,7 @@ def _make_render_kernel(features: KernelFeatures, tier: str):
                 aov.prim[pixel] = prim
                 aov.instance[pixel] = instance
 
-    return render_tile
+    return _kernel(render_tile, module, options)
 
 
 def kernel_features(trace: TraceFeatures, specular: bool, textures: bool, shadows: bool,
