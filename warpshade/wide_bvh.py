@@ -678,6 +678,23 @@ _PACKET_RAYS = r"""
         return __builtin_bit_cast(packet_bits, __builtin_convertvector(m, bp));
     };
     auto lanes_of = [&](unsigned m) -> ip { return (ray_bit & (int)m) != 0; };
+    // A leaf's blocks (child c of the node whose links are `link`) asked for at once: the
+    // leaves of a node are tested once all are on their way.
+    auto prefetch_leaf = [&](const int* link, int c) {
+        const char* line = (const char*)(blocks + (-link[c] - 1) * BLOCK_FLOATS);
+        for (int k = 0; k < link[W + c] * BLOCK_FLOATS * 4; k += 64)
+            __builtin_prefetch(line + k);
+    };
+    // Triangle j of a leaf block against every ray at once (`woop` over rays, their shear
+    // axes the same: ax, ay, az): the rays that hit it in [0, limit) (or [0, limit] if
+    // `inclusive`), with their t and barycentrics.
+    auto triangle_rays = [&](const float* block, int j, fp limit, bool inclusive, fp& t,
+                             fp& u, fp& v) -> ip {
+        auto corner = [&](int row) -> fp { return block[row * B + j]; };
+        return woop(corner(ax), corner(ay), corner(az), corner(3 + ax), corner(3 + ay),
+                    corner(3 + az), corner(6 + ax), corner(6 + ay), corner(6 + az), okx, oky,
+                    okz, sx, sy, sz, limit, inclusive, t, u, v);
+    };
 """
 
 _PACKET_SIZES = {"packet": PACKET, "stack": STACK_SIZE, "width": WIDTH, "slack": _SLACK,
@@ -832,11 +849,8 @@ _CLOSEST_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
                 inner_t[at] = nearest[c];
                 continue;
             }
-            // A leaf's blocks are asked for at once, and tested once all are on their way.
             leaf_lanes |= 1u << c;
-            const char* line = (const char*)(blocks + (-child - 1) * BLOCK_FLOATS);
-            for (int k = 0; k < link[W + c] * BLOCK_FLOATS * 4; k += 64)
-                __builtin_prefetch(line + k);
+            prefetch_leaf(link, c);
         }
         for (unsigned l = leaf_lanes; l; l &= l - 1) {
             const int c = __builtin_ctz(l);
@@ -852,12 +866,8 @@ _CLOSEST_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + r"""
                 for (int b = first_block; b < last; ++b) {
                     const float* block = blocks + b * BLOCK_FLOATS;
                     for (int j = 0; j < B; ++j) {
-                        auto corner = [&](int row) -> fp { return block[row * B + j]; };
                         fp tri_t, tri_u, tri_v;
-                        const ip hit = woop(corner(ax), corner(ay), corner(az), corner(3 + ax),
-                                            corner(3 + ay), corner(3 + az), corner(6 + ax),
-                                            corner(6 + ay), corner(6 + az), okx, oky, okz,
-                                            sx, sy, sz, best, true, tri_t, tri_u, tri_v);
+                        const ip hit = triangle_rays(block, j, best, true, tri_t, tri_u, tri_v);
                         const int slot = b * B + j;
                         const ip take = hit & traced
                                         & ((tri_t < best) | (found & (slot < hit_slot)));
@@ -1006,11 +1016,8 @@ _ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + _PACKET_BOUNDS + r"""
                     inner_lane[inner_count++] = c;
                     continue;
                 }
-                // A leaf's blocks are asked for at once, and tested once all are on their way.
                 leaf_lanes |= 1u << c;
-                const char* line = (const char*)(blocks + (-child - 1) * BLOCK_FLOATS);
-                for (int k = 0; k < link[W + c] * BLOCK_FLOATS * 4; k += 64)
-                    __builtin_prefetch(line + k);
+                prefetch_leaf(link, c);
             }
             for (unsigned l = leaf_lanes; l; l &= l - 1) {
                 const int c = __builtin_ctz(l);
@@ -1026,13 +1033,9 @@ _ANY_PACKET = _SHARED % _SIZES + (_PACKET_RAYS + _PACKET_BOUNDS + r"""
                     for (int b = first_block; b < last && __builtin_reduce_or(open); ++b) {
                         const float* block = blocks + b * BLOCK_FLOATS;
                         for (int j = 0; j < B; ++j) {
-                            auto corner = [&](int row) -> fp { return block[row * B + j]; };
                             fp tri_t, tri_u, tri_v;
-                            const ip hit = woop(corner(ax), corner(ay), corner(az),
-                                                corner(3 + ax), corner(3 + ay), corner(3 + az),
-                                                corner(6 + ax), corner(6 + ay), corner(6 + az),
-                                                okx, oky, okz, sx, sy, sz, best, false, tri_t,
-                                                tri_u, tri_v) & open;
+                            const ip hit = triangle_rays(block, j, best, false, tri_t, tri_u,
+                                                         tri_v) & open;
                             if (__builtin_reduce_or(hit))
                                 open &= ~hit;
                         }

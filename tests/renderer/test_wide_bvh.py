@@ -179,6 +179,20 @@ def unit_grid(k: int):
     return points, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
 
 
+def grid_targets(k: int):
+    """`unit_grid(k)`'s vertices, edge midpoints and cell centres (whole packets of them), the
+    direction straight down, an eye above the grid and the unit directions from it to each:
+    (targets, down, eye, slanted)."""
+    sx, sy = np.meshgrid(np.arange(1, 2 * k) / 2, np.arange(1, 2 * k, dtype=float) / 2)
+    targets = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], axis=1)
+    targets = targets[:len(targets) // PACKET * PACKET]
+    down = np.tile([0.0, 0.0, -1.0], (len(targets), 1))
+    eye = np.array([k / 2 + 0.25, k / 2 - 0.5, 40.0])
+    slanted = targets - eye
+    slanted /= np.linalg.norm(slanted, axis=1, keepdims=True)
+    return targets, down, eye, slanted
+
+
 def test_a_grid_hit_through_its_vertices_and_edges_leaves_no_gap():
     """Rays straight down (two zero direction components) exactly through the vertices and
     edge midpoints of a flat grid: watertight in both, with the same t."""
@@ -522,13 +536,7 @@ def test_packets_break_ties_as_single_rays_through_a_grid_s_edges_and_vertices()
     query's triangle (both take the lowest slot among those hit at that t)."""
     k = 64
     points, indices = unit_grid(k)
-    sx, sy = np.meshgrid(np.arange(1, 2 * k) / 2, np.arange(1, 2 * k, dtype=float) / 2)
-    targets = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], axis=1)
-    targets = targets[:len(targets) // PACKET * PACKET]
-    down = np.tile([0.0, 0.0, -1.0], (len(targets), 1))
-    eye = np.array([k / 2 + 0.25, k / 2 - 0.5, 40.0])
-    slanted = targets - eye
-    slanted /= np.linalg.norm(slanted, axis=1, keepdims=True)
+    targets, down, eye, slanted = grid_targets(k)
     origins = np.concatenate([targets + (0.0, 0.0, 5.0), np.broadcast_to(eye, targets.shape)])
     directions = np.concatenate([down, slanted])
     lanes = np.full(len(origins) // PACKET, (1 << PACKET) - 1)
@@ -688,13 +696,7 @@ def test_shadow_packets_through_a_grid_s_edges_and_vertices():
     k = 64
     points, indices = unit_grid(k)
     wide = tree_of(points, indices)
-    sx, sy = np.meshgrid(np.arange(1, 2 * k) / 2, np.arange(1, 2 * k, dtype=float) / 2)
-    targets = np.stack([sx.ravel(), sy.ravel(), np.zeros(sx.size)], axis=1)
-    targets = targets[:len(targets) // PACKET * PACKET]
-    down = np.tile([0.0, 0.0, -1.0], (len(targets), 1))
-    eye = np.array([k / 2 + 0.25, k / 2 - 0.5, 40.0])
-    slanted = targets - eye
-    slanted /= np.linalg.norm(slanted, axis=1, keepdims=True)
+    targets, down, eye, slanted = grid_targets(k)
     up = np.tile([0.1, 0.2, 1.0] / np.linalg.norm([0.1, 0.2, 1.0]), (len(targets), 1))
     origins = np.concatenate([targets + (0.0, 0.0, 5.0), np.broadcast_to(eye, targets.shape),
                               targets])
