@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -228,7 +229,42 @@ def _interrupts_held():
         raise KeyboardInterrupt
 
 
+class _Collector:
+    """Python's cyclic garbage collector while a render command runs: off, and what the imports
+    made (pxr's, NumPy's and Warp's modules, some 130 k objects, none of them garbage) frozen out
+    of its view. Left on, its full passes scanned those objects again and again in the start-up,
+    the read and the kernel's code generation (on bench/'s stage 0.09–0.14 s of a 1.5 s process,
+    collecting nothing). Reference counting frees a frame's memory as before; cycles are
+    collected between frames (`between_frames`: milliseconds, the imports being frozen). On
+    leaving, the collector is as the caller had it (an in-process caller of `main`)."""
+
+    def __enter__(self) -> _Collector:
+        self._enabled = gc.isenabled()
+        self._frozen = gc.get_freeze_count() > 0  # the caller's own: left as they are
+        gc.disable()
+        return self
+
+    def imported(self) -> None:
+        """The render's modules are imported: freeze what the imports made."""
+        if not self._frozen:
+            gc.freeze()
+
+    def between_frames(self) -> None:
+        gc.collect()
+
+    def __exit__(self, *exc) -> None:
+        if not self._frozen:
+            gc.unfreeze()
+        if self._enabled:
+            gc.enable()
+
+
 def _render(args) -> int:
+    with _Collector() as collector:
+        return _render_frames(args, collector)
+
+
+def _render_frames(args, collector: _Collector) -> int:
     from . import runtime
 
     with _interrupts_held():  # the USD modules that open a stage load here
@@ -247,6 +283,7 @@ def _render(args) -> int:
     with _interrupts_held():  # the rest of USD's modules, warpshade's reader and Warp
         from .usd import find_render_settings, list_cameras, load_scene, read_products  # noqa: F401
         from .usd.diagnostics import Diagnostics, log
+    collector.imported()
     if args.list_cameras:
         print("\n".join(list_cameras(stage)))
         return 0
@@ -293,6 +330,8 @@ def _render(args) -> int:
 
     renderers = [StageRenderer(stage, job_settings) for _, job_settings in jobs]
     for k, t in enumerate(times):
+        if k:
+            collector.between_frames()
         for j, ((template, _), renderer) in enumerate(zip(jobs, renderers)):
             output = frame_path(template, t) if tokens and t is not None else template
             preview = None  # the preview shows the first product

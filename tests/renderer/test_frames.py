@@ -1,6 +1,7 @@
 """Frame ranges: FRAMESPEC, output tokens, one process per range, BVH kept / refit / rebuilt."""
 from __future__ import annotations
 
+import gc
 import os
 import re
 from pathlib import Path
@@ -105,6 +106,32 @@ def test_cli_renders_the_stage_range_with_frame_tokens(tmp_path):
         ball = (image[..., 0] < 0.1799) & (image[..., 3] > 0)
         centres.append(float(x[ball].mean()))
     np.testing.assert_allclose(centres, [-1.5, 0.0, 1.5], atol=0.06)
+
+
+def test_cli_holds_the_collector_while_it_renders_and_collects_between_frames(tmp_path,
+                                                                              monkeypatch):
+    """The render command keeps Python's cyclic collector off, the imports' objects frozen out
+    of its view, while it renders; collects cycles between frames (not after the last: the
+    process ends); and gives the collector back as the caller had it."""
+    stage = moving_ball_stage()
+    path = tmp_path / "ball.usda"
+    stage.GetRootLayer().Export(str(path))
+    seen, collected = [], []
+    render, collect = warpshade.api.StageRenderer.render, gc.collect
+
+    def watched_render(self, *args, **kwargs):
+        seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
+        return render(self, *args, **kwargs)
+
+    monkeypatch.setattr(warpshade.api.StageRenderer, "render", watched_render)
+    monkeypatch.setattr(gc, "collect", lambda *args: collected.append(len(seen)) or
+                        collect(*args))
+    enabled, frozen = gc.isenabled(), gc.get_freeze_count()
+    assert main(["render", str(path), "-o", str(tmp_path / "ball.####.exr"), "--res",
+                 f"{W}x{H}", "--camera", "/Cam", "-q"]) == 0
+    assert seen == [(False, True)] * 3
+    assert collected == [1, 2]  # before the second frame and before the third
+    assert (gc.isenabled(), gc.get_freeze_count()) == (enabled, frozen)
 
 
 def test_frames_flag_and_its_errors(tmp_path):
