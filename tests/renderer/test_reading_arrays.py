@@ -3,6 +3,7 @@ NumPy spelling give its result bit for bit: the images must not change."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from warpshade.scene import point_bounds
 from warpshade.usd import geometry
@@ -29,12 +30,33 @@ def test_rows_through_a_matrix_in_blocks_are_one_product_bit_for_bit():
     np.testing.assert_array_equal(geometry.rows_times(single, matrix), single @ matrix)
 
 
-def test_row_sums_are_np_add_at_bit_for_bit():
-    rng = np.random.default_rng(3)
-    index = rng.integers(0, 700, size=20000)
-    rows = rng.normal(size=(20000, 3)) * 10.0 ** rng.integers(-6, 6, size=(20000, 1))
-    rows[::5] = -0.0
-    expected = np.zeros((800, 3))  # bins past the last index, and empty ones, stay +0
-    np.add.at(expected, index, rows)
-    summed = geometry._sum_rows(index, rows, 800)
-    np.testing.assert_array_equal(summed.view(np.int64), expected.view(np.int64))
+def cage_normals_by_rows(points, counts, fvi, keep, fan):
+    """The smooth cage normals spelled row by row: np.cross, then np.add.at per face and per
+    vertex (geometry._cage_normals' contract)."""
+    o0, o1, o2 = (points[fvi[c]] for c in fan.object_corners().T)
+    face_area = np.zeros((len(counts), 3))
+    np.add.at(face_area, fan.face, np.cross(o1 - o0, o2 - o0))
+    rendered = keep & (fan.tris_per_face > 0)
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    used = rendered[face_of_corner]
+    vertex_sum = np.zeros((len(points), 3))  # unused points, and empty sums, stay +0
+    np.add.at(vertex_sum, fvi[used], face_area[face_of_corner[used]])
+    return geometry._normalize_rows(vertex_sum)[0]
+
+
+@pytest.mark.parametrize("sides", [(3,), (4,), (3, 4, 5, 6), (1, 2, 3, 4, 7)])
+@pytest.mark.parametrize("left_handed", [False, True])
+def test_cage_normals_are_the_row_by_row_sums_bit_for_bit(sides, left_handed):
+    rng = np.random.default_rng(len(sides) * 2 + left_handed)
+    points = rng.normal(size=(900, 3)) * 10.0 ** rng.integers(-4, 4, size=(900, 1))
+    points[::7] = points[3]  # coincident points: zero-area triangles, zero sums
+    counts = rng.choice(sides, size=1200).astype(np.int32)
+    fvi = rng.integers(0, 850, size=int(counts.sum())).astype(np.int32)  # points 850+ unused
+    keep = counts >= 3
+    keep[rng.random(len(counts)) < 0.1] = False  # holes
+    for kept in (keep, counts >= 3):
+        fan = geometry._Fan(counts, fvi, kept, left_handed)
+        got = geometry._cage_normals(points, counts, fvi, kept, fan)
+        expected = cage_normals_by_rows(points, counts, fvi, kept, fan)
+        assert got.dtype == np.float64 and got.shape == points.shape
+        np.testing.assert_array_equal(got.view(np.int64), expected.view(np.int64))

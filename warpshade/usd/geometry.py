@@ -175,11 +175,28 @@ def _normalize_rows(v: np.ndarray, out: np.ndarray | None = None) -> tuple[np.nd
     return unit, ok
 
 
-def _sum_rows(index: np.ndarray, rows: np.ndarray, count: int) -> np.ndarray:
-    """(count, 3) float64: out[index[k]] += rows[k], in order of k (what np.add.at adds, the
-    same sums bit for bit, several times faster: one np.bincount per column)."""
-    return np.stack([np.bincount(index, weights=rows[:, k], minlength=count)
-                     for k in range(3)], axis=1)
+def _cage_normals(points: np.ndarray, counts: np.ndarray, fvi: np.ndarray, keep: np.ndarray,
+                  fan: _Fan) -> np.ndarray:
+    """Smooth cage normals (P, 3) float64 of a mesh's `points` (P, 3) float64, unit (zero where
+    unusable): each rendered face adds its object-space vector area (the sum of its fan
+    triangles' cross products, front-wound) to each of its vertices. Spelled column by column
+    with `np.take`, the sums those of `np.cross` and `np.add.at` over the rows bit for bit (a
+    mesh of a few thousand triangles reads in 0.15 ms instead of 0.26 ms)."""
+    corners = fan.object_corners()
+    o0, o1, o2 = (np.take(points, np.take(fvi, corners[:, j]), axis=0) for j in range(3))
+    a, b = o1 - o0, o2 - o0
+    # np.cross's products and differences, one column each.
+    cross = (a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+             a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    face_area = [np.bincount(fan.face, weights=c, minlength=len(counts)) for c in cross]
+    rendered = keep & (fan.tris_per_face > 0)
+    face_of_corner = np.repeat(np.arange(len(counts)), counts)
+    used = rendered[face_of_corner]
+    corner_face = face_of_corner[used]
+    vertex = fvi if used.all() else fvi[used]
+    vertex_sum = np.stack([np.bincount(vertex, weights=np.take(area, corner_face),
+                                       minlength=len(points)) for area in face_area], axis=1)
+    return _normalize_rows(vertex_sum)[0]
 
 
 def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
@@ -249,15 +266,7 @@ def read_mesh(prim, time, world_from_object: np.ndarray, material_row: int,
         diag.warn("authored normals on subdivision surfaces are ignored (USD: normals are for "
                   "subdivisionScheme none)", str(prim.GetPath()))
     if authored is None and scheme in SMOOTH_SCHEMES:
-        # Smooth cage normals: each face adds its object-space vector area (the sum of its fan
-        # triangles' cross products, front-wound) to each of its vertices.
-        o0, o1, o2 = (points[fvi[c]] for c in fan.object_corners().T)
-        face_area = _sum_rows(fan.face, np.cross(o1 - o0, o2 - o0), len(counts))
-        rendered = keep & (fan.tris_per_face > 0)
-        face_of_corner = np.repeat(np.arange(len(counts)), counts)
-        used = rendered[face_of_corner]
-        vertex_sum = _sum_rows(fvi[used], face_area[face_of_corner[used]], len(points))
-        authored = (_normalize_rows(vertex_sum)[0], indices)
+        authored = (_cage_normals(points, counts, fvi, keep, fan), indices)
     if authored is not None:
         values, normal_index = authored
         normal_from_object = np.linalg.inv(m[:3, :3]).T
