@@ -21,7 +21,7 @@ from pxr import Usd
 import warpshade
 from test_light_shaping import latlong_mean_by_quadrature
 from warpshade import usd
-from warpshade.usd.textures import load_image
+from warpshade.usd.textures import load_image, srgb_to_linear
 
 SCENES = Path(os.environ.get("WARPSHADE_SHARED_SCENES",
                              Path(__file__).resolve().parents[3] / "shared" / "scenes"))
@@ -205,6 +205,52 @@ def test_16bit_grey_tiffs_are_not_clipped(tmp_path):
     Image.fromarray(samples).save(tmp_path / "deep.tif")
     np.testing.assert_allclose(load_image(str(tmp_path / "deep.tif"), "auto")[..., 1],
                                samples / 65535.0, rtol=0, atol=1e-7)
+
+
+# 8-bit images and EXRs as warpshade read them before their samples went through tables and
+# straight into place: the same float32 bits are the contract.
+
+def decoded_by_formula(path, color_space):
+    with Image.open(path) as image:
+        kind = "grey" if image.mode in ("1", "L", "LA", "La") else "colour"
+        rgba = np.asarray(image.convert("RGBA"), np.float32) / 255.0
+    if kind == "colour" and color_space != "raw" or kind == "grey" and color_space == "sRGB":
+        rgba[..., :3] = srgb_to_linear(rgba[..., :3])
+    return rgba.astype(np.float32)
+
+
+@pytest.mark.parametrize("mode", ["RGB", "RGBA", "L", "LA", "P"])
+@pytest.mark.parametrize("color_space", ["auto", "raw", "sRGB"])
+def test_8bit_images_decode_as_their_formula_bit_for_bit(tmp_path, mode, color_space):
+    rng = np.random.default_rng(len(mode))
+    samples = rng.integers(0, 256, size=(301, 257, 4), dtype=np.uint8)  # odd sizes: SIMD tails
+    samples[0, :256] = np.arange(256, dtype=np.uint8)[:, None]  # every value in every channel
+    image = Image.fromarray(samples)  # (H, W, 4) uint8: RGBA
+    image = image.quantize(256) if mode == "P" else image.convert(mode)
+    image.save(tmp_path / "t.png")
+    got = load_image(str(tmp_path / "t.png"), color_space)
+    expected = decoded_by_formula(tmp_path / "t.png", color_space)
+    assert got.dtype == np.float32 and got.shape == (301, 257, 4)
+    np.testing.assert_array_equal(got.view(np.int32), expected.view(np.int32))
+
+
+@pytest.mark.parametrize("channels", [("R", "G", "B"), ("R", "G", "B", "A"), ("Y",), ("B", "G")])
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.uint32])
+def test_exr_textures_keep_their_samples(tmp_path, channels, dtype):
+    import OpenEXR
+    rng = np.random.default_rng(len(channels))
+    planes = {name: (rng.random((37, 41)) * 300).astype(dtype) for name in channels}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, dict(planes)) as exr:  # it makes its values Channels
+        exr.write(str(tmp_path / "t.exr"))
+    names = [c for c in ("R", "G", "B") if c in planes] or sorted(planes)[:1]
+    expected = np.ones((37, 41, 4), np.float32)
+    for k in range(3):
+        expected[..., k] = planes[names[min(k, len(names) - 1)]].astype(np.float32)
+    if "A" in planes:
+        expected[..., 3] = planes["A"].astype(np.float32)
+    got = load_image(str(tmp_path / "t.exr"), "auto")
+    np.testing.assert_array_equal(got.view(np.int32), expected.view(np.int32))
 
 
 def test_a_file_that_is_no_image_warns_without_a_python_repr(tmp_path, caplog):
