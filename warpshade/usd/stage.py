@@ -186,6 +186,7 @@ class _Traversal:
         self._proto_index: dict[str, int] = {}
         self._proto_meshes: dict = {}
         self._proto_uses: dict[str, int] = {}
+        self._types: dict[str, tuple[bool, bool, str]] = {}  # `_type_facts` by type name
 
     def skinning(self):
         """The walk's `skinning.Skinning`, made on first use."""
@@ -240,7 +241,8 @@ class _Traversal:
         return problem is None
 
     def _visit_prim(self, prim, iterator, to_world, instance) -> None:
-        if prim.IsA(UsdGeom.Imageable):
+        is_imageable, skel_root, kind = self._type_facts(prim)
+        if is_imageable:
             imageable = UsdGeom.Imageable(prim)
             if imageable.GetVisibilityAttr().Get(self.time) == UsdGeom.Tokens.invisible:
                 iterator.PruneChildren()  # invisibility is inherited
@@ -248,31 +250,58 @@ class _Traversal:
             if imageable.ComputePurpose() not in self.purposes:
                 iterator.PruneChildren()  # so is a guide or proxy purpose
                 return
-        if prim.IsA(SKEL_ROOT):
+        if skel_root:
             self.skinning().add_root(prim)  # its skinned meshes are posed as they are read
         if prim.IsInstance() and to_world is None and self._native_instance(prim):
             iterator.PruneChildren()  # drawn by two levels
-        elif prim.IsA(UsdGeom.PointInstancer):
+        elif kind == "instancer":
             self._instancer(prim, to_world)
             iterator.PruneChildren()  # prototypes render only through the instancer
-        elif prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.TetMesh) \
-                or any(prim.IsA(t) for t in SHAPE_TYPES):
+        elif kind == "gprim":
             self._gprim(prim, to_world, instance)
-        elif any(prim.IsA(t) for t in ROUND_CONE_TYPES):
+        elif kind == "round cones":
             self._round_cones(prim, to_world, instance)
-        elif prim.IsA(UsdGeom.Gprim):
+        elif kind == "unsupported":
             self.diag.warn(f"unsupported prim type {prim.GetTypeName()} is not rendered",
                            str(prim.GetPath()))
         elif to_world is not None:
             return  # cameras, lights and settings inside prototypes are not instanced
-        elif prim.IsA(UsdGeom.Camera):
+        elif kind == "camera":
             if self._consistent(prim):
                 self.cameras.append(prim)
-        elif is_light(prim):
+        elif is_light(prim):  # an applied API schema: the prim's own, not its type's
             if self._consistent(prim):
                 self.lights.add(prim, self.world(prim))
-        elif prim.IsA(UsdRender.Settings):
+        elif kind == "render settings":
             self.settings_prims.append(prim)
+
+    def _type_facts(self, prim) -> tuple[bool, bool, str]:
+        """What the prim's type makes it, for `_visit_prim`: (Imageable, SkelRoot, kind), the
+        kind "instancer", "gprim" (a mesh, tet mesh or analytic shape), "round cones",
+        "unsupported" (another Gprim), "camera", "render settings" or "". `IsA` depends on the
+        type alone, so each type name is looked up once per walk (a stage's many Xforms and
+        Scopes went through some twenty `IsA` each)."""
+        type_name = prim.GetTypeName()
+        facts = self._types.get(type_name)
+        if facts is None:
+            if prim.IsA(UsdGeom.PointInstancer):
+                kind = "instancer"
+            elif prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.TetMesh) \
+                    or any(prim.IsA(t) for t in SHAPE_TYPES):
+                kind = "gprim"
+            elif any(prim.IsA(t) for t in ROUND_CONE_TYPES):
+                kind = "round cones"
+            elif prim.IsA(UsdGeom.Gprim):
+                kind = "unsupported"
+            elif prim.IsA(UsdGeom.Camera):
+                kind = "camera"
+            elif prim.IsA(UsdRender.Settings):
+                kind = "render settings"
+            else:
+                kind = ""
+            facts = self._types[type_name] = (prim.IsA(UsdGeom.Imageable), prim.IsA(SKEL_ROOT),
+                                               kind)
+        return facts
 
     def _read(self, prim, rows: tuple[int, ...]):
         """The gprim read at its own world placement with its material rows (`_material_rows`),
