@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .accel import device_array
 from .runtime import DEVICE
 from .scene import Textures
 
@@ -77,7 +78,9 @@ def texture_data(textures: Textures | None) -> TextureData:
     data = TextureData()
     empty = textures is None or textures.count == 0
     arr = lambda a, dtype: wp.array(a, dtype=dtype, device=DEVICE)  # noqa: E731
-    data.texels = arr(np.zeros((1, 4), np.float32) if empty else textures.texels, wp.vec4)
+    # The texels are shared with the scene, not copied (2048² texels are 64 MB).
+    data.texels = device_array(np.zeros((1, 4), np.float32) if empty else textures.texels,
+                               wp.vec4)
     count = 0 if empty else textures.count
     data.offset = arr(textures.offset if count else np.zeros(0, np.int32), wp.int32)
     data.width = arr(textures.width if count else np.zeros(0, np.int32), wp.int32)
