@@ -4,6 +4,7 @@ not)."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -62,3 +63,21 @@ def test_the_mitsuba_peer_covers_warpshades_pixels(tmp_path):
     covered = a[..., 3] > 0
     assert 0.5 < covered.mean() < 0.95  # sky at the top, geometry elsewhere
     np.testing.assert_array_equal(b[..., 3], a[..., 3])
+
+
+def test_reads_bench_imports_each_checkout_and_hashes_one_scene(tmp_path):
+    """bench/reads.py times each variant's own reader (the baseline's package, not the working
+    tree's: `python -c` would put its working directory first) and every read of a stage gives
+    one scene."""
+    out = tmp_path / "reads.json"
+    cornell = ROOT / "scenes" / "usd" / "cornell_box.usda"
+    subprocess.run([sys.executable, str(ROOT / "bench" / "reads.py"), str(cornell), "--runs",
+                    "2", "--reads", "2", "--baseline", "HEAD", "--out", str(out)], check=True,
+                   capture_output=True, timeout=600, cwd=ROOT)
+    result = json.loads(out.read_text())["stages"][str(cornell)]
+    assert result["working tree"]["package"] == str(ROOT / "warpshade" / "__init__.py")
+    assert result["HEAD"]["package"] != result["working tree"]["package"]
+    assert result["HEAD"]["package"].endswith("/baseline/warpshade/__init__.py")
+    assert len(result["working tree"]["scenes"]) == 1
+    # A clean checkout's HEAD reads what its working tree reads.
+    assert result["HEAD"]["scenes"] == result["working tree"]["scenes"] and result["same_scene"]
