@@ -232,11 +232,12 @@ def _interrupts_held():
 class _Collector:
     """Python's cyclic garbage collector while a render command runs: off, and what the imports
     made (pxr's, NumPy's and Warp's modules, some 130 k objects, none of them garbage) frozen out
-    of its view. Left on, its full passes scanned those objects again and again in the start-up,
-    the read and the kernel's code generation (on bench/'s stage 0.09–0.14 s of a 1.5 s process,
-    collecting nothing). Reference counting frees a frame's memory as before; cycles are
-    collected between frames (`between_frames`: milliseconds, the imports being frozen). On
-    leaving, the collector is as the caller had it (an in-process caller of `main`)."""
+    of its view. Left on, it scanned those objects again and again in the start-up, the read
+    and the kernel's code generation (257 passes in a render of bench/'s stage, 0.16 s of the
+    main thread, collecting nothing). Reference counting frees a frame's memory as before;
+    cycles are collected between frames (`between_frames`: milliseconds, the imports being
+    frozen). On leaving, the collector is as the caller had it (an in-process caller of
+    `main`)."""
 
     def __enter__(self) -> _Collector:
         self._enabled = gc.isenabled()

@@ -126,9 +126,9 @@ def _exr_image(resolved: str, data: bytes) -> np.ndarray:
 def _pillow_image(data: bytes) -> tuple[np.ndarray, str]:
     """(H, W, 4) RGBA, uint8 samples as stored for 8-bit images, float in [0, 1] for 16-bit
     ones (float images as stored), and what it was: "colour" (8-bit RGB, RGBA or a palette),
-    "grey" (8-bit grey, with or without alpha) or "" (16-bit, float). Pillow's convert("RGBA") clips 16-bit grey (mode I;16) and float
-    (F) images to 8 bits, and Pillow reads 16-bit colour PNGs as 8-bit: those are read here
-    at full precision."""
+    "grey" (8-bit grey, with or without alpha) or "" (16-bit, float). Pillow's
+    convert("RGBA") clips 16-bit grey (mode I;16) and float (F) images to 8 bits, and Pillow
+    reads 16-bit colour PNGs as 8-bit: those are read here at full precision."""
     from PIL import Image, UnidentifiedImageError
     try:
         image = Image.open(io.BytesIO(data))
