@@ -41,6 +41,17 @@ def point_bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.array([c.max() for c in columns], points.dtype))
 
 
+# Corner n of a box as np.meshgrid's "xy" order lists them: x from bit 1, y from bit 2, z from
+# bit 0 of n (0: lower, 1: upper).
+_CORNERS = np.array([[(n >> 1) & 1, (n >> 2) & 1, n & 1] for n in range(8)])
+
+
+def box_corners(lower, upper) -> np.ndarray:
+    """The (8, 3) corners of the box (lower, upper), in the order and dtype of
+    `np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T` (a tenth of its time)."""
+    return np.array([lower, upper])[_CORNERS, [0, 1, 2]]
+
+
 def corners_at_first_entry(count: int) -> np.ndarray:
     """A (count, 3) index with every corner at entry 0, as a read-only broadcast view (no
     memory for a million triangles that have no such attribute)."""

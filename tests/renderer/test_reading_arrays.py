@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from warpshade.scene import point_bounds
+from warpshade.scene import box_corners, point_bounds
 from warpshade.usd import geometry
 
 
@@ -17,6 +17,19 @@ def test_point_bounds_are_numpys_axis_0_min_and_max():
         assert lower.dtype == dtype and upper.dtype == dtype
         np.testing.assert_array_equal(lower, points.min(axis=0))
         np.testing.assert_array_equal(upper, points.max(axis=0))
+
+
+@pytest.mark.parametrize("dtypes", [(np.float32, np.float32), (np.float64, np.float64),
+                                    (np.float32, np.float64), (float, float)])
+def test_box_corners_are_meshgrids_in_its_order_and_dtype(dtypes):
+    rng = np.random.default_rng(4)
+    low, high = rng.normal(size=3), rng.normal(size=3) + 2.0
+    lower = low.astype(dtypes[0]) if dtypes[0] is not float else list(low)
+    upper = high.astype(dtypes[1]) if dtypes[1] is not float else list(high)
+    expected = np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T
+    got = box_corners(lower, upper)
+    assert got.dtype == expected.dtype and got.shape == (8, 3)
+    np.testing.assert_array_equal(got, expected)
 
 
 def test_rows_through_a_matrix_in_blocks_are_one_product_bit_for_bit():

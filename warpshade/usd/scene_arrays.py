@@ -6,20 +6,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scene import Instances, Shapes, Triangles, corners_at_first_entry, point_bounds
+from ..scene import (Instances, Shapes, Triangles, box_corners, corners_at_first_entry,
+                     point_bounds)
 from .shapes import shape_world_bounds
 
 
-def world_bounds(mesh_parts, shape_parts, boxes=()):
-    """(lower, upper) over every part; `boxes` are further (lower, upper) pairs (instances',
-    round cones')."""
+def shape_boxes(shape_parts) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World AABB (lower, upper) of every analytic shape (`shapes.shape_world_bounds`), for
+    `world_bounds` and `shape_arrays`."""
+    return [shape_world_bounds(part) for part, _ in shape_parts]
+
+
+def world_bounds(mesh_parts, boxes=()):
+    """(lower, upper) over every mesh part and further (lower, upper) pairs (the shapes',
+    instances', round cones')."""
     mesh_boxes = [point_bounds(p.points) for p in mesh_parts]
     lows = [low for low, _ in mesh_boxes] + [low for low, _ in boxes]
     highs = [high for _, high in mesh_boxes] + [high for _, high in boxes]
-    for part, _ in shape_parts:
-        low, high = shape_world_bounds(part)
-        lows.append(low)
-        highs.append(high)
     if not lows:  # nothing to draw: an empty box at the origin
         return np.zeros(3), np.zeros(3)
     return np.min(lows, axis=0), np.max(highs, axis=0)
@@ -30,7 +33,7 @@ def instance_bounds(proto_parts, instances) -> list[tuple[np.ndarray, np.ndarray
     corners = []
     for p in proto_parts:
         low, high = point_bounds(p.points)
-        corners.append(np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T)
+        corners.append(box_corners(low, high))
     bounds = []
     for proto, world_from_stage, _ in instances:
         world = corners[proto] @ world_from_stage[:3, :3].T + world_from_stage[:3, 3]
@@ -149,9 +152,10 @@ def _color_arrays(parts) -> dict:
     return out
 
 
-def shape_arrays(parts, origin) -> Shapes:
+def shape_arrays(parts, boxes, origin) -> Shapes:
+    """The analytic shapes' arrays; `boxes` are their world boxes (`shape_boxes`)."""
     n = len(parts)
-    bounds = [np.asarray(shape_world_bounds(p)) - origin for p, _ in parts]
+    bounds = [np.asarray(box) - origin for box in boxes]
     moved = np.eye(4)
     moved[:3, 3] = -origin
     return Shapes(

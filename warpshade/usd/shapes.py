@@ -13,7 +13,8 @@ import dataclasses
 import numpy as np
 from pxr import UsdGeom
 
-from ..scene import SHAPE_CAPSULE, SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_PLANE, SHAPE_SPHERE
+from ..scene import (SHAPE_CAPSULE, SHAPE_CUBE, SHAPE_CYLINDER, SHAPE_PLANE, SHAPE_SPHERE,
+                     box_corners)
 from .geometry import fail
 
 
@@ -139,6 +140,6 @@ def shape_world_bounds(part: ShapePart) -> tuple[np.ndarray, np.ndarray]:
     from ..shapes import object_bounds  # with its Warp functions: only a stage with shapes
 
     lower, upper = object_bounds(part.kind, part.params)
-    corners = np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T
+    corners = box_corners(lower, upper)
     world = corners @ part.world_from_object[:3, :3].T + part.world_from_object[:3, 3]
     return world.min(axis=0), world.max(axis=0)

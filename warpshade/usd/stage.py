@@ -23,7 +23,7 @@ from .materials import MaterialTable
 from .opening import first_line
 from .round_cones import move_part, pack
 from .scene_arrays import (concatenate_meshes, instance_arrays, instance_bounds, shape_arrays,
-                           world_bounds)
+                           shape_boxes, world_bounds)
 from .semantics import SemanticLabels
 from .shapes import SHAPE_TYPES, read_shape
 
@@ -110,8 +110,9 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
         diag.warn(f"nothing to draw at time {_time_text(time)}: the frame is empty")
 
     instance_boxes = instance_bounds(walk.proto_parts, walk.instances)
-    lower, upper = world_bounds(walk.mesh_parts, walk.shape_parts,
-                                instance_boxes + [p.bounds() for p, _ in walk.round_parts])
+    shapes_boxes = shape_boxes(walk.shape_parts)
+    lower, upper = world_bounds(walk.mesh_parts, shapes_boxes + instance_boxes
+                                + [p.bounds() for p, _ in walk.round_parts])
     render_settings = cameras.find_render_settings(stage, walk.settings_prims)
     resolution = (settings.resolution or cameras.settings_resolution(render_settings, time)
                   or cameras.DEFAULT_RESOLUTION)
@@ -148,7 +149,7 @@ def _load_scene(stage: Usd.Stage, settings: RenderSettings, camera_relative: boo
                                               primvar_slots=len(walk.materials.primvar_slots)),
                  instances=instance_arrays(walk.mesh_parts, walk.proto_parts, walk.instances,
                                            instance_boxes, origin),
-                 shapes=shape_arrays(walk.shape_parts, origin),
+                 shapes=shape_arrays(walk.shape_parts, shapes_boxes, origin),
                  round_cones=pack(walk.round_parts, origin),
                  materials=walk.materials.build(),
                  textures=walk.materials.textures.build(),
