@@ -9,7 +9,7 @@ Each run is a process of its own that opens the stage once and reads it `--reads
 first read (what `warpshade render` pays, its memory touched for the first time) and the
 median of the others (warm) are reported, in wall seconds and in the process's CPU seconds
 (which waiting for a core on a loaded machine does not count). The baseline commit is checked
-out in a temporary git worktree and run with the same Python. Every read's scene is hashed
+out in a temporary git worktree (`commits.worktrees`) and run with the same Python. Every read's scene is hashed
 (its arrays' bytes): a baseline whose scene differs is reported as such. The default stages are
 the shared scenes' slowest reads ($WARPSHADE_SHARED_SCENES, default ../shared/scenes).
 """
@@ -25,6 +25,10 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from commits import worktrees  # noqa: E402  (bench/commits.py)
+
 SCENES = Path(os.environ.get("WARPSHADE_SHARED_SCENES", ROOT.parent / "shared" / "scenes"))
 STAGES = ["intent_vfx_teapots/scenes/teapotScene.usd",
           "intent_vfx_simple_asset/scenes/simpleAssetScene.usd",
@@ -79,26 +83,17 @@ def run(src: str, stage: Path, reads: int, cwd: str) -> dict:
 
 
 def measure(stages: list[Path], runs: int, reads: int, baseline: str | None) -> dict:
-    with tempfile.TemporaryDirectory(prefix="warpshade-reads-") as tmp:
-        variants = {"working tree": str(ROOT)}
-        if baseline:
-            tree = Path(tmp) / "baseline"
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach",
-                            str(tree), baseline], check=True)
-            variants[baseline] = str(tree)
-        try:
-            results = {}
-            for stage in stages:
-                got = {name: [] for name in variants}
-                for _ in range(runs):
-                    for name, src in variants.items():
-                        got[name].append(run(src, stage, reads, tmp))
-                results[str(stage.relative_to(SCENES) if stage.is_relative_to(SCENES)
-                             else stage)] = summary(got, baseline)
-        finally:
-            if baseline:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                                str(tree)], check=False)
+    with tempfile.TemporaryDirectory(prefix="warpshade-reads-") as tmp, \
+            worktrees([baseline] if baseline else [], Path(tmp)) as trees:
+        variants = {"working tree": str(ROOT), **{c: str(t) for c, t in trees.items()}}
+        results = {}
+        for stage in stages:
+            got = {name: [] for name in variants}
+            for _ in range(runs):
+                for name, src in variants.items():
+                    got[name].append(run(src, stage, reads, tmp))
+            results[str(stage.relative_to(SCENES) if stage.is_relative_to(SCENES)
+                         else stage)] = summary(got, baseline)
     return {"runs": runs, "reads": reads, "baseline": baseline, "stages": results}
 
 

@@ -77,7 +77,7 @@ def test_reads_bench_imports_each_checkout_and_hashes_one_scene(tmp_path):
     result = json.loads(out.read_text())["stages"][str(cornell)]
     assert result["working tree"]["package"] == str(ROOT / "warpshade" / "__init__.py")
     assert result["HEAD"]["package"] != result["working tree"]["package"]
-    assert result["HEAD"]["package"].endswith("/baseline/warpshade/__init__.py")
+    assert "/warpshade-reads-" in result["HEAD"]["package"]  # its temporary worktree
     assert len(result["working tree"]["scenes"]) == 1
     # A clean checkout's HEAD reads what its working tree reads.
     assert result["HEAD"]["scenes"] == result["working tree"]["scenes"] and result["same_scene"]
