@@ -77,6 +77,17 @@ def test_every_shape_kind_is_registered_once_with_its_interface():
         assert callable(shape.intersect) and callable(shape.normal) and callable(shape.bounds)
 
 
+def test_the_kernel_dispatches_every_registered_shape():
+    # Straight down onto each shape's top at the object origin: the hit is where its own box
+    # says its top is, the normal up (the dispatch names each shape's functions).
+    params = (1.0, 1.0, 1.0, 1.0)
+    cases = [(shape.KIND, np.eye(4), params, (0, 0, 10), (0, 0, -1)) for shape in shapes.SHAPES]
+    t, n = trace(cases)
+    tops = [shapes.object_bounds(shape.KIND, params)[1][2] for shape in shapes.SHAPES]
+    np.testing.assert_allclose(t, 10.0 - np.array(tops), atol=1e-3)
+    np.testing.assert_allclose(n, [[0, 0, 1]] * len(cases), atol=1e-6)
+
+
 def test_sphere_hits_and_normals_in_closed_form():
     s = scene.SHAPE_SPHERE
     r = math.sqrt(0.5)  # the ellipsoid x²/4 + y² + z² = 1 at x = √2

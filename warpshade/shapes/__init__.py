@@ -9,7 +9,15 @@ A shape file defines
 - `normal(p, params) -> wp.vec3`: the outward object-space normal at the surface point p (any
   length: it is normalized in world space).
 `params` (a vec4, `scene.Shapes.params`) holds the shape's dimensions; its axis, placement and
-any scale fold into object_from_world. Adding a shape adds its file and its line in `SHAPES`.
+any scale fold into object_from_world. Adding a shape adds its file, its line in `SHAPES` and
+its branch in `intersect_shape` and in `shape_normal`.
+
+The two dispatches name each shape's functions rather than looping over `SHAPES` with
+`wp.static(SHAPES[i]...)`: Warp hashes the functions such a loop calls only once some module
+has generated code through it, so every kernel with shapes took another hash, a second entry in
+Warp's kernel cache and a compile, after a process had compiled one kernel with shapes (as
+`warpshade warmup` does), and an edit to a shape's functions left the hash of a fresh process
+unchanged (tests/renderer/test_kernel_cache.py).
 
 The world ray is taken into object space by the shape's object_from_world matrix without
 normalizing the direction, so the ray parameter t is the same world distance in both spaces.
@@ -45,9 +53,16 @@ def intersect_shape(kind: int, object_from_world: wp.mat44, params: wp.vec4, o_w
     o = wp.transform_point(object_from_world, o_world)
     d = wp.transform_vector(object_from_world, d_world)
     t = t_max
-    for i in range(wp.static(len(SHAPES))):
-        if kind == wp.static(SHAPES[i].KIND):
-            t = wp.static(SHAPES[i].intersect)(o, d, params, t_min, t_max)
+    if kind == sphere.KIND:
+        t = sphere.intersect(o, d, params, t_min, t_max)
+    if kind == cube.KIND:
+        t = cube.intersect(o, d, params, t_min, t_max)
+    if kind == cylinder.KIND:
+        t = cylinder.intersect(o, d, params, t_min, t_max)
+    if kind == capsule.KIND:
+        t = capsule.intersect(o, d, params, t_min, t_max)
+    if kind == plane.KIND:
+        t = plane.intersect(o, d, params, t_min, t_max)
     return t
 
 
@@ -59,7 +74,14 @@ def shape_normal(kind: int, object_from_world: wp.mat44, params: wp.vec4, o_worl
     d = wp.transform_vector(object_from_world, d_world)
     p = o + t * d
     n = wp.vec3(0.0)
-    for i in range(wp.static(len(SHAPES))):
-        if kind == wp.static(SHAPES[i].KIND):
-            n = wp.static(SHAPES[i].normal)(p, params)
+    if kind == sphere.KIND:
+        n = sphere.normal(p, params)
+    if kind == cube.KIND:
+        n = cube.normal(p, params)
+    if kind == cylinder.KIND:
+        n = cylinder.normal(p, params)
+    if kind == capsule.KIND:
+        n = capsule.normal(p, params)
+    if kind == plane.KIND:
+        n = plane.normal(p, params)
     return outward_world_normal(object_from_world, n)

@@ -1,0 +1,51 @@
+"""Warp's kernel cache: a kernel's entry is named by its module's hash, so that hash must not
+depend on what the process compiled before it. Otherwise `warpshade warmup` (which compiles
+every variant in one process) fills the cache with entries that a render, in a fresh process,
+never finds: it compiles again (warpshade/shapes/__init__.py says how the shapes' dispatch
+once did this)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# Loads (compiling into the cache, or reading from it) the quick tile kernels of the feature
+# sets named on its command line, in that order: analytic shapes only, with or without
+# specular, so that each has the shapes' intersection and normal functions.
+_LOAD = """
+import sys
+import warp as wp
+from warpshade import render, runtime
+from warpshade.accel import TraceFeatures
+
+runtime.init()
+for name in sys.argv[1:]:
+    features = render.kernel_features(TraceFeatures(triangles=False, shapes=True, smooth=False),
+                                      specular=name == "specular", textures=False,
+                                      shadows=False, jitter=False, physical=False)
+    wp.load_module(render.render_kernel(features, "quick").module, device=runtime.DEVICE)
+"""
+
+
+def _load(cache: Path, *names: str) -> None:
+    env = dict(os.environ, WARP_CACHE_PATH=str(cache))
+    subprocess.run([sys.executable, "-c", _LOAD, *names], cwd=ROOT, env=env, check=True,
+                   timeout=600)
+
+
+def _entries(cache: Path) -> set[str]:
+    return {entry.name for folder in cache.iterdir() if folder.is_dir()
+            for entry in folder.iterdir()}
+
+
+def test_a_kernel_compiled_after_another_is_found_by_a_fresh_process(tmp_path):
+    # One process compiles two kernels with shapes, the second after the first (as warmup does).
+    _load(tmp_path, "diffuse", "specular")
+    warmed = _entries(tmp_path)
+    assert any("render_tile" in name for name in warmed)
+    # A fresh process loading the second alone finds it: it compiles nothing, adds no entry.
+    _load(tmp_path, "specular")
+    assert _entries(tmp_path) == warmed
