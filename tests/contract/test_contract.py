@@ -659,3 +659,25 @@ def test_display_color_interpolations_without_a_material(interpolation):
             a, b = (np.array(red), np.array(green)) if xv < 0 else (np.array(green),
                                                                    np.array(blue))
             np.testing.assert_allclose(image[15, col(xv)], (1 - t) * a + t * b, atol=0.03)
+
+
+@pytest.mark.parametrize("interpolation", ["constant", "uniform", "vertex", "faceVarying", None])
+def test_only_interpolated_display_colors_compile_the_textured_kernel(interpolation):
+    # A mesh pays for per-hit colour lookups only where its displayColor interpolates: asking
+    # whether a mesh's row is the interpolated one must not add that row to the scene.
+    from warpshade import usd
+    from warpshade.render import Renderer
+
+    stage = new_stage()
+    ortho_camera(stage)
+    m = mesh(stage, "/Quad", [(-1, -1, 0), (1, -1, 0), (1, 1, 0), (-1, 1, 0)], [4],
+             [0, 1, 2, 3])
+    if interpolation is not None:
+        count = {"constant": 1, "uniform": 1, "vertex": 4, "faceVarying": 4}[interpolation]
+        UsdGeom.PrimvarsAPI(m).CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray,
+                                             interpolation).Set([Gf.Vec3f(0.5, 0.2, 0.1)] * count)
+    distant_light(stage, "/Sun", (0, 0, 1))
+    scene = usd.load_scene(stage, warpshade.RenderSettings(camera="/Cam"))
+    textured = Renderer(scene).features(spp=1).shade.textures
+    assert textured == (interpolation in ("vertex", "faceVarying"))
+    assert scene.materials.vertex_color.any() == textured

@@ -150,6 +150,9 @@ class MaterialTable:
 
     @property
     def vertex_color_row(self) -> int:
+        """The shared row of interpolated displayColors, added when first asked for: only a
+        gprim whose colours interpolate asks (a scene with the row renders with textured
+        kernels; `interpolates_display_color` tells a row without adding it)."""
         key = ("displayColor", "interpolated")
         if key not in self._index:
             self._add(key, GREY, GREY, (0.0, 0.0, 0.0), 0.0, vertex_color=True)

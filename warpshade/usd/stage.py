@@ -345,8 +345,8 @@ class _Traversal:
                                       for r in [row] + [r for _, r in subsets]))
                 primvars = {slot: name for name, slot in self.materials.primvar_slots.items()
                             if slot in slots}
-                colors = self.materials.vertex_color_row in [row] + [r for _, r in subsets] \
-                    if row == self.materials.vertex_color_row or subsets else False
+                colors = any(self.materials.interpolates_display_color(r)
+                             for r in [row] + [r for _, r in subsets])
                 part = read_mesh(prim, self.time, world, row, subsets, self.diag, primvars,
                                  colors, posed)
                 return part if part is not None and len(part.indices) else None
