@@ -656,7 +656,9 @@ def warmup(progress=None, threads: int | None = None, tiers=tuple(runtime.TIERS)
     modules += [packet_kernel(tier).module for tier in tiers if tier in PACKET_TIERS]
     # Compiling is native (Warp's clang, without the GIL): one module per core at a time.
     workers = len(os.sched_getaffinity(0)) if threads is None else threads
-    with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:
+    # Each thread compiles with the precompiled header the Warp thread built (or found).
+    with concurrent.futures.ThreadPoolExecutor(
+            max(1, workers), initializer=runtime.share_precompiled_header) as pool:
         loads = [pool.submit(wp.load_module, module, device=DEVICE) for module in modules]
         for done, load in enumerate(concurrent.futures.as_completed(loads), 1):
             load.result()

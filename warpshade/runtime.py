@@ -5,14 +5,20 @@ Loading the kernels every render needs (`fixed_modules`) from Warp's kernel cach
 compiling them there on a first run, depends on nothing in the stage. `start()` starts Warp's
 native libraries, then begins those loads on the Warp thread and returns, so that the command
 line reads the stage meanwhile; `init()` waits for them. Every kernel loads (`load`) on the
-same thread: Warp builds its precompiled header once per thread, and the main thread, which
-only waits, takes Ctrl-C at once even while a kernel compiles.
+same thread, so that the main thread, which only waits, takes Ctrl-C at once even while a
+kernel compiles.
 
 Two things stay on the thread that calls `start`: Warp's own start-up, whose native output is
 filtered through a redirection of the process's stderr (another thread's message would be
 caught in it), and the import of modules with native libraries (two threads loading native
 libraries at once can deadlock in the dynamic loader, as USD's modules loading while NumPy's
 did).
+
+Warp's precompiled header (its headers parsed once, ≈3.3 s of the first compile of a process on
+the 2-core machine) lives in a temporary folder per thread, built again by every process that
+compiles anything. The threads warpshade compiles on (the Warp thread, `warmup`'s) keep theirs
+in Warp's kernel cache instead (`share_precompiled_header`), so that only the first process
+that compiles builds it.
 
 warpshade's kernels compile without adjoints, set on each of them and their modules, not in
 Warp's global config, which belongs to the caller. Importing this module does not import Warp.
@@ -21,11 +27,12 @@ Compile tiers (docs/performance.md, "Compile tiers"): "full" is Warp's CPU defau
 the host CPU, LLVM's inlining thresholds raised); "quick" keeps -O2 for the host CPU with
 LLVM's own thresholds: a tile kernel compiles in about 40% of the time and traces 15-25%
 slower, to the same bits. The fixed modules compile quick (they run once per frame, and
-share Warp's precompiled header, built once per thread and set of options, with a quick tile
-kernel); a frame's tile kernel takes the tier its work calls for (render.compile_tier)."""
+share Warp's precompiled header, one per set of options, with a quick tile kernel); a frame's
+tile kernel takes the tier its work calls for (render.compile_tier)."""
 from __future__ import annotations
 
 import concurrent.futures
+import hashlib
 import os
 import tempfile
 import threading
@@ -108,6 +115,57 @@ def _warp_thread() -> concurrent.futures.ThreadPoolExecutor:
 def _own() -> None:
     global _owner
     _owner = threading.current_thread()
+    share_precompiled_header()
+
+
+class _KeptFolder:
+    """A folder Warp takes for a thread's temporary one (it reads `name`), never removed."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def cleanup(self) -> None:
+        pass
+
+
+def precompiled_header_folder() -> str:
+    """The folder of the precompiled headers warpshade's compiling threads share: in Warp's
+    kernel cache (one per Warp version), one per installed copy of Warp's headers (their folder
+    and builtin.h's size and time), since Clang refuses a header precompiled from other files.
+    Warp names each header in it by its compile options (block size, optimisation level,
+    flags)."""
+    import warp as wp
+
+    native = os.path.join(os.path.dirname(os.path.abspath(wp.__file__)), "native")
+    header = os.stat(os.path.join(native, "builtin.h"))
+    key = f"{native}\0{header.st_size}\0{header.st_mtime_ns}".encode()
+    return os.path.join(wp.config.kernel_cache_dir,
+                        f"warpshade_pch_{hashlib.sha1(key).hexdigest()[:16]}")
+
+
+def share_precompiled_header() -> bool:
+    """Let this thread's compiles use (and, the first time, build) the precompiled header of
+    `precompiled_header_folder` instead of one of their own. Warp must have started. Returns
+    False, leaving Warp's own per-thread folder, where the folder cannot be made or written,
+    or where this Warp keeps its folders otherwise than 1.19 does."""
+    import warp as wp
+
+    runtime = getattr(getattr(wp, "_src", None), "context", None)
+    runtime = getattr(runtime, "runtime", None)
+    folders = getattr(runtime, "_pch_dirs", None)
+    lock = getattr(runtime, "_pch_dirs_lock", None)
+    if not isinstance(folders, dict) or lock is None:
+        return False
+    folder = precompiled_header_folder()
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return False
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return False
+    with lock:
+        folders[threading.get_ident()] = _KeptFolder(folder)
+    return True
 
 
 def _load(module) -> None:

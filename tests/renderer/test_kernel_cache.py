@@ -2,7 +2,8 @@
 depend on what the process compiled before it. Otherwise `warpshade warmup` (which compiles
 every variant in one process) fills the cache with entries that a render, in a fresh process,
 never finds: it compiles again (warpshade/shapes/__init__.py says how the shapes' dispatch
-once did this)."""
+once did this). Warp's precompiled header is kept there too (runtime.share_precompiled_header):
+built by the first process that compiles, used by the later ones."""
 from __future__ import annotations
 
 import os
@@ -13,8 +14,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 # Loads (compiling into the cache, or reading from it) the quick tile kernels of the feature
-# sets named on its command line, in that order: analytic shapes only, with or without
-# specular, so that each has the shapes' intersection and normal functions.
+# sets named on its command line, in that order: analytic shapes only, diffuse, specular or
+# jittered, so that each has the shapes' intersection and normal functions.
 _LOAD = """
 import sys
 import warp as wp
@@ -25,7 +26,7 @@ runtime.init()
 for name in sys.argv[1:]:
     features = render.kernel_features(TraceFeatures(triangles=False, shapes=True, smooth=False),
                                       specular=name == "specular", textures=False,
-                                      shadows=False, jitter=False, physical=False)
+                                      shadows=False, jitter=name == "jittered", physical=False)
     wp.load_module(render.render_kernel(features, "quick").module, device=runtime.DEVICE)
 """
 
@@ -49,3 +50,18 @@ def test_a_kernel_compiled_after_another_is_found_by_a_fresh_process(tmp_path):
     # A fresh process loading the second alone finds it: it compiles nothing, adds no entry.
     _load(tmp_path, "specular")
     assert _entries(tmp_path) == warmed
+
+
+def test_the_precompiled_header_is_built_once_and_kept(tmp_path):
+    _load(tmp_path, "diffuse")
+    headers = list(tmp_path.glob("*/warpshade_pch_*/*.pch"))
+    assert len(headers) == 1  # the quick tier's options
+    built = headers[0].stat()
+    # A later process compiling another kernel (in the same tier) uses it as it is.
+    before = _entries(tmp_path)
+    _load(tmp_path, "jittered")
+    assert len(_entries(tmp_path) - before) == 1  # it did compile
+    assert list(tmp_path.glob("*/warpshade_pch_*/*.pch")) == headers
+    kept = headers[0].stat()
+    assert (kept.st_ino, kept.st_mtime_ns, kept.st_size) == (built.st_ino, built.st_mtime_ns,
+                                                             built.st_size)
