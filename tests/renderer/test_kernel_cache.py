@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 # Loads (compiling into the cache, or reading from it) the quick tile kernels of the feature
@@ -42,26 +44,32 @@ def _entries(cache: Path) -> set[str]:
             for entry in folder.iterdir()}
 
 
-def test_a_kernel_compiled_after_another_is_found_by_a_fresh_process(tmp_path):
-    # One process compiles two kernels with shapes, the second after the first (as warmup does).
-    _load(tmp_path, "diffuse", "specular")
-    warmed = _entries(tmp_path)
-    assert any("render_tile" in name for name in warmed)
+@pytest.fixture(scope="module")
+def warmed(tmp_path_factory):
+    """A kernel cache where one process compiled two kernels with shapes, the second after the
+    first (as warmup does)."""
+    cache = tmp_path_factory.mktemp("kernel-cache")
+    _load(cache, "diffuse", "specular")
+    return cache
+
+
+def test_a_kernel_compiled_after_another_is_found_by_a_fresh_process(warmed):
+    before = _entries(warmed)
+    assert any("render_tile" in name for name in before)
     # A fresh process loading the second alone finds it: it compiles nothing, adds no entry.
-    _load(tmp_path, "specular")
-    assert _entries(tmp_path) == warmed
+    _load(warmed, "specular")
+    assert _entries(warmed) == before
 
 
-def test_the_precompiled_header_is_built_once_and_kept(tmp_path):
-    _load(tmp_path, "diffuse")
-    headers = list(tmp_path.glob("*/warpshade_pch_*/*.pch"))
+def test_the_precompiled_header_is_built_once_and_kept(warmed):
+    headers = list(warmed.glob("*/warpshade_pch_*/*.pch"))
     assert len(headers) == 1  # the quick tier's options
     built = headers[0].stat()
     # A later process compiling another kernel (in the same tier) uses it as it is.
-    before = _entries(tmp_path)
-    _load(tmp_path, "jittered")
-    assert len(_entries(tmp_path) - before) == 1  # it did compile
-    assert list(tmp_path.glob("*/warpshade_pch_*/*.pch")) == headers
+    before = _entries(warmed)
+    _load(warmed, "jittered")
+    assert len(_entries(warmed) - before) == 1  # it did compile
+    assert list(warmed.glob("*/warpshade_pch_*/*.pch")) == headers
     kept = headers[0].stat()
     assert (kept.st_ino, kept.st_mtime_ns, kept.st_size) == (built.st_ino, built.st_mtime_ns,
                                                              built.st_size)
