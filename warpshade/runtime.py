@@ -133,14 +133,15 @@ def precompiled_header_folder() -> str:
     kernel cache (one per Warp version), one per installed copy of Warp's headers (their folder
     and builtin.h's size and time), since Clang refuses a header precompiled from other files.
     Warp names each header in it by its compile options (block size, optimisation level,
-    flags)."""
+    flags). Named like Warp's own entries (wp_…), so that `wp.clear_kernel_cache()` clears it
+    too."""
     import warp as wp
 
     native = os.path.join(os.path.dirname(os.path.abspath(wp.__file__)), "native")
     header = os.stat(os.path.join(native, "builtin.h"))
     key = f"{native}\0{header.st_size}\0{header.st_mtime_ns}".encode()
     return os.path.join(wp.config.kernel_cache_dir,
-                        f"warpshade_pch_{hashlib.sha1(key).hexdigest()[:16]}")
+                        f"wp_warpshade_pch_{hashlib.sha1(key).hexdigest()[:16]}")
 
 
 def share_precompiled_header() -> bool:

@@ -7,6 +7,7 @@ built by the first process that compiles, used by the later ones."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -62,14 +63,24 @@ def test_a_kernel_compiled_after_another_is_found_by_a_fresh_process(warmed):
 
 
 def test_the_precompiled_header_is_built_once_and_kept(warmed):
-    headers = list(warmed.glob("*/warpshade_pch_*/*.pch"))
+    headers = list(warmed.glob("*/wp_warpshade_pch_*/*.pch"))
     assert len(headers) == 1  # the quick tier's options
     built = headers[0].stat()
     # A later process compiling another kernel (in the same tier) uses it as it is.
     before = _entries(warmed)
     _load(warmed, "jittered")
     assert len(_entries(warmed) - before) == 1  # it did compile
-    assert list(warmed.glob("*/warpshade_pch_*/*.pch")) == headers
+    assert list(warmed.glob("*/wp_warpshade_pch_*/*.pch")) == headers
     kept = headers[0].stat()
     assert (kept.st_ino, kept.st_mtime_ns, kept.st_size) == (built.st_ino, built.st_mtime_ns,
                                                              built.st_size)
+
+
+def test_clearing_warps_kernel_cache_clears_the_kept_header(warmed, tmp_path):
+    cache = tmp_path / "cache"
+    shutil.copytree(warmed, cache)
+    assert list(cache.glob("*/wp_warpshade_pch_*/*.pch"))
+    subprocess.run([sys.executable, "-c", "import warp as wp; wp.init(); wp.clear_kernel_cache()"],
+                   env=dict(os.environ, WARP_CACHE_PATH=str(cache)), check=True, timeout=120,
+                   capture_output=True)
+    assert not list(cache.glob("*/wp_warpshade_pch_*"))
