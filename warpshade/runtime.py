@@ -119,13 +119,11 @@ def _own() -> None:
 
 
 class _KeptFolder:
-    """A folder Warp takes for a thread's temporary one (it reads `name`), never removed."""
+    """A folder Warp takes for a thread's temporary one (Warp reads only its `name`); unlike a
+    temporary one, nothing removes it."""
 
     def __init__(self, name: str):
         self.name = name
-
-    def cleanup(self) -> None:
-        pass
 
 
 def precompiled_header_folder() -> str:
@@ -151,10 +149,10 @@ def share_precompiled_header() -> bool:
     or where this Warp keeps its folders otherwise than 1.19 does."""
     import warp as wp
 
-    runtime = getattr(getattr(wp, "_src", None), "context", None)
-    runtime = getattr(runtime, "runtime", None)
-    folders = getattr(runtime, "_pch_dirs", None)
-    lock = getattr(runtime, "_pch_dirs_lock", None)
+    context = getattr(getattr(wp, "_src", None), "context", None)
+    warp_runtime = getattr(context, "runtime", None)
+    folders = getattr(warp_runtime, "_pch_dirs", None)
+    lock = getattr(warp_runtime, "_pch_dirs_lock", None)
     if not isinstance(folders, dict) or lock is None:
         return False
     folder = precompiled_header_folder()
