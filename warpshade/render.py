@@ -281,7 +281,7 @@ def packet_kernel(tier: str = "full", features: KernelFeatures | None = None):
             # The plain one; or, where the tile kernel was built without the packets (a
             # caller's own choice of features), a shading one in a module of its own.
             _packet_kernels[features, tier] = _make_packet_kernel(
-                runtime.TIERS[tier], "unique",
+                runtime.tier_options(tier), "unique",
                 *(_frame_functions(features)[1:] if features is not None else (None, None)),
                 features)
         return _packet_kernels[features, tier]
@@ -449,7 +449,7 @@ def render_kernel(features: KernelFeatures, tier: str = "full"):
 
 
 def _make_render_kernel(features: KernelFeatures, tier: str):
-    options = runtime.TIERS[tier]
+    options = runtime.tier_options(tier)
     closest_hit, surface_at, shade = _frame_functions(features)
     SHADOWS, JITTER, AOVS = features.shadows, features.jitter, features.aovs
     PHYSICAL = features.physical

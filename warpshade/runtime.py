@@ -14,7 +14,7 @@ caught in it), and the import of modules with native libraries (two threads load
 libraries at once can deadlock in the dynamic loader, as USD's modules loading while NumPy's
 did).
 
-Warp's precompiled header (its headers parsed once, ≈3.3 s of the first compile of a process on
+Warp's precompiled header (its headers parsed once, ≈2.3 s of the first compile of a process on
 the 2-core machine) lives in a temporary folder per thread, built again by every process that
 compiles anything. The threads warpshade compiles on (the Warp thread, `warmup`'s) keep theirs
 in Warp's kernel cache instead (`share_precompiled_header`), so that only the first process
@@ -28,7 +28,14 @@ the host CPU, LLVM's inlining thresholds raised); "quick" keeps -O2 for the host
 LLVM's own thresholds: a tile kernel compiles in about 40% of the time and traces 15-25%
 slower, to the same bits. The fixed modules compile quick (they run once per frame, and
 share Warp's precompiled header, one per set of options, with a quick tile kernel); a frame's
-tile kernel takes the tier its work calls for (render.compile_tier)."""
+tile kernel takes the tier its work calls for (render.compile_tier).
+
+Every tier's flags also define WP_NO_BFLOAT16 (`tier_options`). Warp leaves its headers'
+bfloat16 overloads out of a module whose source never names bfloat16, as none of warpshade's
+does, but builds its precompiled header with them: with the macro on the command line the
+header is built without them too, in 2.3-2.6 s against 4.2-4.5 s on the 2-core machine (the
+first compile on a machine, or of a process whose header is not kept); the kernels compile in
+the same time, to the same code."""
 from __future__ import annotations
 
 import concurrent.futures
@@ -38,8 +45,10 @@ import tempfile
 import threading
 
 DEVICE = "cpu"
-# Warp module options per compile tier.
-TIERS = {"full": {}, "quick": {"cpu_compiler_flags": "-march=native"}}
+# Each compile tier's CPU compiler flags; None: Warp's own (warp.config.cpu_compiler_flags).
+TIERS = {"full": None, "quick": "-march=native"}
+# Warp's headers without their bfloat16 overloads (defined empty, as Warp's module source does).
+NO_BFLOAT16 = "-DWP_NO_BFLOAT16="
 _lock = threading.Lock()
 _thread: concurrent.futures.ThreadPoolExecutor | None = None
 _started: concurrent.futures.Future | None = None
@@ -75,6 +84,20 @@ def load(module) -> None:
         _warp_thread().submit(_load, module).result()
 
 
+def tier_options(tier: str) -> dict:
+    """The Warp module options of compile tier `tier` (a key of TIERS): its flags, "full"'s
+    those of Warp's config (None there is -march=native with LLVM's own thresholds), then
+    NO_BFLOAT16."""
+    import warp as wp
+
+    flags = TIERS[tier]
+    if flags is None:
+        flags = wp.config.cpu_compiler_flags
+    if flags is None:
+        flags = "-march=native"
+    return {"cpu_compiler_flags": f"{flags} {NO_BFLOAT16}".strip()}
+
+
 def fixed_modules() -> list:
     """The Warp modules whose kernels every render launches, whatever its features: the
     triangles' set-up (read) and the wide BVH's collapse (build), in the quick tier."""
@@ -83,9 +106,10 @@ def fixed_modules() -> list:
     from . import triangles, wide_bvh
 
     modules = [wp.get_module(triangles.__name__), wp.get_module(wide_bvh.__name__)]
+    options = tier_options("quick")
     for module in modules:
-        if any(module.options.get(key) != value for key, value in TIERS["quick"].items()):
-            wp.set_module_options(TIERS["quick"], module=module)
+        if any(module.options.get(key) != value for key, value in options.items()):
+            wp.set_module_options(options, module=module)
     return modules
 
 

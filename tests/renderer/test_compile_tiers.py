@@ -66,7 +66,8 @@ def test_a_small_render_uses_the_quick_tier_a_forced_one_the_full(monkeypatch):
                                       specular=False,
                                       textures=False, shadows=False, jitter=False,
                                       physical=False)
-    for tier, options in runtime.TIERS.items():
+    for tier in runtime.TIERS:
+        options = runtime.tier_options(tier)
         module_options = make(features, tier).module.options
         assert {key: module_options[key] for key in options} == options
 
@@ -122,3 +123,19 @@ def test_warmup_writes_the_bytecode_python_was_told_not_to(tmp_path):
     missing = [str(p.relative_to(copy)) for p in sources
                if not Path(importlib.util.cache_from_source(str(p))).is_file()]
     assert len(sources) > 50 and missing == []
+
+
+def test_the_full_tier_takes_warps_configured_flags_and_every_tier_leaves_out_bfloat16(
+        monkeypatch):
+    import warp as wp
+
+    monkeypatch.setattr(wp.config, "cpu_compiler_flags", "-march=native -mllvm=-foo=1")
+    assert runtime.tier_options("full") == {
+        "cpu_compiler_flags": "-march=native -mllvm=-foo=1 -DWP_NO_BFLOAT16="}
+    monkeypatch.setattr(wp.config, "cpu_compiler_flags", "")  # Warp's generic CPU target
+    assert runtime.tier_options("full") == {"cpu_compiler_flags": "-DWP_NO_BFLOAT16="}
+    monkeypatch.setattr(wp.config, "cpu_compiler_flags", None)  # the host's, LLVM's thresholds
+    assert runtime.tier_options("full") == {
+        "cpu_compiler_flags": "-march=native -DWP_NO_BFLOAT16="}
+    assert runtime.tier_options("quick") == {
+        "cpu_compiler_flags": "-march=native -DWP_NO_BFLOAT16="}
