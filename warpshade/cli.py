@@ -30,6 +30,22 @@ FLAGS = {**{row.name: row.flag for row in SETTINGS.values() if row.flag},
          "half_aovs": SETTINGS["aovs"].flag, "frames": "--frames"}
 
 
+def _process_stat() -> tuple[float, int] | None:
+    """This process's start (seconds since boot) and the clock ticks its waited-for children
+    ran, from /proc/self/stat; None where /proc does not say."""
+    try:
+        with open("/proc/self/stat", "rb") as stat:
+            fields = stat.read().rsplit(b")", 1)[1].split()  # fields from 3 (state) on
+        return (int(fields[19]) / os.sysconf("SC_CLK_TCK"),  # field 22, starttime
+                int(fields[13]) + int(fields[14]))           # fields 16, 17: cutime, cstime
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+# When this module was imported (the boot clock), and what /proc said then.
+_IMPORTED = (time.clock_gettime(time.CLOCK_BOOTTIME), _process_stat())
+
+
 class UsageError(WarpshadeError):
     """A flag's value cannot be honoured; the message starts with the flag."""
 
@@ -361,14 +377,17 @@ def _render_frames(args, collector: _Collector) -> int:
 
 
 def _since_process_start() -> float | None:
-    """Seconds since this process started (the kernel's start time, in clock ticks since boot,
-    against the boot clock), or None where /proc does not say."""
-    try:
-        with open("/proc/self/stat", "rb") as stat:
-            fields = stat.read().rsplit(b")", 1)[1].split()
-        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22, starttime
-    except (OSError, ValueError, IndexError):
+    """Seconds since this process started (the kernel's start time against the boot clock),
+    or None where /proc does not say. A process that had run other programs before this one
+    (a shell's `bash -c 'pip install … && warpshade render …'` ends by exec'ing its last
+    command, which keeps the shell's start time) counts from this module's import instead:
+    Python's own start before it (about 0.1 s) is then left out."""
+    imported_at, stat = _IMPORTED
+    if stat is None:
         return None
+    started, children_ticks = stat
+    if children_ticks:
+        started = imported_at
     return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - started)
 
 

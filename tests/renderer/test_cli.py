@@ -37,6 +37,25 @@ def test_render_writes_rgba_float_exr_and_preview(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+def test_start_up_counts_this_program_where_a_shell_ran_others_first(tmp_path):
+    # `bash -c 'a && warpshade render ...'` execs its last command in the shell's own process,
+    # whose start the kernel keeps: the start-up must not take in `a` (here 6 s, most of it
+    # asleep after a few clock ticks of work, as pip's are).
+    import re
+    import shlex
+
+    first = f"{sys.executable} -c " + shlex.quote(
+        "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.1: pass\n"
+        "time.sleep(6)")
+    render = shlex.join([sys.executable, "-m", "warpshade.cli", "render", str(CORNELL), "-o",
+                         str(tmp_path / "c.exr"), "--res", "32x32"])
+    proc = subprocess.run(["bash", "-c", f"{first} && exec {render}"], capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    startup = float(re.search(r"start-up (\d+\.\d+)s", proc.stderr).group(1))
+    assert startup < 6.0, proc.stderr
+
+
 def test_resolution_and_camera_come_from_render_settings(tmp_path):
     out = tmp_path / "c.exr"
     assert main(["render", str(CORNELL), "-o", str(out), "-q"]) == 0
