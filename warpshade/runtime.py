@@ -35,7 +35,7 @@ bfloat16 overloads out of a module whose source never names bfloat16, as none of
 does, but builds its precompiled header with them: with the macro on the command line the
 header is built without them too, in 2.3-2.6 s against 4.2-4.5 s on the 2-core machine (the
 first compile on a machine, or of a process whose header is not kept); the kernels compile in
-the same time, to the same code."""
+the same time, to the same images."""
 from __future__ import annotations
 
 import concurrent.futures
