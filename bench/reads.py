@@ -10,8 +10,9 @@ first read (what `warpshade render` pays, its memory touched for the first time)
 median of the others (warm) are reported, in wall seconds and in the process's CPU seconds
 (which waiting for a core on a loaded machine does not count). The baseline commit is checked
 out in a temporary git worktree (`commits.worktrees`) and run with the same Python. Every
-read's scene is hashed (its arrays' bytes): a baseline whose scene differs is reported as such. The default stages are
-the shared scenes' slowest reads ($WARPSHADE_SHARED_SCENES, default ../shared/scenes).
+read's scene is hashed (its arrays' bytes): a baseline whose scene differs is reported as
+such. The default stages are the shared scenes' slowest reads ($WARPSHADE_SHARED_SCENES,
+default ../shared/scenes).
 """
 from __future__ import annotations
 
